@@ -1,0 +1,318 @@
+"""Inverse kinematics of the fingers and the thumb, and the reachable ray segment (paper III-A-3).
+
+Index..little: the error-model technique. First the straight-finger estimate (PIP = DIP = 0):
+abduction and MCP flexion point the finger at the ring-marker target. Then the error model:
+with the natural coupling DIP = k * PIP (k from the hand file, default 2/3) the target's
+distance from the MCP fixes PIP, and the angle the curled finger subtends corrects the MCP
+estimate. Abduction needs no correction here because all three flexion axes are parallel
+(the finger stays in the plane through the abduction direction and the local z axis).
+
+Thumb: the paper's lookup table of all feasible 4-DOF postures at 0.1 rad, sorted by the ring
+marker's distance from the thumb base and searched by binary search, then a damped
+least-squares refinement below the table's granularity.
+
+All targets are ring-marker positions in the hand root frame (m). Everything is vectorised
+over targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.geometry import check_shape, invert_transform
+from common.hand_model import FINGERS, HandModel
+from common.kinematics import POINT_BASE, POINT_RING, chain_points
+
+THUMB = 0
+_NEWTON_ITERATIONS = 8
+_TABLE_SIZE = 512
+
+
+def _wrap(angle_rad: np.ndarray) -> np.ndarray:
+    return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _to_base(targets_root_m: np.ndarray, hand: HandModel, finger: int) -> np.ndarray:
+    root2base = invert_transform(hand.base2root[finger])
+    return targets_root_m @ root2base[:3, :3].T + root2base[:3, 3]
+
+
+@dataclass(frozen=True)
+class _FingerErrorModel:
+    """Per-finger constants of the coupled planar chain and the tabulated error model."""
+
+    L1: float
+    L2: float
+    r: float  # ring offset along the distal link
+    g: float  # 1 + k: cumulative flexion of the distal link per unit PIP
+    pip_max_rad: float
+    reach_max_m: float
+    reach_min_m: float
+    G_table: np.ndarray  # sqrt(d0^2 - d^2) on the PIP grid: monotone increasing
+    pip_table: np.ndarray
+
+    def H(self, pip):
+        """d0^2 - d(pip)^2 written with sin^2 to avoid cancellation near PIP = 0."""
+        L1, L2, r, g = self.L1, self.L2, self.r, self.g
+        return 4.0 * (L1 * L2 * np.sin(pip / 2) ** 2 + L1 * r * np.sin(g * pip / 2) ** 2
+                      + L2 * r * np.sin((g - 1) * pip / 2) ** 2)
+
+    def dH(self, pip):
+        L1, L2, r, g = self.L1, self.L2, self.r, self.g
+        return 2.0 * (L1 * L2 * np.sin(pip) + L1 * r * g * np.sin(g * pip)
+                      + L2 * r * (g - 1) * np.sin((g - 1) * pip))
+
+    @property
+    def dG0(self) -> float:
+        L1, L2, r, g = self.L1, self.L2, self.r, self.g
+        return float(np.sqrt(L1 * L2 + L1 * r * g**2 + L2 * r * (g - 1) ** 2))
+
+    def pip_from_distance(self, d_m: np.ndarray) -> np.ndarray:
+        """PIP whose coupled chain puts the ring marker at distance d from the MCP."""
+        d0 = self.L1 + self.L2 + self.r
+        G_target = np.sqrt(np.maximum(d0**2 - d_m**2, 0.0))
+        pip = np.interp(G_target, self.G_table, self.pip_table)
+        for _ in range(_NEWTON_ITERATIONS):  # Newton on G(pip) = sqrt(H): simple root at 0
+            G = np.sqrt(self.H(pip))
+            dG = np.where(G > 1e-12, self.dH(pip) / (2.0 * np.maximum(G, 1e-300)), self.dG0)
+            pip = np.clip(pip - (G - G_target) / dG, 0.0, self.pip_max_rad)
+        return pip
+
+    def chain_angle(self, pip: np.ndarray) -> np.ndarray:
+        """Flexion angle subtended at the MCP by the curled finger (the MCP correction)."""
+        u = self.L1 + self.L2 * np.cos(pip) + self.r * np.cos(self.g * pip)
+        w = self.L2 * np.sin(pip) + self.r * np.sin(self.g * pip)
+        return np.arctan2(w, u)
+
+
+def _error_model(hand: HandModel, finger: int) -> _FingerErrorModel:
+    k = hand.dip_over_pip
+    lim = hand.limits_rad[finger]
+    pip_hi = lim[2, 1] if k == 0 else min(lim[2, 1], lim[3, 1] / k)
+    if lim[2, 0] > 0 or lim[3, 0] > 0:
+        raise ValueError(f"{FINGERS[finger]}: the coupled IK needs PIP and DIP limits that include 0")
+    L1, L2 = hand.link_lengths_m[finger, :2]
+    r = hand.ring_offsets_m[finger]
+    proto = _FingerErrorModel(float(L1), float(L2), float(r), 1.0 + k, float(pip_hi), 0.0, 0.0,
+                              np.zeros(1), np.zeros(1))
+    pip_grid = np.linspace(0.0, pip_hi, _TABLE_SIZE)
+    G = np.sqrt(proto.H(pip_grid))
+    if np.any(np.diff(G) <= 0):
+        raise ValueError(f"{FINGERS[finger]}: ring distance is not monotone in PIP over its limits")
+    d0 = L1 + L2 + r
+    return _FingerErrorModel(float(L1), float(L2), float(r), 1.0 + k, float(pip_hi), float(d0),
+                             float(np.sqrt(d0**2 - G[-1] ** 2)), G, pip_grid)
+
+
+@dataclass(frozen=True)
+class IKResult:
+    angles_rad: np.ndarray  # (..., 4)
+    feasible: np.ndarray  # (...,) bool: inside joint limits and target reached
+    residual_m: np.ndarray  # (...,) distance of the reached ring marker from the target
+
+
+class FingerIK:
+    """Error-model IK for index, middle, ring and little (fingers 1..4)."""
+
+    def __init__(self, hand: HandModel, tolerance_m: float = 1e-4):
+        self.hand = hand
+        self.tolerance_m = tolerance_m
+        self._models = {f: _error_model(hand, f) for f in range(1, 5)}
+
+    def reach_m(self, finger: int) -> tuple[float, float]:
+        """Min and max ring-marker distance from the MCP joint."""
+        m = self._models[finger]
+        return m.reach_min_m, m.reach_max_m
+
+    def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
+        """Ring-marker targets (..., 3) in the root frame -> 4 DOF of `finger` (1..4)."""
+        if finger not in self._models:
+            raise ValueError(f"FingerIK solves fingers 1..4 (index..little), got {finger}")
+        targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
+        m = self._models[finger]
+        q = _to_base(targets_root_m, self.hand, finger)
+        lim = self.hand.limits_rad[finger]
+        # Step 1, straight finger (PIP = DIP = 0): abduction and MCP point at the target.
+        abd = np.arctan2(q[..., 1], q[..., 0])
+        flipped = np.arctan2(-q[..., 1], -q[..., 0])  # the finger curled past 90 deg
+        use_flip = (abd < lim[0, 0]) | (abd > lim[0, 1])
+        abd = np.where(use_flip, flipped, abd)
+        u = q[..., 0] * np.cos(abd) + q[..., 1] * np.sin(abd)
+        mcp_straight = np.arctan2(-q[..., 2], u)
+        # Step 2, error model: distance -> PIP (with DIP = k PIP), correct the MCP estimate.
+        d = np.sqrt(u**2 + q[..., 2] ** 2)
+        pip = m.pip_from_distance(np.minimum(d, m.reach_max_m))
+        mcp = _wrap(mcp_straight - m.chain_angle(pip))
+        angles = np.stack([abd, mcp, pip, self.hand.dip_over_pip * pip], axis=-1)
+        reached = chain_points(angles, self.hand.base2root[finger],
+                               self.hand.link_lengths_m[finger],
+                               self.hand.ring_offsets_m[finger])[..., POINT_RING, :]
+        residual = np.linalg.norm(reached - targets_root_m, axis=-1)
+        inside = np.all((angles >= lim[:, 0] - 1e-9) & (angles <= lim[:, 1] + 1e-9), axis=-1)
+        return IKResult(angles, inside & (residual <= self.tolerance_m), residual)
+
+
+@dataclass(frozen=True)
+class ThumbTable:
+    """All feasible thumb postures on a grid, sorted by ring-marker distance from the CMC."""
+
+    angles_rad: np.ndarray  # (M, 4)
+    ring_root_m: np.ndarray  # (M, 3)
+    distance_m: np.ndarray  # (M,) ascending
+    step_rad: float
+
+    @property
+    def reach_m(self) -> tuple[float, float]:
+        return float(self.distance_m[0]), float(self.distance_m[-1])
+
+
+def build_thumb_table(hand: HandModel, step_rad: float = 0.1) -> ThumbTable:
+    axes = [np.arange(lo, hi + 1e-9, step_rad) for lo, hi in hand.limits_rad[THUMB]]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 4)
+    pts = chain_points(grid, hand.base2root[THUMB], hand.link_lengths_m[THUMB],
+                       hand.ring_offsets_m[THUMB])
+    ring = pts[:, POINT_RING]
+    dist = np.linalg.norm(ring - pts[:, POINT_BASE], axis=-1)
+    order = np.argsort(dist, kind="stable")
+    return ThumbTable(grid[order], ring[order], dist[order], step_rad)
+
+
+@dataclass
+class ThumbIK:
+    """Lookup-table thumb IK with damped least-squares refinement."""
+
+    hand: HandModel
+    step_rad: float = 0.1
+    window: int = 1024  # table entries examined around the binary-search position
+    refine_iterations: int = 12
+    seeds: int = 3  # nearest table entries refined; the best wins (a single seed can stall)
+    damping: float = 1e-6
+    tolerance_m: float = 1e-3
+    table: ThumbTable = field(init=False)
+
+    def __post_init__(self):
+        self.table = build_thumb_table(self.hand, self.step_rad)
+        self._base_m = self.hand.base2root[THUMB, :3, 3]
+
+    def _ring(self, angles: np.ndarray) -> np.ndarray:
+        return chain_points(angles, self.hand.base2root[THUMB], self.hand.link_lengths_m[THUMB],
+                            self.hand.ring_offsets_m[THUMB])[..., POINT_RING, :]
+
+    def lookup(self, targets_root_m: np.ndarray, seeds: int = 1) -> np.ndarray:
+        """The `seeds` nearest table postures to each target (..., seeds, 4): binary search
+        on the distance from the thumb base, then the nearest within a window."""
+        t = targets_root_m.reshape(-1, 3)
+        d = np.linalg.norm(t - self._base_m, axis=-1)
+        n = len(self.table.distance_m)
+        w = min(self.window, n)
+        centre = np.searchsorted(self.table.distance_m, d)
+        start = np.clip(centre - w // 2, 0, n - w)
+        idx = start[:, None] + np.arange(w)
+        err = np.linalg.norm(self.table.ring_root_m[idx] - t[:, None, :], axis=-1)
+        nearest = np.argpartition(err, seeds - 1, axis=1)[:, :seeds] if seeds < w else \
+            np.argsort(err, axis=1)
+        best = np.take_along_axis(idx, nearest, axis=1)
+        return self.table.angles_rad[best].reshape(targets_root_m.shape[:-1] + (seeds, 4))
+
+    def solve(self, targets_root_m: np.ndarray) -> IKResult:
+        targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
+        lim = self.hand.limits_rad[THUMB]
+        targets = targets_root_m[..., None, :]  # (..., 1, 3) against (..., seeds, 4)
+        angles = self.lookup(targets_root_m, self.seeds)
+        eps = 1e-6
+        for _ in range(self.refine_iterations):
+            ring = self._ring(angles)
+            r = targets - ring  # (..., seeds, 3)
+            # Forward-difference Jacobian, (..., 3, 4), 4 FK calls batched into one.
+            probe = angles[..., None, :] + eps * np.eye(4)
+            J = (self._ring(probe) - ring[..., None, :]) / eps
+            J = np.swapaxes(J, -1, -2)
+            JtJ = np.swapaxes(J, -1, -2) @ J + self.damping * np.eye(4)
+            step = np.linalg.solve(JtJ, (np.swapaxes(J, -1, -2) @ r[..., None]))[..., 0]
+            angles = np.clip(angles + step, lim[:, 0], lim[:, 1])
+        residual = np.linalg.norm(self._ring(angles) - targets, axis=-1)
+        best = np.argmin(residual, axis=-1)[..., None]
+        residual = np.take_along_axis(residual, best, axis=-1)[..., 0]
+        angles = np.take_along_axis(angles, best[..., None], axis=-2)[..., 0, :]
+        return IKResult(angles, residual <= self.tolerance_m, residual)
+
+
+class HandIK:
+    """Both solvers behind one call: `solve(finger, targets)` for any finger 0..4."""
+
+    def __init__(self, hand: HandModel, thumb_step_rad: float = 0.1):
+        self.hand = hand
+        self.fingers = FingerIK(hand)
+        self.thumb = ThumbIK(hand, step_rad=thumb_step_rad)
+
+    def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
+        return self.thumb.solve(targets_root_m) if finger == THUMB else \
+            self.fingers.solve(finger, targets_root_m)
+
+    def reach_m(self, finger: int) -> tuple[float, float]:
+        """Min and max distance of the ring marker from the finger's base joint."""
+        return self.thumb.table.reach_m if finger == THUMB else self.fingers.reach_m(finger)
+
+
+@dataclass(frozen=True)
+class ReachableSegment:
+    """Samples of a camera ray that the finger's ring marker can reach (paper Fig. 7)."""
+
+    t_m: np.ndarray  # (n,) distance along the ray from its origin
+    targets_root_m: np.ndarray  # (n, 3)
+    angles_rad: np.ndarray  # (n, 4) IK solution per sample
+    residual_m: np.ndarray  # (n,)
+
+    def __len__(self) -> int:
+        return len(self.t_m)
+
+    @property
+    def range_m(self) -> tuple[float, float] | None:
+        return (float(self.t_m[0]), float(self.t_m[-1])) if len(self.t_m) else None
+
+
+def ray_shell_intervals(origin_m: np.ndarray, direction: np.ndarray, centre_m: np.ndarray,
+                        r_min_m: float, r_max_m: float) -> list[tuple[float, float]]:
+    """Parts (t >= 0) of the ray origin + t * direction inside the shell r_min <= |p - c| <= r_max."""
+    direction = direction / np.linalg.norm(direction)
+    oc = origin_m - centre_m
+    b = float(oc @ direction)
+    c0 = float(oc @ oc)
+
+    def sphere(r):
+        disc = b * b - (c0 - r * r)
+        if disc < 0:
+            return None
+        s = np.sqrt(disc)
+        return -b - s, -b + s
+
+    outer = sphere(r_max_m)
+    if outer is None:
+        return []
+    inner = sphere(r_min_m) if r_min_m > 0 else None
+    parts = [outer] if inner is None else [(outer[0], inner[0]), (inner[1], outer[1])]
+    return [(max(a, 0.0), z) for a, z in parts if z > max(a, 0.0)]
+
+
+def reachable_segment(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray,
+                      ray_dir_root: np.ndarray, step_m: float = 0.002) -> ReachableSegment:
+    """Sample the ray through a fingertip feature at a constant step inside the finger's reach
+    and keep the samples the IK reaches within the joint limits. Unreachable rays yield none."""
+    if step_m <= 0:
+        raise ValueError(f"step_m must be > 0, got {step_m}")
+    origin = check_shape("ray_origin_root_m", ray_origin_root_m, (3,))
+    direction = check_shape("ray_dir_root", ray_dir_root, (3,))
+    direction = direction / np.linalg.norm(direction)
+    r_min, r_max = ik.reach_m(finger)
+    centre = ik.hand.base2root[finger, :3, 3]
+    ts = [np.arange(a, z + 1e-12, step_m) for a, z in
+          ray_shell_intervals(origin, direction, centre, r_min, r_max)]
+    t = np.concatenate(ts) if ts else np.zeros(0)
+    targets = origin + t[:, None] * direction
+    if len(t) == 0:
+        return ReachableSegment(t, targets, np.zeros((0, 4)), np.zeros(0))
+    res = ik.solve(finger, targets)
+    keep = res.feasible
+    return ReachableSegment(t[keep], targets[keep], res.angles_rad[keep], res.residual_m[keep])
