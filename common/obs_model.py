@@ -1,0 +1,240 @@
+"""The observation model (paper III-B-2, eqs 12-13), in log space, vectorised over hypotheses.
+
+A hypothesis here is one finger's 4 joint angles (`finger`, `angles_rad`); the root pose is
+given per camera (`root2cam`). The terms of one finger depend on that finger and the root
+only, so all fingers' hypotheses are scored in one batch and the best is chosen per finger.
+
+Terms (each a log-probability up to a constant; eq 13 multiplies them, so they add here):
+- edge (eq 12): at N points on the projected finger outline, clutter is a Poisson process of
+  density lambda along the normal, the true edge is missed with probability q and found with
+  Gaussian error sigma: log(1 + sum_k exp(-d_k^2 / 2 sigma^2) / (sqrt(2 pi) sigma q lambda)).
+- colour / silhouette: points on the projected finger axis should lie on the glove segment
+  (the hand mask the camera agent computed from the glove colour histogram).
+- end effector (eq 12 form over all detected fingertip features, weighted by the feature's
+  class probability for this finger).
+- prediction (eq 10): a sum of normals at the 0th..3rd order extrapolations, sigma growing
+  with the extrapolation period.
+- canonical posture prior: a Gaussian per finger fitted on posture data.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.camera import CameraModel
+from common.hand_model import HandModel
+from common.kinematics import N_POINTS, POINT_RING, chain_points
+from common.observation import CameraObservation
+
+_SQRT_2PI = float(np.sqrt(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class ObsModelConfig:
+    """Named, unit-bearing parameters of the observation model."""
+
+    edge_sigma_px: float = 1.5  # projected-edge accuracy
+    edge_q: float = 0.3  # probability that the true edge is not detected
+    edge_lambda_per_px: float = 0.15  # clutter edge density along the normal
+    edge_search_px: int = 6  # +- range searched along the normal
+    samples_per_link: int = 4
+    silhouette_inside_prob: float = 0.9  # axis point on the glove segment when correct
+    tip_sigma_px: float = 3.0
+    tip_q: float = 0.2  # fingertip feature missed or occluded
+    tip_lambda_per_px2: float = 2e-4  # clutter density of fingertip features
+    prediction_sigma_rad: float = 0.08  # at zero extrapolation period
+    prediction_sigma_rate_rad_per_s: float = 1.5
+    weight_edge: float = 1.0
+    weight_silhouette: float = 1.0
+    weight_tip: float = 1.0
+    weight_prediction: float = 1.0
+    weight_prior: float = 1.0
+
+    def replace(self, **kw) -> ObsModelConfig:
+        return ObsModelConfig(**{**asdict(self), **kw})
+
+
+@dataclass(frozen=True)
+class PosturePrior:
+    """Canonical posture prior (paper III-A-4): one Gaussian per finger over its 4 DOF."""
+
+    mean_rad: np.ndarray  # (5, 4)
+    precision: np.ndarray  # (5, 4, 4) inverse covariance
+    log_norm: np.ndarray  # (5,)
+    source: str = ""
+
+    @staticmethod
+    def fit(finger_angles_rad: np.ndarray, source: str = "", floor_rad: float = 0.02) -> PosturePrior:
+        """Fit on (N, 20) or (N, 5, 4) postures; `floor_rad` keeps every variance above floor^2."""
+        a = np.asarray(finger_angles_rad, dtype=float).reshape(-1, 5, 4)
+        if len(a) < 10:
+            raise ValueError(f"posture prior needs at least 10 postures, got {len(a)}")
+        mean = a.mean(axis=0)
+        d = a - mean
+        cov = np.einsum("nfi,nfj->fij", d, d) / (len(a) - 1) + floor_rad**2 * np.eye(4)
+        precision = np.linalg.inv(cov)
+        log_norm = -0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(cov)[1])
+        return PosturePrior(mean, precision, log_norm, source)
+
+    def log_prob(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+        """Per-row log density: finger (H,) int, angles (H, 4) -> (H,)."""
+        d = angles_rad - self.mean_rad[finger]
+        return self.log_norm[finger] - 0.5 * np.einsum("hi,hij,hj->h", d, self.precision[finger], d)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps({
+            "kind": "handtrack.posture_prior", "version": 1, "source": self.source,
+            "mean_rad": self.mean_rad.tolist(), "precision": self.precision.tolist(),
+            "log_norm": self.log_norm.tolist()}, indent=1))
+
+    @staticmethod
+    def load(path: str | Path) -> PosturePrior:
+        try:
+            data = json.loads(Path(path).read_text())
+            if data.get("kind") != "handtrack.posture_prior":
+                raise ValueError("not a handtrack posture prior file")
+            prior = PosturePrior(np.asarray(data["mean_rad"], float).reshape(5, 4),
+                                 np.asarray(data["precision"], float).reshape(5, 4, 4),
+                                 np.asarray(data["log_norm"], float).reshape(5), data.get("source", ""))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: cannot read posture prior ({exc})") from None
+        return prior
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Eq 10 extrapolations of the finger angles: orders, postures (K, 5, 4), periods (K,)."""
+
+    postures_rad: np.ndarray  # (K, 5, 4)
+    periods_s: np.ndarray  # (K,)
+
+
+@dataclass(frozen=True)
+class CameraEvidence:
+    """One camera's observation prepared for scoring (arrays only)."""
+
+    cam: CameraModel
+    root2cam: np.ndarray  # (4, 4)
+    obs: CameraObservation
+    edges: np.ndarray | None = None  # (h, w) bool inside the ROI
+    mask: np.ndarray | None = None  # (h, w) bool inside the ROI
+    roi_xy: tuple[int, int] = (0, 0)
+
+    @staticmethod
+    def build(cam: CameraModel, root2cam: np.ndarray, obs: CameraObservation) -> CameraEvidence:
+        roi = obs.roi_xywh_px or (0, 0, 0, 0)
+        edges = None if obs.edges is None else obs.edges.astype(bool)
+        mask = None if obs.hand_mask is None else obs.hand_mask.astype(bool)
+        return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]))
+
+
+def _lookup(image: np.ndarray, origin_xy: tuple[int, int], px: np.ndarray) -> np.ndarray:
+    """Bool image values at pixel positions (..., 2); outside the image -> False."""
+    x = np.rint(px[..., 0]).astype(np.int64) - origin_xy[0]
+    y = np.rint(px[..., 1]).astype(np.int64) - origin_xy[1]
+    h, w = image.shape
+    ok = (x >= 0) & (x < w) & (y >= 0) & (y < h) & np.isfinite(px).all(axis=-1)
+    out = np.zeros(px.shape[:-1], dtype=bool)
+    out[ok] = image[y[ok], x[ok]]
+    return out
+
+
+@dataclass
+class ObservationModel:
+    hand: HandModel
+    config: ObsModelConfig = field(default_factory=ObsModelConfig)
+    prior: PosturePrior | None = None
+
+    def finger_points(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+        """(H,) finger ids and (H, 4) angles -> (H, 5, 3) chain points in the root frame."""
+        h = self.hand
+        return chain_points(angles_rad, h.base2root[finger], h.link_lengths_m[finger],
+                            h.ring_offsets_m[finger])
+
+    def score_camera(self, ev: CameraEvidence, finger: np.ndarray, pts_root: np.ndarray) -> dict:
+        """Per-term log-likelihoods (H,) of the hypotheses' chain points on one camera."""
+        cfg = self.config
+        R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
+        pts_cam = pts_root @ R.T + t  # (H, 5, 3)
+        out: dict[str, np.ndarray] = {}
+        # End effector: eq 12 form over all detected fingertip features.
+        ring_px = ev.cam.project(pts_cam[:, POINT_RING])  # (H, 2)
+        obs = ev.obs
+        if obs.n_tips:
+            d2 = np.sum((ring_px[:, None, :] - obs.tip_centers_px[None]) ** 2, axis=-1)  # (H, n)
+            w = obs.tip_probs[:, finger].T  # (H, n)
+            s = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=1)
+            s = np.where(np.isfinite(s), s, 0.0)
+            out["tip"] = np.log1p(s / (2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2))
+        if ev.edges is None and ev.mask is None:
+            return out
+        # Sample the links: axis points and the two outline points at +- the projected radius.
+        f = np.linspace(0.0, 1.0, cfg.samples_per_link + 2)[1:-1]  # interior fractions
+        a, b = pts_cam[:, 0:3], pts_cam[:, 1:4]  # (H, 3 links, 3)
+        axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f[None, None, :, None]  # (H, 3, S, 3)
+        axis_px = ev.cam.project(axis_cam)
+        tangent_px = ev.cam.project(b)[:, :, None, :] - ev.cam.project(a)[:, :, None, :]
+        norm = np.linalg.norm(tangent_px, axis=-1, keepdims=True)
+        normal = np.concatenate([-tangent_px[..., 1:2], tangent_px[..., 0:1]], -1) / np.maximum(norm, 1e-9)
+        radius_m = self.hand.link_radii_m[finger][:, :, None]  # (H, 3, 1)
+        radius_px = ev.cam.K[0, 0] * radius_m / np.maximum(axis_cam[..., 2], 1e-6)  # (H, 3, S)
+        if ev.mask is not None:
+            inside = _lookup(ev.mask, ev.roi_xy, axis_px)  # (H, 3, S)
+            p_in = cfg.silhouette_inside_prob
+            out["silhouette"] = np.sum(np.where(inside, np.log(p_in), np.log(1 - p_in)), axis=(1, 2))
+        if ev.edges is not None:
+            k = np.arange(-cfg.edge_search_px, cfg.edge_search_px + 1, dtype=float)  # (K,)
+            gauss = np.exp(-k**2 / (2 * cfg.edge_sigma_px**2))
+            c = 1.0 / (_SQRT_2PI * cfg.edge_sigma_px * cfg.edge_q * cfg.edge_lambda_per_px)
+            total = np.zeros(len(finger))
+            for side in (-1.0, 1.0):
+                outline = axis_px + side * radius_px[..., None] * normal  # (H, 3, S, 2)
+                probes = outline[..., None, :] + k[:, None] * (side * normal)[..., None, :]  # (H,3,S,K,2)
+                hit = _lookup(ev.edges, ev.roi_xy, probes)
+                total += np.sum(np.log1p(c * (hit * gauss).sum(-1)), axis=(1, 2))
+            out["edge"] = total
+        return out
+
+    def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
+              prediction: Prediction | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Total log-score (H,) of finger hypotheses on all cameras, and the per-term sums."""
+        cfg = self.config
+        finger = np.asarray(finger, dtype=np.int64)
+        angles_rad = np.asarray(angles_rad, dtype=float)
+        pts = self.finger_points(finger, angles_rad)
+        terms: dict[str, np.ndarray] = {}
+        for ev in cameras:
+            for name, value in self.score_camera(ev, finger, pts).items():
+                terms[name] = terms.get(name, 0.0) + value
+        if prediction is not None and len(prediction.periods_s):
+            sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s
+            mu = prediction.postures_rad[:, finger]  # (K, H, 4)
+            d2 = np.sum((angles_rad[None] - mu) ** 2, axis=-1) / sigma[:, None] ** 2
+            logn = -0.5 * d2 - 4 * np.log(sigma[:, None])
+            terms["prediction"] = np.logaddexp.reduce(logn, axis=0) - np.log(len(sigma))
+        if self.prior is not None:
+            terms["prior"] = self.prior.log_prob(finger, angles_rad)
+        weights = {"edge": cfg.weight_edge, "silhouette": cfg.weight_silhouette, "tip": cfg.weight_tip,
+                   "prediction": cfg.weight_prediction, "prior": cfg.weight_prior}
+        total = np.zeros(len(finger))
+        for name, value in terms.items():
+            total = total + weights[name] * value
+        return total, terms
+
+
+def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -> np.ndarray:
+    """Row index of the best-scoring hypothesis of each finger (-1 where a finger has none)."""
+    best = np.full(n_fingers, -1, dtype=np.int64)
+    order = np.lexsort((-score, finger))  # by finger, best score first
+    f_sorted = finger[order]
+    first = np.r_[True, f_sorted[1:] != f_sorted[:-1]]
+    best[f_sorted[first]] = order[first]
+    return best
+
+
+__all__ = ["CameraEvidence", "N_POINTS", "ObsModelConfig", "ObservationModel", "PosturePrior",
+           "Prediction", "best_per_finger"]
