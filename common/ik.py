@@ -169,7 +169,8 @@ class ThumbTable:
 
 
 def build_thumb_table(hand: HandModel, step_rad: float = 0.1) -> ThumbTable:
-    axes = [np.arange(lo, hi + 1e-9, step_rad) for lo, hi in hand.limits_rad[THUMB]]
+    # The grid includes each upper limit even when it is not a whole number of steps away.
+    axes = [np.unique(np.r_[np.arange(lo, hi - 1e-9, step_rad), hi]) for lo, hi in hand.limits_rad[THUMB]]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 4)
     pts = chain_points(grid, hand.base2root[THUMB], hand.link_lengths_m[THUMB],
                        hand.ring_offsets_m[THUMB])
@@ -203,10 +204,12 @@ class ThumbIK:
     def lookup(self, targets_root_m: np.ndarray, seeds: int = 1) -> np.ndarray:
         """The `seeds` nearest table postures to each target (..., seeds, 4): binary search
         on the distance from the thumb base, then the nearest within a window."""
+        targets_root_m = np.asarray(targets_root_m, dtype=float)
         t = targets_root_m.reshape(-1, 3)
         d = np.linalg.norm(t - self._base_m, axis=-1)
         n = len(self.table.distance_m)
         w = min(self.window, n)
+        seeds = min(seeds, w)
         centre = np.searchsorted(self.table.distance_m, d)
         start = np.clip(centre - w // 2, 0, n - w)
         idx = start[:, None] + np.arange(w)

@@ -79,103 +79,123 @@ def _quartic_roots(coef: np.ndarray) -> np.ndarray:
     return roots
 
 
+def _half_chord2(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """1 - x.y for unit vectors, computed as |x - y|^2 / 2 (no cancellation)."""
+    d = x - y
+    return 0.5 * np.sum(d * d, axis=-1)
+
+
 def nvector_marker_poses(
     corners_norm: np.ndarray, side_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Paper's closed-form pose from corners A, B, C = 0, 1, 2; both flip solutions.
+    """Paper's closed-form pose from corners A, B, C = 0, 1, 2; the two flip solutions.
 
     corners_norm: (..., 4, 2) normalised image coordinates, ArUco order (see module doc).
     Returns marker2cam (..., 2, 4, 4), valid (..., 2) and the reprojection error of the
-    fourth corner D (..., 2) in normalised units, best first. Invalid slots hold NaN poses
-    and infinite error.
+    fourth corner D (..., 2) in normalised units. Slot 0 is the candidate with the smallest
+    D error, slot 1 the best candidate tilted to the other side of the line of sight (the
+    planar flip). Invalid slots hold NaN poses and infinite error.
 
-    With N-vectors m (eq 1), depths r = (rA, rB, rC) and ratios a = rA/rB = 1 + u,
-    c = rC/rB = 1 + w, the square constraints |AB| = |BC| (eq 6) and AB . BC = 0 (eq 7) become,
-    with P = 1 - mA.mB, Q = 1 - mB.mC, S = 1 - mA.mC (computed from chords for precision):
-        eq 7:  w = N(u) / D(u),  N = (S - P) u + (S - P - Q),  D = (1 - S) u + (Q - S)
-        eq 6:  (u^2 + 2 P u + 2 (P - Q)) D^2 - 2 Q N D - N^2 = 0       (quartic in u)
-    Real roots with a, c > 0 are the true pose and its planar flip (up to 4 in general).
-    Pixel noise can push the near-fronto-parallel pair off the real axis; slots that real
-    roots cannot fill take the real part of the remaining roots (eq 7, hence X perpendicular
-    to Y, still holds exactly), ranked after the real roots, so the marker stays trackable.
-    rB then follows from L (eq 6), the axes and origin from eqs 8-9.
+    With N-vectors m (eq 1), depth ratios a = rA/rB = 1 + u, c = rC/rB = 1 + w and
+    P = 1 - mA.mB, Q = 1 - mB.mC, S = 1 - mA.mC, the square constraints become
+        eq 7 (AB perp. BC):  w = N(u) / D(u),  N = (S - P) u + (S - P - Q),
+                                               D = (1 - S) u + (Q - S)
+        eq 6 (|AB| = |BC|):  (u^2 + 2 P u + 2 (P - Q)) D^2 - 2 Q N D - N^2 = 0,
+    a quartic in u (the P3P solutions of the isosceles right triangle ABC). Real roots with
+    a, c > 0 include the true pose and its flip. Pixel noise can push a near-degenerate
+    pair off the real axis; then the real part is used (eq 7, so X perp. Y, still holds
+    exactly), ranked after the real roots, so that the marker stays trackable. rB follows
+    from L (eq 6), the axes and origin from eqs 8-9. Near the "danger cylinder" (camera at
+    distance s / sqrt(2) from the marker's normal axis) the true root is a double root and
+    the 3-corner solution loses precision; refinement on all four corners fixes that.
     """
     corners = check_shape("corners_norm", corners_norm, (4, 2))
     side = _check_side(side_m)
     batch = corners.shape[:-2]
+    obs = corners.reshape(-1, 4, 2)
+    n = obs.shape[0]
 
-    ok_in = np.all(np.isfinite(corners), axis=(-1, -2))
-    m = np.concatenate([corners, np.ones(batch + (4, 1))], axis=-1)
-    m = m / np.linalg.norm(m, axis=-1, keepdims=True)  # eq 1 with f = 1
-    m_a, m_b, m_c, m_d = m[..., 0, :], m[..., 1, :], m[..., 2, :], m[..., 3, :]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ok_in = np.all(np.isfinite(obs), axis=(-1, -2))
+        m = np.ones((n, 4, 3))
+        m[..., :2] = obs
+        m /= np.sqrt(np.sum(m * m, axis=-1, keepdims=True))  # eq 1 with f = 1
+        m_a, m_b, m_c = m[:, 0], m[:, 1], m[:, 2]
+        P, Q, S = _half_chord2(m_a, m_b), _half_chord2(m_b, m_c), _half_chord2(m_a, m_c)
+        scale = np.sqrt(S)  # u = scale * v keeps the quartic well scaled
+        ok_in &= scale > 1e-12
+        scale = np.where(ok_in, scale, 1.0)
 
-    def half_chord2(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return 0.5 * np.sum((x - y) ** 2, axis=-1)  # = 1 - x.y, without cancellation
+        d_poly = np.stack([Q - S, (1.0 - S) * scale], -1)
+        n_poly = np.stack([S - P - Q, (S - P) * scale], -1)
+        g_poly = np.stack([2.0 * (P - Q), 2.0 * P * scale, scale * scale], -1)
+        coef = _poly_mul(g_poly, _poly_mul(d_poly, d_poly))  # degree 4 in v
+        coef[:, :3] -= 2.0 * Q[:, None] * _poly_mul(n_poly, d_poly) + _poly_mul(n_poly, n_poly)
+        ok_in &= np.all(np.isfinite(coef), axis=-1) & (np.abs(coef[:, 4]) > _TINY)
+        coef[~ok_in] = [1.0, 0.0, 0.0, 0.0, 1.0]  # harmless v^4 + 1 for masked entries
 
-    P, Q, S = half_chord2(m_a, m_b), half_chord2(m_b, m_c), half_chord2(m_a, m_c)
-    scale = np.sqrt(S)  # u = scale * v keeps the quartic well scaled
-    ok_in &= scale > 1e-12
-    scale = np.where(ok_in, scale, 1.0)
+        roots_v = _quartic_roots(coef)  # (n, 4)
+        is_real = np.abs(roots_v.imag) <= 1e-7 * np.maximum(1.0, np.abs(roots_v.real))
+        u = roots_v.real * scale[:, None]
+        d_u = (1.0 - S[:, None]) * u + (Q - S)[:, None]
+        n_u = (S - P)[:, None] * u + (S - P - Q)[:, None]
+        a = 1.0 + u  # (n, 4)
+        c = 1.0 + n_u / d_u
 
-    one, zero = np.ones(batch), np.zeros(batch)
-    d_poly = np.stack([Q - S, (1.0 - S) * scale], -1)
-    n_poly = np.stack([S - P - Q, (S - P) * scale], -1)
-    g_poly = np.stack([2.0 * (P - Q), 2.0 * P * scale, scale * scale], -1)
-    coef = _poly_mul(g_poly, _poly_mul(d_poly, d_poly))  # degree 4
-    coef[..., :3] -= 2.0 * Q[..., None] * _poly_mul(n_poly, d_poly) + _poly_mul(n_poly, n_poly)
-    ok_in &= np.all(np.isfinite(coef), axis=-1) & (np.abs(coef[..., 4]) > _TINY)
-    dummy = np.stack([one, zero, zero, zero, one], -1)  # v^4 + 1, for masked entries
-    coef = np.where(ok_in[..., None], coef, dummy)
+        # Points divided by rB; rB from L, averaging |AB| and |BC| (equal for real roots).
+        p_a = a[..., None] * m_a[:, None, :]  # (n, 4, 3)
+        p_c = c[..., None] * m_c[:, None, :]
+        p_b = np.broadcast_to(m_b[:, None, :], p_a.shape)
+        ab, bc = p_b - p_a, p_c - p_b
+        ab2, bc2 = np.sum(ab * ab, -1), np.sum(bc * bc, -1)
+        r_b = side * np.sqrt(2.0 / (ab2 + bc2))
 
-    roots_v = _quartic_roots(coef)  # (..., 4)
-    is_real = np.abs(roots_v.imag) <= 1e-7 * np.maximum(1.0, np.abs(roots_v.real))
-    u = roots_v.real * scale[..., None]
-    d_u = (1.0 - S[..., None]) * u + (Q - S)[..., None]
-    n_u = (S - P)[..., None] * u + (S - P - Q)[..., None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w = n_u / d_u
-    a, c = 1.0 + u, 1.0 + w  # (..., 4)
+        # Eqs 8-9 in the paper frame: X along AB, Y along BC, Z = X x Y, origin B.
+        x_ax = ab / np.sqrt(ab2)[..., None]
+        y_ax = bc - np.sum(bc * x_ax, -1, keepdims=True) * x_ax
+        y_ax /= np.sqrt(np.sum(y_ax * y_ax, -1, keepdims=True))
+        # Marker (IPPE) frame: x = X, y = -Y, z = -Z, origin at the centre (A + C) / 2.
+        rot = np.stack([x_ax, -y_ax, np.cross(y_ax, x_ax)], axis=-1)  # (n, 4, 3, 3)
+        origin = (0.5 * r_b)[..., None] * (p_a + p_c)
+        p_d = p_a + p_c - p_b
+        d_res = p_d[..., :2] / p_d[..., 2:3] - obs[:, None, 3, :]
+        d_err = np.sqrt(np.sum(d_res * d_res, axis=-1))
 
-    # Depths from L; averaging |AB| and |BC| only matters for non-real roots.
-    ab = a[..., None] * m_a[..., None, :] - m_b[..., None, :]  # (..., 4, 3), divided by rB
-    cb = c[..., None] * m_c[..., None, :] - m_b[..., None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r_b = side * np.sqrt(2.0 / (np.sum(ab**2, -1) + np.sum(cb**2, -1)))
-    p_a = (r_b * a)[..., None] * m_a[..., None, :]
-    p_b = r_b[..., None] * m_b[..., None, :]
-    p_c = (r_b * c)[..., None] * m_c[..., None, :]
+        valid = (
+            ok_in[:, None]
+            & (a > 0)
+            & (c > 0)
+            & (r_b > 0)
+            & np.isfinite(r_b)
+            & np.isfinite(d_err)
+            & np.all(np.isfinite(rot), axis=(-1, -2))
+        )
+        # Slot 0: smallest D error, real roots first.
+        key = np.where(valid, d_err + np.where(is_real, 0.0, 1e6), np.inf)
+        first = np.argmin(key, axis=-1)
+        rows = np.arange(n)
+        # Slot 1: prefer the other side of the line of sight (the flip), then real roots.
+        view = origin / np.sqrt(np.sum(origin * origin, -1, keepdims=True))
+        normal = rot[..., 2]
+        tilt_dir = normal - np.sum(normal * view, -1, keepdims=True) * view
+        opposite = np.sum(tilt_dir * tilt_dir[rows, first][:, None, :], -1) < 0
+        key2 = np.where(valid, d_err + np.where(is_real, 0.0, 1e3), np.inf)
+        key2 += np.where(opposite, 0.0, 1e6)
+        key2[rows, first] = np.inf
+        second = np.argmin(key2, axis=-1)
 
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_ax = p_b - p_a  # eq 8, paper frame: X along AB, Y along BC, origin B
-        x_ax = x_ax / np.linalg.norm(x_ax, axis=-1, keepdims=True)
-        y_ax = p_c - p_b
-        y_ax = y_ax - np.sum(y_ax * x_ax, -1, keepdims=True) * x_ax
-        y_ax = y_ax / np.linalg.norm(y_ax, axis=-1, keepdims=True)
-        z_ax = np.cross(x_ax, y_ax)
-        # Marker (IPPE) frame: x = X, y = -Y, z = -Z, origin at the centre = (A + C) / 2.
-        rot = np.stack([x_ax, -y_ax, -z_ax], axis=-1)
-        origin = 0.5 * (p_a + p_c)
-        d_err = np.linalg.norm(_project(p_a + p_c - p_b) - corners[..., None, 3, :], axis=-1)
-
-    valid = (
-        ok_in[..., None]
-        & (a > 0)
-        & (c > 0)
-        & np.isfinite(r_b)
-        & (r_b > 0)
-        & np.isfinite(d_err)
-        & np.all(np.isfinite(rot), axis=(-1, -2))
-    )
-    # Rank: valid real roots by D error, then valid non-real fallbacks, then invalid.
-    key = np.where(valid, d_err + np.where(is_real, 0.0, 1e6), np.inf)
-    order = np.argsort(key, axis=-1, kind="stable")[..., :2]
-    rot = np.take_along_axis(rot, order[..., None, None], axis=-3)
-    origin = np.take_along_axis(origin, order[..., None], axis=-2)
-    valid = np.take_along_axis(valid, order, axis=-1)
-    d_err = np.where(valid, np.take_along_axis(d_err, order, axis=-1), np.inf)
-    marker2cam = make_transform(rot, origin)
+    pick = np.stack([first, second], -1)  # (n, 2)
+    valid = valid[rows[:, None], pick]
+    valid[:, 0] &= np.isfinite(key[rows, first])
+    valid[:, 1] &= np.isfinite(key2[rows, second])
+    marker2cam = make_transform(rot[rows[:, None], pick], origin[rows[:, None], pick])
     marker2cam[~valid] = np.nan
-    return marker2cam, valid, d_err
+    d_err = np.where(valid, d_err[rows[:, None], pick], np.inf)
+    return (
+        marker2cam.reshape(batch + (2, 4, 4)),
+        valid.reshape(batch + (2,)),
+        d_err.reshape(batch + (2,)),
+    )
 
 
 def _residuals(pose34: np.ndarray, obj_h: np.ndarray, obs: np.ndarray):

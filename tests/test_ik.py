@@ -225,7 +225,12 @@ def test_thumb_table_sorted_and_on_the_grid(thumb_ik, hand):
 def test_thumb_table_other_step(hand):
     table = build_thumb_table(hand, step_rad=0.25)
     assert table.step_rad == 0.25
-    np.testing.assert_allclose(np.diff(np.unique(table.angles_rad[:, 3])), 0.25, atol=1e-9)
+    values = np.unique(table.angles_rad[:, 3])
+    steps = np.diff(values)
+    # Constant step, except a shorter last one that lands exactly on the upper limit.
+    np.testing.assert_allclose(steps[:-1], 0.25, atol=1e-9)
+    assert 0 < steps[-1] <= 0.25 + 1e-9
+    assert values[-1] == pytest.approx(hand.limits_rad[0, 3, 1], abs=1e-12)
     assert np.all(np.diff(table.distance_m) >= 0)
 
 
