@@ -162,3 +162,16 @@ def frame_time_ns(now_ns: int, fps: float) -> int:
     so agents started separately stamp the same instant identically."""
     period_ns = int(round(1e9 / fps))
     return (int(now_ns) // period_ns) * period_ns
+
+
+def segment_start_ns(motion: GloveMotion, posture: str, after_ns: int) -> int:
+    """Start of the first hold of `posture` at or after `after_ns` (so a sequence can begin
+    from the paper's start posture, the open hand)."""
+    cfg = motion.config
+    period_ns = int(round((cfg.hold_s + cfg.transition_s) * 1e9))
+    k0 = -(-int(after_ns) // period_ns)
+    ks = np.arange(k0, k0 + 50 * len(motion.posture_names))
+    hit = np.nonzero(motion._segment_posture(ks) == motion.posture_names.index(posture))[0]
+    if len(hit) == 0:
+        raise ValueError(f"posture {posture!r} does not occur")
+    return int(ks[hit[0]] * period_ns)

@@ -238,3 +238,12 @@ def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -
 
 __all__ = ["CameraEvidence", "N_POINTS", "ObsModelConfig", "ObservationModel", "PosturePrior",
            "Prediction", "best_per_finger"]
+
+
+def load_default_prior() -> PosturePrior:
+    """The shipped prior (common/data/posture_prior.json), fitted on a training seed."""
+    from importlib import resources
+
+    ref = resources.files("common") / "data" / "posture_prior.json"
+    with resources.as_file(ref) as p:
+        return PosturePrior.load(p)

@@ -1,0 +1,224 @@
+"""Posture hypothesis generation (paper III-A-3): root pose from the palm markers, finger
+hypotheses along the rays through the fingertip features, multi-camera root refinement and
+fingertip triangulation. Pure math on arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.camera import CameraModel
+from common.geometry import (
+    invert_transform,
+    make_transform,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+    transform_points,
+)
+from common.hand_model import HandModel
+from common.ik import HandIK, reachable_segment
+from common.marker_pose import marker_poses
+from common.observation import CameraObservation, marker_corners_marker_frame
+
+
+@dataclass(frozen=True)
+class RootCandidate:
+    """One solution of one palm marker seen by one camera: T = T2^-1 applied to T1."""
+
+    cam_id: str
+    marker_id: int
+    rank: int  # 0: best by the four-corner error, 1: the planar flip
+    root2cam: np.ndarray  # (4, 4)
+    err_px: float  # four-corner RMS reprojection error
+
+
+def root_candidates(obs: CameraObservation, cam: CameraModel, hand: HandModel) -> list[RootCandidate]:
+    """Both N-vector solutions (refined) of every known palm marker the camera sees."""
+    out: list[RootCandidate] = []
+    for marker_id, corners_px in obs.markers.items():
+        marker = hand.palm_markers.get(marker_id)
+        if marker is None:
+            continue
+        corners_norm = cam.undistort_pixels(np.asarray(corners_px, dtype=float))
+        T, valid, err = marker_poses(corners_norm, marker.side_m)
+        root2marker = invert_transform(marker.marker2root)
+        for rank in range(2):
+            if valid[rank]:
+                out.append(RootCandidate(obs.cam_id, marker_id, rank, T[rank] @ root2marker,
+                                         float(err[rank] * cam.fx)))
+    return out
+
+
+def choose_candidate(cands: list[RootCandidate], previous_root2cam: np.ndarray | None,
+                     ambiguity_ratio: float = 4.0) -> RootCandidate | None:
+    """Best candidate of one camera: by corner error, unless the flip is within
+    `ambiguity_ratio` of it; then by closeness to the previous orientation (temporal prior)."""
+    if not cands:
+        return None
+    cands = sorted(cands, key=lambda c: c.err_px)
+    best = cands[0]
+    if previous_root2cam is None:
+        return best
+    close = [c for c in cands if c.err_px <= ambiguity_ratio * max(best.err_px, 0.05)]
+    angles = [float(rotation_angle_rad(c.root2cam[:3, :3], previous_root2cam[:3, :3])) for c in close]
+    return close[int(np.argmin(angles))]
+
+
+def marker_observations(observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
+                         hand: HandModel):
+    """Stacked (object points in root frame, camera, observed px) for every seen corner."""
+    rows = []
+    for cam_id, obs in observations.items():
+        cam = cameras[cam_id]
+        for marker_id, corners_px in obs.markers.items():
+            marker = hand.palm_markers.get(marker_id)
+            if marker is None:
+                continue
+            obj_root = transform_points(marker.marker2root, marker_corners_marker_frame(marker.side_m))
+            rows.append((cam, obj_root, np.asarray(corners_px, dtype=float)))
+    return rows
+
+
+def multi_camera_rms_px(root2world: np.ndarray, rows) -> float:
+    """RMS reprojection error (px) of all cameras' palm-marker corners for one root pose."""
+    errs = []
+    for cam, obj_root, px in rows:
+        proj = cam.project(transform_points(cam.world2cam @ root2world, obj_root))
+        errs.append(np.sum((proj - px) ** 2, axis=-1))
+    e = np.concatenate(errs)
+    return float(np.sqrt(np.mean(e))) if np.all(np.isfinite(e)) else float("inf")
+
+
+def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
+                      cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 8,
+                      damping: float = 1e-3) -> tuple[np.ndarray, float]:
+    """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px).
+    The Jacobian is by forward differences, all 7 pose variants projected in one batch."""
+    rows = marker_observations(observations, cameras, hand)
+    if not rows:
+        return root2world, float("inf")
+    obs_px = np.concatenate([px for _, _, px in rows])  # (M, 2)
+    eps = 1e-6
+
+    def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M)
+        res = []
+        for cam, obj_root, px in rows:
+            pts = transform_points(cam.world2cam @ T_batch, obj_root)  # (B, 4, 3)
+            res.append(cam.project(pts) - px)
+        return np.concatenate(res, axis=1).reshape(len(T_batch), -1)
+
+    def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:  # delta (B, 6): rotvec, trans
+        R = rotvec_to_matrix(delta[:, :3]) @ T[:3, :3]
+        return make_transform(R, T[:3, 3] + delta[:, 3:])
+
+    T = np.asarray(root2world, dtype=float)
+    lam = damping
+    r0 = residuals(T[None])[0]
+    cost = float(r0 @ r0)
+    for _ in range(iterations):
+        deltas = np.vstack([np.zeros(6), eps * np.eye(6)])
+        r = residuals(perturb(T, deltas))
+        if not np.all(np.isfinite(r)):
+            break
+        J = (r[1:] - r[0]).T / eps  # (2M, 6)
+        JtJ = J.T @ J
+        step = -np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), J.T @ r[0])
+        T_new = perturb(T, step[None])[0]
+        r_new = residuals(T_new[None])[0]
+        cost_new = float(r_new @ r_new)
+        if np.isfinite(cost_new) and cost_new < cost:
+            T, cost, lam = T_new, cost_new, max(lam / 3, 1e-9)
+        else:
+            lam *= 10
+    return T, float(np.sqrt(cost / max(len(obs_px), 1)))
+
+
+@dataclass(frozen=True)
+class FingerHypotheses:
+    finger: np.ndarray  # (H,) int
+    angles_rad: np.ndarray  # (H, 4)
+    source: np.ndarray  # (H,) int: 0 ray sample, 1 triangulated, 2 predicted, 3 last
+
+    def __len__(self) -> int:
+        return len(self.finger)
+
+    @staticmethod
+    def concat(parts: list[FingerHypotheses]) -> FingerHypotheses:
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return FingerHypotheses(np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0, np.int64))
+        return FingerHypotheses(np.concatenate([p.finger for p in parts]),
+                                np.concatenate([p.angles_rad for p in parts]),
+                                np.concatenate([p.source for p in parts]))
+
+    @staticmethod
+    def from_postures(finger_angles_rad: np.ndarray, source: int) -> FingerHypotheses:
+        """One hypothesis per finger from a (5, 4) posture."""
+        return FingerHypotheses(np.arange(5), np.asarray(finger_angles_rad, float).reshape(5, 4),
+                                np.full(5, source))
+
+
+SOURCE_RAY, SOURCE_TRIANGULATED, SOURCE_PREDICTED, SOURCE_LAST = range(4)
+
+
+def ray_hypotheses(ik: HandIK, obs: CameraObservation, cam: CameraModel, root2cam: np.ndarray,
+                   min_prob: float = 0.15, step_m: float = 0.002) -> FingerHypotheses:
+    """Samples of the reachable segment of every fingertip feature's ray, for every finger
+    whose class probability reaches `min_prob`, each solved by IK (paper Fig. 7)."""
+    if obs.n_tips == 0:
+        return FingerHypotheses.concat([])
+    cam2root = invert_transform(root2cam)
+    origin = cam2root[:3, 3]
+    rays_root = cam.pixels_to_rays(obs.tip_centers_px) @ cam2root[:3, :3].T
+    parts = []
+    for j, f in zip(*np.nonzero(obs.tip_probs >= min_prob), strict=True):  # features, not hypotheses
+        seg = reachable_segment(ik, int(f), origin, rays_root[j], step_m)
+        if len(seg):
+            parts.append(FingerHypotheses(np.full(len(seg), f), seg.angles_rad,
+                                          np.full(len(seg), SOURCE_RAY)))
+    return FingerHypotheses.concat(parts)
+
+
+def triangulate_midpoint(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares closest point to several rays (n, 3); returns the point and its RMS distance."""
+    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = P.sum(0)
+    b = np.einsum("nij,nj->i", P, origins)
+    x = np.linalg.solve(A, b)
+    dist = np.linalg.norm(np.einsum("nij,nj->ni", P, x - origins), axis=1)
+    return x, float(np.sqrt(np.mean(dist**2)))
+
+
+def triangulated_hypotheses(ik: HandIK, observations: dict[str, CameraObservation],
+                            cameras: dict[str, CameraModel], root2world: np.ndarray,
+                            max_ray_gap_m: float = 0.008, min_prob: float = 0.5) -> FingerHypotheses:
+    """Type 2: the most probable feature of each finger in each camera, triangulated across
+    cameras when the rays pass within `max_ray_gap_m`, then solved by IK."""
+    world2root = invert_transform(root2world)
+    parts = []
+    for f in range(5):
+        origins, dirs = [], []
+        for cam_id, obs in observations.items():
+            if obs.n_tips == 0:
+                continue
+            j = int(np.argmax(obs.tip_probs[:, f]))
+            if obs.tip_probs[j, f] < min_prob:
+                continue
+            cam = cameras[cam_id]
+            cam2root = world2root @ cam.cam2world
+            origins.append(cam2root[:3, 3])
+            dirs.append(cam.pixels_to_rays(obs.tip_centers_px[j]) @ cam2root[:3, :3].T)
+        if len(origins) < 2:
+            continue
+        x, gap = triangulate_midpoint(np.array(origins), np.array(dirs))
+        if gap > max_ray_gap_m:
+            continue
+        res = ik.solve(f, x[None])
+        if res.feasible[0] or res.residual_m[0] < 0.01:
+            lim = ik.hand.limits_rad[f]
+            angles = np.clip(res.angles_rad, lim[:, 0], lim[:, 1])
+            parts.append(FingerHypotheses(np.array([f]), angles, np.array([SOURCE_TRIANGULATED])))
+    return FingerHypotheses.concat(parts)

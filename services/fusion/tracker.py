@@ -1,0 +1,247 @@
+"""The fusion tracker: one frame set in, one 26-DOF posture out (paper III-A-3..III-C).
+
+Pure computation and state (no transport): the service feeds it frame sets; the evaluation
+command feeds it generated sequences. Modes:
+- single: one camera.
+- type1: extrinsics unknown; each camera keeps its own root pose from its own marker view,
+  every camera's features generate hypotheses and every hypothesis (the joint angles) is
+  scored on every camera that has a root pose. Reported in the reference camera's frame.
+- type2: extrinsics known; root candidates of all cameras go to the world frame, the best
+  orientation is chosen on all cameras' corners (this resolves the flip) and refined jointly;
+  every camera scores with that root. Fingertips seen twice are triangulated. World frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from common.camera import CameraModel
+from common.geometry import matrix_to_rotvec
+from common.hand_model import N_DOF, HandModel
+from common.hypotheses import (
+    SOURCE_LAST,
+    SOURCE_PREDICTED,
+    FingerHypotheses,
+    RootCandidate,
+    choose_candidate,
+    marker_observations,
+    multi_camera_rms_px,
+    ray_hypotheses,
+    refine_root_world,
+    root_candidates,
+    triangulated_hypotheses,
+)
+from common.ik import HandIK
+from common.obs_model import (
+    CameraEvidence,
+    ObservationModel,
+    Prediction,
+    best_per_finger,
+)
+from common.observation import CameraObservation
+from common.prediction import PosturePredictor
+
+
+class Mode(StrEnum):
+    SINGLE = "single"
+    TYPE1 = "type1"
+    TYPE2 = "type2"
+
+
+class Status(StrEnum):
+    TRACKING = "tracking"
+    PREDICTED = "predicted"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    mode: Mode = Mode.TYPE2
+    max_predict_s: float = 0.5  # marker lost longer than this -> hand reported lost
+    ray_step_m: float = 0.002  # reachable-segment sampling step
+    min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
+    ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
+    refine_rounds: int = 2  # local coordinate search around each finger's best hypothesis
+    refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
+    reference_cam: str | None = None  # type1/single output frame; default the first camera
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    t_capture_ns: int
+    pose: np.ndarray  # (26,) root2frame, frame named by frame_id
+    frame_id: str
+    status: Status
+    cameras_used: tuple[str, ...]
+    hypotheses: int
+    log_score: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    root2cam: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class Tracker:
+    def __init__(self, hand: HandModel, model: ObservationModel, config: TrackerConfig | None = None,
+                 ik: HandIK | None = None):
+        self.hand, self.model = hand, model
+        self.config = config or TrackerConfig()
+        self.ik = ik or HandIK(hand)
+        self.fingers = PosturePredictor(dof=20)
+        self._last_fingers = np.zeros((5, 4))  # the paper starts from the open hand
+        self._root2frame: np.ndarray | None = None
+        self._frame_id: str | None = None
+        self._root2cam_prev: dict[str, np.ndarray] = {}
+        self._t_marker_ns: int | None = None
+
+    def reset(self) -> None:
+        self.fingers.clear()
+        self._last_fingers = np.zeros((5, 4))
+        self._root2frame, self._frame_id, self._t_marker_ns = None, None, None
+        self._root2cam_prev = {}
+
+    # --- root pose -------------------------------------------------------------------
+    def _roots_per_camera(self, observations, cameras) -> dict[str, RootCandidate]:
+        chosen = {}
+        for cam_id, obs in observations.items():
+            cand = choose_candidate(root_candidates(obs, cameras[cam_id], self.hand),
+                                    self._root2cam_prev.get(cam_id), self.config.ambiguity_ratio)
+            if cand is not None:
+                chosen[cam_id] = cand
+        return chosen
+
+    def _root_type2(self, observations, cameras) -> np.ndarray | None:
+        cands = [c for cam_id, obs in observations.items()
+                 for c in root_candidates(obs, cameras[cam_id], self.hand)]
+        if not cands:
+            return None
+        rows = marker_observations(observations, cameras, self.hand)
+        worlds = [cameras[c.cam_id].cam2world @ c.root2cam for c in cands]
+        errs = [multi_camera_rms_px(T, rows) for T in worlds]
+        if self._root2frame is not None:  # near-ties settled by continuity, as in single mode
+            best_err = min(errs)
+            close = [i for i, e in enumerate(errs) if e <= self.config.ambiguity_ratio * max(best_err, 0.05)]
+            ang = [np.arccos(np.clip((np.trace(worlds[i][:3, :3].T @ self._root2frame[:3, :3]) - 1) / 2,
+                                     -1, 1)) for i in close]
+            best = close[int(np.argmin(ang))]
+        else:
+            best = int(np.argmin(errs))
+        T, _ = refine_root_world(worlds[best], observations, cameras, self.hand)
+        return T
+
+    # --- fingers ---------------------------------------------------------------------
+    def _prediction(self, t_ns: int) -> Prediction | None:
+        if len(self.fingers) == 0:
+            return None
+        _, postures, periods = self.fingers.extrapolations(t_ns)
+        return Prediction(postures.reshape(-1, 5, 4), np.asarray(periods, float))
+
+    def _refine(self, best: np.ndarray, evidence, prediction) -> tuple[np.ndarray, np.ndarray]:
+        """Coordinate search around each finger's best posture, all fingers in one batch."""
+        angles = best.copy()
+        score = None
+        lim = self.hand.limits_rad
+        for step in self.config.refine_steps_rad[: self.config.refine_rounds]:
+            offsets = np.concatenate([np.zeros((1, 4)), step * np.eye(4), -step * np.eye(4)])  # (9, 4)
+            cand = np.clip(angles[:, None, :] + offsets[None], lim[:, None, :, 0], lim[:, None, :, 1])
+            finger = np.repeat(np.arange(5), len(offsets))
+            total, _ = self.model.score(finger, cand.reshape(-1, 4), evidence, prediction)
+            total = total.reshape(5, len(offsets))
+            pick = np.argmax(total, axis=1)
+            angles = cand[np.arange(5), pick]
+            score = total[np.arange(5), pick]
+        return angles, score
+
+    def step(self, t_ns: int, observations: dict[str, CameraObservation],
+             cameras: dict[str, CameraModel]) -> TrackResult:
+        cfg = self.config
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        observations = {k: v for k, v in observations.items() if k in cameras}
+        mode = cfg.mode
+        ref_cam = cfg.reference_cam or (sorted(cameras)[0] if cameras else "")
+        # 1. Root pose per camera (root2cam for every camera that can score).
+        root2cam: dict[str, np.ndarray] = {}
+        frame_id = "world" if mode == Mode.TYPE2 else ref_cam
+        root2frame = None
+        if mode == Mode.TYPE2:
+            root2world = self._root_type2(observations, cameras)
+            if root2world is not None:
+                root2frame = root2world
+                root2cam = {cid: cam.world2cam @ root2world for cid, cam in cameras.items()}
+        else:
+            if mode == Mode.SINGLE:
+                observations = {ref_cam: observations[ref_cam]} if ref_cam in observations else {}
+            chosen = self._roots_per_camera(observations, cameras)
+            root2cam = {cid: c.root2cam for cid, c in chosen.items()}
+            if root2cam:
+                frame_id = ref_cam if ref_cam in root2cam else sorted(root2cam)[0]
+                root2frame = root2cam[frame_id]
+        timings["root_ms"] = (time.perf_counter() - t0) * 1e3
+        status = Status.TRACKING
+        if root2frame is None:
+            lost_for_s = None if self._t_marker_ns is None else (t_ns - self._t_marker_ns) / 1e9
+            if lost_for_s is None or lost_for_s > cfg.max_predict_s or self._root2frame is None:
+                self.reset()
+                pose = np.zeros(N_DOF)
+                timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+                return TrackResult(t_ns, pose, frame_id, Status.LOST, tuple(sorted(observations)), 0,
+                                   float("nan"), timings)
+            status = Status.PREDICTED
+            root2frame, frame_id = self._root2frame, self._frame_id
+            if mode == Mode.TYPE2:
+                root2cam = {cid: cam.world2cam @ root2frame for cid, cam in cameras.items()}
+            else:
+                root2cam = dict(self._root2cam_prev)
+        else:
+            self._t_marker_ns = t_ns
+        # 2. Finger hypotheses from every camera that has a root pose.
+        t1 = time.perf_counter()
+        parts = [ray_hypotheses(self.ik, observations[cid], cameras[cid], root2cam[cid],
+                                cfg.min_tip_prob, cfg.ray_step_m)
+                 for cid in sorted(root2cam) if cid in observations]
+        if mode == Mode.TYPE2 and len(observations) >= 2:
+            parts.append(triangulated_hypotheses(self.ik, observations, cameras, root2frame))
+        predicted = self.fingers.predict(t_ns) if len(self.fingers) else None
+        if predicted is not None:
+            parts.append(FingerHypotheses.from_postures(
+                self.hand.clip_fingers(predicted.reshape(5, 4)), SOURCE_PREDICTED))
+        parts.append(FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST))
+        hyps = FingerHypotheses.concat(parts)
+        timings["hypotheses_ms"] = (time.perf_counter() - t1) * 1e3
+        # 3. Score every hypothesis on every camera, fingers independently.
+        t2 = time.perf_counter()
+        evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
+                    for cid in sorted(root2cam) if cid in observations]
+        prediction = self._prediction(t_ns)
+        total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction)
+        best = best_per_finger(hyps.finger, total)
+        fingers = self._last_fingers.copy()
+        has = best >= 0
+        fingers[has] = hyps.angles_rad[best[has]]
+        timings["score_ms"] = (time.perf_counter() - t2) * 1e3
+        t3 = time.perf_counter()
+        fingers, finger_scores = self._refine(fingers, evidence, prediction)
+        timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
+        # 4. State: prediction FIFO, last posture, root continuity.
+        self._last_fingers = fingers
+        if len(self.fingers) and self.fingers.last()[0] >= t_ns:
+            self.fingers.clear()
+        self.fingers.push(t_ns, fingers.reshape(20))
+        self._root2frame, self._frame_id = root2frame, frame_id
+        if status == Status.TRACKING:
+            self._root2cam_prev = dict(root2cam)
+        pose = np.zeros(N_DOF)
+        pose[0:3] = root2frame[:3, 3]
+        pose[3:6] = matrix_to_rotvec(root2frame[:3, :3])
+        pose[6:] = fingers.reshape(20)
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        used = tuple(sorted(cid for cid in root2cam if cid in observations))
+        n_refined = 5 * 9 * min(cfg.refine_rounds, len(cfg.refine_steps_rad))
+        return TrackResult(t_ns, pose, frame_id, status, used, len(hyps) + n_refined,
+                           float(np.sum(finger_scores)), timings, root2cam)
+
+
+__all__ = ["Mode", "Status", "Tracker", "TrackerConfig", "TrackResult"]
