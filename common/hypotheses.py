@@ -18,7 +18,7 @@ from common.geometry import (
     transform_points,
 )
 from common.hand_model import HandModel
-from common.ik import HandIK, reachable_segment
+from common.ik import HandIK, ray_samples
 from common.marker_pose import marker_poses
 from common.observation import CameraObservation, marker_corners_marker_frame
 
@@ -163,21 +163,39 @@ class FingerHypotheses:
 SOURCE_RAY, SOURCE_TRIANGULATED, SOURCE_PREDICTED, SOURCE_LAST = range(4)
 
 
-def ray_hypotheses(ik: HandIK, obs: CameraObservation, cam: CameraModel, root2cam: np.ndarray,
-                   min_prob: float = 0.15, step_m: float = 0.002) -> FingerHypotheses:
-    """Samples of the reachable segment of every fingertip feature's ray, for every finger
-    whose class probability reaches `min_prob`, each solved by IK (paper Fig. 7)."""
-    if obs.n_tips == 0:
-        return FingerHypotheses.concat([])
+@dataclass(frozen=True)
+class RayBundle:
+    """One camera's fingertip features as rays in the root frame."""
+
+    origin_root_m: np.ndarray  # (3,) camera centre
+    dirs_root: np.ndarray  # (n, 3) unit rays
+    probs: np.ndarray  # (n, 5) class probabilities
+
+
+def ray_bundle(obs: CameraObservation, rays_cam: np.ndarray, root2cam: np.ndarray) -> RayBundle:
     cam2root = invert_transform(root2cam)
-    origin = cam2root[:3, 3]
-    rays_root = cam.pixels_to_rays(obs.tip_centers_px) @ cam2root[:3, :3].T
+    return RayBundle(cam2root[:3, 3], rays_cam @ cam2root[:3, :3].T, obs.tip_probs)
+
+
+def ray_hypotheses(ik: HandIK, bundles: list[RayBundle], min_prob: float = 0.15,
+                   step_m: float = 0.002) -> FingerHypotheses:
+    """Samples of the reachable segment of every fingertip feature's ray (paper Fig. 7), for
+    every finger whose class probability reaches `min_prob`, from all cameras; the samples
+    of one finger are solved by IK in one batch and unreachable ones dropped."""
+    targets: list[list[np.ndarray]] = [[] for _ in range(5)]
+    for b in bundles:
+        for j, f in zip(*np.nonzero(b.probs >= min_prob), strict=True):  # features, not hypotheses
+            _, pts = ray_samples(ik, int(f), b.origin_root_m, b.dirs_root[j], step_m)
+            targets[f].append(pts)
     parts = []
-    for j, f in zip(*np.nonzero(obs.tip_probs >= min_prob), strict=True):  # features, not hypotheses
-        seg = reachable_segment(ik, int(f), origin, rays_root[j], step_m)
-        if len(seg):
-            parts.append(FingerHypotheses(np.full(len(seg), f), seg.angles_rad,
-                                          np.full(len(seg), SOURCE_RAY)))
+    for f in range(5):
+        if not targets[f]:
+            continue
+        res = ik.solve(f, np.concatenate(targets[f]))
+        n = int(res.feasible.sum())
+        if n:
+            parts.append(FingerHypotheses(np.full(n, f), res.angles_rad[res.feasible],
+                                          np.full(n, SOURCE_RAY)))
     return FingerHypotheses.concat(parts)
 
 
@@ -192,30 +210,28 @@ def triangulate_midpoint(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndar
     return x, float(np.sqrt(np.mean(dist**2)))
 
 
-def triangulated_hypotheses(ik: HandIK, observations: dict[str, CameraObservation],
-                            cameras: dict[str, CameraModel], root2world: np.ndarray,
-                            max_ray_gap_m: float = 0.008, min_prob: float = 0.5) -> FingerHypotheses:
-    """Type 2: the most probable feature of each finger in each camera, triangulated across
-    cameras when the rays pass within `max_ray_gap_m`, then solved by IK."""
-    world2root = invert_transform(root2world)
-    parts = []
+def triangulated_hypotheses(ik: HandIK, bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
+                            min_prob: float = 0.5) -> FingerHypotheses:
+    """Type 2: the most probable feature of each finger in each camera (bundles in one shared
+    root frame), triangulated when the rays pass within `max_ray_gap_m`, then solved by IK."""
+    fingers, points = [], []
     for f in range(5):
         origins, dirs = [], []
-        for cam_id, obs in observations.items():
-            if obs.n_tips == 0:
+        for b in bundles:
+            if len(b.probs) == 0:
                 continue
-            j = int(np.argmax(obs.tip_probs[:, f]))
-            if obs.tip_probs[j, f] < min_prob:
-                continue
-            cam = cameras[cam_id]
-            cam2root = world2root @ cam.cam2world
-            origins.append(cam2root[:3, 3])
-            dirs.append(cam.pixels_to_rays(obs.tip_centers_px[j]) @ cam2root[:3, :3].T)
+            j = int(np.argmax(b.probs[:, f]))
+            if b.probs[j, f] >= min_prob:
+                origins.append(b.origin_root_m)
+                dirs.append(b.dirs_root[j])
         if len(origins) < 2:
             continue
         x, gap = triangulate_midpoint(np.array(origins), np.array(dirs))
-        if gap > max_ray_gap_m:
-            continue
+        if gap <= max_ray_gap_m:
+            fingers.append(f)
+            points.append(x)
+    parts = []
+    for f, x in zip(fingers, points, strict=True):  # at most five points
         res = ik.solve(f, x[None])
         if res.feasible[0] or res.residual_m[0] < 0.01:
             lim = ik.hand.limits_rad[f]

@@ -30,6 +30,13 @@ _NEWTON_ITERATIONS = 8
 _TABLE_SIZE = 512
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products over the last axis (np.cross has a large per-call overhead)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def _wrap(angle_rad: np.ndarray) -> np.ndarray:
     return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -186,7 +193,7 @@ class ThumbIK:
 
     hand: HandModel
     step_rad: float = 0.1
-    window: int = 1024  # table entries examined around the binary-search position
+    window: int = 1024  # table entries examined around the binary-search position (about +-1 mm)
     refine_iterations: int = 12
     seeds: int = 3  # nearest table entries refined; the best wins (a single seed can stall)
     damping: float = 1e-6
@@ -195,11 +202,15 @@ class ThumbIK:
 
     def __post_init__(self):
         self.table = build_thumb_table(self.hand, self.step_rad)
+        self._ring_f32 = self.table.ring_root_m.astype(np.float32)
         self._base_m = self.hand.base2root[THUMB, :3, 3]
 
-    def _ring(self, angles: np.ndarray) -> np.ndarray:
+    def _points(self, angles: np.ndarray) -> np.ndarray:
         return chain_points(angles, self.hand.base2root[THUMB], self.hand.link_lengths_m[THUMB],
-                            self.hand.ring_offsets_m[THUMB])[..., POINT_RING, :]
+                            self.hand.ring_offsets_m[THUMB])
+
+    def _ring(self, angles: np.ndarray) -> np.ndarray:
+        return self._points(angles)[..., POINT_RING, :]
 
     def lookup(self, targets_root_m: np.ndarray, seeds: int = 1) -> np.ndarray:
         """The `seeds` nearest table postures to each target (..., seeds, 4): binary search
@@ -213,7 +224,8 @@ class ThumbIK:
         centre = np.searchsorted(self.table.distance_m, d)
         start = np.clip(centre - w // 2, 0, n - w)
         idx = start[:, None] + np.arange(w)
-        err = np.linalg.norm(self.table.ring_root_m[idx] - t[:, None, :], axis=-1)
+        diff = self._ring_f32[idx] - t[:, None, :].astype(np.float32)
+        err = np.einsum("nwk,nwk->nw", diff, diff)  # squared distances rank the same
         nearest = np.argpartition(err, seeds - 1, axis=1)[:, :seeds] if seeds < w else \
             np.argsort(err, axis=1)
         best = np.take_along_axis(idx, nearest, axis=1)
@@ -224,16 +236,20 @@ class ThumbIK:
         lim = self.hand.limits_rad[THUMB]
         targets = targets_root_m[..., None, :]  # (..., 1, 3) against (..., seeds, 4)
         angles = self.lookup(targets_root_m, self.seeds)
-        eps = 1e-6
+        B = self.hand.base2root[THUMB]
         for _ in range(self.refine_iterations):
-            ring = self._ring(angles)
+            pts = self._points(angles)  # (..., seeds, 5, 3)
+            ring = pts[..., POINT_RING, :]
             r = targets - ring  # (..., seeds, 3)
-            # Forward-difference Jacobian, (..., 3, 4), 4 FK calls batched into one.
-            probe = angles[..., None, :] + eps * np.eye(4)
-            J = (self._ring(probe) - ring[..., None, :]) / eps
-            J = np.swapaxes(J, -1, -2)
-            JtJ = np.swapaxes(J, -1, -2) @ J + self.damping * np.eye(4)
-            step = np.linalg.solve(JtJ, (np.swapaxes(J, -1, -2) @ r[..., None]))[..., 0]
+            # Analytic Jacobian of revolute joints: d ring / d theta_i = axis_i x (ring - joint_i).
+            ca, sa = np.cos(angles[..., 0:1]), np.sin(angles[..., 0:1])
+            y_axis = B[:3, 1] * ca - B[:3, 0] * sa  # flexion axis after abduction
+            z_axis = np.broadcast_to(B[:3, 2], y_axis.shape)
+            lever = ring[..., None, :] - pts[..., [POINT_BASE, POINT_BASE, 1, 2], :]  # (..., 4, 3)
+            axes = np.stack([z_axis, y_axis, y_axis, y_axis], axis=-2)
+            J = np.swapaxes(_cross(axes, lever), -1, -2)  # (..., 3, 4)
+            Jt = np.swapaxes(J, -1, -2)
+            step = np.linalg.solve(Jt @ J + self.damping * np.eye(4), (Jt @ r[..., None]))[..., 0]
             angles = np.clip(angles + step, lim[:, 0], lim[:, 1])
         residual = np.linalg.norm(self._ring(angles) - targets, axis=-1)
         best = np.argmin(residual, axis=-1)[..., None]
@@ -245,10 +261,16 @@ class ThumbIK:
 class HandIK:
     """Both solvers behind one call: `solve(finger, targets)` for any finger 0..4."""
 
-    def __init__(self, hand: HandModel, thumb_step_rad: float = 0.1):
+    def __init__(self, hand: HandModel, thumb: ThumbIK | None = None):
         self.hand = hand
         self.fingers = FingerIK(hand)
-        self.thumb = ThumbIK(hand, step_rad=thumb_step_rad)
+        self.thumb = thumb or ThumbIK(hand)
+
+    @staticmethod
+    def for_hypotheses(hand: HandModel) -> HandIK:
+        """Cheaper thumb settings for hypothesis generation, where the observation model and
+        the local search refine the posture anyway (measured: median residual still < 0.1 mm)."""
+        return HandIK(hand, ThumbIK(hand, window=384, seeds=2, refine_iterations=5))
 
     def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
         return self.thumb.solve(targets_root_m) if finger == THUMB else \
@@ -299,10 +321,10 @@ def ray_shell_intervals(origin_m: np.ndarray, direction: np.ndarray, centre_m: n
     return [(max(a, 0.0), z) for a, z in parts if z > max(a, 0.0)]
 
 
-def reachable_segment(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray,
-                      ray_dir_root: np.ndarray, step_m: float = 0.002) -> ReachableSegment:
-    """Sample the ray through a fingertip feature at a constant step inside the finger's reach
-    and keep the samples the IK reaches within the joint limits. Unreachable rays yield none."""
+def ray_samples(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray, ray_dir_root: np.ndarray,
+                step_m: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
+    """Distances t (n,) and points (n, 3) at a constant step along the part of the ray inside
+    the finger's reach shell (no IK yet): the candidates of `reachable_segment`."""
     if step_m <= 0:
         raise ValueError(f"step_m must be > 0, got {step_m}")
     origin = check_shape("ray_origin_root_m", ray_origin_root_m, (3,))
@@ -313,7 +335,14 @@ def reachable_segment(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray,
     ts = [np.arange(a, z + 1e-12, step_m) for a, z in
           ray_shell_intervals(origin, direction, centre, r_min, r_max)]
     t = np.concatenate(ts) if ts else np.zeros(0)
-    targets = origin + t[:, None] * direction
+    return t, origin + t[:, None] * direction
+
+
+def reachable_segment(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray,
+                      ray_dir_root: np.ndarray, step_m: float = 0.002) -> ReachableSegment:
+    """Sample the ray through a fingertip feature at a constant step inside the finger's reach
+    and keep the samples the IK reaches within the joint limits. Unreachable rays yield none."""
+    t, targets = ray_samples(ik, finger, ray_origin_root_m, ray_dir_root, step_m)
     if len(t) == 0:
         return ReachableSegment(t, targets, np.zeros((0, 4)), np.zeros(0))
     res = ik.solve(finger, targets)

@@ -30,6 +30,7 @@ from common.hypotheses import (
     choose_candidate,
     marker_observations,
     multi_camera_rms_px,
+    ray_bundle,
     ray_hypotheses,
     refine_root_world,
     root_candidates,
@@ -88,7 +89,7 @@ class Tracker:
                  ik: HandIK | None = None):
         self.hand, self.model = hand, model
         self.config = config or TrackerConfig()
-        self.ik = ik or HandIK(hand)
+        self.ik = ik or HandIK.for_hypotheses(hand)
         self.fingers = PosturePredictor(dof=20)
         self._last_fingers = np.zeros((5, 4))  # the paper starts from the open hand
         self._root2frame: np.ndarray | None = None
@@ -199,11 +200,12 @@ class Tracker:
             self._t_marker_ns = t_ns
         # 2. Finger hypotheses from every camera that has a root pose.
         t1 = time.perf_counter()
-        parts = [ray_hypotheses(self.ik, observations[cid], cameras[cid], root2cam[cid],
-                                cfg.min_tip_prob, cfg.ray_step_m)
-                 for cid in sorted(root2cam) if cid in observations]
-        if mode == Mode.TYPE2 and len(observations) >= 2:
-            parts.append(triangulated_hypotheses(self.ik, observations, cameras, root2frame))
+        bundles = [ray_bundle(observations[cid], cameras[cid].pixels_to_rays(observations[cid].tip_centers_px),
+                              root2cam[cid])
+                   for cid in sorted(root2cam) if cid in observations and observations[cid].n_tips]
+        parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m)]
+        if mode == Mode.TYPE2 and len(bundles) >= 2:
+            parts.append(triangulated_hypotheses(self.ik, bundles))
         predicted = self.fingers.predict(t_ns) if len(self.fingers) else None
         if predicted is not None:
             parts.append(FingerHypotheses.from_postures(
