@@ -183,3 +183,10 @@ def rig_to_toml(rig: Rig) -> str:
             ]
     return "\n".join(lines) + "\n"
 
+
+
+def default_sim_rig_path() -> Path:
+    """The shipped simulated rig (two VGA cameras about 75 deg apart, 0.67 m from the hand)."""
+    from importlib import resources
+
+    return Path(str(resources.files("common") / "data" / "sim-2cam.toml"))

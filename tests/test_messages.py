@@ -77,7 +77,7 @@ def make_camera_info(**kw: Any) -> M.CameraInfoMsg:
                 K=np.array([[605.0, 0.0, 322.5], [0.0, 598.0, 237.0], [0.0, 0.0, 1.0]]),
                 dist=np.array([-0.05, 0.01, 0.0008, -0.0005, 0.002]),
                 cam2world=pose_to_transform(np.array([-1.9, 0.7, -0.45]), np.array([-0.4, -0.45, 0.3])),
-                source="rig:deploy/rigs/sim-2cam.toml")
+                source="rig:common/data/sim-2cam.toml")
     args.update(kw)
     return M.CameraInfoMsg(**args)
 

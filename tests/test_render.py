@@ -14,7 +14,7 @@ from common.motion import POSTURES
 from common.rig import load_rig
 from services.camera_agent import render as R
 
-RIG_PATH = Path(__file__).resolve().parents[1] / "deploy" / "rigs" / "sim-2cam.toml"
+RIG_PATH = Path(__file__).resolve().parents[1] / "common" / "data" / "sim-2cam.toml"
 EXAMPLE_PNG = Path("/tmp/render_example.png")
 CORNER_TOL_PX = 1.0
 RING_CENTROID_TOL_PX = 3.0

@@ -13,7 +13,7 @@ from common.config import ConfigError
 from common.geometry import pose_to_transform
 from common.rig import Rig, load_rig, rig_from_dict, rig_to_toml
 
-SIM_RIG = Path(__file__).resolve().parents[1] / "deploy" / "rigs" / "sim-2cam.toml"
+SIM_RIG = Path(__file__).resolve().parents[1] / "common" / "data" / "sim-2cam.toml"
 
 CAM0 = """
 [[camera]]

@@ -1,0 +1,309 @@
+"""`camera-agent`: one camera turned into Zenoh streams (frame, features, info, liveliness).
+
+    camera-agent --id cam0 --source sim --rig rig.toml      # the simulated glove
+    camera-agent --id cam0 --source /dev/video0 --rig rig.toml
+    camera-agent --id cam0                                  # the first video device
+
+Image processing runs here, on the capture machine, so fusion's cost does not grow with
+resolution. See docs/protocol.md for every message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common import keys
+from common.camera import CameraModel
+from common.config import ConfigError
+from common.hand_model import HandModel, load_hand_model
+from common.messages import (
+    CameraInfoMsg,
+    FeaturesMsg,
+    FingertipObs,
+    FrameMsg,
+    ImageEncoding,
+    MarkerObs,
+    ReferencePoseMsg,
+    encode_mask_png,
+)
+from common.observation import CameraObservation, ideal_observation
+from common.rig import Rig, default_sim_rig_path, load_rig
+from common.transport import (
+    add_zenoh_args,
+    declare_alive_token,
+    declare_frame_publisher,
+    declare_publisher,
+    open_session,
+    zenoh_config_from_args,
+)
+from services.camera_agent.sources import (
+    DeviceSource,
+    ImageFolderSource,
+    SimSource,
+    SourceError,
+    SourceLost,
+    VideoFileSource,
+    first_video_device,
+)
+
+log = logging.getLogger("camera-agent")
+
+
+@dataclass
+class AgentConfig:
+    cam_id: str
+    source: str
+    rig_name: str
+    rig: Rig | None
+    hand: HandModel
+    fps: float = 30.0
+    seed: int = 0
+    ideal: bool = False
+    ideal_noise_px: float = 0.3
+    jpeg_quality: int = 90
+    publish_frames: bool = True
+    info_period_s: float = 1.0
+    publish_reference: bool = False
+    duration_s: float | None = None
+    loop: bool = False
+    retry_s: float = 2.0
+
+
+def observation_to_msg(obs: CameraObservation, seq: int, width_px: int, height_px: int,
+                       timings_ms: dict[str, float]) -> FeaturesMsg:
+    """The features message of one observation (evidence maps as 1-bit PNGs)."""
+    markers = tuple(MarkerObs(int(mid), np.asarray(c, float)) for mid, c in sorted(obs.markers.items()))
+    probs = obs.tip_probs / np.maximum(obs.tip_probs.sum(axis=1, keepdims=True), 1e-12)
+    tips = tuple(
+        FingertipObs(np.asarray(obs.tip_centers_px[j], float),
+                     float(obs.tip_areas_px[j]) if np.isfinite(obs.tip_areas_px[j]) else 0.0,
+                     np.asarray(probs[j], float), int(np.argmax(probs[j])))
+        for j in range(obs.n_tips)
+    )
+    return FeaturesMsg(
+        cam_id=obs.cam_id, seq=seq, t_capture_ns=obs.t_capture_ns, t_publish_ns=time.time_ns(),
+        width_px=width_px, height_px=height_px, markers=markers, fingertips=tips,
+        roi_xywh_px=obs.roi_xywh_px,
+        hand_mask_png=b"" if obs.hand_mask is None else encode_mask_png(obs.hand_mask),
+        edges_png=b"" if obs.edges is None else encode_mask_png(obs.edges),
+        ideal=obs.ideal, timings_ms=timings_ms)
+
+
+def _in_image_only(obs: CameraObservation, cam: CameraModel) -> CameraObservation:
+    keep = cam.in_image(obs.tip_centers_px)
+    markers = {k: v for k, v in obs.markers.items() if np.all(cam.in_image(v))}
+    return CameraObservation(obs.cam_id, obs.t_capture_ns, markers, obs.tip_centers_px[keep],
+                             obs.tip_probs[keep], obs.tip_areas_px[keep], ideal=True)
+
+
+class CameraAgent:
+    """The agent's loop: capture -> features -> publish, with liveliness and camera info."""
+
+    def __init__(self, config: AgentConfig, cam: CameraModel, source, extractor=None):
+        self.config, self.cam, self.source = config, cam, source
+        self.extractor = extractor
+        self.stop_event = threading.Event()
+        self.counters = {"frames": 0, "published": 0, "feature_errors": 0, "source_lost": 0}
+        self._rng = np.random.default_rng([config.seed, 17])
+
+    def _features(self, capture) -> tuple[CameraObservation, dict[str, float]]:
+        t0 = time.perf_counter()
+        if capture.image_bgr is None:  # Phase 1: ideal projected features
+            obs = ideal_observation(capture.truth["pose_world"], self.cam, self.config.hand,
+                                    capture.t_capture_ns, self.config.ideal_noise_px, self._rng)
+            obs = _in_image_only(obs, self.cam)
+        else:
+            obs, _ = self.extractor.extract(capture.image_bgr, self.cam.cam_id, capture.t_capture_ns)
+        return obs, {"features_ms": (time.perf_counter() - t0) * 1e3}
+
+    def run(self, session) -> int:
+        cfg = self.config
+        rig = cfg.rig_name
+        pub_frame = declare_frame_publisher(session, keys.cam_frame(rig, cfg.cam_id))
+        pub_feat = declare_publisher(session, keys.cam_features(rig, cfg.cam_id))
+        pub_info = declare_publisher(session, keys.cam_info(rig, cfg.cam_id))
+        pub_ref = declare_publisher(session, keys.reference_pose(rig)) if cfg.publish_reference else None
+        token = declare_alive_token(session, keys.alive_cam(rig, cfg.cam_id))
+        info_due = 0.0
+        seq = 0
+        t_log = time.monotonic()
+        log.info("%s publishing under %s (source %s)", cfg.cam_id, keys.cam_frame(rig, cfg.cam_id)[:-6] + "*",
+                 cfg.source)
+        try:
+            while not self.stop_event.is_set():
+                try:
+                    for capture in self.source.frames():
+                        if self.stop_event.is_set():
+                            break
+                        if token is None:
+                            token = declare_alive_token(session, keys.alive_cam(rig, cfg.cam_id))
+                            log.info("%s: source back, liveliness restored", cfg.cam_id)
+                        now = time.monotonic()
+                        if now >= info_due:
+                            pub_info.put(CameraInfoMsg.from_camera_model(
+                                self.cam, time.time_ns(), source=self.source.kind))
+                            info_due = now + cfg.info_period_s
+                        self.counters["frames"] += 1
+                        try:
+                            obs, timings = self._features(capture)
+                        except Exception:  # a bad frame must not stop the camera
+                            self.counters["feature_errors"] += 1
+                            log.exception("%s: feature extraction failed on frame %d", cfg.cam_id, seq)
+                            continue
+                        if pub_ref is not None:
+                            pub_ref.put(ReferencePoseMsg(capture.t_capture_ns, time.time_ns(), "world",
+                                                         capture.truth["pose_world"], source="sim"))
+                        if capture.image_bgr is not None and cfg.publish_frames:
+                            t0 = time.perf_counter()
+                            jpeg = _encode_jpeg(capture.image_bgr, cfg.jpeg_quality)
+                            timings["jpeg_ms"] = (time.perf_counter() - t0) * 1e3
+                            pub_frame.put(FrameMsg(cfg.cam_id, seq, capture.t_capture_ns, time.time_ns(),
+                                                   self.cam.width_px, self.cam.height_px,
+                                                   ImageEncoding.JPEG, jpeg))
+                        pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
+                                                        timings))
+                        self.counters["published"] += 1
+                        seq += 1
+                        if now - t_log > 10.0:
+                            log.info("%s: %s", cfg.cam_id, self.counters)
+                            t_log = now
+                    else:
+                        if not cfg.loop:
+                            return 0
+                except SourceLost as exc:
+                    self.counters["source_lost"] += 1
+                    log.warning("%s: %s; liveliness withdrawn, retrying in %.1f s", cfg.cam_id, exc,
+                                cfg.retry_s)
+                    if token is not None:
+                        token.undeclare()
+                        token = None
+                    self.stop_event.wait(cfg.retry_s)
+                except SourceError as exc:
+                    log.warning("%s: cannot reopen source (%s); retrying in %.1f s", cfg.cam_id, exc,
+                                cfg.retry_s)
+                    self.stop_event.wait(cfg.retry_s)
+        finally:
+            if token is not None:
+                token.undeclare()
+            self.source.close()
+            log.info("%s stopped: %s", cfg.cam_id, self.counters)
+        return 0
+
+
+def _encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", image_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="camera-agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--id", dest="cam_id", required=True, help="camera id, as in the rig file (e.g. cam0)")
+    p.add_argument("--source", default=None,
+                   help="'sim' (simulated glove), a V4L2 device (/dev/video0 or an index), a video file "
+                        "or a folder of images; default: the first video device")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="rig file with this camera's intrinsics (and extrinsics); default for --source sim: "
+                        "the shipped two-camera sim rig")
+    p.add_argument("--hand", type=Path, default=None,
+                   help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate for sim, folders and files (30)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="sim: seed of the glove motion; every agent of a rig must use the same (0)")
+    p.add_argument("--ideal", action="store_true",
+                   help="sim: publish ideal projected features without images (the paper's Phase 1)")
+    p.add_argument("--ideal-noise-px", type=float, default=0.3, help="sim --ideal: pixel noise sigma (0.3)")
+    p.add_argument("--no-frames", action="store_true", help="publish features only, no JPEG frames")
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of published frames (90)")
+    p.add_argument("--info-period-s", type=float, default=1.0, help="camera info re-publish period (1 s)")
+    p.add_argument("--reference", dest="reference", action="store_true", default=None,
+                   help="sim: publish the true pose on handtrack/<rig>/reference/pose (default: only the "
+                        "rig's first camera does)")
+    p.add_argument("--no-reference", dest="reference", action="store_false")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run)")
+    p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    add_zenoh_args(p)
+    return p
+
+
+def open_source(args, cam: CameraModel, hand: HandModel):
+    source = args.source
+    if source == "sim":
+        return SimSource(cam, hand, seed=args.seed, fps=args.fps, ideal=args.ideal,
+                         duration_s=args.duration_s)
+    if source.isdigit() or source.startswith("/dev/video"):
+        return DeviceSource(source, cam.width_px, cam.height_px, args.fps)
+    if os.path.isdir(source):
+        return ImageFolderSource(source, fps=args.fps, loop=args.loop)
+    if os.path.isfile(source):
+        return VideoFileSource(source, fps=args.fps if args.fps != 30.0 else None, loop=args.loop)
+    raise SourceError(f"source {source!r} is neither 'sim', a video device, a file nor a folder")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        if args.source is None:
+            args.source = first_video_device()
+            if args.source is None:
+                raise SourceError("no video device found (/dev/video*); to run without a camera, "
+                                  "use the simulated glove: camera-agent --id cam0 --source sim")
+        hand = load_hand_model(args.hand)
+        rig_path = args.rig or (default_sim_rig_path() if args.source == "sim" else None)
+        rig = load_rig(rig_path) if rig_path else None
+        if rig is not None and args.cam_id not in rig.cameras:
+            raise ConfigError(rig_path, "camera", f"a [[camera]] with id = {args.cam_id!r} "
+                              f"(the file has {', '.join(rig.camera_ids)})")
+        if rig is None:
+            raise SourceError("a real camera needs its intrinsics: pass --rig FILE with a [[camera]] entry "
+                              f"for {args.cam_id} (see handtrack-calibrate intrinsics)")
+        cam = rig.cameras[args.cam_id]
+        source = open_source(args, cam, hand)
+        extractor = None
+        if not (args.source == "sim" and args.ideal):
+            from services.camera_agent.features import FeatureExtractor
+            from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+            extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
+        zconf = zenoh_config_from_args(args)
+    except (ConfigError, SourceError, ValueError) as exc:
+        print(f"camera-agent: error: {exc}", file=sys.stderr)
+        return 2
+    publish_reference = args.reference if args.reference is not None else (
+        args.source == "sim" and rig.reference_camera_id == args.cam_id)
+    config = AgentConfig(cam_id=args.cam_id, source=args.source or "device", rig_name=args.rig_name,
+                         rig=rig, hand=hand, fps=args.fps, seed=args.seed, ideal=args.ideal,
+                         ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
+                         publish_frames=not args.no_frames, info_period_s=args.info_period_s,
+                         publish_reference=publish_reference, duration_s=args.duration_s, loop=args.loop)
+    agent = CameraAgent(config, cam, source, extractor)
+
+    def stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        agent.stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    with open_session(zconf) as session:
+        return agent.run(session)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
