@@ -201,8 +201,8 @@ class Tracker:
         # 2. Finger hypotheses from every camera that has a root pose.
         t1 = time.perf_counter()
         seen = [cid for cid in sorted(root2cam) if cid in observations and observations[cid].n_tips]
-        bundles = [ray_bundle(observations[cid], cameras[cid].pixels_to_rays(observations[cid].tip_centers_px),
-                              root2cam[cid]) for cid in seen]
+        bundles = [ray_bundle(observations[c], cameras[c].pixels_to_rays(observations[c].tip_centers_px),
+                              root2cam[c]) for c in seen]
         parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m)]
         if mode == Mode.TYPE2 and len(bundles) >= 2:
             parts.append(triangulated_hypotheses(self.ik, bundles))
