@@ -1,0 +1,270 @@
+"""`fusion-service`: subscribes to every camera of a rig and publishes the hand's 26-DOF posture.
+
+    fusion-service --mode type2                  # extrinsics from the cameras' info messages
+    fusion-service --mode type2 --rig rig.toml   # ... or from a rig file (overrides info)
+    fusion-service --mode type1                  # extrinsics unknown
+    fusion-service --mode single --reference-cam cam0
+
+Zenoh callbacks only decode and enqueue; frame-set sync, hypotheses and the observation
+model run on the fusion thread. Output: handtrack/<rig>/fusion/pose and .../fusion/status
+(docs/protocol.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import keys
+from common.camera import CameraModel
+from common.config import ConfigError
+from common.hand_model import load_hand_model
+from common.messages import (
+    CameraInfoMsg,
+    FeaturesMsg,
+    MsgType,
+    PoseMsg,
+    StatusMsg,
+)
+from common.obs_model import ObservationModel, PosturePrior, load_default_prior
+from common.observation import CameraObservation
+from common.rig import load_rig
+from common.sync import FrameSetSync
+from common.transport import (
+    DropCounter,
+    add_zenoh_args,
+    declare_publisher,
+    open_session,
+    subscribe_alive,
+    subscribe_messages,
+    zenoh_config_from_args,
+)
+from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
+
+log = logging.getLogger("fusion-service")
+
+
+def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
+    """Arrays for the math side: the adapter between the wire and the tracker."""
+    n = len(msg.fingertips)
+    centers = np.array([t.center_px for t in msg.fingertips], float).reshape(n, 2)
+    probs = np.array([t.class_probs for t in msg.fingertips], float).reshape(n, 5)
+    areas = np.array([t.area_px for t in msg.fingertips], float).reshape(n)
+    return CameraObservation(
+        cam_id=msg.cam_id, t_capture_ns=msg.t_capture_ns,
+        markers={m.marker_id: np.asarray(m.corners_px, float) for m in msg.markers},
+        tip_centers_px=centers, tip_probs=probs, tip_areas_px=areas, roi_xywh_px=msg.roi_xywh_px,
+        hand_mask=msg.hand_mask(), edges=msg.edges(), ideal=msg.ideal)
+
+
+class FusionService:
+    def __init__(self, tracker: Tracker, mode: Mode, rig_name: str, sync: FrameSetSync,
+                 rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0):
+        self.tracker, self.mode, self.rig_name, self.sync = tracker, mode, rig_name, sync
+        self.rig_cameras = rig_cameras or {}
+        self.info_cameras: dict[str, CameraModel] = {}
+        self.drops = DropCounter()
+        self.counters = {"frame_sets": 0, "poses": 0, "skipped_sets": 0, "waiting_for_extrinsics": 0,
+                         "errors": 0}
+        self.status_period_s = status_period_s
+        self.stop_event = threading.Event()
+        self._wake = threading.Condition()
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._warned: dict[str, float] = {}
+
+    # --- callbacks: decode (done by the transport) and enqueue ---------------------------
+    def on_features(self, _key: str, msg: FeaturesMsg) -> None:
+        self.sync.add(msg.cam_id, msg.t_capture_ns, msg, time.monotonic_ns())
+        with self._wake:
+            self._wake.notify()
+
+    def on_info(self, _key: str, msg: CameraInfoMsg) -> None:
+        try:
+            cam = msg.to_camera_model()
+        except ValueError as exc:
+            self.drops.add("bad_info")
+            log.warning("camera info from %s rejected: %s", msg.cam_id, exc)
+            return
+        with self._lock:
+            self.info_cameras[msg.cam_id] = cam
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        try:
+            cam_id = keys.parse_key(key).cam_id
+        except ValueError:
+            return
+        if cam_id is None:
+            return
+        with self._lock:
+            (self._alive.add if alive else self._alive.discard)(cam_id)
+        (self.sync.camera_up if alive else self.sync.camera_down)(cam_id)
+        log.info("camera %s %s", cam_id, "up" if alive else "down")
+        with self._wake:
+            self._wake.notify()
+
+    # --- the fusion thread ---------------------------------------------------------------
+    def cameras(self) -> dict[str, CameraModel]:
+        """Camera models: a rig file overrides the cameras' own info messages."""
+        with self._lock:
+            merged = dict(self.info_cameras)
+        merged.update(self.rig_cameras)
+        return merged
+
+    def _warn(self, what: str, text: str, *args) -> None:
+        now = time.monotonic()
+        if now - self._warned.get(what, -1e9) > 5.0:
+            self._warned[what] = now
+            log.warning(text, *args)
+
+    def process(self, frame_set) -> PoseMsg | None:
+        """One frame set -> one pose message (None when the mode's needs are not met)."""
+        cams = self.cameras()
+        usable = {cid: cams[cid] for cid in frame_set.items if cid in cams}
+        missing_info = sorted(set(frame_set.items) - set(usable))
+        if missing_info:
+            self._warn("info", "no camera info (intrinsics) yet for %s: waiting", ", ".join(missing_info))
+        if self.mode == Mode.TYPE2:
+            no_ext = sorted(cid for cid, c in usable.items() if c.cam2world is None)
+            if no_ext:
+                self.counters["waiting_for_extrinsics"] += 1
+                self._warn("extrinsics", "type2 needs extrinsics (cam2world) for %s: pass --rig FILE or "
+                           "publish them in camera info; waiting (use --mode type1 without them)",
+                           ", ".join(no_ext))
+                usable = {cid: c for cid, c in usable.items() if c.cam2world is not None}
+        if not usable:
+            return None
+        observations = {cid: observation_from_msg(frame_set.items[cid]) for cid in usable}
+        result = self.tracker.step(frame_set.t_capture_ns, observations, usable)
+        self.counters["poses"] += 1
+        timings = dict(result.timings_ms)
+        timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
+        return PoseMsg.from_pose_vector(
+            result.pose, t_capture_ns=result.t_capture_ns, t_publish_ns=time.time_ns(),
+            mode=self.mode.value, frame_id=result.frame_id, seq=self.counters["poses"],
+            status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
+            log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0, timings_ms=timings)
+
+    def status_msg(self) -> StatusMsg:
+        cams = self.cameras()
+        with self._lock:
+            alive = set(self._alive)
+        names = sorted(alive | set(cams))
+        cam_state = {c: ("up" if c in alive else "down") + ("" if c in cams else ",no_info") for c in names}
+        counters = dict(self.counters)
+        counters.update({f"sync_{k}": v for k, v in self.sync.counters().items()})
+        counters.update({f"drop_{k}": v for k, v in self.drops.counts().items()})
+        return StatusMsg(time.time_ns(), "fusion", counters, cam_state, {"mode": self.mode.value})
+
+    def run_loop(self, pub_pose, pub_status) -> None:
+        status_due = 0.0
+        while not self.stop_event.is_set():
+            now_ns = time.monotonic_ns()
+            ready = self.sync.poll(now_ns)
+            if ready:
+                self.counters["frame_sets"] += len(ready)
+                self.counters["skipped_sets"] += len(ready) - 1  # latest frame set wins
+                try:
+                    msg = self.process(ready[-1])
+                except Exception:  # a bad frame set must not stop the service
+                    self.counters["errors"] += 1
+                    log.exception("fusion failed on the frame set at %d", ready[-1].t_capture_ns)
+                    msg = None
+                if msg is not None:
+                    pub_pose.put(msg)
+            if time.monotonic() >= status_due:
+                pub_status.put(self.status_msg())
+                status_due = time.monotonic() + self.status_period_s
+            hint = self.sync.wait_hint_ns(time.monotonic_ns())
+            timeout = 0.05 if hint is None else min(0.05, max(hint, 0) / 1e9)
+            if not ready:
+                with self._wake:
+                    self._wake.wait(timeout)
+
+    def run(self, session) -> int:
+        rig = self.rig_name
+        pub_pose = declare_publisher(session, keys.fusion_pose(rig))
+        pub_status = declare_publisher(session, keys.fusion_status(rig))
+        subs = [
+            subscribe_messages(session, keys.cams_all(rig, "features"), self.on_features, self.drops, log,
+                               MsgType.FEATURES),
+            subscribe_messages(session, keys.cams_all(rig, "info"), self.on_info, self.drops, log,
+                               MsgType.CAMERA_INFO),
+        ]
+        subs.append(subscribe_alive(session, keys.alive_cams(rig), self.on_alive, history=True))
+        log.info("fusion %s on rig %r: waiting for cameras", self.mode.value, rig)
+        try:
+            self.run_loop(pub_pose, pub_status)
+        finally:
+            for s in subs:
+                s.undeclare()
+            log.info("fusion stopped: %s drops=%s", self.counters, self.drops.counts())
+        return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fusion-service", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mode", choices=[m.value for m in Mode], default=Mode.TYPE2.value,
+                   help="single: one camera; type1: extrinsics unknown, every hypothesis scored on every "
+                        "camera; type2: extrinsics known, shared world root pose (default)")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="rig file; its intrinsics and extrinsics override the cameras' info messages")
+    p.add_argument("--hand", type=Path, default=None,
+                   help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--prior", type=Path, default=None,
+                   help="canonical posture prior (JSON from `handtrack-eval fit-prior`; default: shipped)")
+    p.add_argument("--reference-cam", default=None,
+                   help="single/type1: camera whose frame the pose is reported in (default: the first)")
+    p.add_argument("--tolerance-ms", type=float, default=5.0,
+                   help="frames whose t_capture_ns differ by at most this form one frame set (5 ms)")
+    p.add_argument("--deadline-ms", type=float, default=40.0,
+                   help="a frame set waits at most this long for late cameras (40 ms)")
+    p.add_argument("--max-predict-s", type=float, default=0.5,
+                   help="marker lost: predict for this long, then report the hand lost (0.5 s)")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    add_zenoh_args(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        hand = load_hand_model(args.hand)
+        prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
+        rig_cameras = load_rig(args.rig).cameras if args.rig else {}
+        zconf = zenoh_config_from_args(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"fusion-service: error: {exc}", file=sys.stderr)
+        return 2
+    mode = Mode(args.mode)
+    tracker = Tracker(hand, ObservationModel(hand, prior=prior),
+                      TrackerConfig(mode=mode, max_predict_s=args.max_predict_s,
+                                    reference_cam=args.reference_cam))
+    sync = FrameSetSync(tolerance_ns=int(args.tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6))
+    service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras)
+
+    def stop(signum, _frame):
+        log.info("signal %d: stopping", signum)
+        service.stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    with open_session(zconf) as session:
+        return service.run(session)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["FusionService", "Status", "main", "observation_from_msg"]
