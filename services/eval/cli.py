@@ -1,0 +1,130 @@
+"""`handtrack-eval`: the paper's evaluations, offline.
+
+    handtrack-eval fusion --json eval.json --figures out/       # phase1, single, type1, type2
+    handtrack-eval fusion --conditions phase1 type2 --frames 300
+    handtrack-eval detector --json detector.json                # feature-extraction accuracy
+    handtrack-eval fit-prior --out prior.json                   # canonical posture prior
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.config import ConfigError
+from common.hand_model import load_hand_model
+from common.obs_model import PosturePrior, load_default_prior
+from common.rig import default_sim_rig_path, load_rig
+
+PRIOR_TRAINING_SEED = 1000  # never an evaluation seed
+
+
+def _print_table(report: dict) -> None:
+    rows = [("condition", "finger med (rad)", "worst RMSE (rad)", "root rot (deg)", "root pos (mm)",
+             "continuity", "fusion p50/p99 (ms)")]
+    for name, r in report["conditions"].items():
+        rows.append((name, f"{r['finger_dof_median_abs_rad']:.3f}", f"{r['finger_dof_rmse_rad']:.3f}",
+                     f"{r['root_rot_median_deg']:.2f}", f"{r['root_pos_median_mm']:.1f}",
+                     f"{r['continuity']:.3f}", f"{r['fusion_ms_p50']:.1f}/{r['fusion_ms_p99']:.1f}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    for row in rows:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
+
+
+def _cmd_fusion(args) -> int:
+    from services.eval.fusion_eval import evaluate_fusion
+
+    hand = load_hand_model(args.hand)
+    rig = load_rig(args.rig or default_sim_rig_path())
+    prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
+    if args.seed == PRIOR_TRAINING_SEED:
+        print(f"handtrack-eval: warning: seed {args.seed} is the prior's training seed", file=sys.stderr)
+    report = evaluate_fusion(hand, rig, prior, frames=args.frames, seed=args.seed,
+                             conditions=tuple(args.conditions), progress=not args.quiet,
+                             figures_dir=args.figures)
+    _print_table(report)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_detector(args) -> int:
+    from services.camera_agent.detector_eval import evaluate_detector
+
+    report = evaluate_detector(n_frames=args.frames, seed=args.seed, progress=not args.quiet)
+    for k, v in report.items():
+        print(f"{k:28s} {v}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_fit_prior(args) -> int:
+    hand = load_hand_model(args.hand)
+    if args.recording:
+        from services.recorder.reading import reference_poses
+
+        poses = reference_poses(args.recording)
+        source = f"reference stream of {args.recording} ({len(poses)} postures)"
+    else:
+        from common.motion import GloveMotion
+
+        t = 1_700_000_000_000_000_000 + np.arange(args.frames, dtype=np.int64) * 33_333_333
+        poses = GloveMotion(hand, seed=args.seed).pose(t)
+        source = f"GloveMotion seed {args.seed}, {args.frames} frames at 30 fps"
+    prior = PosturePrior.fit(np.asarray(poses)[:, 6:], source=source)
+    prior.save(args.out)
+    print(f"wrote {args.out}: {source}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="handtrack-eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fusion", help="the paper's conditions on one generated sequence")
+    f.add_argument("--conditions", nargs="+", default=["phase1", "single", "type1", "type2"],
+                   choices=["phase1", "single", "type1", "type2"])
+    f.add_argument("--frames", type=int, default=600, help="sequence length at 30 fps (600)")
+    f.add_argument("--seed", type=int, default=7, help="motion seed (7; the prior is fitted on 1000)")
+    f.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped sim rig)")
+    f.add_argument("--hand", type=Path, default=None, help="hand-model file")
+    f.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
+    f.add_argument("--no-prior", action="store_true", help="score without the canonical posture prior")
+    f.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
+    f.add_argument("--figures", type=Path, default=None, help="draw the error histograms (PNG) here")
+    f.add_argument("--quiet", action="store_true", help="no progress bars")
+    f.set_defaults(func=_cmd_fusion)
+    d = sub.add_parser("detector", help="feature-extraction accuracy on a rendered sequence")
+    d.add_argument("--frames", type=int, default=300)
+    d.add_argument("--seed", type=int, default=7)
+    d.add_argument("--json", type=Path, default=None)
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=_cmd_detector)
+    q = sub.add_parser("fit-prior", help="fit the canonical posture prior (sim motion or a recording)")
+    q.add_argument("--out", type=Path, required=True)
+    q.add_argument("--recording", type=Path, default=None, help="an MCAP with a reference pose stream")
+    q.add_argument("--seed", type=int, default=PRIOR_TRAINING_SEED)
+    q.add_argument("--frames", type=int, default=36000)
+    q.add_argument("--hand", type=Path, default=None)
+    q.set_defaults(func=_cmd_fit_prior)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"handtrack-eval: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
