@@ -20,8 +20,8 @@ DIST_LENGTHS = (0, 4, 5, 8)
 RIGID_TOL = 1e-6
 
 # Undistortion: fixed-point iterations (robust start) then Newton steps (fast convergence).
-_FIXED_POINT_ITERS = 8
-_NEWTON_ITERS = 4
+_FIXED_POINT_ITERS = 3
+_NEWTON_ITERS = 6
 
 
 def rigid_transform_problem(T: np.ndarray, tol: float = RIGID_TOL) -> str | None:
@@ -234,6 +234,8 @@ class CameraModel:
             res = d - target
             err = np.einsum("...i,...i->...", res, res)
             for _ in range(_NEWTON_ITERS):
+                if np.all(err < 1e-30):  # converged everywhere (NaN never passes)
+                    break
                 det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
                 step_x = (J[..., 1, 1] * res[..., 0] - J[..., 0, 1] * res[..., 1]) / det
                 step_y = (J[..., 0, 0] * res[..., 1] - J[..., 1, 0] * res[..., 0]) / det

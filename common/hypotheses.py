@@ -92,7 +92,7 @@ def multi_camera_rms_px(root2world: np.ndarray, rows) -> float:
 
 
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
-                      cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 8,
+                      cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 6,
                       damping: float = 1e-3) -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px).
     The Jacobian is by forward differences, all 7 pose variants projected in one batch."""
@@ -129,7 +129,10 @@ def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObse
         r_new = residuals(T_new[None])[0]
         cost_new = float(r_new @ r_new)
         if np.isfinite(cost_new) and cost_new < cost:
+            converged = cost - cost_new < 1e-6 * cost
             T, cost, lam = T_new, cost_new, max(lam / 3, 1e-9)
+            if converged:
+                break
         else:
             lam *= 10
     return T, float(np.sqrt(cost / max(len(obs_px), 1)))
@@ -178,25 +181,30 @@ def ray_bundle(obs: CameraObservation, rays_cam: np.ndarray, root2cam: np.ndarra
 
 
 def ray_hypotheses(ik: HandIK, bundles: list[RayBundle], min_prob: float = 0.15,
-                   step_m: float = 0.002) -> FingerHypotheses:
+                   step_m: float = 0.002, extra_targets: dict[int, np.ndarray] | None = None
+                   ) -> FingerHypotheses:
     """Samples of the reachable segment of every fingertip feature's ray (paper Fig. 7), for
-    every finger whose class probability reaches `min_prob`, from all cameras; the samples
-    of one finger are solved by IK in one batch and unreachable ones dropped."""
+    every finger whose class probability reaches `min_prob`, from all cameras; plus any
+    `extra_targets` (finger -> (m, 3) points, e.g. triangulated). All targets of one finger
+    are solved by IK in one batch; unreachable ones are dropped as noise."""
     targets: list[list[np.ndarray]] = [[] for _ in range(5)]
+    sources: list[list[np.ndarray]] = [[] for _ in range(5)]
     for b in bundles:
         for j, f in zip(*np.nonzero(b.probs >= min_prob), strict=True):  # features, not hypotheses
             _, pts = ray_samples(ik, int(f), b.origin_root_m, b.dirs_root[j], step_m)
             targets[f].append(pts)
-    parts = []
-    for f in range(5):
-        if not targets[f]:
-            continue
-        res = ik.solve(f, np.concatenate(targets[f]))
-        n = int(res.feasible.sum())
-        if n:
-            parts.append(FingerHypotheses(np.full(n, f), res.angles_rad[res.feasible],
-                                          np.full(n, SOURCE_RAY)))
-    return FingerHypotheses.concat(parts)
+            sources[f].append(np.full(len(pts), SOURCE_RAY))
+    for f, pts in (extra_targets or {}).items():
+        targets[f].append(np.asarray(pts, float).reshape(-1, 3))
+        sources[f].append(np.full(len(targets[f][-1]), SOURCE_TRIANGULATED))
+    fingers = [np.full(len(p), f) for f in range(5) for p in targets[f]]
+    if not fingers:
+        return FingerHypotheses.concat([])
+    fingers = np.concatenate(fingers)
+    res = ik.solve_rows(fingers, np.concatenate([p for f in range(5) for p in targets[f]]))
+    keep = res.feasible
+    source = np.concatenate([s for f in range(5) for s in sources[f]])
+    return FingerHypotheses(fingers[keep], res.angles_rad[keep], source[keep])
 
 
 def triangulate_midpoint(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, float]:
@@ -210,11 +218,11 @@ def triangulate_midpoint(origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndar
     return x, float(np.sqrt(np.mean(dist**2)))
 
 
-def triangulated_hypotheses(ik: HandIK, bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
-                            min_prob: float = 0.5) -> FingerHypotheses:
+def triangulated_targets(bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
+                         min_prob: float = 0.5) -> dict[int, np.ndarray]:
     """Type 2: the most probable feature of each finger in each camera (bundles in one shared
-    root frame), triangulated when the rays pass within `max_ray_gap_m`, then solved by IK."""
-    fingers, points = [], []
+    root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3)."""
+    out: dict[int, np.ndarray] = {}
     for f in range(5):
         origins, dirs = [], []
         for b in bundles:
@@ -228,13 +236,5 @@ def triangulated_hypotheses(ik: HandIK, bundles: list[RayBundle], max_ray_gap_m:
             continue
         x, gap = triangulate_midpoint(np.array(origins), np.array(dirs))
         if gap <= max_ray_gap_m:
-            fingers.append(f)
-            points.append(x)
-    parts = []
-    for f, x in zip(fingers, points, strict=True):  # at most five points
-        res = ik.solve(f, x[None])
-        if res.feasible[0] or res.residual_m[0] < 0.01:
-            lim = ik.hand.limits_rad[f]
-            angles = np.clip(res.angles_rad, lim[:, 0], lim[:, 1])
-            parts.append(FingerHypotheses(np.array([f]), angles, np.array([SOURCE_TRIANGULATED])))
-    return FingerHypotheses.concat(parts)
+            out[f] = x[None]
+    return out

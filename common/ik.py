@@ -26,8 +26,9 @@ from common.hand_model import FINGERS, HandModel
 from common.kinematics import POINT_BASE, POINT_RING, chain_points
 
 THUMB = 0
-_NEWTON_ITERATIONS = 8
+_NEWTON_ITERATIONS = 4  # from the 512-entry table, Newton converges in 3 (measured)
 _TABLE_SIZE = 512
+_G_SHIFT = 10.0  # m: larger than any finger's G range, to stack the per-finger tables
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -66,32 +67,11 @@ class _FingerErrorModel:
         return 4.0 * (L1 * L2 * np.sin(pip / 2) ** 2 + L1 * r * np.sin(g * pip / 2) ** 2
                       + L2 * r * np.sin((g - 1) * pip / 2) ** 2)
 
-    def dH(self, pip):
-        L1, L2, r, g = self.L1, self.L2, self.r, self.g
-        return 2.0 * (L1 * L2 * np.sin(pip) + L1 * r * g * np.sin(g * pip)
-                      + L2 * r * (g - 1) * np.sin((g - 1) * pip))
-
     @property
     def dG0(self) -> float:
+        """dG/dpip at PIP = 0, where G = sqrt(H) has a simple root."""
         L1, L2, r, g = self.L1, self.L2, self.r, self.g
         return float(np.sqrt(L1 * L2 + L1 * r * g**2 + L2 * r * (g - 1) ** 2))
-
-    def pip_from_distance(self, d_m: np.ndarray) -> np.ndarray:
-        """PIP whose coupled chain puts the ring marker at distance d from the MCP."""
-        d0 = self.L1 + self.L2 + self.r
-        G_target = np.sqrt(np.maximum(d0**2 - d_m**2, 0.0))
-        pip = np.interp(G_target, self.G_table, self.pip_table)
-        for _ in range(_NEWTON_ITERATIONS):  # Newton on G(pip) = sqrt(H): simple root at 0
-            G = np.sqrt(self.H(pip))
-            dG = np.where(G > 1e-12, self.dH(pip) / (2.0 * np.maximum(G, 1e-300)), self.dG0)
-            pip = np.clip(pip - (G - G_target) / dG, 0.0, self.pip_max_rad)
-        return pip
-
-    def chain_angle(self, pip: np.ndarray) -> np.ndarray:
-        """Flexion angle subtended at the MCP by the curled finger (the MCP correction)."""
-        u = self.L1 + self.L2 * np.cos(pip) + self.r * np.cos(self.g * pip)
-        w = self.L2 * np.sin(pip) + self.r * np.sin(self.g * pip)
-        return np.arctan2(w, u)
 
 
 def _error_model(hand: HandModel, finger: int) -> _FingerErrorModel:
@@ -121,43 +101,77 @@ class IKResult:
 
 
 class FingerIK:
-    """Error-model IK for index, middle, ring and little (fingers 1..4)."""
+    """Error-model IK for index, middle, ring and little (fingers 1..4).
+
+    `solve` takes one finger id or one id per target, so all four fingers' targets can be
+    solved in a single vectorised call."""
 
     def __init__(self, hand: HandModel, tolerance_m: float = 1e-4):
         self.hand = hand
         self.tolerance_m = tolerance_m
         self._models = {f: _error_model(hand, f) for f in range(1, 5)}
+        ms = [self._models.get(f) or self._models[1] for f in range(5)]  # row 0 unused (thumb)
+        self._L1 = np.array([m.L1 for m in ms])
+        self._L2 = np.array([m.L2 for m in ms])
+        self._r = np.array([m.r for m in ms])
+        self._g = 1.0 + hand.dip_over_pip
+        self._pip_max = np.array([m.pip_max_rad for m in ms])
+        self._reach_max = np.array([m.reach_max_m for m in ms])
+        self._dG0 = np.array([m.dG0 for m in ms])
+        # One monotone table for all fingers: finger f's G values shifted by f * _G_SHIFT.
+        self._G_cat = np.concatenate([ms[f].G_table + f * _G_SHIFT for f in range(5)])
+        self._pip_cat = np.concatenate([ms[f].pip_table for f in range(5)])
+        self._root2base = invert_transform(hand.base2root)
 
     def reach_m(self, finger: int) -> tuple[float, float]:
         """Min and max ring-marker distance from the MCP joint."""
         m = self._models[finger]
         return m.reach_min_m, m.reach_max_m
 
-    def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
-        """Ring-marker targets (..., 3) in the root frame -> 4 DOF of `finger` (1..4)."""
-        if finger not in self._models:
-            raise ValueError(f"FingerIK solves fingers 1..4 (index..little), got {finger}")
+    def _pip_from_distance(self, f: np.ndarray, d_m: np.ndarray) -> np.ndarray:
+        L1, L2, r, g = self._L1[f], self._L2[f], self._r[f], self._g
+        d0 = L1 + L2 + r
+        G_target = np.sqrt(np.maximum(d0**2 - d_m**2, 0.0))
+        pip = np.interp(G_target + f * _G_SHIFT, self._G_cat, self._pip_cat)
+        for _ in range(_NEWTON_ITERATIONS):  # Newton on G(pip) = sqrt(H): a simple root at 0
+            s1, sg, sg1 = np.sin(pip / 2), np.sin(g * pip / 2), np.sin((g - 1) * pip / 2)
+            H = 4.0 * (L1 * L2 * s1**2 + L1 * r * sg**2 + L2 * r * sg1**2)
+            dH = 2.0 * (L1 * L2 * np.sin(pip) + L1 * r * g * np.sin(g * pip)
+                        + L2 * r * (g - 1) * np.sin((g - 1) * pip))
+            G = np.sqrt(H)
+            dG = np.where(G > 1e-12, dH / (2.0 * np.maximum(G, 1e-300)), self._dG0[f])
+            pip = np.clip(pip - (G - G_target) / dG, 0.0, self._pip_max[f])
+        return pip
+
+    def solve(self, finger: int | np.ndarray, targets_root_m: np.ndarray) -> IKResult:
+        """Ring-marker targets (..., 3) in the root frame -> 4 DOF of `finger` (1..4; one id,
+        or an int array of the targets' batch shape)."""
         targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
-        m = self._models[finger]
-        q = _to_base(targets_root_m, self.hand, finger)
-        lim = self.hand.limits_rad[finger]
+        f = np.broadcast_to(np.asarray(finger, dtype=np.int64), targets_root_m.shape[:-1])
+        if np.any((f < 1) | (f > 4)):
+            raise ValueError(f"FingerIK solves fingers 1..4 (index..little), got {np.unique(f).tolist()}")
+        T = self._root2base[f]
+        q = np.einsum("...ij,...j->...i", T[..., :3, :3], targets_root_m) + T[..., :3, 3]
+        lim = self.hand.limits_rad[f]  # (..., 4, 2)
         # Step 1, straight finger (PIP = DIP = 0): abduction and MCP point at the target.
         abd = np.arctan2(q[..., 1], q[..., 0])
         flipped = np.arctan2(-q[..., 1], -q[..., 0])  # the finger curled past 90 deg
-        use_flip = (abd < lim[0, 0]) | (abd > lim[0, 1])
+        use_flip = (abd < lim[..., 0, 0]) | (abd > lim[..., 0, 1])
         abd = np.where(use_flip, flipped, abd)
         u = q[..., 0] * np.cos(abd) + q[..., 1] * np.sin(abd)
         mcp_straight = np.arctan2(-q[..., 2], u)
         # Step 2, error model: distance -> PIP (with DIP = k PIP), correct the MCP estimate.
         d = np.sqrt(u**2 + q[..., 2] ** 2)
-        pip = m.pip_from_distance(np.minimum(d, m.reach_max_m))
-        mcp = _wrap(mcp_straight - m.chain_angle(pip))
+        pip = self._pip_from_distance(f, np.minimum(d, self._reach_max[f]))
+        L1, L2, r, g = self._L1[f], self._L2[f], self._r[f], self._g
+        chain = np.arctan2(L2 * np.sin(pip) + r * np.sin(g * pip),
+                           L1 + L2 * np.cos(pip) + r * np.cos(g * pip))
+        mcp = _wrap(mcp_straight - chain)
         angles = np.stack([abd, mcp, pip, self.hand.dip_over_pip * pip], axis=-1)
-        reached = chain_points(angles, self.hand.base2root[finger],
-                               self.hand.link_lengths_m[finger],
-                               self.hand.ring_offsets_m[finger])[..., POINT_RING, :]
+        reached = chain_points(angles, self.hand.base2root[f], self.hand.link_lengths_m[f],
+                               self.hand.ring_offsets_m[f])[..., POINT_RING, :]
         residual = np.linalg.norm(reached - targets_root_m, axis=-1)
-        inside = np.all((angles >= lim[:, 0] - 1e-9) & (angles <= lim[:, 1] + 1e-9), axis=-1)
+        inside = np.all((angles >= lim[..., 0] - 1e-9) & (angles <= lim[..., 1] + 1e-9), axis=-1)
         return IKResult(angles, inside & (residual <= self.tolerance_m), residual)
 
 
@@ -275,6 +289,20 @@ class HandIK:
     def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
         return self.thumb.solve(targets_root_m) if finger == THUMB else \
             self.fingers.solve(finger, targets_root_m)
+
+    def solve_rows(self, fingers: np.ndarray, targets_root_m: np.ndarray) -> IKResult:
+        """(n,) finger ids and (n, 3) targets: the thumb's rows by its table, the others by
+        the error model, each in one call."""
+        fingers = np.asarray(fingers, dtype=np.int64)
+        angles = np.zeros((len(fingers), 4))
+        feasible = np.zeros(len(fingers), dtype=bool)
+        residual = np.zeros(len(fingers))
+        for rows, solve in ((fingers == THUMB, self.thumb.solve),
+                            (fingers != THUMB, lambda t, f=fingers: self.fingers.solve(f[f != THUMB], t))):
+            if np.any(rows):
+                res = solve(targets_root_m[rows])
+                angles[rows], feasible[rows], residual[rows] = res.angles_rad, res.feasible, res.residual_m
+        return IKResult(angles, feasible, residual)
 
     def reach_m(self, finger: int) -> tuple[float, float]:
         """Min and max distance of the ring marker from the finger's base joint."""

@@ -34,7 +34,7 @@ from common.hypotheses import (
     ray_hypotheses,
     refine_root_world,
     root_candidates,
-    triangulated_hypotheses,
+    triangulated_targets,
 )
 from common.ik import HandIK
 from common.obs_model import (
@@ -203,9 +203,8 @@ class Tracker:
         seen = [cid for cid in sorted(root2cam) if cid in observations and observations[cid].n_tips]
         bundles = [ray_bundle(observations[c], cameras[c].pixels_to_rays(observations[c].tip_centers_px),
                               root2cam[c]) for c in seen]
-        parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m)]
-        if mode == Mode.TYPE2 and len(bundles) >= 2:
-            parts.append(triangulated_hypotheses(self.ik, bundles))
+        extra = triangulated_targets(bundles) if mode == Mode.TYPE2 and len(bundles) >= 2 else None
+        parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m, extra)]
         predicted = self.fingers.predict(t_ns) if len(self.fingers) else None
         if predicted is not None:
             parts.append(FingerHypotheses.from_postures(
