@@ -27,8 +27,7 @@ bench: $(STAMP)
 	$(PY) -m bench.run --json bench.json
 
 demo: $(STAMP)
-	@echo "make demo arrives with issue 6 (end to end); nothing to run yet." >&2
-	@exit 1
+	$(PY) -m services.demo
 
 clean:
-	rm -rf $(VENV) bench.json .pytest_cache .ruff_cache
+	rm -rf $(VENV) bench.json .pytest_cache .ruff_cache demo.mcap demo-summary.json demo-logs
