@@ -13,6 +13,7 @@ from common.camera import CameraModel
 from common.geometry import (
     invert_transform,
     make_transform,
+    matrix_to_rotvec,
     rotation_angle_rad,
     rotvec_to_matrix,
     transform_points,
@@ -91,23 +92,58 @@ def multi_camera_rms_px(root2world: np.ndarray, rows) -> float:
     return float(np.sqrt(np.mean(e))) if np.all(np.isfinite(e)) else float("inf")
 
 
+@dataclass(frozen=True)
+class RootPrior:
+    """A predicted root pose and its uncertainty: a soft constraint for the refinement, so
+    that directions the marker corners barely constrain (a small marker's tilt) follow the
+    motion instead of the corner noise."""
+
+    root2world: np.ndarray  # (4, 4)
+    sigma_rad: float = 0.03
+    sigma_m: float = 0.004
+
+
+def predict_root(history: list[tuple[int, np.ndarray]], t_ns: int) -> np.ndarray | None:
+    """Constant-velocity extrapolation of root poses [(t_ns, root2x)] (the last two) to t_ns."""
+    if not history:
+        return None
+    if len(history) == 1:
+        return history[-1][1]
+    (t0, T0), (t1, T1) = history[-2], history[-1]
+    if t1 <= t0:
+        return T1
+    ratio = (t_ns - t1) / (t1 - t0)
+    if not 0.0 <= ratio <= 3.0:
+        return T1
+    dR = T0[:3, :3].T @ T1[:3, :3]
+    R = T1[:3, :3] @ rotvec_to_matrix(matrix_to_rotvec(dR) * ratio)
+    return make_transform(R, T1[:3, 3] + (T1[:3, 3] - T0[:3, 3]) * ratio)
+
+
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
                       cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 6,
-                      damping: float = 1e-3) -> tuple[np.ndarray, float]:
-    """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px).
-    The Jacobian is by forward differences, all 7 pose variants projected in one batch."""
+                      damping: float = 1e-3, prior: RootPrior | None = None,
+                      corner_sigma_px: float = 0.3) -> tuple[np.ndarray, float]:
+    """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px), with
+    an optional prior on the pose. The Jacobian is by forward differences, all 7 pose variants
+    projected in one batch. Returns the pose and the corners' RMS reprojection error (px)."""
     rows = marker_observations(observations, cameras, hand)
     if not rows:
         return root2world, float("inf")
-    obs_px = np.concatenate([px for _, _, px in rows])  # (M, 2)
+    n_px = sum(len(px) for _, _, px in rows)
     eps = 1e-6
 
-    def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M)
+    def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M [+ 6])
         res = []
         for cam, obj_root, px in rows:
             pts = transform_points(cam.world2cam @ T_batch, obj_root)  # (B, 4, 3)
-            res.append(cam.project(pts) - px)
-        return np.concatenate(res, axis=1).reshape(len(T_batch), -1)
+            res.append((cam.project(pts) - px).reshape(len(T_batch), -1) / corner_sigma_px)
+        if prior is not None:
+            P = prior.root2world
+            dR = np.swapaxes(T_batch[:, :3, :3], -1, -2) @ P[:3, :3]
+            res.append(matrix_to_rotvec(dR) / prior.sigma_rad)
+            res.append((T_batch[:, :3, 3] - P[:3, 3]) / prior.sigma_m)
+        return np.concatenate(res, axis=1)
 
     def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:  # delta (B, 6): rotvec, trans
         R = rotvec_to_matrix(delta[:, :3]) @ T[:3, :3]
@@ -115,8 +151,8 @@ def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObse
 
     T = np.asarray(root2world, dtype=float)
     lam = damping
-    r0 = residuals(T[None])[0]
-    cost = float(r0 @ r0)
+    r_best = residuals(T[None])[0]
+    cost = float(r_best @ r_best)
     for _ in range(iterations):
         deltas = np.vstack([np.zeros(6), eps * np.eye(6)])
         r = residuals(perturb(T, deltas))
@@ -130,12 +166,13 @@ def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObse
         cost_new = float(r_new @ r_new)
         if np.isfinite(cost_new) and cost_new < cost:
             converged = cost - cost_new < 1e-6 * cost
-            T, cost, lam = T_new, cost_new, max(lam / 3, 1e-9)
+            T, cost, lam, r_best = T_new, cost_new, max(lam / 3, 1e-9), r_new
             if converged:
                 break
         else:
             lam *= 10
-    return T, float(np.sqrt(cost / max(len(obs_px), 1)))
+    corner_res = r_best[: 2 * n_px] * corner_sigma_px
+    return T, float(np.sqrt(np.sum(corner_res**2) / n_px))
 
 
 @dataclass(frozen=True)

@@ -14,22 +14,23 @@ command feeds it generated sequences. Modes:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
 
 from common.camera import CameraModel
-from common.geometry import matrix_to_rotvec
+from common.geometry import matrix_to_rotvec, rotation_angle_rad
 from common.hand_model import N_DOF, HandModel
 from common.hypotheses import (
     SOURCE_LAST,
     SOURCE_PREDICTED,
     FingerHypotheses,
-    RootCandidate,
+    RootPrior,
     choose_candidate,
     marker_observations,
     multi_camera_rms_px,
+    predict_root,
     ray_bundle,
     ray_hypotheses,
     refine_root_world,
@@ -69,6 +70,10 @@ class TrackerConfig:
     refine_rounds: int = 2  # local coordinate search around each finger's best hypothesis
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     reference_cam: str | None = None  # type1/single output frame; default the first camera
+    # Root prior from constant-velocity prediction: the sim's root turns < 1 deg and moves
+    # < 2 mm per frame at 30 fps, with small accelerations (measured on GloveMotion).
+    root_prior_sigma_rad: float = 0.03
+    root_prior_sigma_m: float = 0.004
 
 
 @dataclass(frozen=True)
@@ -96,24 +101,58 @@ class Tracker:
         self._frame_id: str | None = None
         self._root2cam_prev: dict[str, np.ndarray] = {}
         self._t_marker_ns: int | None = None
+        # Last two measured roots per frame ("world" or a camera id), for the root prior.
+        self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
+        self._local_cams: dict[str, CameraModel] = {}
 
     def reset(self) -> None:
         self.fingers.clear()
         self._last_fingers = np.zeros((5, 4))
         self._root2frame, self._frame_id, self._t_marker_ns = None, None, None
         self._root2cam_prev = {}
+        self._root_history = {}
+
+    def _remember_root(self, frame: str, t_ns: int, T: np.ndarray) -> None:
+        hist = self._root_history.setdefault(frame, [])
+        if hist and hist[-1][0] >= t_ns:
+            hist.clear()
+        hist.append((t_ns, T))
+        del hist[:-2]
+
+    def _prior(self, frame: str, t_ns: int) -> RootPrior | None:
+        pred = predict_root(self._root_history.get(frame, []), t_ns)
+        if pred is None:
+            return None
+        return RootPrior(pred, self.config.root_prior_sigma_rad, self.config.root_prior_sigma_m)
+
+    def _local(self, cam: CameraModel) -> CameraModel:
+        """The camera with cam2world = identity: its own frame as the 'world' of a refinement."""
+        local = self._local_cams.get(cam.cam_id)
+        if local is None or local.K is not cam.K:
+            local = replace(cam, cam2world=np.eye(4))
+            self._local_cams[cam.cam_id] = local
+        return local
 
     # --- root pose -------------------------------------------------------------------
-    def _roots_per_camera(self, observations, cameras) -> dict[str, RootCandidate]:
+    def _roots_per_camera(self, t_ns, observations, cameras) -> dict[str, np.ndarray]:
+        """root2cam per camera from its own marker view (single, type1), with the root prior."""
         chosen = {}
         for cam_id, obs in observations.items():
-            cand = choose_candidate(root_candidates(obs, cameras[cam_id], self.hand),
-                                    self._root2cam_prev.get(cam_id), self.config.ambiguity_ratio)
-            if cand is not None:
-                chosen[cam_id] = cand
+            prior = self._prior(cam_id, t_ns)
+            reference = prior.root2world if prior else self._root2cam_prev.get(cam_id)
+            cand = choose_candidate(root_candidates(obs, cameras[cam_id], self.hand), reference,
+                                    self.config.ambiguity_ratio)
+            if cand is None:
+                continue
+            T = cand.root2cam
+            if prior is not None:
+                T, _ = refine_root_world(T, {cam_id: obs}, {cam_id: self._local(cameras[cam_id])},
+                                         self.hand, prior=prior)
+            chosen[cam_id] = T
+            self._remember_root(cam_id, t_ns, T)
         return chosen
 
-    def _root_type2(self, observations, cameras) -> np.ndarray | None:
+    def _root_type2(self, t_ns, observations, cameras) -> np.ndarray | None:
         cands = [c for cam_id, obs in observations.items()
                  for c in root_candidates(obs, cameras[cam_id], self.hand)]
         if not cands:
@@ -121,15 +160,17 @@ class Tracker:
         rows = marker_observations(observations, cameras, self.hand)
         worlds = [cameras[c.cam_id].cam2world @ c.root2cam for c in cands]
         errs = [multi_camera_rms_px(T, rows) for T in worlds]
-        if self._root2frame is not None:  # near-ties settled by continuity, as in single mode
+        prior = self._prior("world", t_ns)
+        reference = prior.root2world if prior else self._root2frame
+        if reference is not None:  # near-ties settled by continuity, as in single mode
             best_err = min(errs)
             close = [i for i, e in enumerate(errs) if e <= self.config.ambiguity_ratio * max(best_err, 0.05)]
-            ang = [np.arccos(np.clip((np.trace(worlds[i][:3, :3].T @ self._root2frame[:3, :3]) - 1) / 2,
-                                     -1, 1)) for i in close]
+            ang = [float(rotation_angle_rad(worlds[i][:3, :3], reference[:3, :3])) for i in close]
             best = close[int(np.argmin(ang))]
         else:
             best = int(np.argmin(errs))
-        T, _ = refine_root_world(worlds[best], observations, cameras, self.hand)
+        T, _ = refine_root_world(worlds[best], observations, cameras, self.hand, prior=prior)
+        self._remember_root("world", t_ns, T)
         return T
 
     # --- fingers ---------------------------------------------------------------------
@@ -168,15 +209,14 @@ class Tracker:
         frame_id = "world" if mode == Mode.TYPE2 else ref_cam
         root2frame = None
         if mode == Mode.TYPE2:
-            root2world = self._root_type2(observations, cameras)
+            root2world = self._root_type2(t_ns, observations, cameras)
             if root2world is not None:
                 root2frame = root2world
                 root2cam = {cid: cam.world2cam @ root2world for cid, cam in cameras.items()}
         else:
             if mode == Mode.SINGLE:
                 observations = {ref_cam: observations[ref_cam]} if ref_cam in observations else {}
-            chosen = self._roots_per_camera(observations, cameras)
-            root2cam = {cid: c.root2cam for cid, c in chosen.items()}
+            root2cam = self._roots_per_camera(t_ns, observations, cameras)
             if root2cam:
                 frame_id = ref_cam if ref_cam in root2cam else sorted(root2cam)[0]
                 root2frame = root2cam[frame_id]
