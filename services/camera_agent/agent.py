@@ -235,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "rig's first camera does)")
     p.add_argument("--no-reference", dest="reference", action="store_false")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run)")
+    p.add_argument("--prerender-frames", type=int, default=0,
+                   help="sim: render this many frames first, then replay them with fresh stamps "
+                        "(measures the processing path without rendering; no reference pose)")
     p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
@@ -245,7 +248,7 @@ def open_source(args, cam: CameraModel, hand: HandModel):
     source = args.source
     if source == "sim":
         return SimSource(cam, hand, seed=args.seed, fps=args.fps, ideal=args.ideal,
-                         duration_s=args.duration_s)
+                         duration_s=args.duration_s, prerender_frames=args.prerender_frames)
     if source.isdigit() or source.startswith("/dev/video"):
         return DeviceSource(source, cam.width_px, cam.height_px, args.fps)
     if os.path.isdir(source):
@@ -287,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"camera-agent: error: {exc}", file=sys.stderr)
         return 2
     publish_reference = args.reference if args.reference is not None else (
-        args.source == "sim" and rig.reference_camera_id == args.cam_id)
+        args.source == "sim" and rig.reference_camera_id == args.cam_id and not args.prerender_frames)
     config = AgentConfig(cam_id=args.cam_id, source=args.source or "device", rig_name=args.rig_name,
                          rig=rig, hand=hand, fps=args.fps, seed=args.seed, ideal=args.ideal,
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,

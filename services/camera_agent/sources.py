@@ -20,7 +20,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
-from common.motion import GloveMotion, frame_time_ns
+from common.motion import GloveMotion, frame_time_ns, segment_start_ns
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -170,7 +170,8 @@ class SimSource:
     kind = "sim"
 
     def __init__(self, cam: CameraModel, hand: HandModel, seed: int = 0, fps: float = 30.0,
-                 ideal: bool = False, noise_sigma: float = 2.0, duration_s: float | None = None):
+                 ideal: bool = False, noise_sigma: float = 2.0, duration_s: float | None = None,
+                 prerender_frames: int = 0):
         if cam.cam2world is None:
             raise SourceError(f"--source sim needs extrinsics (cam2world) for {cam.cam_id} in the rig file")
         self.cam, self.hand, self.fps, self.ideal = cam, hand, fps, ideal
@@ -183,6 +184,17 @@ class SimSource:
             self._background = render.make_background(cam.width_px, cam.height_px,
                                                       seed=zlib.crc32(f"{seed}/{cam.cam_id}".encode()))
             self._appearance = render.GloveAppearance.from_hand(hand)
+        # Pre-rendered images replayed with fresh stamps: measures the agent's processing path
+        # without the renderer's cost (the latency benchmark). Their truth is not the stamp's.
+        self._cache: list[Capture] = []
+        if prerender_frames > 0 and not ideal:
+            period_ns = int(round(1e9 / fps))
+            t0 = segment_start_ns(self.motion, "open", frame_time_ns(time.time_ns(), fps))
+            self._cache = [self.capture(t0 + k * period_ns) for k in range(prerender_frames)]
+
+    @property
+    def prerendered(self) -> bool:
+        return bool(self._cache)
 
     def close(self) -> None:
         pass
@@ -207,7 +219,12 @@ class SimSource:
             now = time.time_ns()
             if now - t_ns > period_ns:  # fell behind: skip to the current slot, never queue
                 t_ns = frame_time_ns(now, self.fps)
-            yield self.capture(t_ns)
+            if self._cache:
+                cached = self._cache[(t_ns // period_ns) % len(self._cache)]
+                yield Capture(t_ns, cached.image_bgr, {"pose_world": cached.truth["pose_world"],
+                                                       "prerendered": True})
+            else:
+                yield self.capture(t_ns)
             t_ns += period_ns
 
 
