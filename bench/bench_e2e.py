@@ -5,7 +5,6 @@ fusion and transport, not the renderer."""
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import threading
@@ -15,6 +14,7 @@ import numpy as np
 
 from common.messages import decode
 from common.transport import find_free_tcp_port, loopback_config, open_session
+from services.lifecycle import stop_processes
 
 RIG = "bench"
 WARMUP_S = 6.0
@@ -57,13 +57,7 @@ def bench_e2e() -> dict:
             time.sleep(MEASURE_S)
             measuring.clear()
     finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
     lat = np.array(latencies_ms)
     if len(lat) == 0:
         raise RuntimeError("no poses arrived: is the feature extractor installed and the agents running?")

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 
 from common.config import ConfigError
 from common.transport import add_zenoh_args, open_session, zenoh_config_from_args
+from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("handtrack-router")
 
@@ -41,8 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"handtrack-router: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop_on_signals(stop, log)
     with open_session(conf) as session:
         log.info("router %s listening on %s", session.zid(), args.listen or "(config file)")
         stop.wait()

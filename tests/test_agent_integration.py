@@ -4,7 +4,6 @@ subscriber decodes their messages with plain msgpack, following docs/protocol.md
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ import pytest
 import zenoh
 
 from common.transport import find_free_tcp_port
+from services.lifecycle import stop_processes
 
 
 def _agent(cam_id: str, port: int, *extra: str, listen: bool) -> subprocess.Popen:
@@ -45,15 +45,6 @@ def _collect(port: int, seconds: float) -> dict[str, list[dict]]:
     return got
 
 
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 @pytest.mark.parametrize("mode", ["ideal", "rendered"])
@@ -69,7 +60,7 @@ def test_two_sim_agents_publish_equal_stamps(mode):
     try:
         got = _collect(port, seconds=6.0)
     finally:
-        _stop(procs)
+        stop_processes(procs)
     for p in procs:
         assert p.returncode == 0, p.stderr.read()
     feats = {c: got.get(f"handtrack/itest/cam/{c}/features", []) for c in ("cam0", "cam1")}

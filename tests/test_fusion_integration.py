@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import threading
@@ -12,6 +11,7 @@ import numpy as np
 
 from common.messages import decode
 from common.transport import find_free_tcp_port, loopback_config, open_session
+from services.lifecycle import stop_processes
 
 RIG = "ftest"
 
@@ -50,15 +50,6 @@ class Collector:
             return [m for t, m in self.poses if t >= t0]
 
 
-def _stop(procs):
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 def _finger_median(poses, refs) -> tuple[float, int]:
@@ -101,5 +92,5 @@ def test_type2_fusion_tracks_and_survives_a_killed_camera():
             back = [m for m in collector.since(t_back + 2.5) if set(m.cameras_used) == {"cam0", "cam1"}]
             assert len(back) > 10, f"poses with the restarted camera: {len(back)}"
     finally:
-        _stop(procs)
+        stop_processes(procs)
     assert fusion.returncode == 0, fusion.stderr.read()[-2000:]

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -55,6 +54,7 @@ from services.camera_agent.sources import (
     VideoFileSource,
     first_video_device,
 )
+from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("camera-agent")
 
@@ -298,12 +298,7 @@ def main(argv: list[str] | None = None) -> int:
                          publish_reference=publish_reference, duration_s=args.duration_s, loop=args.loop)
     agent = CameraAgent(config, cam, source, extractor)
 
-    def stop(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        agent.stop_event.set()
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    stop_on_signals(agent.stop_event, log)
     with open_session(zconf) as session:
         return agent.run(session)
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -47,6 +46,7 @@ from common.transport import (
     zenoh_config_from_args,
 )
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
+from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("fusion-service")
 
@@ -253,12 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     sync = FrameSetSync(tolerance_ns=int(args.tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6))
     service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras)
 
-    def stop(signum, _frame):
-        log.info("signal %d: stopping", signum)
-        service.stop_event.set()
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    stop_on_signals(service.stop_event, log)
     with open_session(zconf) as session:
         return service.run(session)
 
