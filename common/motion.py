@@ -104,7 +104,9 @@ class GloveMotion:
         prev_last = np.random.default_rng([self.seed, (cycle - 1) & 0x7FFFFFFF, 31]).permutation(
             len(self._names))[-1]
         if order[0] == prev_last:
-            order = np.roll(order, -1)
+            # Swap the first two (not a roll): the cycle's last posture stays the unmodified
+            # permutation's last, which is what the next cycle compares against.
+            order[[0, 1]] = order[[1, 0]]
         return order
 
     def posture_name(self, t_ns: int) -> str:

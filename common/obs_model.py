@@ -95,7 +95,7 @@ class PosturePrior:
     def load(path: str | Path) -> PosturePrior:
         try:
             data = json.loads(Path(path).read_text())
-            if data.get("kind") != "handtrack.posture_prior":
+            if not isinstance(data, dict) or data.get("kind") != "handtrack.posture_prior":
                 raise ValueError("not a handtrack posture prior file")
             prior = PosturePrior(np.asarray(data["mean_rad"], float).reshape(5, 4),
                                  np.asarray(data["precision"], float).reshape(5, 4, 4),
@@ -229,6 +229,8 @@ class ObservationModel:
 def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -> np.ndarray:
     """Row index of the best-scoring hypothesis of each finger (-1 where a finger has none)."""
     best = np.full(n_fingers, -1, dtype=np.int64)
+    if len(finger) == 0:
+        return best
     order = np.lexsort((-score, finger))  # by finger, best score first
     f_sorted = finger[order]
     first = np.r_[True, f_sorted[1:] != f_sorted[:-1]]
