@@ -68,7 +68,7 @@ def _cmd_detector(args) -> int:
 def _cmd_fit_prior(args) -> int:
     hand = load_hand_model(args.hand)
     if args.recording:
-        from services.recorder.reading import reference_poses
+        from services.recorder.mcapio import reference_poses
 
         poses = reference_poses(args.recording)
         source = f"reference stream of {args.recording} ({len(poses)} postures)"

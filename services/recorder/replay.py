@@ -1,0 +1,143 @@
+"""`recorder replay`: publish a recording's raw handtrack streams back into Zenoh.
+
+Only the raw channels (message encoding `msgpack`, topic = the Zenoh key) are replayed,
+byte for byte, in log-time order (the recorder's receive time), with their recorded
+spacing divided by `rate` (0: as fast as possible). Fusion's own outputs
+(`fusion/pose`, `fusion/status`) are left out unless asked for, so a fusion service
+listening on the same rig re-processes the recording instead of seeing the old poses.
+Publishers keep each stream's priority; congestion control is BLOCK by default (a replay
+is not a live camera: better to slow down than to lose samples), DROP on request.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+from tqdm import tqdm
+
+from common import keys
+from common.keys import KeyKind
+from common.transport import QOS_BY_KIND, QoS, declare_publisher
+from services.recorder.mcapio import MSGPACK, RecordingFileError, open_summary
+
+log = logging.getLogger("recorder")
+
+FUSION_KINDS = frozenset({KeyKind.FUSION_POSE, KeyKind.FUSION_STATUS})
+LINGER_S = 0.3  # after the last put, give Zenoh time to send what it has queued before closing
+
+
+@dataclass
+class ReplayOptions:
+    rate: float = 1.0  # 0: as fast as possible
+    loop: bool = False
+    topics: tuple[str, ...] = ()  # key expressions; empty: every raw stream
+    include_fusion: bool = False
+    as_rig: str | None = None  # republish under this rig name instead of the recorded one
+    congestion: str = "block"
+    wait_s: float = 3.0  # wait this long for a matching subscriber before starting
+    progress: bool = True
+
+
+def _remap(topic: str, rig: str | None) -> str:
+    if rig is None:
+        return topic
+    parts = topic.split("/")
+    parts[1] = rig
+    return "/".join(parts)
+
+
+def select_topics(channels: list[tuple[str, str]], opts: ReplayOptions) -> tuple[list[str], list[str]]:
+    """(topics to replay, reasons for the skipped ones) from (topic, message encoding) pairs."""
+    patterns = []
+    for p in opts.topics:
+        try:
+            patterns.append(zenoh.KeyExpr(p))
+        except zenoh.ZError as exc:
+            raise RecordingFileError(f"--topics: {p!r} is not a valid key expression "
+                                     f"({str(exc).split(' at ')[0]})", 2) from None
+    chosen, skipped = [], []
+    for topic, encoding in sorted(set(channels)):
+        if encoding != MSGPACK:
+            continue
+        try:
+            parsed = keys.parse_key(topic)
+        except ValueError:
+            skipped.append(f"{topic} (not a handtrack key)")
+            continue
+        if patterns and not any(p.intersects(zenoh.KeyExpr(topic)) for p in patterns):
+            continue
+        if parsed.kind in FUSION_KINDS and not opts.include_fusion:
+            skipped.append(f"{topic} (fusion output; --include-fusion replays it)")
+            continue
+        chosen.append(topic)
+    return chosen, skipped
+
+
+def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
+           stop: threading.Event | None = None) -> int:
+    """Publish the selected raw streams of `path`; returns the number of messages sent."""
+    stop = stop or threading.Event()
+    f, reader, summary = open_summary(path)
+    try:
+        channels = [(ch.topic, ch.message_encoding) for ch in summary.channels.values()]
+        topics, skipped = select_topics(channels, opts)
+        for s in skipped:
+            log.info("not replayed: %s", s)
+        if not topics:
+            raw = sorted({t for t, e in channels if e == MSGPACK})
+            raise RecordingFileError(f"{path}: no raw msgpack stream selected (raw streams in the file: "
+                                     f"{', '.join(raw) if raw else 'none'})")
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        per_pass = sum(counts.get(cid, 0) for cid, ch in summary.channels.items() if ch.topic in topics)
+        cc = zenoh.CongestionControl.BLOCK if opts.congestion == "block" else zenoh.CongestionControl.DROP
+        pubs = {}
+        for topic in topics:
+            kind = keys.parse_key(topic).kind
+            live = QOS_BY_KIND[kind]
+            pubs[topic] = declare_publisher(session, _remap(topic, opts.as_rig),
+                                            QoS(cc, live.priority, live.express))
+        try:
+            deadline = time.monotonic() + opts.wait_s
+            while not any(p.matching for p in pubs.values()) and time.monotonic() < deadline \
+                    and not stop.is_set():
+                time.sleep(0.01)
+            if not any(p.matching for p in pubs.values()):
+                log.warning("no subscriber matches the replayed keys yet; publishing anyway")
+            sent = 0
+            bar = tqdm(total=None if opts.loop else per_pass, unit="msg", desc="replay", file=sys.stderr,
+                       disable=not opts.progress, mininterval=0.5, dynamic_ncols=True)
+            with bar:
+                while not stop.is_set():
+                    start_mono = time.monotonic()
+                    first_log: int | None = None
+                    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+                        if first_log is None:
+                            first_log = message.log_time
+                        if opts.rate > 0:
+                            delay = start_mono + (message.log_time - first_log) / 1e9 / opts.rate \
+                                - time.monotonic()
+                            if delay > 0 and stop.wait(delay):
+                                break
+                        if stop.is_set():
+                            break
+                        pubs[channel.topic].put_payload(message.data)
+                        sent += 1
+                        bar.update(1)
+                    if not opts.loop or first_log is None:
+                        break
+            time.sleep(LINGER_S)
+            return sent
+        finally:
+            for p in pubs.values():
+                p.close()
+    finally:
+        f.close()
+
+
+__all__ = ["ReplayOptions", "replay", "select_topics"]

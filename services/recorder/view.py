@@ -1,0 +1,504 @@
+"""The Foxglove view of handtrack messages: what a person sees when opening a recording.
+
+`FoxgloveView` turns decoded handtrack messages (common.messages) into `Output`s:
+protobuf messages with the `foxglove.*` schemas and JSON documents with a JSON schema
+(services/recorder/jsonschemas.py). Pure: no zenoh, no file; the recorder writes them.
+
+Topics (`<cam>` is a camera id):
+  /<cam>/image         foxglove.CompressedImage    log time = the frame's t_capture_ns
+  /<cam>/annotations   foxglove.ImageAnnotations   log time = the frame's t_capture_ns: palm-marker
+                       corners (polygons), fingertip candidates (circles in their class colour), hand
+                       ROI, and the fused model (and the reference) projected into this camera
+  /<cam>/calibration   foxglove.CameraCalibration  on every camera_info and repeated ~1/s
+  /<cam>/diagnostics   JSON handtrack.CameraDiagnostics
+  /tf                  foxglove.FrameTransforms    world -> <cam> (cam2world, repeated ~1/s),
+                       <pose frame> -> hand (fused root), <reference frame> -> hand_reference
+  /hand/skeleton       foxglove.SceneUpdate        entities "fused" and "reference": bones + joints
+  /hand/joints, /hand/reference/joints, /hand/errors, /fusion/diagnostics, /fusion/status   JSON
+
+The annotations of a frame wait (at most `annotation_hold_ns`) for the fused pose of the
+same capture time, which fusion publishes after the features; they are then written
+with that frame's t_capture_ns, so image and annotations line up in Foxglove.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict, deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CircleAnnotation_pb2 import CircleAnnotation
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point2_pb2 import Point2
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
+from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from common.camera import CameraModel
+from common.geometry import matrix_to_quat_xyzw, rotation_angle_rad
+from common.hand_model import FINGERS, JOINT_DOF_NAMES, HandModel
+from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_RING, POINT_TIP, forward_kinematics
+from common.messages import (
+    CameraInfoMsg,
+    FeaturesMsg,
+    FrameMsg,
+    Message,
+    PoseMsg,
+    ReferencePoseMsg,
+    StatusMsg,
+)
+
+WORLD = "world"
+HAND_FRAME = "hand"
+REFERENCE_FRAME = "hand_reference"
+TF_TOPIC = "/tf"
+SKELETON_TOPIC = "/hand/skeleton"
+JOINTS_TOPIC = "/hand/joints"
+REFERENCE_JOINTS_TOPIC = "/hand/reference/joints"
+ERRORS_TOPIC = "/hand/errors"
+FUSION_STATUS_TOPIC = "/fusion/status"
+FUSION_DIAGNOSTICS_TOPIC = "/fusion/diagnostics"
+
+# OpenCV pixel centres are integers; Foxglove's image origin is the top-left pixel's corner.
+FOXGLOVE_PIXEL_OFFSET = 0.5
+
+RGBA = tuple[float, float, float, float]
+FUSED_COLORS: dict[str, RGBA] = {
+    "tracking": (0.10, 0.85, 1.00, 1.0),  # cyan
+    "predicted": (0.55, 0.60, 1.00, 1.0),  # pale blue: extrapolated
+    "lost": (0.55, 0.55, 0.55, 1.0),  # grey: stale
+}
+REFERENCE_COLOR: RGBA = (1.00, 0.45, 0.00, 1.0)  # orange
+MARKER_COLOR: RGBA = (1.00, 1.00, 0.20, 1.0)
+ROI_COLOR: RGBA = (0.75, 0.75, 0.75, 0.8)
+UNDECIDED_COLOR: RGBA = (1.0, 1.0, 1.0, 1.0)
+TEXT_BACKGROUND: RGBA = (0.0, 0.0, 0.0, 0.55)
+JOINT_SPHERE_M = 0.010
+RING_SPHERE_M = 0.014
+BONE_THICKNESS_M = 0.004
+MIN_CIRCLE_DIAMETER_PX = 8.0
+# A frame without a fused pose of its own shows the latest earlier pose, if at most this old.
+MAX_POSE_AGE_NS = 1_000_000_000
+
+
+def cam_topic(cam_id: str, what: str) -> str:
+    """`/<cam_id>/<what>`: image, annotations, calibration, diagnostics."""
+    return f"/{cam_id}/{what}"
+
+
+@dataclass(frozen=True)
+class Output:
+    """One message to write: protobuf (`json_schema` None) or a JSON document of that schema."""
+
+    topic: str
+    log_time_ns: int
+    message: Any
+    json_schema: str | None = None
+
+
+@dataclass(frozen=True)
+class HandState:
+    """A hand pose (fused or reference) with its forward kinematics, in `frame_id`."""
+
+    t_capture_ns: int
+    frame_id: str
+    pose: np.ndarray  # (26,)
+    root2frame: np.ndarray  # (4, 4)
+    points_m: np.ndarray  # (5, 5, 3) fingers x POINT_* in frame_id
+    status: str  # tracking / predicted / lost, "reference" for the reference
+
+    def skeleton_points(self) -> np.ndarray:
+        """(21, 3): the root, then per finger its base, J1, J2 and tip (the skeleton's vertices)."""
+        chain = self.points_m[:, [POINT_BASE, POINT_J1, POINT_J2, POINT_TIP], :].reshape(20, 3)
+        return np.concatenate([self.root2frame[None, :3, 3], chain])
+
+
+def _ts(t_ns: int) -> Timestamp:
+    ts = Timestamp()
+    ts.FromNanoseconds(int(t_ns))
+    return ts
+
+
+def _color(rgba: RGBA) -> Color:
+    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def _finger_rgba(hand: HandModel, index: int, alpha: float = 1.0) -> RGBA:
+    r, g, b = (float(c) / 255.0 for c in hand.ring_colors_rgb[index])
+    return (r, g, b, alpha)
+
+
+def _vec3(p: np.ndarray) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def _joints_map(values: np.ndarray) -> dict[str, float]:
+    return {name: float(v) for name, v in zip(JOINT_DOF_NAMES, values, strict=True)}
+
+
+def _bone_segments(joints: np.ndarray) -> np.ndarray:
+    """(21, 3) skeleton vertices -> (N, 2, 3) segments: palm rays, finger links, knuckle line."""
+    segs = []
+    for f in range(5):
+        base = 1 + 4 * f
+        segs.append((0, base))
+        segs.extend((base + k, base + k + 1) for k in range(3))
+    segs.extend((1 + 4 * f, 1 + 4 * (f + 1)) for f in range(1, 4))  # index..little bases
+    idx = np.array(segs)
+    return joints[idx]
+
+
+def calibration_message(info: CameraInfoMsg, t_ns: int) -> CameraCalibration:
+    """foxglove.CameraCalibration of a camera_info (OpenCV model: plumb_bob or rational_polynomial)."""
+    cam = info.to_camera_model()
+    K = cam.K
+    if np.any(cam.dist[5:]):
+        model, D = "rational_polynomial", cam.dist[:8]
+    else:
+        model, D = "plumb_bob", cam.dist[:5]
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    return CameraCalibration(
+        timestamp=_ts(t_ns), frame_id=info.cam_id, width=info.width_px, height=info.height_px,
+        distortion_model=model, D=[float(x) for x in D], K=[float(x) for x in K.ravel()],
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], P=[float(x) for x in P.ravel()])
+
+
+def _transform(parent: str, child: str, T: np.ndarray, t_ns: int) -> FrameTransform:
+    """child -> parent transform `T` (p_parent = T p_child) as a foxglove.FrameTransform."""
+    q = matrix_to_quat_xyzw(T[:3, :3])
+    tr = FrameTransform(timestamp=_ts(t_ns), parent_frame_id=parent, child_frame_id=child)
+    tr.translation.x, tr.translation.y, tr.translation.z = (float(v) for v in T[:3, 3])
+    tr.rotation.x, tr.rotation.y, tr.rotation.z, tr.rotation.w = (float(v) for v in q)
+    return tr
+
+
+def hand_state(pose: PoseMsg | ReferencePoseMsg, hand: HandModel) -> HandState:
+    if isinstance(pose, PoseMsg):
+        vec, status = pose.to_pose_vector(), pose.status.value
+    else:
+        vec, status = np.asarray(pose.pose, float), "reference"
+    fk = forward_kinematics(vec, hand)
+    return HandState(pose.t_capture_ns, pose.frame_id, vec, fk.root2parent, fk.points_m, status)
+
+
+class FoxgloveView:
+    """Stateful converter: remembers calibrations, recent poses and frames awaiting their pose."""
+
+    def __init__(self, hand: HandModel, *, annotation_hold_ns: int = 500_000_000,
+                 match_tolerance_ns: int = 1_000_000, history: int = 256):
+        self.hand = hand
+        self.annotation_hold_ns = int(annotation_hold_ns)
+        self.match_tolerance_ns = int(match_tolerance_ns)
+        self.infos: dict[str, CameraInfoMsg] = {}
+        self.cams: dict[str, CameraModel] = {}
+        self.fused: deque[HandState] = deque(maxlen=history)
+        self.references: deque[HandState] = deque(maxlen=history)
+        self._unmatched_poses: deque[HandState] = deque(maxlen=history)
+        # (cam_id, seq, t_capture_ns) -> (features, t_recv_ns): annotations waiting for their pose
+        self._pending: OrderedDict[tuple[str, int, int], tuple[FeaturesMsg, int]] = OrderedDict()
+        self._dof_range = hand.dof_range_rad
+
+    # -- entry points -------------------------------------------------------------------------
+    def on_message(self, msg: Message, t_recv_ns: int) -> list[Output]:
+        if isinstance(msg, FrameMsg):
+            return [self._image(msg)]
+        if isinstance(msg, FeaturesMsg):
+            self._pending[(msg.cam_id, msg.seq, msg.t_capture_ns)] = (msg, t_recv_ns)
+            return [self._camera_diagnostics(msg)]
+        if isinstance(msg, CameraInfoMsg):
+            self.infos[msg.cam_id] = msg
+            self.cams[msg.cam_id] = msg.to_camera_model()
+            return self.static_outputs(t_recv_ns, only_cam=msg.cam_id)
+        if isinstance(msg, PoseMsg):
+            return self._on_pose(msg)
+        if isinstance(msg, ReferencePoseMsg):
+            return self._on_reference(msg)
+        if isinstance(msg, StatusMsg):
+            return [Output(FUSION_STATUS_TOPIC, t_recv_ns, {
+                "t_publish_ns": msg.t_publish_ns, "service": msg.service, "counters": dict(msg.counters),
+                "cameras": dict(msg.cameras), "detail": dict(msg.detail)}, "handtrack.FusionStatus")]
+        return []
+
+    def poll(self, now_ns: int) -> list[Output]:
+        """Annotations whose pose did not come within the hold time (drawn without it)."""
+        out = []
+        while self._pending:
+            key, (feat, t_recv) = next(iter(self._pending.items()))
+            if now_ns - t_recv < self.annotation_hold_ns:
+                break
+            del self._pending[key]
+            out.append(self._annotations(feat))
+        return out
+
+    def flush(self) -> list[Output]:
+        """Every pending annotation now (end of the recording)."""
+        out = [self._annotations(feat) for feat, _ in self._pending.values()]
+        self._pending.clear()
+        return out
+
+    def static_outputs(self, t_ns: int, only_cam: str | None = None) -> list[Output]:
+        """Calibrations of every known camera (or of `only_cam`) and the world -> camera transforms."""
+        out = [Output(cam_topic(cid, "calibration"), t_ns, calibration_message(info, t_ns))
+               for cid, info in sorted(self.infos.items()) if only_cam in (None, cid)]
+        transforms = [_transform(WORLD, cid, cam.cam2world, t_ns)
+                      for cid, cam in sorted(self.cams.items()) if cam.cam2world is not None]
+        if transforms:
+            out.append(Output(TF_TOPIC, t_ns, FrameTransforms(transforms=transforms)))
+        return out
+
+    # -- frames ----------------------------------------------------------------------------------
+    @staticmethod
+    def _image(msg: FrameMsg) -> Output:
+        img = CompressedImage(timestamp=_ts(msg.t_capture_ns), frame_id=msg.cam_id, data=msg.data,
+                              format=msg.encoding.value)
+        return Output(cam_topic(msg.cam_id, "image"), msg.t_capture_ns, img)
+
+    @staticmethod
+    def _camera_diagnostics(msg: FeaturesMsg) -> Output:
+        return Output(cam_topic(msg.cam_id, "diagnostics"), msg.t_capture_ns, {
+            "cam_id": msg.cam_id, "seq": msg.seq, "t_capture_ns": msg.t_capture_ns,
+            "latency_ms": (msg.t_publish_ns - msg.t_capture_ns) / 1e6, "markers": len(msg.markers),
+            "fingertips": len(msg.fingertips), "hand_found": msg.roi_xywh_px is not None, "ideal": msg.ideal,
+            "timings_ms": dict(msg.timings_ms)}, "handtrack.CameraDiagnostics")
+
+    # -- frames of reference ---------------------------------------------------------------------
+    def frame_to_world(self, frame_id: str) -> np.ndarray | None:
+        if frame_id == WORLD:
+            return np.eye(4)
+        cam = self.cams.get(frame_id)
+        return None if cam is None or cam.cam2world is None else np.asarray(cam.cam2world)
+
+    def frame_to_cam(self, frame_id: str, cam: CameraModel) -> np.ndarray | None:
+        """Transform from `frame_id` into `cam`'s frame, or None if they cannot be related."""
+        if frame_id == cam.cam_id:
+            return np.eye(4)
+        if cam.cam2world is None:
+            return None
+        to_world = self.frame_to_world(frame_id)
+        return None if to_world is None else np.asarray(cam.world2cam) @ to_world
+
+    def project(self, state: HandState, cam_id: str) -> np.ndarray | None:
+        """(21, 2) Foxglove pixel coordinates of the skeleton vertices in `cam_id` (NaN behind it)."""
+        cam = self.cams.get(cam_id)
+        if cam is None:
+            return None
+        T = self.frame_to_cam(state.frame_id, cam)
+        if T is None:
+            return None
+        pts = state.skeleton_points() @ T[:3, :3].T + T[:3, 3]
+        return cam.project(pts) + FOXGLOVE_PIXEL_OFFSET
+
+    # -- annotations -----------------------------------------------------------------------------
+    def _pose_for(self, states: deque[HandState], t_ns: int, newest_only_before: bool) -> HandState | None:
+        """The state matching `t_ns`: within tolerance, or (fused) the latest one before it."""
+        tol = self.match_tolerance_ns
+        best = None
+        for s in reversed(states):
+            if abs(s.t_capture_ns - t_ns) <= tol:
+                return s
+            if newest_only_before and best is None and t_ns - MAX_POSE_AGE_NS <= s.t_capture_ns < t_ns:
+                best = s
+        return best
+
+    def _model_annotations(self, state: HandState, cam_id: str, t_ns: int, rgba: RGBA,
+                           thickness: float) -> list[PointsAnnotation]:
+        px = self.project(state, cam_id)
+        if px is None:
+            return []
+        out = []
+        segs = _bone_segments(px)  # (N, 2, 2)
+        ok = np.all(np.isfinite(segs), axis=(1, 2))
+        if ok.any():
+            ann = PointsAnnotation(timestamp=_ts(t_ns), type=PointsAnnotation.LINE_LIST,
+                                   outline_color=_color(rgba), thickness=thickness)
+            ann.points.extend(Point2(x=float(x), y=float(y)) for x, y in segs[ok].reshape(-1, 2))
+            out.append(ann)
+        tips = px[[1 + 4 * f + 3 for f in range(5)]]
+        visible = np.all(np.isfinite(tips), axis=1)
+        if visible.any():
+            ann = PointsAnnotation(timestamp=_ts(t_ns), type=PointsAnnotation.POINTS,
+                                   outline_color=_color(rgba), thickness=thickness * 3)
+            for f in np.flatnonzero(visible):
+                ann.points.append(Point2(x=float(tips[f, 0]), y=float(tips[f, 1])))
+                ann.outline_colors.append(_color(_finger_rgba(self.hand, int(f))))
+            out.append(ann)
+        return out
+
+    def _annotations(self, feat: FeaturesMsg) -> Output:
+        t = feat.t_capture_ns
+        ann = ImageAnnotations()
+        ts = _ts(t)
+        for m in feat.markers:
+            poly = PointsAnnotation(timestamp=ts, type=PointsAnnotation.LINE_LOOP,
+                                    outline_color=_color(MARKER_COLOR), thickness=2.0)
+            corners = np.asarray(m.corners_px) + FOXGLOVE_PIXEL_OFFSET
+            poly.points.extend(Point2(x=float(x), y=float(y)) for x, y in corners)
+            ann.points.append(poly)
+            ann.texts.append(TextAnnotation(
+                timestamp=ts, position=Point2(x=float(corners[0, 0]), y=float(corners[0, 1]) - 4.0),
+                text=f"marker {m.marker_id}", font_size=12.0, text_color=_color(MARKER_COLOR),
+                background_color=_color(TEXT_BACKGROUND)))
+        for tip in feat.fingertips:
+            probs = np.asarray(tip.class_probs)
+            k = int(tip.label) if tip.label >= 0 else int(np.argmax(probs))
+            rgba = _finger_rgba(self.hand, k) if tip.label >= 0 else UNDECIDED_COLOR
+            c = np.asarray(tip.center_px) + FOXGLOVE_PIXEL_OFFSET
+            diameter = max(2.0 * math.sqrt(tip.area_px / math.pi), MIN_CIRCLE_DIAMETER_PX)
+            ann.circles.append(CircleAnnotation(
+                timestamp=ts, position=Point2(x=float(c[0]), y=float(c[1])), diameter=diameter, thickness=2.0,
+                outline_color=_color(rgba), fill_color=_color((rgba[0], rgba[1], rgba[2], 0.25))))
+            name = FINGERS[k] if tip.label >= 0 else f"{FINGERS[k]}?"
+            ann.texts.append(TextAnnotation(
+                timestamp=ts, position=Point2(x=float(c[0]) + diameter / 2 + 2, y=float(c[1])),
+                text=f"{name} {probs[k]:.2f}", font_size=11.0, text_color=_color(rgba),
+                background_color=_color(TEXT_BACKGROUND)))
+        if feat.roi_xywh_px is not None:
+            x, y, w, h = (float(v) for v in feat.roi_xywh_px)
+            roi = PointsAnnotation(timestamp=ts, type=PointsAnnotation.LINE_LOOP,
+                                   outline_color=_color(ROI_COLOR), thickness=1.0)
+            roi.points.extend([Point2(x=x, y=y), Point2(x=x + w, y=y), Point2(x=x + w, y=y + h),
+                               Point2(x=x, y=y + h)])
+            ann.points.append(roi)
+        reference = self._pose_for(self.references, t, newest_only_before=False)
+        if reference is not None:
+            ann.points.extend(self._model_annotations(reference, feat.cam_id, t, REFERENCE_COLOR, 1.5))
+        fused = self._pose_for(self.fused, t, newest_only_before=True)
+        if fused is not None:
+            ann.points.extend(self._model_annotations(fused, feat.cam_id, t, FUSED_COLORS[fused.status], 2.5))
+            label = fused.status if fused.t_capture_ns == t else \
+                f"{fused.status} ({(t - fused.t_capture_ns) / 1e6:.0f} ms old)"
+            ann.texts.append(TextAnnotation(
+                timestamp=ts, position=Point2(x=8.0, y=20.0), text=f"fused: {label}", font_size=14.0,
+                text_color=_color(FUSED_COLORS[fused.status]), background_color=_color(TEXT_BACKGROUND)))
+        return Output(cam_topic(feat.cam_id, "annotations"), t, ann)
+
+    def _release_annotations(self, up_to_ns: int) -> list[Output]:
+        ready = [k for k in self._pending if k[2] <= up_to_ns + self.match_tolerance_ns]
+        return [self._annotations(self._pending.pop(k)[0]) for k in ready]
+
+    # -- hand ---------------------------------------------------------------------------------
+    def _skeleton(self, state: HandState, entity_id: str, rgba: RGBA, label: str) -> SceneUpdate:
+        joints = state.skeleton_points()
+        ts = _ts(state.t_capture_ns)
+        entity = SceneEntity(timestamp=ts, frame_id=state.frame_id, id=entity_id)
+        entity.metadata.extend([KeyValuePair(key="status", value=state.status),
+                                KeyValuePair(key="t_capture_ns", value=str(state.t_capture_ns))])
+        line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=BONE_THICKNESS_M, color=_color(rgba))
+        line.pose.orientation.w = 1.0
+        line.points.extend(Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                           for p in _bone_segments(joints).reshape(-1, 3))
+        entity.lines.append(line)
+        for p in joints:
+            s = SpherePrimitive(color=_color(rgba))
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in p)
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = JOINT_SPHERE_M
+            entity.spheres.append(s)
+        for f in range(5):
+            s = SpherePrimitive(color=_color(_finger_rgba(self.hand, f)))
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in
+                                                                         state.points_m[f, POINT_RING])
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = RING_SPHERE_M
+            entity.spheres.append(s)
+        text = TextPrimitive(billboard=True, font_size=14.0, scale_invariant=True, color=_color(rgba),
+                             text=label)
+        text.pose.position.x, text.pose.position.y, text.pose.position.z = (float(v) for v in joints[0])
+        text.pose.orientation.w = 1.0
+        entity.texts.append(text)
+        return SceneUpdate(entities=[entity])
+
+    def _root_json(self, state: HandState) -> dict[str, Any]:
+        return {"root_position_m": _vec3(state.pose[0:3]), "root_rotvec_rad": _vec3(state.pose[3:6])}
+
+    def _on_pose(self, msg: PoseMsg) -> list[Output]:
+        state = hand_state(msg, self.hand)
+        self.fused.append(state)
+        t = msg.t_capture_ns
+        q = msg.root_quat_xyzw
+        out = [
+            Output(SKELETON_TOPIC, t, self._skeleton(state, "fused", FUSED_COLORS[state.status],
+                                                     f"fused ({state.status})")),
+            Output(TF_TOPIC, t, FrameTransforms(transforms=[_transform(msg.frame_id, HAND_FRAME,
+                                                                       state.root2frame, t)])),
+            Output(JOINTS_TOPIC, t, {
+                "t_capture_ns": t, "seq": msg.seq, "status": state.status, "mode": msg.mode.value,
+                "frame_id": msg.frame_id, **self._root_json(state),
+                "root_quat_xyzw": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+                "joints_rad": _joints_map(state.pose[6:])}, "handtrack.HandJoints"),
+            Output(FUSION_DIAGNOSTICS_TOPIC, t, {
+                "t_capture_ns": t, "seq": msg.seq, "status": state.status,
+                "latency_ms": (msg.t_publish_ns - t) / 1e6, "hypotheses": msg.hypotheses,
+                "log_score": msg.log_score, "n_cameras": len(msg.cameras_used),
+                "cameras_used": list(msg.cameras_used), "timings_ms": dict(msg.timings_ms)},
+                "handtrack.FusionDiagnostics"),
+        ]
+        reference = self._pose_for(self.references, t, newest_only_before=False)
+        if reference is not None:
+            out.append(self._errors(state, reference))
+        else:
+            self._unmatched_poses.append(state)
+        out.extend(self._release_annotations(t))
+        return out
+
+    def _on_reference(self, msg: ReferencePoseMsg) -> list[Output]:
+        state = hand_state(msg, self.hand)
+        self.references.append(state)
+        t = msg.t_capture_ns
+        out = [
+            Output(SKELETON_TOPIC, t, self._skeleton(state, "reference", REFERENCE_COLOR, "reference")),
+            Output(TF_TOPIC, t, FrameTransforms(transforms=[_transform(msg.frame_id, REFERENCE_FRAME,
+                                                                       state.root2frame, t)])),
+            Output(REFERENCE_JOINTS_TOPIC, t, {
+                "t_capture_ns": t, "frame_id": msg.frame_id, "source": msg.source, **self._root_json(state),
+                "joints_rad": _joints_map(state.pose[6:])}, "handtrack.ReferenceJoints"),
+        ]
+        tol = self.match_tolerance_ns
+        keep: deque[HandState] = deque(maxlen=self._unmatched_poses.maxlen)
+        for pose in self._unmatched_poses:
+            if abs(pose.t_capture_ns - t) <= tol:
+                out.append(self._errors(pose, state))
+            elif pose.t_capture_ns > t - tol:
+                keep.append(pose)  # its reference may still come; older ones never will
+        self._unmatched_poses = keep
+        return out
+
+    def _errors(self, fused: HandState, reference: HandState) -> Output:
+        d = fused.pose[6:] - reference.pose[6:]
+        d = (d + math.pi) % (2 * math.pi) - math.pi
+        norm = np.abs(d) / self._dof_range
+        rot_err = pos_err = None
+        if fused.frame_id == reference.frame_id:
+            a, b = np.eye(4), np.eye(4)
+        else:
+            a, b = self.frame_to_world(fused.frame_id), self.frame_to_world(reference.frame_id)
+        if a is not None and b is not None:
+            Ta, Tb = a @ fused.root2frame, b @ reference.root2frame
+            rot_err = float(rotation_angle_rad(Ta[:3, :3], Tb[:3, :3]))
+            pos_err = float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]))
+        return Output(ERRORS_TOPIC, fused.t_capture_ns, {
+            "t_capture_ns": fused.t_capture_ns, "reference_t_capture_ns": reference.t_capture_ns,
+            "status": fused.status, "joint_error_rad": _joints_map(d),
+            "joint_abs_error_normalized": _joints_map(norm),
+            "mean_abs_joint_error_rad": float(np.mean(np.abs(d))),
+            "max_abs_joint_error_rad": float(np.max(np.abs(d))),
+            "mean_abs_joint_error_normalized": float(np.mean(norm)),
+            "root_rotation_error_rad": rot_err, "root_position_error_m": pos_err}, "handtrack.PoseErrors")
+
+
+__all__ = ["FoxgloveView", "HandState", "Output", "calibration_message", "cam_topic", "hand_state"]
