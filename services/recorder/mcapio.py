@@ -591,12 +591,12 @@ def read_all_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel
 __all__ = [
     "JSON", "JSONSCHEMA", "MSGPACK", "PROTOBUF", "STATS_METADATA", "STATS_TOPIC", "McapSink",
     "RecordingFileError", "inspect_file", "open_summary", "read_all_messages", "recover_file",
-    "scan_records", "stats_to_metadata",
+    "reference_poses", "scan_records", "stats_to_metadata",
 ]
 
 
-def reference_poses(path: str | Path) -> np.ndarray:
-    """(N, 26) ndarray: the reference poses of a recording's raw `handtrack/<rig>/reference/pose` stream."""
+def reference_poses(path: str | Path):
+    """(N, 26) ndarray: the poses of a recording's raw `handtrack/<rig>/reference/pose` stream."""
     import numpy as np
 
     from common.messages import decode
