@@ -70,10 +70,12 @@ class TrackerConfig:
     refine_rounds: int = 2  # local coordinate search around each finger's best hypothesis
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     reference_cam: str | None = None  # type1/single output frame; default the first camera
-    # Root prior from constant-velocity prediction: the sim's root turns < 1 deg and moves
-    # < 2 mm per frame at 30 fps, with small accelerations (measured on GloveMotion).
-    root_prior_sigma_rad: float = 0.03
-    root_prior_sigma_m: float = 0.004
+    # Root prior from constant-velocity prediction, deliberately weak: it settles directions
+    # the marker corners barely constrain but must not outweigh them, or the extrapolation
+    # drifts (measured: 0.03 rad / 4 mm drifted to 38 deg on a one-camera stretch; 0.1 rad /
+    # 10 mm gave a 0.24 deg type2 median on rendered images).
+    root_prior_sigma_rad: float = 0.1
+    root_prior_sigma_m: float = 0.01
 
 
 @dataclass(frozen=True)
