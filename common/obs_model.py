@@ -120,27 +120,34 @@ class CameraEvidence:
     cam: CameraModel
     root2cam: np.ndarray  # (4, 4)
     obs: CameraObservation
-    edges: np.ndarray | None = None  # (h, w) bool inside the ROI
-    mask: np.ndarray | None = None  # (h, w) bool inside the ROI
+    edges: np.ndarray | None = None  # (h + 2, w + 2) bool: the ROI with a False border
+    mask: np.ndarray | None = None  # (h + 2, w + 2) bool: the ROI with a False border
     roi_xy: tuple[int, int] = (0, 0)
 
     @staticmethod
     def build(cam: CameraModel, root2cam: np.ndarray, obs: CameraObservation) -> CameraEvidence:
         roi = obs.roi_xywh_px or (0, 0, 0, 0)
-        edges = None if obs.edges is None else obs.edges.astype(bool)
-        mask = None if obs.hand_mask is None else obs.hand_mask.astype(bool)
+        edges = None if obs.edges is None else _bordered(obs.edges)
+        mask = None if obs.hand_mask is None else _bordered(obs.hand_mask)
         return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]))
 
 
-def _lookup(image: np.ndarray, origin_xy: tuple[int, int], px: np.ndarray) -> np.ndarray:
-    """Bool image values at pixel positions (..., 2); outside the image -> False."""
-    x = np.rint(px[..., 0]).astype(np.int64) - origin_xy[0]
-    y = np.rint(px[..., 1]).astype(np.int64) - origin_xy[1]
-    h, w = image.shape
-    ok = (x >= 0) & (x < w) & (y >= 0) & (y < h) & np.isfinite(px).all(axis=-1)
-    out = np.zeros(px.shape[:-1], dtype=bool)
-    out[ok] = image[y[ok], x[ok]]
+def _bordered(image: np.ndarray) -> np.ndarray:
+    """A one-pixel False border: lookups clip into it instead of testing bounds."""
+    out = np.zeros((image.shape[0] + 2, image.shape[1] + 2), dtype=bool)
+    out[1:-1, 1:-1] = image.astype(bool)
     return out
+
+
+def _lookup(bordered: np.ndarray, origin_xy: tuple[int, int], px: np.ndarray) -> np.ndarray:
+    """Values of a bordered ROI image at pixel positions (..., 2); outside or NaN -> False."""
+    h, w = bordered.shape
+    with np.errstate(invalid="ignore"):
+        x = np.clip(np.rint(px[..., 0] - (origin_xy[0] - 1)), 0, w - 1)  # NaN stays NaN ...
+        y = np.clip(np.rint(px[..., 1] - (origin_xy[1] - 1)), 0, h - 1)
+    x = np.nan_to_num(x, nan=0.0).astype(np.intp)  # ... and lands on the border
+    y = np.nan_to_num(y, nan=0.0).astype(np.intp)
+    return bordered[y, x]
 
 
 @dataclass

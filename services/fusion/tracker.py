@@ -67,7 +67,7 @@ class TrackerConfig:
     ray_step_m: float = 0.002  # reachable-segment sampling step
     min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
-    refine_rounds: int = 2  # local coordinate search around each finger's best hypothesis
+    refine_rounds: int = 1  # local coordinate search rounds around each finger's best (2: +4 ms, same error)
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     reference_cam: str | None = None  # type1/single output frame; default the first camera
     # Root prior from constant-velocity prediction, deliberately weak: it settles directions
