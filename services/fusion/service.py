@@ -78,6 +78,7 @@ class FusionService:
         self._wake = threading.Condition()
         self._lock = threading.Lock()
         self._alive: set[str] = set()
+        self._liveliness_seen: set[str] = set()
         self._warned: dict[str, float] = {}
 
     # --- callbacks: decode (done by the transport) and enqueue ---------------------------
@@ -95,6 +96,11 @@ class FusionService:
             return
         with self._lock:
             self.info_cameras[msg.cam_id] = cam
+            heard_alive = msg.cam_id in self._liveliness_seen
+        # A camera known only from its info (a replayed recording carries no liveliness) is
+        # waited for too; liveliness, when present, decides.
+        if not heard_alive and msg.cam_id not in self.sync.expected_cameras():
+            self.sync.camera_up(msg.cam_id)
 
     def on_alive(self, key: str, alive: bool) -> None:
         try:
@@ -104,6 +110,7 @@ class FusionService:
         if cam_id is None:
             return
         with self._lock:
+            self._liveliness_seen.add(cam_id)
             (self._alive.add if alive else self._alive.discard)(cam_id)
         (self.sync.camera_up if alive else self.sync.camera_down)(cam_id)
         log.info("camera %s %s", cam_id, "up" if alive else "down")
