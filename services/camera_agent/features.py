@@ -1,0 +1,811 @@
+"""2-D feature extraction of the camera agent (paper III-B-1): palm markers, fingertip rings,
+hand ROI and the evidence maps of the observation model.
+
+Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `FeatureDebug`):
+
+1. Candidates: every `coarse_scale`-th pixel, segmented by a wide glove HSV range;
+   connected components of plausible size are the places a hand can be. Everything after
+   this works inside boxes, so the cost hardly grows with the resolution.
+2. Palm markers: ArUco (DICT_4X4_50, only the hand's ids) on the grey crop of each
+   candidate box. Corners to sub-pixel accuracy as the paper does (`refine_corners_ls`):
+   the outer contour of the black border is cut at its four corners, each side is fitted
+   by least squares to many sub-pixel grey-level edge points along it, and adjacent sides
+   are intersected. OpenCV's refinements are selectable (`corner_refinement`) and compared
+   in `detector_eval.compare_corner_refinements`.
+3. Glove segment: inside the marker candidate's box (grown for fingertips, bounded by the
+   hand's reach from the marker) the glove mask at full resolution -- a tight HSV range on
+   the 3x3-blurred image (sensor noise spreads the dark glove's hue), grown by hysteresis
+   into wide-range pixels next to it -- with the marker face (black border + white quiet
+   zone, which interrupts the glove) filled in. Without a marker, the largest
+   glove-coloured candidate of plausible size is taken (or no hand is reported).
+4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
+   N times, erode N times; N proportional to the marker side in px, as the paper says);
+   the hand is the closed component holding the marker; holes = closed & ~glove. The
+   closing also fills concavities of the silhouette with background, so the hole pixels
+   are grouped by ring colour (widest colour range of each ring) before the connected
+   components, with area limits relative to the palm-marker area. Each blob gets colour
+   attributes -- pixel counts in nested, overlapping HSV ranges around its ring colour
+   (the paper's multiple thresholds on the 3-D colour histogram), NORMALISED BY THE
+   PALM-MARKER AREA -- plus mean hue (cos, sin), saturation, value and a few shape and
+   context terms (`BLOB_FEATURE_NAMES`), and a `RingClassifier` gives the five finger
+   classes and clutter. Blobs with P(clutter) > `clutter_max_prob` are dropped, the
+   others carry their finger probabilities renormalised over the five fingers.
+5. Evidence maps inside the hand ROI (bounding box of the hand segment + margin): the hand
+   mask (glove + accepted rings + marker face) and a Canny edge map, both uint8 0/1.
+
+Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor is
+stateless between frames (same frame -> same features).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.hand_model import FINGERS, HandModel
+from common.observation import CameraObservation
+
+N_FINGER_CLASSES = len(FINGERS)
+CLUTTER_CLASS = N_FINGER_CLASSES  # class index 5
+
+CORNER_REFINEMENTS = ("paper_ls", "subpix", "contour", "apriltag", "none")
+_ARUCO_REFINE = {
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+    "paper_ls": cv2.aruco.CORNER_REFINE_NONE,  # ArUco's polygon corners seed the LS fit
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+}
+_K3 = np.ones((3, 3), np.uint8)
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Thresholds of the feature extractor. Units in the names; HSV is OpenCV's 8-bit HSV
+    (H 0..179 in 2-degree steps, S and V 0..255). `_rel` sizes are relative to the palm
+    marker's black-border side (lengths) or area (areas) in px."""
+
+    # -- glove colour: the renderer's glove is RGB (30, 30, 42) shaded x0.5..1.5 -> H 120,
+    # S 0.29 (shading keeps it), V 0.06..0.25; sensor noise at these low values spreads the
+    # hue a lot (0.5..99.5 % of glove pixels: H 94..145, S 28..133, V 18..66), a 3x3 box blur
+    # brings it back (H 111..129, S 57..96, V 20..64). Full resolution: blurred, tight range
+    # (99.8 % of glove pixels, 0.7 % of cluttered background pixels: a wide range lets dark
+    # background objects merge into the hand). Candidate search: unblurred, wide range.
+    glove_blur_px: int = 3
+    glove_hsv_lo: tuple[int, int, int] = (108, 50, 14)
+    glove_hsv_hi: tuple[int, int, int] = (132, 100, 75)  # V < 0.3
+    glove_coarse_hsv_lo: tuple[int, int, int] = (94, 28, 10)
+    glove_coarse_hsv_hi: tuple[int, int, int] = (146, 136, 80)
+    # hysteresis: unblurred pixels in the wide range within this many px of the tight-range
+    # glove are glove too (thin fingertip pieces the blur mixes with rings and background)
+    glove_grow_px: int = 4
+    # -- candidates
+    coarse_scale: int = 4  # subsampling of the candidate search (every 4th pixel: 0.03 ms)
+    candidate_min_area_px: float = 500.0  # full-res glove px; a hand at 0.7 m has > 2500
+    max_candidates: int = 4  # largest candidate boxes searched for markers
+    candidate_margin_px: int = 6  # box margin for the ArUco crop (quiet zone, corner windows)
+    # -- markers
+    aruco_dictionary: int = cv2.aruco.DICT_4X4_50
+    corner_refinement: str = "paper_ls"  # one of CORNER_REFINEMENTS
+    # DICT_4X4_50 corrects 1 bit; OpenCV's default rate 0.6 corrects none, which loses ~1 in 8
+    # small or oblique markers. Only the hand's ids inside glove candidates are accepted.
+    aruco_error_correction_rate: float = 1.0
+    # Adaptive-threshold windows (min, max, step px). OpenCV's default 3..23 step 10 runs three
+    # thresholds; one 13 px window finds as many markers of 20..130 px side at 0.45 x the cost.
+    aruco_threshold_windows_px: tuple[int, int, int] = (13, 13, 10)
+    marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
+    ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
+    ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
+    ls_profile_step_px: float = 0.2  # sampling step along a profile
+    ls_inner_extent_rel: float = 0.7  # profile reach into the black border, x cell (side / 6)
+    ls_outer_extent_rel: float = 0.7  # profile reach into the quiet zone, x its width
+    ls_min_contrast: float = 12.0  # grey levels between quiet zone and border for a usable side
+    ls_iterations: int = 1  # re-sample along the refined sides (a 2nd pass: 0.03 -> 0.02 px RMS, +0.6 ms)
+    ls_robust_c_px: float = 1.0  # Tukey biweight width: edge points this far from the line get weight 0
+    ls_robust_iterations: int = 2
+    ls_max_shift_px: float = 2.5  # refined corner further than this from ArUco's: keep ArUco's
+    # -- glove segment and ROI
+    tip_margin_rel: float = 0.9  # candidate box growth for fingertips cut off by their rings
+    # search box at most this many (longest) marker sides from the marker centre: on renders
+    # of the default hand no hand pixel is further than 5.9 (99 %: 5.7)
+    hand_reach_rel: float = 7.0
+    roi_margin_px: int = 8  # hand ROI = segment bounding box + this (edge search band)
+    fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
+    fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
+    # no marker: palm-marker area estimated from the glove area (median ratio on renders 0.061,
+    # 10..90 %: 0.027..0.087)
+    marker_area_per_glove_px: float = 0.06
+    # -- closing (paper: 3x3 kernel iterated, iterations in proportion to the marker size)
+    # N per px of the marker's longest side; a ring band is 8 mm = 0.27 side long at the
+    # marker's depth, fingers nearer the camera show it longer: 2 N = 0.64 side bridges it
+    closing_iters_per_side_px: float = 0.32
+    closing_min_iters: int = 2
+    closing_max_iters: int = 24
+    # -- blobs
+    blob_min_area_px: float = 4.0
+    blob_min_area_rel: float = 0.004  # x marker area (a side-on ring is ~0.15)
+    blob_max_area_rel: float = 3.0  # x marker area (a ring much nearer than the marker is big)
+    max_blobs: int = 24  # largest blobs classified per frame
+    clutter_max_prob: float = 0.5  # a blob with P(clutter) above this is dropped
+    # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
+    # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
+    # one also decides which hole pixels can belong to a ring blob (the closing fills
+    # concavities of the silhouette with background too; a ring next to one would merge).
+    ring_ranges: tuple[tuple[int, int, int], ...] = ((2, 20, 100), (5, 50, 70), (10, 100, 50))
+    # -- evidence maps
+    canny_lo: float = 30.0  # grey levels (Sobel 3x3, L2 gradient)
+    canny_hi: float = 80.0
+
+    def __post_init__(self) -> None:
+        if self.corner_refinement not in CORNER_REFINEMENTS:
+            raise ValueError(f"corner_refinement: expected one of {CORNER_REFINEMENTS}, "
+                             f"got {self.corner_refinement!r}")
+        if self.coarse_scale < 1:
+            raise ValueError(f"coarse_scale: expected >= 1, got {self.coarse_scale}")
+
+
+def blob_feature_names(n_rings: int = N_FINGER_CLASSES, n_ranges: int = 3) -> tuple[str, ...]:
+    """Names of the blob attribute vector, in order."""
+    names = [f"ring{f}_range{k}_per_marker_area" for f in range(n_rings) for k in range(n_ranges)]
+    names += ["area_per_marker_area", "hue_cos", "hue_sin", "sat_mean", "val_mean", "hue_spread",
+              "val_std", "glove_boundary_frac", "glove_around_frac", "fill_ratio", "axis_ratio",
+              "marker_dist_per_side"]
+    return tuple(names)
+
+
+BLOB_FEATURE_NAMES = blob_feature_names()
+N_BLOB_FEATURES = len(BLOB_FEATURE_NAMES)
+
+
+@dataclass
+class FeatureDebug:
+    """Intermediate results of one `extract` call (for evaluation, training and display).
+    Arrays named `_roi0` are in the search box `roi0_xywh_px`, blob arrays are per candidate
+    blob (before the clutter filter)."""
+
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    candidate_boxes_xywh_px: list[tuple[int, int, int, int]] = field(default_factory=list)
+    marker_source: str = "none"  # "marker" | "glove_estimate" | "none"
+    marker_area_px: float = float("nan")  # normaliser of the blob attributes
+    closing_iterations: int = 0
+    roi0_xywh_px: tuple[int, int, int, int] | None = None
+    glove_roi0: np.ndarray | None = None  # uint8 0/1
+    hand_region_roi0: np.ndarray | None = None  # uint8 0/1 (closed hand segment)
+    blob_labels_roi0: np.ndarray | None = None  # int32: 0 none, k + 1 = blob k
+    blob_features: np.ndarray = field(default_factory=lambda: np.zeros((0, N_BLOB_FEATURES), np.float32))
+    blob_centroids_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    blob_areas_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    blob_proba: np.ndarray = field(default_factory=lambda: np.zeros((0, N_FINGER_CLASSES + 1)))
+    blob_kept: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    aruco_corners_px: dict[int, np.ndarray] = field(default_factory=dict)  # before refinement
+
+
+# ----------------------------------------------------------------------------- corners
+
+
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+_NEXT2 = np.array([2, 3, 0, 1])
+
+
+def _side_normals(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per side j (corner j -> j + 1): start (4, 2), vector (4, 2), outward unit normal."""
+    d = corners[_NEXT] - corners
+    length = np.sqrt((d * d).sum(axis=1))
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(length, 1e-9)[:, None]
+    mid = corners + 0.5 * d - corners.mean(axis=0)
+    n *= np.where((mid * n).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+    return corners, d, n
+
+
+def _robust_level(x: np.ndarray) -> np.ndarray:
+    """Per row of (m, k): the mean of the middle half (a cheap robust level)."""
+    k = x.shape[1]
+    q = k // 4
+    return np.sort(x, axis=1)[:, q:k - q].mean(axis=1)
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
+                      offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray | None:
+    """The paper's sub-pixel corners: least-squares lines through the black border's outer
+    edge, one per side, intersected.
+
+    `grey` is a uint8 (or float32) image whose pixel (0, 0) is at image position
+    `offset_xy`; `corners` (4, 2) the rough corners in image coordinates (ArUco order).
+    Each side, minus `ls_side_trim` at either end (the contour is cut at the corners), is
+    sampled by profiles along its outward normal from `ls_inner_extent_rel` cells inside the
+    black border to `ls_outer_extent_rel` quiet-zone widths outside it (bilinear; cell and
+    quiet zone foreshortened as the marker's extent along that normal). The edge point of
+    a profile is where its integral balances between the side's dark and bright levels
+    (the moment / area edge estimator: unbiased for a blurred step, far less noisy than a
+    gradient peak). Each side's edge offsets e(t) along the side (t in 0..1) are fitted by
+    least squares with a line e = alpha + beta t (the side's line in its own frame), then
+    reweighted by Tukey's biweight (`ls_robust_c_px`, `ls_robust_iterations`: a finger over
+    the quiet zone bends the edge), and adjacent lines are intersected. Returns (4, 2)
+    corners, or None if a side has too little contrast or too few points.
+    """
+    img = grey if grey.dtype == np.float32 else grey.astype(np.float32)
+    off = np.asarray(offset_xy, dtype=np.float64)
+    c = np.asarray(corners, dtype=np.float64) - off
+    dc = c[_NEXT] - c
+    side_px = float(np.sqrt((dc * dc).sum(axis=1)).mean())
+    if not np.isfinite(side_px) or side_px < 6:
+        return None
+    n_s = max(8, int(round((1.0 / 6.0 * cfg.ls_inner_extent_rel + cfg.marker_quiet_zone_rel
+                            * cfg.ls_outer_extent_rel) * side_px / cfg.ls_profile_step_px)) + 1)
+    u = np.linspace(0.0, 1.0, n_s)
+    n_end = max(2, n_s // 8)  # samples averaged for the levels at each end
+    k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.ls_profile_spacing_px))
+    t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
+    T2 = np.stack([np.ones(k), t, t * t], axis=1)  # (k, 3)
+    for _ in range(max(1, cfg.ls_iterations)):
+        a, d, n = _side_normals(c)
+        # extent of the marker along each side's normal (foreshortened cell and quiet zone)
+        height = np.abs(((c[_NEXT2] + c[_PREV]) * 0.5 - a) * n).sum(axis=1)
+        r_in = np.maximum(cfg.ls_inner_extent_rel * height / 6.0, 1.0)  # (4,)
+        r_out = np.maximum(cfg.ls_outer_extent_rel * cfg.marker_quiet_zone_rel * height, 1.0)
+        s = -r_in[:, None] + (r_in + r_out)[:, None] * u[None, :]  # (4, S) offsets along the normal
+        step = (r_in + r_out) / (n_s - 1)
+        base = a[:, None, :] + t[None, :, None] * d[:, None, :]  # (4, k, 2)
+        pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+        prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
+        dark = _robust_level(prof[:, :, :n_end].mean(axis=2))  # (4,)
+        bright = _robust_level(prof[:, :, -n_end:].mean(axis=2))
+        contrast = bright - dark
+        if np.any(contrast < cfg.ls_min_contrast):
+            return None
+        frac = np.clip((prof - dark[:, None, None]) / contrast[:, None, None], 0.0, 1.0)
+        integral = step[:, None] * (frac.sum(axis=2) - 0.5 * (frac[:, :, 0] + frac[:, :, -1]))
+        e = r_out[:, None] - integral  # (4, k) edge offset along the normal
+        w = ((e > -r_in[:, None] + 0.3) & (e < r_out[:, None] - 0.3)).astype(np.float64)
+        if np.any(w.sum(axis=1) < 4):
+            return None
+        wk = w
+        for it in range(cfg.ls_robust_iterations + 1):
+            S = wk @ T2  # (4, 3): sum w, sum w t, sum w t^2
+            Se = (wk * e) @ T2[:, :2]  # (4, 2): sum w e, sum w t e
+            det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+            if np.any(det < 1e-9):
+                return None
+            alpha = (S[:, 2] * Se[:, 0] - S[:, 1] * Se[:, 1]) / det
+            beta = (S[:, 0] * Se[:, 1] - S[:, 1] * Se[:, 0]) / det
+            if it == cfg.ls_robust_iterations:
+                break
+            r = (e - alpha[:, None] - beta[:, None] * t[None, :]) / cfg.ls_robust_c_px
+            w2 = w * np.square(np.clip(1.0 - r * r, 0.0, None))
+            if np.any(w2.sum(axis=1) < 2.0):
+                break
+            wk = w2
+        # side j: x = P_j + v D_j; corner i joins side i - 1 and side i
+        P = a + alpha[:, None] * n
+        D = d + beta[:, None] * n
+        Pa, Da = P[_PREV], D[_PREV]
+        den = _cross2(D, Da)
+        if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+            return None
+        v = _cross2(Pa - P, Da) / den  # from P + v D = Pa + u Da
+        c = P + v[:, None] * D
+    return c + off
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _max_side_px(corners: np.ndarray) -> float:
+    """Longest side of a quad: the marker's scale, least affected by foreshortening."""
+    d = corners[_NEXT] - corners
+    return float(np.sqrt((d * d).sum(axis=1)).max())
+
+
+def _expand_quad(corners: np.ndarray, factor: float) -> np.ndarray:
+    centre = corners.mean(axis=0)
+    return centre + (corners - centre) * factor
+
+
+def _box_union(boxes: list[list[int]]) -> list[list[int]]:
+    """Merge overlapping [x0, y0, x1, y1] boxes."""
+    boxes = [list(b) for b in boxes]
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        out: list[list[int]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] <= o[2] and o[0] <= b[2] and b[1] <= o[3] and o[1] <= b[3]:
+                    o[0], o[1] = min(o[0], b[0]), min(o[1], b[1])
+                    o[2], o[3] = max(o[2], b[2]), max(o[3], b[3])
+                    merged = True
+                    break
+            else:
+                out.append(b)
+        boxes = out
+    return boxes
+
+
+def _hsv_of_rgb(rgb) -> tuple[float, float, float]:
+    px = np.array([[[rgb[2], rgb[1], rgb[0]]]], np.uint8)
+    h, s, v = cv2.cvtColor(px, cv2.COLOR_BGR2HSV)[0, 0]
+    return float(h), float(s), float(v)
+
+
+# ----------------------------------------------------------------------------- extractor
+
+
+class FeatureExtractor:
+    """Per-camera 2-D feature extraction; stateless between frames (deterministic).
+
+    `classifier`: a `RingClassifier` (or anything with `predict_proba((n, D)) -> (n, 6)`);
+    None keeps every candidate blob with uniform finger probabilities (training data)."""
+
+    def __init__(self, hand: HandModel, classifier=None, config: FeatureConfig | None = None):
+        self.hand = hand
+        self.classifier = classifier
+        self.config = cfg = config or FeatureConfig()
+        self.marker_ids = frozenset(int(m) for m in hand.palm_markers)
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = _ARUCO_REFINE[cfg.corner_refinement]
+        params.errorCorrectionRate = cfg.aruco_error_correction_rate
+        (params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax,
+         params.adaptiveThreshWinSizeStep) = cfg.aruco_threshold_windows_px
+        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary),
+                                                 params)
+        self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
+        self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
+        self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
+        self._coarse_hi = np.array(cfg.glove_coarse_hsv_hi, np.uint8)
+        self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
+        # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
+        dh_max = cfg.ring_ranges[-1][0]
+        hue = np.arange(180)[:, None]
+        dh = np.abs(hue - self._ring_hsv[None, :, 0])
+        dh = np.minimum(dh, 180 - dh)
+        self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
+        self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+
+    # -- stage 1 and 2
+    def _candidates(self, image: np.ndarray):
+        cfg = self.config
+        s = cfg.coarse_scale
+        H, W = image.shape[:2]
+        small = image if s == 1 else cv2.resize(image, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
+        glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), self._coarse_lo, self._coarse_hi)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(glove_s, connectivity=8)
+        areas = stats[1:, cv2.CC_STAT_AREA] * (s * s)
+        order = np.argsort(-areas, kind="stable")
+        order = order[areas[order] >= cfg.candidate_min_area_px][: cfg.max_candidates] + 1
+        return lab, stats, order
+
+    def _detect_markers(self, image: np.ndarray, boxes: list[list[int]]):
+        cfg = self.config
+        found: dict[int, np.ndarray] = {}
+        rough: dict[int, np.ndarray] = {}
+        for x0, y0, x1, y1 in boxes:
+            grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+            corners, ids, _ = self._detector.detectMarkers(grey)
+            if ids is None:
+                continue
+            for cs, mid in zip(corners, ids.ravel().tolist(), strict=True):
+                if mid not in self.marker_ids or mid in found:
+                    continue
+                c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
+                rough[mid] = c
+                if cfg.corner_refinement == "paper_ls":
+                    refined = refine_corners_ls(grey, c, cfg, (x0, y0))
+                    shift = np.inf if refined is None else float(np.max(np.linalg.norm(refined - c, axis=1)))
+                    if shift <= cfg.ls_max_shift_px:
+                        c = refined
+                found[mid] = c
+        return found, rough
+
+    def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
+        cfg = self.config
+        s, m = cfg.coarse_scale, cfg.candidate_margin_px
+        H, W = image.shape[:2]
+        boxes = []
+        for i in cand:
+            x, y, w, h = (int(v) for v in stats_s[i, :4])
+            boxes.append([max(x * s - m, 0), max(y * s - m, 0),
+                          min((x + w) * s + m, W), min((y + h) * s + m, H)])
+        return _box_union(boxes)
+
+    def detect_markers(self, image_bgr: np.ndarray) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """Stages 1-2 only: {id: (4, 2) refined corners}, {id: ArUco's corners}."""
+        lab_s, stats_s, cand = self._candidates(image_bgr)
+        return self._detect_markers(image_bgr, self._boxes(image_bgr, lab_s, stats_s, cand))
+
+    # -- the whole frame
+    def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int
+                ) -> tuple[CameraObservation, FeatureDebug]:
+        cfg = self.config
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"image_bgr: expected (H, W, 3) uint8, got {image_bgr.shape} {image_bgr.dtype}")
+        dbg = FeatureDebug()
+        tm = dbg.timings_ms
+        t0 = time.perf_counter()
+        H, W = image_bgr.shape[:2]
+        s = cfg.coarse_scale
+        lab_s, stats_s, cand = self._candidates(image_bgr)
+        boxes = self._boxes(image_bgr, lab_s, stats_s, cand)
+        dbg.candidate_boxes_xywh_px = [(b[0], b[1], b[2] - b[0], b[3] - b[1]) for b in boxes]
+        t1 = time.perf_counter()
+        tm["candidates"] = (t1 - t0) * 1e3
+
+        markers, rough = self._detect_markers(image_bgr, boxes)
+        dbg.aruco_corners_px = rough
+        t2 = time.perf_counter()
+        tm["markers"] = (t2 - t1) * 1e3
+
+        empty = CameraObservation(cam_id, int(t_capture_ns), markers)
+        # -- seed of the hand segment
+        faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
+        if markers:
+            side_px = max(_max_side_px(c) for c in markers.values())  # least foreshortened
+            marker_area = float(np.mean([abs(cv2.contourArea(c.astype(np.float32)))
+                                         for c in markers.values()]))
+            poly = np.zeros(lab_s.shape, np.uint8)
+            for f in faces.values():
+                cv2.fillConvexPoly(poly, np.round(f / s).astype(np.int32), 1)
+            poly = cv2.dilate(poly, _K3)
+            seeds = np.unique(lab_s[poly > 0])
+            seeds = seeds[seeds > 0]
+            pts = np.concatenate(list(faces.values()))
+            bx0, by0 = pts.min(axis=0)
+            bx1, by1 = pts.max(axis=0) + 1
+            for sid in seeds.tolist():
+                x, y, w, h = (int(v) for v in stats_s[sid, :4])
+                bx0, by0 = min(bx0, x * s), min(by0, y * s)
+                bx1, by1 = max(bx1, (x + w) * s), max(by1, (y + h) * s)
+            dbg.marker_source = "marker"
+        else:
+            if len(cand) == 0:
+                return empty, dbg
+            best = int(cand[0])
+            area = float(stats_s[best, cv2.CC_STAT_AREA] * s * s)
+            if not (cfg.fallback_min_area_px <= area <= cfg.fallback_max_area_frac * W * H):
+                return empty, dbg
+            x, y, w, h = (int(v) for v in stats_s[best, :4])
+            bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s  # multiples of s
+            marker_area = max(cfg.marker_area_per_glove_px * area, 16.0)
+            side_px = math.sqrt(marker_area)
+            dbg.marker_source = "glove_estimate"
+        grow = cfg.tip_margin_rel * side_px + cfg.roi_margin_px
+        x0 = int(max(math.floor(bx0 - grow), 0))
+        y0 = int(max(math.floor(by0 - grow), 0))
+        x1 = int(min(math.ceil(bx1 + grow), W))
+        y1 = int(min(math.ceil(by1 + grow), H))
+        if markers:  # no part of the hand is further from its palm marker than the hand's reach
+            reach = cfg.hand_reach_rel * side_px
+            mc = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0)
+            x0, y0 = max(x0, int(mc[0] - reach)), max(y0, int(mc[1] - reach))
+            x1, y1 = min(x1, int(mc[0] + reach) + 1), min(y1, int(mc[1] + reach) + 1)
+        dbg.roi0_xywh_px = (x0, y0, x1 - x0, y1 - y0)
+        dbg.marker_area_px = marker_area
+
+        # -- glove segment at full resolution
+        roi_img = image_bgr[y0:y1, x0:x1]
+        b = cfg.glove_blur_px
+        smooth = cv2.blur(roi_img, (b, b)) if b > 1 else roi_img
+        glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), self._lo, self._hi)
+        hsv = cv2.cvtColor(roi_img, cv2.COLOR_BGR2HSV)  # unblurred: ring colours, thin glove parts
+        if cfg.glove_grow_px > 0:  # hysteresis: wide-range pixels next to the tight-range glove
+            near = cv2.dilate(glove, _K3, iterations=cfg.glove_grow_px)
+            glove |= cv2.inRange(hsv, self._coarse_lo, self._coarse_hi) & near
+        glove //= 255
+        face_mask = np.zeros_like(glove)
+        for f in faces.values():
+            cv2.fillConvexPoly(face_mask, np.round((f - (x0, y0)) * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+        solid = glove | face_mask
+        n_it = int(np.clip(round(cfg.closing_iters_per_side_px * side_px), cfg.closing_min_iters,
+                           cfg.closing_max_iters))
+        dbg.closing_iterations = n_it
+        closed = self._close(solid, roi_img, n_it, (y0 == 0, y1 == H, x0 == 0, x1 == W))
+        # the hand: the component of the closed segment holding the marker (or the candidate)
+        hh, ww = closed.shape
+        if markers:
+            c = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0) - (x0, y0)
+            seed = (int(round(c[0])), int(round(c[1])))
+            if not (0 <= seed[0] < ww and 0 <= seed[1] < hh) or not closed[seed[1], seed[0]]:
+                return empty, dbg
+        else:  # a pixel of the candidate that is in the closed segment
+            ys_, xs_ = np.nonzero(lab_s[by0 // s:by1 // s, bx0 // s:bx1 // s] == best)
+            yy, xx = ys_ * s + by0 - y0, xs_ * s + bx0 - x0
+            inside = (yy >= 0) & (yy < hh) & (xx >= 0) & (xx < ww)
+            yy, xx = yy[inside], xx[inside]
+            hit = np.flatnonzero(closed[yy, xx])
+            if len(hit) == 0:
+                return empty, dbg
+            seed = (int(xx[hit[0]]), int(yy[hit[0]]))
+        ff = np.zeros((hh + 2, ww + 2), np.uint8)
+        cv2.floodFill(closed, ff, seed, 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+        region = ff[1:-1, 1:-1]
+        glove_hand = glove & region
+        gx, gy, gw, gh = cv2.boundingRect(region)
+        sub = (slice(gy, gy + gh), slice(gx, gx + gw))
+        holes = region[sub] & (1 - solid[sub])
+        t3 = time.perf_counter()
+        tm["segment"] = (t3 - t2) * 1e3
+        dbg.glove_roi0 = glove_hand
+        dbg.hand_region_roi0 = region
+        if not markers:  # refine the normaliser with the glove actually in the segment
+            marker_area = max(cfg.marker_area_per_glove_px * float(cv2.countNonZero(glove_hand)), 16.0)
+            dbg.marker_area_px = marker_area
+
+        # -- fingertip blobs: the holes, split into parts of one ring colour each
+        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub])
+        areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+        min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
+        idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
+        if len(idx) > cfg.max_blobs:
+            idx = np.sort(idx[np.argsort(-areas[idx], kind="stable")[: cfg.max_blobs]])
+        blobs = blobs.select(idx)
+        blob_lab = np.zeros(glove.shape, np.int32)
+        blob_lab[blobs.ys + gy, blobs.xs + gx] = blobs.label
+        dbg.blob_labels_roi0 = blob_lab
+        off_sub = (x0 + gx, y0 + gy)
+        feats = self._blob_features(blobs, glove_hand[sub], marker_area, markers, off_sub, n_it)
+        centroids = blobs.centroids + off_sub
+        blob_areas = areas[idx]
+        dbg.blob_features = feats
+        dbg.blob_centroids_px = centroids
+        dbg.blob_areas_px = blob_areas
+        t4 = time.perf_counter()
+        tm["blobs"] = (t4 - t3) * 1e3
+
+        if len(idx) and self.classifier is not None:
+            proba = self.classifier.predict_proba(feats)
+        else:
+            proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
+            proba[:, CLUTTER_CLASS] = 0.0
+        kept = proba[:, CLUTTER_CLASS] <= cfg.clutter_max_prob
+        fingers = proba[kept, :N_FINGER_CLASSES]
+        fingers = fingers / np.maximum(fingers.sum(axis=1, keepdims=True), 1e-12)
+        dbg.blob_proba = proba
+        dbg.blob_kept = kept
+        t5 = time.perf_counter()
+        tm["classify"] = (t5 - t4) * 1e3
+
+        # -- hand ROI and evidence maps
+        rx0 = max(gx + x0 - cfg.roi_margin_px, 0)
+        ry0 = max(gy + y0 - cfg.roi_margin_px, 0)
+        rx1 = min(gx + gw + x0 + cfg.roi_margin_px, W)
+        ry1 = min(gy + gh + y0 + cfg.roi_margin_px, H)
+        hand0 = glove_hand | face_mask
+        if kept.any():
+            keep = kept[blobs.label - 1]
+            hand0 = hand0.copy()
+            hand0[blobs.ys[keep] + gy, blobs.xs[keep] + gx] = 1
+        hand_mask = np.zeros((ry1 - ry0, rx1 - rx0), np.uint8)
+        # overlap of the ROI with the search box
+        ox0, oy0 = max(rx0, x0), max(ry0, y0)
+        ox1, oy1 = min(rx1, x1), min(ry1, y1)
+        hand_mask[oy0 - ry0:oy1 - ry0, ox0 - rx0:ox1 - rx0] = hand0[oy0 - y0:oy1 - y0, ox0 - x0:ox1 - x0]
+        grey = cv2.cvtColor(image_bgr[ry0:ry1, rx0:rx1], cv2.COLOR_BGR2GRAY)
+        edges = cv2.Canny(grey, cfg.canny_lo, cfg.canny_hi, L2gradient=True)
+        edges //= 255
+        tm["evidence"] = (time.perf_counter() - t5) * 1e3
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+
+        obs = CameraObservation(
+            cam_id, int(t_capture_ns), markers,
+            tip_centers_px=centroids[kept],
+            tip_probs=fingers,
+            tip_areas_px=blob_areas[kept],
+            roi_xywh_px=(rx0, ry0, rx1 - rx0, ry1 - ry0),
+            hand_mask=hand_mask,
+            edges=edges,
+        )
+        return obs, dbg
+
+    def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
+               at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
+        """The paper's closing: 3x3 dilate n_it times, then erode n_it times. Where the search
+        box meets the image border (top, bottom, left, right) the segment is continued
+        outwards (replicated), with ring-coloured border pixels counted as glove there, so a
+        ring whose fingertip is out of view is still a hole."""
+        pads = tuple(n_it + 1 if b else 0 for b in at_border)
+        if not any(pads):
+            return cv2.erode(cv2.dilate(solid, _K3, iterations=n_it), _K3, iterations=n_it)
+        edge = solid.copy()
+        for side, (rows, cols) in zip(at_border, ((0, slice(None)), (-1, slice(None)), (slice(None), 0),
+                                                   (slice(None), -1)), strict=True):
+            if side:
+                line = cv2.cvtColor(np.ascontiguousarray(roi_bgr[rows, cols]).reshape(1, -1, 3),
+                                    cv2.COLOR_BGR2HSV)
+                edge[rows, cols] |= self._ring_like(line).ravel()
+        h, w = solid.shape
+        padded = cv2.copyMakeBorder(edge, *pads, cv2.BORDER_REPLICATE)
+        padded[pads[0]:pads[0] + h, pads[2]:pads[2] + w] = solid
+        closed = cv2.erode(cv2.dilate(padded, _K3, iterations=n_it), _K3, iterations=n_it)
+        return np.ascontiguousarray(closed[pads[0]:pads[0] + h, pads[2]:pads[2] + w])
+
+    def _ring_like(self, hsv: np.ndarray) -> np.ndarray:
+        """uint8 0/1 of an (h, w, 3) HSV image: the pixel is in some ring colour's widest range."""
+        dh_max, ds_max, v_min = self.config.ring_ranges[-1]
+        p = hsv.reshape(-1, 3)
+        cls = self._hue_class[p[:, 0]]
+        ok = (cls >= 0) & (p[:, 2] >= v_min)
+        ok &= np.abs(p[:, 1].astype(np.int16) - self._ring_hsv[np.maximum(cls, 0), 1]) <= ds_max
+        return ok.reshape(hsv.shape[:2]).view(np.uint8)
+
+    # -- blobs
+    def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray) -> _Blobs:
+        """Connected components of the hole pixels of one ring colour each (hue nearest that
+        ring colour, |S - S_ring| and V within its widest range), in the window's frame.
+
+        Pixels with an 8-neighbour of another ring colour (the seam where a ring meets
+        background of another ring colour) are left out, so one labelling gives components
+        of one colour each."""
+        dh_max, ds_max, v_min = self.config.ring_ranges[-1]
+        s_floor = max(int(self._ring_hsv[:, 1].min()) - ds_max, 0)
+        cand = cv2.inRange(hsv, (0, s_floor, v_min), (179, 255, 255))
+        cand &= holes * np.uint8(255)
+        pts = cv2.findNonZero(cand)
+        if pts is None:
+            return _Blobs.empty()
+        xs, ys = pts[:, 0, 0], pts[:, 0, 1]
+        px = hsv[ys, xs]
+        cls = self._hue_class[px[:, 0]]
+        ok = cls >= 0
+        ok[ok] = np.abs(px[ok, 1].astype(np.int16) - self._ring_hsv[cls[ok], 1]) <= ds_max
+        xs, ys, px, cls = xs[ok], ys[ok], px[ok], cls[ok]
+        if len(xs) == 0:
+            return _Blobs.empty()
+        # work in the candidates' bounding box (+1 px for the 3x3 neighbourhoods)
+        Hh, Ww = holes.shape
+        wx0, wy0 = max(int(xs.min()) - 1, 0), max(int(ys.min()) - 1, 0)
+        wx1, wy1 = min(int(xs.max()) + 2, Ww), min(int(ys.max()) + 2, Hh)
+        xs, ys = xs - wx0, ys - wy0
+        shape = (wy1 - wy0, wx1 - wx0)
+        glove = glove[wy0:wy1, wx0:wx1]
+        code = np.zeros(shape, np.uint8)  # ring colour + 1, 255 where none
+        code[:] = 255
+        code[ys, xs] = cls + 1
+        lo = cv2.erode(code, _K3)  # smallest colour code around, 255 = none
+        code[code == 255] = 0
+        hi = cv2.dilate(code, _K3)  # largest colour code around
+        own = (cls + 1).astype(np.uint8)
+        pure = (lo[ys, xs] == own) & (hi[ys, xs] == own)
+        xs, ys, px, cls = xs[pure], ys[pure], px[pure], cls[pure]
+        if len(xs) == 0:
+            return _Blobs.empty()
+        m = np.zeros(shape, np.uint8)
+        m[ys, xs] = 1
+        n, lb, stats, cent = cv2.connectedComponentsWithStats(m, connectivity=8)
+        comp = lb[ys, xs]
+        colour = np.zeros(n, np.int64)
+        colour[comp] = cls
+        # boundary pixels of each component and those touching the glove (8-neighbours)
+        boundary = m & (1 - cv2.erode(m, _K3, borderType=cv2.BORDER_CONSTANT, borderValue=0))
+        touch = boundary & cv2.dilate(glove, _K3)
+        n_bound = np.bincount(lb[boundary > 0], minlength=n)
+        n_touch = np.bincount(lb[touch > 0], minlength=n)
+        stats = stats[1:].copy()
+        stats[:, 0] += wx0
+        stats[:, 1] += wy0
+        return _Blobs(xs + wx0, ys + wy0, px, comp.astype(np.int32), stats, cent[1:] + (wx0, wy0), colour[1:],
+                      n_bound[1:], n_touch[1:])
+
+    def _blob_features(self, blobs: _Blobs, glove: np.ndarray, marker_area: float,
+                       markers: dict[int, np.ndarray], offset_xy: tuple[int, int],
+                       n_close: int) -> np.ndarray:
+        """Attribute vector per blob (`BLOB_FEATURE_NAMES`). Pixel counts are normalised by
+        the palm-marker area (the paper); the rest are scale-free. A blob holds one ring
+        colour's pixels, so only that colour's ranges can count (the default ranges of
+        different rings do not overlap): the others are 0 without being computed."""
+        cfg = self.config
+        n = blobs.n
+        out = np.zeros((n, N_BLOB_FEATURES), np.float32)
+        if n == 0:
+            return out
+        b = blobs.label - 1  # pixels of kept blobs only
+        px = blobs.px.astype(np.float32)
+        h, sat, val = px[:, 0], px[:, 1], px[:, 2]
+        colour = blobs.colour
+        counts = np.bincount(b, minlength=n).astype(np.float64)
+        hc = self._ring_hsv[colour[b], 0].astype(np.float32)
+        sc = self._ring_hsv[colour[b], 1].astype(np.float32)
+        dh = np.abs(h - hc)
+        dh = np.minimum(dh, 180.0 - dh)
+        ds = np.abs(sat - sc)
+        rows = np.arange(n)
+        n_ranges = len(cfg.ring_ranges)
+        for k, (half, ds_max, v_min) in enumerate(cfg.ring_ranges):
+            sel = (dh <= half) & (ds <= ds_max) & (val >= v_min)
+            out[rows, colour * n_ranges + k] = np.bincount(b[sel], minlength=n) / marker_area
+        col = N_FINGER_CLASSES * n_ranges
+        out[:, col] = counts / marker_area
+        ang = h * (np.pi / 90.0)
+        w = sat / 255.0
+        wsum = np.maximum(np.bincount(b, weights=w, minlength=n), 1e-9)
+        hc_ = np.bincount(b, weights=w * np.cos(ang), minlength=n) / wsum
+        hs_ = np.bincount(b, weights=w * np.sin(ang), minlength=n) / wsum
+        out[:, col + 1] = hc_
+        out[:, col + 2] = hs_
+        out[:, col + 3] = wsum / counts
+        v01 = val / 255.0
+        vm = np.bincount(b, weights=v01, minlength=n) / counts
+        out[:, col + 4] = vm
+        out[:, col + 5] = 1.0 - np.sqrt(hc_ * hc_ + hs_ * hs_)
+        v2 = np.bincount(b, weights=v01 * v01, minlength=n) / counts
+        out[:, col + 6] = np.sqrt(np.maximum(v2 - vm * vm, 0.0))
+        col += 7
+        out[:, col] = blobs.n_boundary_glove / np.maximum(blobs.n_boundary, 1)
+        # glove fraction in the blob's box grown by the closing radius
+        stats = blobs.stats
+        integ = cv2.integral(glove)
+        Hh, Ww = glove.shape
+        gx0 = np.clip(stats[:, 0] - n_close, 0, Ww)
+        gy0 = np.clip(stats[:, 1] - n_close, 0, Hh)
+        gx1 = np.clip(stats[:, 0] + stats[:, 2] + n_close, 0, Ww)
+        gy1 = np.clip(stats[:, 1] + stats[:, 3] + n_close, 0, Hh)
+        g = integ[gy1, gx1] - integ[gy0, gx1] - integ[gy1, gx0] + integ[gy0, gx0]
+        out[:, col + 1] = g / np.maximum((gx1 - gx0) * (gy1 - gy0), 1)
+        out[:, col + 2] = counts / np.maximum(stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT], 1)
+        # minor / major axis of the pixel scatter
+        cen = blobs.centroids
+        dx, dy = blobs.xs - cen[b, 0], blobs.ys - cen[b, 1]
+        sxx = np.bincount(b, weights=dx * dx, minlength=n) / counts + 1 / 12
+        syy = np.bincount(b, weights=dy * dy, minlength=n) / counts + 1 / 12
+        sxy = np.bincount(b, weights=dx * dy, minlength=n) / counts
+        tr, det = sxx + syy, sxx * syy - sxy * sxy
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+        out[:, col + 3] = np.sqrt(np.maximum(tr / 2 - disc, 0.0) / np.maximum(tr / 2 + disc, 1e-9))
+        if markers:
+            d = np.full(n, np.inf)
+            cen_img = cen + offset_xy
+            for c in markers.values():
+                side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, 0), axis=1)))
+                d = np.minimum(d, np.linalg.norm(cen_img - c.mean(axis=0), axis=1) / side)
+            out[:, col + 4] = d
+        else:
+            out[:, col + 4] = -1.0
+        return out
+
+
+@dataclass
+class _Blobs:
+    """Candidate ring blobs of one frame: their pixels (in a window of the ROI) and stats."""
+
+    xs: np.ndarray  # (N,) pixel columns
+    ys: np.ndarray  # (N,) pixel rows
+    px: np.ndarray  # (N, 3) HSV
+    label: np.ndarray  # (N,) blob index + 1
+    stats: np.ndarray  # (n, 5) OpenCV component stats
+    centroids: np.ndarray  # (n, 2)
+    colour: np.ndarray  # (n,) ring colour index
+    n_boundary: np.ndarray  # (n,) boundary pixels
+    n_boundary_glove: np.ndarray  # (n,) boundary pixels with a glove 8-neighbour
+
+    @property
+    def n(self) -> int:
+        return len(self.stats)
+
+    @classmethod
+    def empty(cls) -> _Blobs:
+        z = np.zeros(0, np.int64)
+        return cls(z, z, np.zeros((0, 3), np.uint8), z.astype(np.int32), np.zeros((0, 5), np.int32),
+                   np.zeros((0, 2)), z, z, z)
+
+    def select(self, idx: np.ndarray) -> _Blobs:
+        """The blobs `idx` (sorted), renumbered 1..len(idx); their pixels only."""
+        remap = np.zeros(self.n + 1, np.int32)
+        remap[idx + 1] = np.arange(1, len(idx) + 1, dtype=np.int32)
+        lab = remap[self.label]
+        keep = lab > 0
+        return _Blobs(self.xs[keep], self.ys[keep], self.px[keep], lab[keep], self.stats[idx],
+                      self.centroids[idx], self.colour[idx], self.n_boundary[idx], self.n_boundary_glove[idx])
+
+
+__all__ = [
+    "BLOB_FEATURE_NAMES", "CLUTTER_CLASS", "CORNER_REFINEMENTS", "FeatureConfig", "FeatureDebug",
+    "FeatureExtractor", "N_BLOB_FEATURES", "N_FINGER_CLASSES", "blob_feature_names", "refine_corners_ls",
+]

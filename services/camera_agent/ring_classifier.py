@@ -1,0 +1,309 @@
+"""Fingertip-ring classifier (paper III-B-1): blob colour attributes -> finger or clutter.
+
+Model: OpenCV's random forest (`cv2.ml.RTrees`). Why this one:
+- the attributes are heterogeneous (pixel counts per marker area, mean hue as cos/sin,
+  fractions, a distance) and a forest needs no feature scaling or kernel tuning, unlike
+  the SVM or the MLP;
+- the classes are multi-modal (clutter is anything; a ring seen end-on or half-hidden
+  looks different from one seen side-on), which trees split naturally;
+- class probabilities come for free as the fraction of tree votes (`getVotes`), which the
+  observation model needs (finger probabilities, clutter dropped); an SVM gives margins
+  that need a separate calibration;
+- training on ~9000 blobs takes a second; predicting the handful of blobs of a frame
+  ~0.2 ms. 60 trees of depth <= 12 classify as well as 100 of depth 14 on the detector
+  evaluation and halve the file (gzip YAML, ~230 KB).
+
+Classes: 0..4 = FINGERS order (thumb, index, middle, ring, little), 5 = clutter. Class
+priors are balanced (clutter blobs outnumber each finger ~7:1 in the training data).
+
+The shipped default model (`default_classifier_path()`, `data/ring_classifier.yml.gz`) was
+made with (~30 s: 600 frames x 2 cameras rendered over 24 seeded
+backgrounds at 0.3..0.7 m, plus 60 background-only frames)::
+
+    from common.hand_model import load_hand_model
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    clf = RingClassifier.train_from_renders(load_hand_model(), seed=101, n_frames=600)
+    clf.save(default_classifier_path())
+
+i.e. `python -m services.camera_agent.ring_classifier --seed 101 --frames 600` (seed 101
+is not an evaluation seed; the detector evaluation uses seed 7).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.hand_model import HandModel
+
+N_CLASSES = 6
+CLUTTER = 5
+FORMAT = "handtrack-ring-classifier"
+FORMAT_VERSION = 1
+DEFAULT_MODEL_NAME = "ring_classifier.yml.gz"
+
+
+class ModelFileError(ValueError):
+    """A classifier file that cannot be used; the message names the file and the reason."""
+
+
+def default_classifier_path() -> Path:
+    """The shipped model, inside the installed package (`services/camera_agent/data/`)."""
+    return Path(str(resources.files("services.camera_agent") / "data" / DEFAULT_MODEL_NAME))
+
+
+class RingClassifier:
+    """Random forest over blob attribute vectors (`features.BLOB_FEATURE_NAMES`)."""
+
+    def __init__(self, n_trees: int = 60, max_depth: int = 12, min_sample_count: int = 2,
+                 feature_names: tuple[str, ...] | None = None):
+        from services.camera_agent.features import BLOB_FEATURE_NAMES
+
+        self.n_trees = int(n_trees)
+        self.max_depth = int(max_depth)
+        self.min_sample_count = int(min_sample_count)
+        self.feature_names = tuple(feature_names or BLOB_FEATURE_NAMES)
+        self.model: cv2.ml.RTrees | None = None
+        self.class_labels = np.arange(N_CLASSES)
+        self.info: dict[str, str] = {}
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    def is_trained(self) -> bool:
+        return self.model is not None and self.model.isTrained()
+
+    # -- training and prediction
+    def train(self, features: np.ndarray, labels: np.ndarray, balance: bool = True,
+              rng_seed: int = 0) -> RingClassifier:
+        """Fit on (N, D) float32 attributes and (N,) int labels in 0..5 (5 = clutter).
+        `balance`: class priors inversely proportional to the class counts, so the many
+        clutter blobs do not drown the rings. `rng_seed` seeds OpenCV's RNG (bootstrap
+        samples, split variables), so training is reproducible."""
+        X = np.ascontiguousarray(features, dtype=np.float32)
+        y = np.ascontiguousarray(labels, dtype=np.int32).ravel()
+        if X.ndim != 2 or X.shape[1] != self.n_features:
+            raise ValueError(f"features: expected (N, {self.n_features}), got {X.shape}")
+        if y.shape != (X.shape[0],):
+            raise ValueError(f"labels: expected ({X.shape[0]},), got {y.shape}")
+        if y.size == 0 or y.min() < 0 or y.max() >= N_CLASSES:
+            raise ValueError(f"labels: expected integers in 0..{N_CLASSES - 1}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("features: expected finite values")
+        m = cv2.ml.RTrees_create()
+        m.setMaxDepth(self.max_depth)
+        m.setMinSampleCount(self.min_sample_count)
+        m.setMaxCategories(N_CLASSES)
+        m.setActiveVarCount(0)  # sqrt(D) per split
+        m.setCalculateVarImportance(False)
+        m.setTermCriteria((cv2.TERM_CRITERIA_MAX_ITER, self.n_trees, 0.0))
+        if balance:
+            counts = np.bincount(y, minlength=N_CLASSES).astype(np.float64)
+            present = counts > 0
+            pri = np.zeros(N_CLASSES)
+            pri[present] = counts[present].sum() / (present.sum() * counts[present])
+            m.setPriors(pri[present].astype(np.float32).reshape(-1, 1))
+        td = cv2.ml.TrainData_create(X, cv2.ml.ROW_SAMPLE, y)
+        cv2.setRNGSeed(int(rng_seed))
+        m.train(td)
+        self.model = m
+        self.class_labels = np.unique(y)
+        return self
+
+    def predict_proba(self, features: np.ndarray) -> np.ndarray:
+        """(N, D) -> (N, 6) class probabilities (fraction of tree votes)."""
+        if not self.is_trained:
+            raise RuntimeError("RingClassifier: not trained (call train, train_from_renders or load)")
+        X = np.ascontiguousarray(features, dtype=np.float32)
+        if X.ndim != 2 or X.shape[1] != self.n_features:
+            raise ValueError(f"features: expected (N, {self.n_features}), got {X.shape}")
+        out = np.zeros((X.shape[0], N_CLASSES))
+        if X.shape[0] == 0:
+            return out
+        votes = self.model.getVotes(X, 0)  # row 0: class labels, then one row per sample
+        labels = votes[0].astype(np.int64)
+        v = votes[1:].astype(np.float64)
+        out[:, labels] = v
+        total = out.sum(axis=1, keepdims=True)
+        return out / np.maximum(total, 1.0)
+
+    def predict(self, features: np.ndarray) -> np.ndarray:
+        return np.argmax(self.predict_proba(features), axis=1)
+
+    # -- files
+    def save(self, path: str | Path) -> None:
+        """Write the model as OpenCV FileStorage (YAML; gzip if the name ends in .gz)."""
+        if not self.is_trained:
+            raise RuntimeError("RingClassifier.save: not trained")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp" + "".join(path.suffixes[-2:]))
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs.write("format", FORMAT)
+            fs.write("format_version", FORMAT_VERSION)
+            fs.write("feature_names", ",".join(self.feature_names))
+            fs.write("n_trees", self.n_trees)
+            fs.write("max_depth", self.max_depth)
+            fs.write("min_sample_count", self.min_sample_count)
+            for k, v in self.info.items():
+                fs.write(f"info_{k}", str(v))
+            fs.startWriteStruct("model", cv2.FILE_NODE_MAP)
+            self.model.write(fs)
+            fs.endWriteStruct()
+        finally:
+            fs.release()
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RingClassifier:
+        """Read a model written by `save`. Raises FileNotFoundError (missing file) or
+        ModelFileError (unreadable, not a ring classifier, wrong attributes), naming the file."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"ring classifier model {str(path)!r}: no such file")
+
+        def bad(why: str) -> ModelFileError:
+            return ModelFileError(f"ring classifier model {str(path)!r}: {why}")
+
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+        if not head.startswith((b"%YAML", b"\x1f\x8b")) and not head.lstrip().startswith(b"<?xml"):
+            raise bad("not an OpenCV FileStorage file (YAML, XML or gzip)")
+        fs = None
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+            if not fs.isOpened():
+                raise bad("not a readable OpenCV FileStorage file")
+            fmt = fs.getNode("format")
+            if fmt.empty() or not fmt.isString() or fmt.string() != FORMAT:
+                raise bad(f"not a {FORMAT} file (no 'format: {FORMAT}')")
+            version = int(fs.getNode("format_version").real())
+            if version != FORMAT_VERSION:
+                raise bad(f"format_version {version}, this code reads {FORMAT_VERSION}")
+            names = tuple(n for n in fs.getNode("feature_names").string().split(",") if n)
+            from services.camera_agent.features import BLOB_FEATURE_NAMES
+
+            if names != BLOB_FEATURE_NAMES:
+                raise bad(f"trained on other blob attributes ({len(names)} features) than this extractor's "
+                          f"({len(BLOB_FEATURE_NAMES)}); retrain it")
+            clf = cls(int(fs.getNode("n_trees").real()), int(fs.getNode("max_depth").real()),
+                      int(fs.getNode("min_sample_count").real()), names)
+            node = fs.getNode("model")
+            if node.empty():
+                raise bad("no 'model' node")
+            m = cv2.ml.RTrees_create()
+            m.read(node)
+            if not m.isTrained() or m.getVarCount() != len(names):
+                raise bad("corrupt model (untrained or wrong number of attributes)")
+            votes = m.getVotes(np.zeros((1, len(names)), np.float32), 0)
+            clf.model = m
+            clf.class_labels = votes[0].astype(np.int64)
+            if clf.class_labels.min() < 0 or clf.class_labels.max() >= N_CLASSES:
+                raise bad(f"class labels {clf.class_labels.tolist()} outside 0..{N_CLASSES - 1}")
+        except ModelFileError:
+            raise
+        except Exception as exc:  # cv2.error, or SystemError from the bindings on a broken file
+            last = (str(exc).strip().splitlines() or [type(exc).__name__])[-1]
+            raise bad(f"corrupt or unreadable ({last})") from None
+        finally:
+            if fs is not None:
+                fs.release()
+        return clf
+
+    @classmethod
+    def load_default(cls) -> RingClassifier:
+        """The shipped model, also from a zipped install (`importlib.resources.as_file`)."""
+        ref = resources.files("services.camera_agent") / "data" / DEFAULT_MODEL_NAME
+        with resources.as_file(ref) as p:
+            return cls.load(p)
+
+    # -- training data from the renderer
+    @classmethod
+    def train_from_renders(cls, hand: HandModel, seed: int = 101, n_frames: int = 600, rig=None,
+                           config=None, n_backgrounds: int = 24, n_background_only: int | None = None,
+                           progress: bool = False, **model_kwargs) -> RingClassifier:
+        """Render the simulated glove (`GloveMotion(hand, seed)`, the detector-evaluation
+        dolly between 0.3 and 0.7 m on every camera of `rig`, default the sim rig) over
+        `n_backgrounds` seeded cluttered backgrounds, run the extractor without a classifier
+        and label each candidate blob from the renderer's labels buffer (most pixels
+        ring_label(f) -> f, else clutter); add the blobs of `n_background_only` frames with
+        no hand (default n_frames / 10: fallback segments of dark clutter); train."""
+        X, y = training_data_from_renders(hand, seed, n_frames, rig, config, n_backgrounds, n_background_only,
+                                          progress)
+        clf = cls(**model_kwargs)
+        clf.train(X, y, rng_seed=seed)
+        counts = np.bincount(y, minlength=N_CLASSES)
+        clf.info = {"seed": str(seed), "n_frames": str(n_frames), "n_backgrounds": str(n_backgrounds),
+                    "class_counts": ",".join(str(int(c)) for c in counts)}
+        return clf
+
+
+def training_data_from_renders(hand: HandModel, seed: int, n_frames: int, rig=None, config=None,
+                               n_backgrounds: int = 24, n_background_only: int | None = None,
+                               progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(N, D) blob attributes and (N,) labels for `train_from_renders`."""
+    from common.rig import load_rig
+    from services.camera_agent import render as R
+    from services.camera_agent.detector_eval import blob_truth, default_rig_path, render_sequence
+    from services.camera_agent.features import FeatureExtractor
+
+    rig = rig or load_rig(default_rig_path())
+    ex = FeatureExtractor(hand, None, config)
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    seq = render_sequence(hand, seed, n_frames, rig, n_backgrounds=n_backgrounds)
+    total = n_frames * len(rig.cameras)
+    if progress:
+        from tqdm import tqdm
+
+        seq = tqdm(seq, total=total, desc="ring classifier data", unit="img", leave=False)
+    for ef in seq:
+        _obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+        if len(dbg.blob_areas_px):
+            xs.append(dbg.blob_features)
+            ys.append(blob_truth(dbg, ef.render.labels))
+    n_bg = n_frames // 10 if n_background_only is None else n_background_only
+    cam = next(iter(rig.cameras.values()))
+    for j in range(n_bg):
+        bg = R.make_background(cam.width_px, cam.height_px, [int(seed), 0xB6, j])
+        img = R._add_noise(bg, 2.0, np.random.default_rng([seed, j]))  # the renderer's sensor noise
+        _obs, dbg = ex.extract(img, cam.cam_id, 0)
+        if len(dbg.blob_areas_px):
+            xs.append(dbg.blob_features)
+            ys.append(np.full(len(dbg.blob_areas_px), CLUTTER, np.int32))
+    if not xs:
+        raise RuntimeError("no candidate blobs in the rendered frames")
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int32)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import time
+
+    from common.hand_model import load_hand_model
+
+    p = argparse.ArgumentParser(description="Train the fingertip-ring classifier on rendered frames")
+    p.add_argument("--seed", type=int, default=101)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--out", type=Path, default=None, help="model file (default: the shipped model)")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    clf = RingClassifier.train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames,
+                                            progress=True)
+    out = args.out or default_classifier_path()
+    clf.save(out)
+    print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "
+          f"({math.ceil(out.stat().st_size / 1024)} KiB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
