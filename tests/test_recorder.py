@@ -23,9 +23,9 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
+from mcap_checks import proto_class, read_messages
 
 from common import keys
 from common.transport import (
@@ -136,29 +136,8 @@ def recording(tmp_path_factory):
     return {"path": out, "pub": pub, "rig": rig, "stderr": stderr}
 
 
-def _read(path: Path, file_order: bool = False):
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        return list(reader.iter_messages(log_time_order=not file_order))
-
-
-def _proto_class(schema):
-    """A message class built only from the FileDescriptorSet stored in the file."""
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    pending = {fd.name: fd for fd in fds.file}
-
-    def add(name: str) -> None:
-        fd = pending.pop(name, None)
-        if fd is None:
-            return
-        for dep in fd.dependency:
-            add(dep)
-        pool.Add(fd)
-
-    while pending:
-        add(next(iter(pending)))
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+_read = read_messages
+_proto_class = proto_class
 
 
 def _run_cli(argv, capsys) -> tuple[int, str, str]:
