@@ -82,14 +82,16 @@ def marker_observations(observations: dict[str, CameraObservation], cameras: dic
     return rows
 
 
-def multi_camera_rms_px(root2world: np.ndarray, rows) -> float:
-    """RMS reprojection error (px) of all cameras' palm-marker corners for one root pose."""
+def multi_camera_rms_px(root2world: np.ndarray, rows) -> np.ndarray:
+    """RMS reprojection error (px) of all cameras' palm-marker corners for root poses
+    (..., 4, 4) -> (...); inf where a corner does not project."""
     errs = []
     for cam, obj_root, px in rows:
-        proj = cam.project(transform_points(cam.world2cam @ root2world, obj_root))
+        proj = cam.project(transform_points(cam.world2cam @ root2world, obj_root))  # (..., 4, 2)
         errs.append(np.sum((proj - px) ** 2, axis=-1))
-    e = np.concatenate(errs)
-    return float(np.sqrt(np.mean(e))) if np.all(np.isfinite(e)) else float("inf")
+    e = np.concatenate(errs, axis=-1)
+    rms = np.sqrt(np.mean(e, axis=-1))
+    return np.where(np.isfinite(rms), rms, np.inf)
 
 
 @dataclass(frozen=True)

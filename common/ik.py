@@ -284,7 +284,7 @@ class HandIK:
     def for_hypotheses(hand: HandModel) -> HandIK:
         """Cheaper thumb settings for hypothesis generation, where the observation model and
         the local search refine the posture anyway (measured: median residual still < 0.1 mm)."""
-        return HandIK(hand, ThumbIK(hand, window=384, seeds=2, refine_iterations=5))
+        return HandIK(hand, ThumbIK(hand, window=384, seeds=2, refine_iterations=3))
 
     def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
         return self.thumb.solve(targets_root_m) if finger == THUMB else \

@@ -168,8 +168,20 @@ class ObservationModel:
         R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
         pts_cam = pts_root @ R.T + t  # (H, 5, 3)
         out: dict[str, np.ndarray] = {}
+        sampled = ev.edges is not None or ev.mask is not None
+        S = cfg.samples_per_link
+        if sampled:  # one projection for the ring, the link ends and the link axis samples
+            f = np.linspace(0.0, 1.0, S + 2)[1:-1]  # interior fractions
+            a, b = pts_cam[:, 0:3], pts_cam[:, 1:4]  # (H, 3 links, 3)
+            axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f[None, None, :, None]  # (H, 3, S, 3)
+            stacked = np.concatenate([pts_cam[:, POINT_RING:POINT_RING + 1], a, b,
+                                      axis_cam.reshape(len(pts_cam), 3 * S, 3)], axis=1)
+            px = ev.cam.project(stacked)
+            ring_px, a_px, b_px = px[:, 0], px[:, 1:4], px[:, 4:7]
+            axis_px = px[:, 7:].reshape(len(pts_cam), 3, S, 2)
+        else:
+            ring_px = ev.cam.project(pts_cam[:, POINT_RING])  # (H, 2)
         # End effector: eq 12 form over all detected fingertip features.
-        ring_px = ev.cam.project(pts_cam[:, POINT_RING])  # (H, 2)
         obs = ev.obs
         if obs.n_tips:
             d2 = np.sum((ring_px[:, None, :] - obs.tip_centers_px[None]) ** 2, axis=-1)  # (H, n)
@@ -177,14 +189,10 @@ class ObservationModel:
             s = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=1)
             s = np.where(np.isfinite(s), s, 0.0)
             out["tip"] = np.log1p(s / (2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2))
-        if ev.edges is None and ev.mask is None:
+        if not sampled:
             return out
-        # Sample the links: axis points and the two outline points at +- the projected radius.
-        f = np.linspace(0.0, 1.0, cfg.samples_per_link + 2)[1:-1]  # interior fractions
-        a, b = pts_cam[:, 0:3], pts_cam[:, 1:4]  # (H, 3 links, 3)
-        axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f[None, None, :, None]  # (H, 3, S, 3)
-        axis_px = ev.cam.project(axis_cam)
-        tangent_px = ev.cam.project(b)[:, :, None, :] - ev.cam.project(a)[:, :, None, :]
+        # The link axis samples and the two outline points at +- the projected radius.
+        tangent_px = (b_px - a_px)[:, :, None, :]
         norm = np.linalg.norm(tangent_px, axis=-1, keepdims=True)
         normal = np.concatenate([-tangent_px[..., 1:2], tangent_px[..., 0:1]], -1) / np.maximum(norm, 1e-9)
         radius_m = self.hand.link_radii_m[finger][:, :, None]  # (H, 3, 1)
@@ -197,13 +205,11 @@ class ObservationModel:
             k = np.arange(-cfg.edge_search_px, cfg.edge_search_px + 1, dtype=float)  # (K,)
             gauss = np.exp(-k**2 / (2 * cfg.edge_sigma_px**2))
             c = 1.0 / (_SQRT_2PI * cfg.edge_sigma_px * cfg.edge_q * cfg.edge_lambda_per_px)
-            total = np.zeros(len(finger))
-            for side in (-1.0, 1.0):
-                outline = axis_px + side * radius_px[..., None] * normal  # (H, 3, S, 2)
-                probes = outline[..., None, :] + k[:, None] * (side * normal)[..., None, :]  # (H,3,S,K,2)
-                hit = _lookup(ev.edges, ev.roi_xy, probes)
-                total += np.sum(np.log1p(c * (hit * gauss).sum(-1)), axis=(1, 2))
-            out["edge"] = total
+            side = np.array([-1.0, 1.0])[:, None, None, None, None]
+            outline = axis_px + side * radius_px[..., None] * normal  # (2, H, 3, S, 2)
+            probes = outline[..., None, :] + k[:, None] * normal[..., None, :]  # (2, H, 3, S, K, 2)
+            hit = _lookup(ev.edges, ev.roi_xy, probes)
+            out["edge"] = np.sum(np.log1p(c * (hit * gauss).sum(-1)), axis=(0, 2, 3))
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],

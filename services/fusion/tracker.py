@@ -160,8 +160,8 @@ class Tracker:
         if not cands:
             return None
         rows = marker_observations(observations, cameras, self.hand)
-        worlds = [cameras[c.cam_id].cam2world @ c.root2cam for c in cands]
-        errs = [multi_camera_rms_px(T, rows) for T in worlds]
+        worlds = np.stack([cameras[c.cam_id].cam2world @ c.root2cam for c in cands])
+        errs = multi_camera_rms_px(worlds, rows).tolist()
         prior = self._prior("world", t_ns)
         reference = prior.root2world if prior else self._root2frame
         if reference is not None:  # near-ties settled by continuity, as in single mode
@@ -171,7 +171,9 @@ class Tracker:
             best = close[int(np.argmin(ang))]
         else:
             best = int(np.argmin(errs))
-        T, _ = refine_root_world(worlds[best], observations, cameras, self.hand, prior=prior)
+        T = worlds[best]
+        if len({c.cam_id for c in cands}) > 1:  # one camera: its candidates are already refined
+            T, _ = refine_root_world(T, observations, cameras, self.hand, prior=prior)
         self._remember_root("world", t_ns, T)
         return T
 
