@@ -123,7 +123,7 @@ def predict_root(history: list[tuple[int, np.ndarray]], t_ns: int) -> np.ndarray
 
 
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
-                      cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 4,
+                      cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 2,
                       damping: float = 1e-3, prior: RootPrior | None = None,
                       corner_sigma_px: float = 0.3) -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px), with
