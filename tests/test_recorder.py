@@ -25,7 +25,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from mcap_checks import proto_class, read_messages
+from mcap_checks import decode_protobuf, read_messages, validate_json
 
 from common import keys
 from common.transport import (
@@ -137,7 +137,6 @@ def recording(tmp_path_factory):
 
 
 _read = read_messages
-_proto_class = proto_class
 
 
 def _run_cli(argv, capsys) -> tuple[int, str, str]:
@@ -165,17 +164,7 @@ def test_sigterm_keeps_every_raw_message_byte_identical(recording):
 
 def test_protobuf_views_decode_with_the_schema_stored_in_the_file(recording):
     rig = recording["rig"]
-    msgs = _read(recording["path"])
-    classes: dict[int, type] = {}
-    decoded: dict[str, list[tuple[int, object]]] = defaultdict(list)
-    for schema, channel, message in msgs:
-        if channel.message_encoding != "protobuf":
-            continue
-        assert schema.encoding == "protobuf" and schema.name.startswith("foxglove.")
-        cls = classes.setdefault(schema.id, _proto_class(schema))
-        obj = cls()
-        obj.ParseFromString(message.data)
-        decoded[channel.topic].append((message.log_time, obj))
+    decoded = decode_protobuf(_read(recording["path"]))
     expected = {"/cam0/image": "foxglove.CompressedImage", "/cam0/annotations": "foxglove.ImageAnnotations",
                 "/cam0/calibration": "foxglove.CameraCalibration", "/cam1/image": "foxglove.CompressedImage",
                 "/hand/skeleton": "foxglove.SceneUpdate", "/tf": "foxglove.FrameTransforms"}
@@ -214,20 +203,7 @@ def test_protobuf_views_decode_with_the_schema_stored_in_the_file(recording):
 
 
 def test_json_channels_validate_against_their_stored_json_schema(recording):
-    msgs = _read(recording["path"])
-    validators = {}
-    seen: dict[str, list[dict]] = defaultdict(list)
-    for schema, channel, message in msgs:
-        if channel.message_encoding != "json":
-            continue
-        assert schema.encoding == "jsonschema"
-        if schema.id not in validators:
-            stored = json.loads(schema.data)
-            jsonschema.Draft202012Validator.check_schema(stored)
-            validators[schema.id] = jsonschema.Draft202012Validator(stored)
-        obj = json.loads(message.data)
-        validators[schema.id].validate(obj)
-        seen[channel.topic].append(obj)
+    seen = validate_json(_read(recording["path"]))
     for topic in ("/hand/joints", "/hand/reference/joints", "/hand/errors", "/fusion/status",
                   "/fusion/diagnostics", "/cam0/diagnostics", "/recorder/stats"):
         assert seen[topic], topic
