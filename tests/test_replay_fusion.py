@@ -35,18 +35,20 @@ def test_replay_into_fresh_fusion_reproduces_poses(tmp_path):
     out = tmp_path / "session.mcap"
     port = find_free_tcp_port()
     with open_session(loopback_config(listen_port=port)):
-        fusion = _spawn("services.fusion.service", port, "--mode", "type2")
+        # A long deadline and a low frame rate: every frame set is complete and none is
+        # skipped, so both runs process the same sets even on a loaded machine.
+        fusion = _spawn("services.fusion.service", port, "--mode", "type2", "--deadline-ms", "500")
         recorder = _spawn("services.recorder", port, "--out", str(out))
         time.sleep(1.5)
         cams = [_spawn("services.camera_agent.agent", port, "--id", c, "--source", "sim", "--ideal",
-                       "--fps", "10", "--duration-s", "6") for c in ("cam0", "cam1")]
+                       "--fps", "5", "--duration-s", "8") for c in ("cam0", "cam1")]
         for c in cams:
             c.wait(timeout=30)
         time.sleep(1.0)
         stop_processes([fusion, recorder])
     assert recorder.returncode == 0, recorder.stderr.read()[-2000:]
     recorded = _recorded_poses(out)
-    assert len(recorded) >= 40, len(recorded)
+    assert len(recorded) >= 30, len(recorded)
 
     port2 = find_free_tcp_port()
     replayed: dict[int, np.ndarray] = {}
@@ -59,7 +61,7 @@ def test_replay_into_fresh_fusion_reproduces_poses(tmp_path):
 
     with open_session(loopback_config(listen_port=port2)) as session:
         session.declare_subscriber(f"handtrack/{RIG}/fusion/pose", on_pose)
-        fusion2 = _spawn("services.fusion.service", port2, "--mode", "type2")
+        fusion2 = _spawn("services.fusion.service", port2, "--mode", "type2", "--deadline-ms", "500")
         time.sleep(1.5)
         replay = subprocess.run([sys.executable, "-m", "services.recorder", "replay", str(out),
                                  "--no-progress", "--connect", f"tcp/127.0.0.1:{port2}",
