@@ -186,6 +186,9 @@ class FingerHypotheses:
     def __len__(self) -> int:
         return len(self.finger)
 
+    def subset(self, index: np.ndarray) -> FingerHypotheses:
+        return FingerHypotheses(self.finger[index], self.angles_rad[index], self.source[index])
+
     @staticmethod
     def concat(parts: list[FingerHypotheses]) -> FingerHypotheses:
         parts = [p for p in parts if len(p)]

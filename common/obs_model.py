@@ -239,6 +239,15 @@ class ObservationModel:
         return total, terms
 
 
+def top_per_group(group: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k best-scoring rows of every group (e.g. finger), in no set order."""
+    order = np.lexsort((-score, group))
+    g = group[order]
+    first = np.r_[0, np.nonzero(g[1:] != g[:-1])[0] + 1]
+    rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
+    return order[rank < k]
+
+
 def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -> np.ndarray:
     """Row index of the best-scoring hypothesis of each finger (-1 where a finger has none)."""
     best = np.full(n_fingers, -1, dtype=np.int64)

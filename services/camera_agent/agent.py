@@ -163,15 +163,14 @@ class CameraAgent:
                         if pub_ref is not None:
                             pub_ref.put(ReferencePoseMsg(capture.t_capture_ns, time.time_ns(), "world",
                                                          capture.truth["pose_world"], source="sim"))
+                        # Features first: they are on fusion's latency path, the JPEG is not.
+                        pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
+                                                        timings))
                         if capture.image_bgr is not None and cfg.publish_frames:
-                            t0 = time.perf_counter()
                             jpeg = _encode_jpeg(capture.image_bgr, cfg.jpeg_quality)
-                            timings["jpeg_ms"] = (time.perf_counter() - t0) * 1e3
                             pub_frame.put(FrameMsg(cfg.cam_id, seq, capture.t_capture_ns, time.time_ns(),
                                                    self.cam.width_px, self.cam.height_px,
                                                    ImageEncoding.JPEG, jpeg))
-                        pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
-                                                        timings))
                         self.counters["published"] += 1
                         seq += 1
                         if now - t_log > 10.0:

@@ -43,6 +43,7 @@ from common.obs_model import (
     ObservationModel,
     Prediction,
     best_per_finger,
+    top_per_group,
 )
 from common.observation import CameraObservation
 from common.prediction import PosturePredictor
@@ -69,6 +70,10 @@ class TrackerConfig:
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
     refine_rounds: int = 1  # local coordinate search rounds around each finger's best (2: +4 ms, same error)
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
+    # Every hypothesis is scored on every camera by the cheap terms (end effector, prediction,
+    # prior); the image terms then score the best 16 per finger (measured: 1.5 ms less per
+    # frame set, median error 0.0419 -> 0.0427 rad on rendered type2). 0 scores all fully.
+    prune_per_finger: int = 16
     reference_cam: str | None = None  # type1/single output frame; default the first camera
     # Root prior from constant-velocity prediction, deliberately weak: it settles directions
     # the marker corners barely constrain but must not outweigh them, or the extrapolation
@@ -184,10 +189,10 @@ class Tracker:
         _, postures, periods = self.fingers.extrapolations(t_ns)
         return Prediction(postures.reshape(-1, 5, 4), np.asarray(periods, float))
 
-    def _refine(self, best: np.ndarray, evidence, prediction) -> tuple[np.ndarray, np.ndarray]:
+    def _refine(self, best: np.ndarray, score: np.ndarray, evidence, prediction
+                ) -> tuple[np.ndarray, np.ndarray]:
         """Coordinate search around each finger's best posture, all fingers in one batch."""
         angles = best.copy()
-        score = None
         lim = self.hand.limits_rad
         for step in self.config.refine_steps_rad[: self.config.refine_rounds]:
             offsets = np.concatenate([np.zeros((1, 4)), step * np.eye(4), -step * np.eye(4)])  # (9, 4)
@@ -261,6 +266,11 @@ class Tracker:
         evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
                     for cid in sorted(root2cam) if cid in observations]
         prediction = self._prediction(t_ns)
+        if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
+            # Cheap terms first (end effector, prediction, prior); image terms on the best few.
+            cheap = [replace(ev, edges=None, mask=None) for ev in evidence]
+            rough, _ = self.model.score(hyps.finger, hyps.angles_rad, cheap, prediction)
+            hyps = hyps.subset(top_per_group(hyps.finger, rough, cfg.prune_per_finger))
         total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction)
         best = best_per_finger(hyps.finger, total)
         fingers = self._last_fingers.copy()
@@ -268,7 +278,8 @@ class Tracker:
         fingers[has] = hyps.angles_rad[best[has]]
         timings["score_ms"] = (time.perf_counter() - t2) * 1e3
         t3 = time.perf_counter()
-        fingers, finger_scores = self._refine(fingers, evidence, prediction)
+        finger_scores = np.where(has, total[np.maximum(best, 0)], 0.0)
+        fingers, finger_scores = self._refine(fingers, finger_scores, evidence, prediction)
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
