@@ -1,7 +1,8 @@
 """Capture-to-pose latency: two sim cameras at 30 fps -> type2 fusion -> a subscriber in this
 process, over Zenoh on loopback. The agents replay pre-rendered frames with fresh stamps, so
 the figure covers the camera-agent processing path (features + JPEG + publish), sync,
-fusion and transport, not the renderer."""
+fusion and transport, not the renderer. The frames are the first 3 s of the evaluation
+sequence (one camera sees the palm marker, then both), the same in every run."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def bench_e2e() -> dict:
     time.sleep(1.0)
     for cam in ("cam0", "cam1"):
         procs.append(_spawn("services.camera_agent.agent", "--id", cam, "--source", "sim", "--fps", "30",
-                            "--prerender-frames", "45", "--connect", f"tcp/127.0.0.1:{port}"))
+                            "--prerender-frames", "90", "--connect", f"tcp/127.0.0.1:{port}"))
     lock = threading.Lock()
     latencies_ms: list[float] = []
     measuring = threading.Event()

@@ -22,6 +22,7 @@ from common.camera import CameraModel
 from common.hand_model import HandModel
 from common.motion import GloveMotion, frame_time_ns, segment_start_ns
 
+PRERENDER_START_NS = 1_800_000_000_000_000_000  # the evaluation sequence's start instant
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
@@ -189,7 +190,7 @@ class SimSource:
         self._cache: list[Capture] = []
         if prerender_frames > 0 and not ideal:
             period_ns = int(round(1e9 / fps))
-            t0 = segment_start_ns(self.motion, "open", frame_time_ns(time.time_ns(), fps))
+            t0 = segment_start_ns(self.motion, "open", PRERENDER_START_NS)  # the same frames every run
             self._cache = [self.capture(t0 + k * period_ns) for k in range(prerender_frames)]
 
     @property
