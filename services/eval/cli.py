@@ -35,6 +35,24 @@ def _print_table(report: dict) -> None:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
 
 
+CONDITION_TITLES = {"phase1": "phase1 (ideal features, 1 camera)", "single": "single (rendered, 1 camera)",
+                    "type1": "type1 (rendered, 2 cameras, no extrinsics)",
+                    "type2": "type2 (rendered, 2 cameras, extrinsics)"}
+
+
+def markdown_table(report: dict) -> str:
+    """The README's evaluation table."""
+    rows = ["| condition | finger DOF median (rad) | worst-DOF RMSE (rad) | root rotation median (deg) "
+            "| root position median (mm) | continuity | fusion p50 / p99 (ms) |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in report["conditions"].items():
+        rows.append(f"| {CONDITION_TITLES.get(name, name)} | {r['finger_dof_median_abs_rad']:.3f} "
+                    f"| {r['finger_dof_rmse_rad']:.3f} | {r['root_rot_median_deg']:.2f} "
+                    f"| {r['root_pos_median_mm']:.1f} | {r['continuity']:.3f} "
+                    f"| {r['fusion_ms_p50']:.1f} / {r['fusion_ms_p99']:.1f} |")
+    return "\n".join(rows)
+
+
 def _cmd_fusion(args) -> int:
     from services.eval.fusion_eval import evaluate_fusion
 
@@ -47,6 +65,8 @@ def _cmd_fusion(args) -> int:
                              conditions=tuple(args.conditions), progress=not args.quiet,
                              figures_dir=args.figures)
     _print_table(report)
+    if args.markdown:
+        print(markdown_table(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
         print(f"wrote {args.json}")
@@ -99,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-prior", action="store_true", help="score without the canonical posture prior")
     f.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
     f.add_argument("--figures", type=Path, default=None, help="draw the error histograms (PNG) here")
+    f.add_argument("--markdown", action="store_true", help="also print the table as Markdown (README)")
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=_cmd_fusion)
     d = sub.add_parser("detector", help="feature-extraction accuracy on a rendered sequence")
