@@ -318,6 +318,18 @@ def _image_size(cls_name: str, width_px: Any, height_px: Any) -> tuple[int, int]
             _int(f"{cls_name}.height_px", height_px, 1, MAX_IMAGE_SIDE_PX))
 
 
+def _check_camera_header(msg: Any, n: str) -> tuple[int, int]:
+    """The fields every per-frame camera message starts with; returns the image size."""
+    _set(msg, "cam_id", _id(f"{n}.cam_id", msg.cam_id))
+    _set(msg, "seq", _int(f"{n}.seq", msg.seq))
+    _set(msg, "t_capture_ns", _int(f"{n}.t_capture_ns", msg.t_capture_ns))
+    _set(msg, "t_publish_ns", _int(f"{n}.t_publish_ns", msg.t_publish_ns))
+    w, h = _image_size(n, msg.width_px, msg.height_px)
+    _set(msg, "width_px", w)
+    _set(msg, "height_px", h)
+    return w, h
+
+
 def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
@@ -473,13 +485,7 @@ class FrameMsg(_Message):
 
     def __post_init__(self) -> None:
         n = "frame"
-        _set(self, "cam_id", _id(f"{n}.cam_id", self.cam_id))
-        _set(self, "seq", _int(f"{n}.seq", self.seq))
-        _set(self, "t_capture_ns", _int(f"{n}.t_capture_ns", self.t_capture_ns))
-        _set(self, "t_publish_ns", _int(f"{n}.t_publish_ns", self.t_publish_ns))
-        w, h = _image_size(n, self.width_px, self.height_px)
-        _set(self, "width_px", w)
-        _set(self, "height_px", h)
+        w, h = _check_camera_header(self, n)
         enc = _enum(f"{n}.encoding", self.encoding, ImageEncoding)
         _set(self, "encoding", enc)
         data = _bytes(f"{n}.data", self.data, MAX_PAYLOAD_BYTES[MsgType.FRAME], allow_empty=False)
@@ -607,13 +613,7 @@ class FeaturesMsg(_Message):
 
     def __post_init__(self) -> None:
         n = "features"
-        _set(self, "cam_id", _id(f"{n}.cam_id", self.cam_id))
-        _set(self, "seq", _int(f"{n}.seq", self.seq))
-        _set(self, "t_capture_ns", _int(f"{n}.t_capture_ns", self.t_capture_ns))
-        _set(self, "t_publish_ns", _int(f"{n}.t_publish_ns", self.t_publish_ns))
-        w, h = _image_size(n, self.width_px, self.height_px)
-        _set(self, "width_px", w)
-        _set(self, "height_px", h)
+        w, h = _check_camera_header(self, n)
         markers = _sequence(f"{n}.markers", self.markers, MAX_MARKERS)
         for i, m in enumerate(markers):
             if not isinstance(m, MarkerObs):
