@@ -123,7 +123,8 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
     with _zenoh_router(port) as router:
         sub = router.declare_subscriber(f"handtrack/{RIG_NAME}/**", watcher.on_sample)
         procs = {
-            "recorder": _spawn(["services.recorder", "--out", str(out), *zargs], log_dir, "recorder"),
+            "recorder": _spawn(["services.recorder", "--out", str(out), "--overwrite", *zargs], log_dir,
+                               "recorder"),
             "fusion": _spawn(["services.fusion.service", "--mode", "type2", *zargs], log_dir, "fusion"),
         }
         time.sleep(1.0)  # let fusion and the recorder subscribe before the cameras start
