@@ -19,7 +19,7 @@ from common.geometry import (
     transform_points,
 )
 from common.hand_model import HandModel
-from common.ik import HandIK, ray_samples
+from common.ik import HandIK, ray_samples_batch
 from common.marker_pose import marker_poses
 from common.observation import CameraObservation, marker_corners_marker_frame
 
@@ -229,23 +229,29 @@ def ray_hypotheses(ik: HandIK, bundles: list[RayBundle], min_prob: float = 0.15,
     every finger whose class probability reaches `min_prob`, from all cameras; plus any
     `extra_targets` (finger -> (m, 3) points, e.g. triangulated). All targets of one finger
     are solved by IK in one batch; unreachable ones are dropped as noise."""
-    targets: list[list[np.ndarray]] = [[] for _ in range(5)]
-    sources: list[list[np.ndarray]] = [[] for _ in range(5)]
+    pair_finger, pair_origin, pair_dir = [], [], []
     for b in bundles:
-        for j, f in zip(*np.nonzero(b.probs >= min_prob), strict=True):  # features, not hypotheses
-            _, pts = ray_samples(ik, int(f), b.origin_root_m, b.dirs_root[j], step_m)
-            targets[f].append(pts)
-            sources[f].append(np.full(len(pts), SOURCE_RAY))
+        j, f = np.nonzero(b.probs >= min_prob)  # features x fingers that may explain them
+        pair_finger.append(f)
+        pair_origin.append(np.broadcast_to(b.origin_root_m, (len(j), 3)))
+        pair_dir.append(b.dirs_root[j])
+    fingers, targets, sources = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros(0, np.int64)]
+    if bundles:
+        pf = np.concatenate(pair_finger)
+        ray, _, pts = ray_samples_batch(ik, pf, np.concatenate(pair_origin), np.concatenate(pair_dir), step_m)
+        fingers.append(pf[ray])
+        targets.append(pts)
+        sources.append(np.full(len(ray), SOURCE_RAY))
     for f, pts in (extra_targets or {}).items():
-        targets[f].append(np.asarray(pts, float).reshape(-1, 3))
-        sources[f].append(np.full(len(targets[f][-1]), SOURCE_TRIANGULATED))
-    fingers = [np.full(len(p), f) for f in range(5) for p in targets[f]]
-    if not fingers:
+        pts = np.asarray(pts, float).reshape(-1, 3)
+        fingers.append(np.full(len(pts), f))
+        targets.append(pts)
+        sources.append(np.full(len(pts), SOURCE_TRIANGULATED))
+    fingers, source = np.concatenate(fingers), np.concatenate(sources)
+    if len(fingers) == 0:
         return FingerHypotheses.concat([])
-    fingers = np.concatenate(fingers)
-    res = ik.solve_rows(fingers, np.concatenate([p for f in range(5) for p in targets[f]]))
+    res = ik.solve_rows(fingers, np.concatenate(targets))
     keep = res.feasible
-    source = np.concatenate([s for f in range(5) for s in sources[f]])
     return FingerHypotheses(fingers[keep], res.angles_rad[keep], source[keep])
 
 

@@ -349,21 +349,48 @@ def ray_shell_intervals(origin_m: np.ndarray, direction: np.ndarray, centre_m: n
     return [(max(a, 0.0), z) for a, z in parts if z > max(a, 0.0)]
 
 
+def ray_samples_batch(ik: HandIK, fingers: np.ndarray, origins_root_m: np.ndarray, dirs_root: np.ndarray,
+                      step_m: float = 0.002) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`ray_samples` for m (finger, ray) pairs at once: the ray index (n,), distance t (n,) and
+    point (n, 3) of every sample. Each ray's shell parts are sampled from their start at a
+    constant step, as `ray_shell_intervals` and `ray_samples` define."""
+    if step_m <= 0:
+        raise ValueError(f"step_m must be > 0, got {step_m}")
+    fingers = np.asarray(fingers, dtype=np.int64)
+    o = check_shape("origins_root_m", origins_root_m, (3,)).reshape(-1, 3)
+    d = check_shape("dirs_root", dirs_root, (3,)).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    reach = np.array([ik.reach_m(f) for f in range(5)])[fingers]  # (m, 2)
+    oc = o - ik.hand.base2root[fingers, :3, 3]
+    b = np.einsum("mi,mi->m", oc, d)
+    c0 = np.einsum("mi,mi->m", oc, oc)
+    disc_out = b * b - (c0 - reach[:, 1] ** 2)
+    disc_in = b * b - (c0 - reach[:, 0] ** 2)
+    s_out = np.sqrt(np.maximum(disc_out, 0.0))
+    s_in = np.sqrt(np.maximum(disc_in, 0.0))
+    hits_in = (disc_in >= 0) & (reach[:, 0] > 0)
+    # Up to two intervals per ray: [outer entry, inner entry] and [inner exit, outer exit].
+    start = np.stack([-b - s_out, np.where(hits_in, -b + s_in, np.inf)], axis=1)
+    end = np.stack([np.where(hits_in, -b - s_in, -b + s_out), -b + s_out], axis=1)
+    start = np.maximum(start, 0.0)
+    ok = (disc_out >= 0)[:, None] & (end > start)
+    span = np.where(ok, end - start, 0.0)
+    counts = np.where(ok, np.floor((span + 1e-12) / step_m).astype(np.int64) + 1, 0).ravel()
+    interval = np.repeat(np.arange(counts.size), counts)
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    t = np.where(ok, start, 0.0).ravel()[interval] + (np.arange(counts.sum()) - first) * step_m
+    ray = interval // 2
+    return ray, t, o[ray] + t[:, None] * d[ray]
+
+
 def ray_samples(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray, ray_dir_root: np.ndarray,
                 step_m: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
     """Distances t (n,) and points (n, 3) at a constant step along the part of the ray inside
     the finger's reach shell (no IK yet): the candidates of `reachable_segment`."""
-    if step_m <= 0:
-        raise ValueError(f"step_m must be > 0, got {step_m}")
     origin = check_shape("ray_origin_root_m", ray_origin_root_m, (3,))
     direction = check_shape("ray_dir_root", ray_dir_root, (3,))
-    direction = direction / np.linalg.norm(direction)
-    r_min, r_max = ik.reach_m(finger)
-    centre = ik.hand.base2root[finger, :3, 3]
-    ts = [np.arange(a, z + 1e-12, step_m) for a, z in
-          ray_shell_intervals(origin, direction, centre, r_min, r_max)]
-    t = np.concatenate(ts) if ts else np.zeros(0)
-    return t, origin + t[:, None] * direction
+    _, t, pts = ray_samples_batch(ik, np.array([finger]), origin[None], direction[None], step_m)
+    return t, pts
 
 
 def reachable_segment(ik: HandIK, finger: int, ray_origin_root_m: np.ndarray,
