@@ -254,7 +254,8 @@ def open_source(args, cam: CameraModel, hand: HandModel):
         return ImageFolderSource(source, fps=args.fps, loop=args.loop)
     if os.path.isfile(source):
         return VideoFileSource(source, fps=args.fps if args.fps != 30.0 else None, loop=args.loop)
-    raise SourceError(f"source {source!r} is neither 'sim', a video device, a file nor a folder")
+    raise SourceError(f"source {source!r}: no such file or folder (expected 'sim', a V4L2 device, a video "
+                      "file or a folder of images)")
 
 
 def main(argv: list[str] | None = None) -> int:
