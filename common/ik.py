@@ -38,6 +38,16 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
+def _solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched 3x3 solve A x = b by the adjugate (np.linalg.solve is slow on tiny systems)."""
+    c0 = _cross(A[..., 1, :], A[..., 2, :])
+    c1 = _cross(A[..., 2, :], A[..., 0, :])
+    c2 = _cross(A[..., 0, :], A[..., 1, :])
+    det = np.einsum("...i,...i->...", A[..., 0, :], c0)
+    inv_t = np.stack([c0, c1, c2], axis=-1) / det[..., None, None]  # inverse = adj / det
+    return np.einsum("...ij,...j->...i", inv_t, b)
+
+
 def _wrap(angle_rad: np.ndarray) -> np.ndarray:
     return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -262,8 +272,9 @@ class ThumbIK:
             lever = ring[..., None, :] - pts[..., [POINT_BASE, POINT_BASE, 1, 2], :]  # (..., 4, 3)
             axes = np.stack([z_axis, y_axis, y_axis, y_axis], axis=-2)
             J = np.swapaxes(_cross(axes, lever), -1, -2)  # (..., 3, 4)
-            Jt = np.swapaxes(J, -1, -2)
-            step = np.linalg.solve(Jt @ J + self.damping * np.eye(4), (Jt @ r[..., None]))[..., 0]
+            # Damped minimum-norm step J^T (J J^T + lambda I)^-1 r: a 3x3 system, solved in closed form.
+            A = J @ np.swapaxes(J, -1, -2) + self.damping * np.eye(3)
+            step = np.einsum("...ji,...j->...i", J, _solve3(A, r))
             angles = np.clip(angles + step, lim[:, 0], lim[:, 1])
         residual = np.linalg.norm(self._ring(angles) - targets, axis=-1)
         best = np.argmin(residual, axis=-1)[..., None]
