@@ -17,6 +17,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.lifecycle import stop_processes
@@ -144,8 +145,23 @@ def _wait_for(pred, timeout_s: float) -> bool:
     return False
 
 
-def test_fusion_survives_a_cut_camera_link_and_takes_it_back(netns):
+def _feature_seqs(path) -> tuple[dict[str, list[int]], dict[str, list[int]]]:
+    from common.messages import decode
+    from services.recorder.mcapio import MSGPACK, read_all_messages
+
+    seqs: dict[str, list[int]] = {}
+    received_ns: dict[str, list[int]] = {}
+    for _s, ch, msg in read_all_messages(path):
+        if ch.message_encoding == MSGPACK and ch.topic.endswith("/features"):
+            m = decode(msg.data)
+            seqs.setdefault(m.cam_id, []).append(m.seq)
+            received_ns.setdefault(m.cam_id, []).append(msg.log_time)
+    return seqs, received_ns
+
+
+def test_fusion_survives_a_cut_camera_link_and_takes_it_back(netns, tmp_path):
     both = frozenset({"cam0", "cam1"})
+    recording = tmp_path / "netns.mcap"
     procs: list[subprocess.Popen] = []
     sub = None
     try:
@@ -155,6 +171,9 @@ def test_fusion_survives_a_cut_camera_link_and_takes_it_back(netns):
         fusion_ns = HOSTS["fusion"][0]
         procs.append(_in_ns(fusion_ns, "-m", "services.fusion.service", "--mode", "type2",
                             "--deadline-ms", "60", *_client_args("fusion")))
+        recorder = _in_ns(fusion_ns, "-m", "services.recorder", "--out", str(recording),
+                          *_client_args("fusion"))
+        procs.append(recorder)
         sub = _in_ns(fusion_ns, "-c", SUBSCRIBER, f"tcp/{_router_ip(HOSTS['fusion'][1])}:{PORT}",
                      f"handtrack/{RIG}/fusion/pose", stdin=subprocess.PIPE)
         procs.append(sub)
@@ -191,3 +210,16 @@ def test_fusion_survives_a_cut_camera_link_and_takes_it_back(netns):
     bad = {" ".join(p.args[4:6]): (codes[p.pid], p.stderr.read()[-1000:]) for p in procs
            if codes[p.pid] not in (0, -15)}
     assert not bad, bad
+    # The recording shows cam1's gap and nothing else lost: cam0's features are complete
+    # and arrive steadily; cam1's arrive with a gap of about the cut (TCP may deliver the
+    # frames sent meanwhile late rather than lose them) and miss at most one run of frames.
+    seqs, received_ns = _feature_seqs(recording)
+    gap_s = {c: max(np.diff(sorted(t))) / 1e9 for c, t in received_ns.items()}
+    assert gap_s["cam1"] >= 1.5 and gap_s["cam0"] < 1.0, gap_s
+    cam0 = sorted(seqs["cam0"])
+    assert cam0 == list(range(cam0[0], cam0[-1] + 1)), "cam0 lost frames"
+    cam1 = sorted(seqs["cam1"])
+    missing = sorted(set(range(cam1[0], cam1[-1] + 1)) - set(cam1))
+    print(f"cam1 frames missing in the recording: {len(missing)} (cut 2 s at 10 fps)")
+    assert len(missing) <= 10 * 12, f"cam1 lost more than the cut: {len(missing)} frames"
+    assert missing == list(range(missing[0], missing[-1] + 1)) if missing else True, missing
