@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 
@@ -22,12 +23,18 @@ from common.transport import add_zenoh_args, open_session, zenoh_config_from_arg
 from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("handtrack-router")
+# Zenoh logs each denied message at trace level under this target ("... is unauthorized to Put").
+ACL_DENIALS_LOG = "zenoh::net::routing::interceptor::access_control=trace"
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="handtrack-router", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    p.add_argument("--zenoh-log", default=None, metavar="FILTER",
+                   help="Zenoh's own log, as a RUST_LOG filter (default: $RUST_LOG, else errors only). "
+                        "Access-control denials are logged at trace: "
+                        f"--zenoh-log {ACL_DENIALS_LOG}")
     add_zenoh_args(p)
     args = p.parse_args(argv)
     if args.zenoh_mode is None:
@@ -35,6 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.listen and args.zenoh_config is None:
         args.listen = ["tcp/0.0.0.0:7447"]
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import zenoh
+
+    if args.zenoh_log:
+        os.environ["RUST_LOG"] = args.zenoh_log
+    zenoh.init_log_from_env_or("error")
     try:
         conf = zenoh_config_from_args(args)
     except (ConfigError, ValueError) as exc:

@@ -23,6 +23,7 @@ import zenoh
 from common.messages import decode
 from common.transport import find_free_tcp_port
 from services.lifecycle import stop_processes
+from services.router import ACL_DENIALS_LOG
 
 REPO = Path(__file__).resolve().parents[1]
 SECURE = REPO / "deploy" / "secure"
@@ -32,11 +33,7 @@ SETTLE_S = 0.5  # declarations reach the router and come back
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")
 
-# The router with Zenoh's access-control log on (denials are logged at TRACE, to
-# stdout, and counted nowhere): services.router does not initialise Zenoh's log; this does.
-ROUTER = ("import sys, zenoh; zenoh.init_log_from_env_or('error'); "
-          "from services.router import main; raise SystemExit(main(sys.argv[1:]))")
-ACL_LOG = "zenoh::net::routing::interceptor::access_control=trace"
+# Zenoh counts denials nowhere; the router logs each one with --zenoh-log ACL_DENIALS_LOG.
 
 
 def _make_certs(out: Path, *names: str, ca_cn: str = "handtrack test CA") -> Path:
@@ -71,8 +68,9 @@ class Rig:
         self._log = self.log_path.open("w")
         router_conf = _write_config(tmp, "router", certs, self.port)
         self.proc = subprocess.Popen(
-            [sys.executable, "-c", ROUTER, "--zenoh-config", str(router_conf), "--log-level", "WARNING"],
-            cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": ACL_LOG})
+            [sys.executable, "-m", "services.router", "--zenoh-config", str(router_conf), "--log-level",
+             "WARNING", "--zenoh-log", ACL_DENIALS_LOG],
+            cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT)
 
     def config(self, role: str, cert: str | None = None) -> zenoh.Config:
         return zenoh.Config.from_file(str(_write_config(self.tmp, role, self.certs, self.port, cert)))
