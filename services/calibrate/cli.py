@@ -1,0 +1,301 @@
+"""handtrack-calibrate: intrinsics | extrinsics | hand | glove.
+
+Writes the rig file (`[[camera]]` entries, common/rig.py) and hand-model files the services
+read. Every command prints a quality report; `--sim` runs it on rendered data with the
+rendering rig as ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from common.camera import CameraModel
+from common.config import ConfigError
+from common.geometry import invert_transform
+from common.rig import Rig, default_sim_rig_path, load_rig, rig_to_toml
+from services.calibrate.board import (
+    DICTIONARIES,
+    BoardSpec,
+    CalibrationError,
+    detect_board,
+    random_intrinsics_views,
+    render_board,
+)
+from services.calibrate.extrinsics import calibrate_extrinsics
+from services.calibrate.intrinsics import calibrate_intrinsics, detect_all, list_images, read_image
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w <= 0 or h <= 0:
+            raise ValueError
+        return w, h
+    except ValueError:
+        msg = f"expected WIDTHxHEIGHT in px (e.g. 640x480), got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+
+
+def _squares(text: str) -> tuple[int, int]:
+    try:
+        x, y = (int(v) for v in text.lower().split("x"))
+        return x, y
+    except ValueError:
+        msg = f"expected COLUMNSxROWS of squares (e.g. 9x6), got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
+
+
+def _add_board_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("board")
+    g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default 9x6)")
+    g.add_argument("--square-mm", type=float, default=30.0)
+    g.add_argument("--marker-mm", type=float, default=22.0)
+    g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES))
+
+
+def _spec(args) -> BoardSpec:
+    try:
+        return BoardSpec(args.board[0], args.board[1], args.square_mm / 1000.0, args.marker_mm / 1000.0,
+                         args.dict)
+    except ValueError as exc:
+        raise CalibrationError(str(exc)) from None
+
+
+def _load_rig_or_none(path: Path | None) -> Rig | None:
+    if path is None or not path.exists():
+        return None
+    return load_rig(path)
+
+
+def _write_rig(rig: Rig, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(rig_to_toml(rig))
+    load_rig(out)  # round-trip check
+    print(f"wrote {out}")
+
+
+def _save_images(folder: Path | None, images: dict[str, list[np.ndarray]] | list[np.ndarray]) -> None:
+    if folder is None:
+        return
+    if isinstance(images, dict):
+        for cid, ims in images.items():
+            (folder / cid).mkdir(parents=True, exist_ok=True)
+            for i, im in enumerate(ims):
+                cv2.imwrite(str(folder / cid / f"view{i:03d}.png"), im)
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        for i, im in enumerate(images):
+            cv2.imwrite(str(folder / f"view{i:03d}.png"), im)
+    print(f"saved rendered views under {folder}")
+
+
+# ----------------------------------------------------------------------------- intrinsics
+
+
+def cmd_intrinsics(args) -> int:
+    spec = _spec(args)
+    truth: CameraModel | None = None
+    if args.sim:
+        sim_rig = load_rig(args.sim_rig or default_sim_rig_path())
+        if args.id not in sim_rig.cameras:
+            raise CalibrationError(f"--id {args.id!r} is not a camera of the sim rig "
+                                   f"({', '.join(sim_rig.camera_ids)})")
+        truth = sim_rig.cameras[args.id]
+        from tqdm import tqdm
+
+        from services.camera_agent.render import make_background
+
+        views = random_intrinsics_views(spec, truth, args.views, seed=args.seed, min_visible=0.5)
+        bg = make_background(truth.width_px, truth.height_px, [args.seed, 7])
+        rng = np.random.default_rng(args.seed)
+        images = [render_board(spec, truth, v, background=bg, rng=rng).image_bgr
+                  for v in tqdm(views, desc="render board", unit="img")]
+        _save_images(args.save_images, images)
+        names, dets, size = detect_all(images, spec)
+    else:
+        if args.images is None:
+            raise CalibrationError("give --images DIR (or --sim)")
+        names, dets, size = detect_all(list_images(args.images), spec)
+    if args.size is not None and tuple(args.size) != tuple(size):
+        raise CalibrationError(f"--size {args.size[0]}x{args.size[1]} but the images are {size[0]}x{size[1]}")
+    base = _load_rig_or_none(args.out) or _load_rig_or_none(args.rig)
+    prev = base.cameras.get(args.id) if base is not None else None
+    res = calibrate_intrinsics(names, dets, size, spec, args.id, min_corners=args.min_corners,
+                               reject_k=args.reject_k, n_dist=args.dist_coeffs,
+                               cam2world=prev.cam2world if prev is not None else None)
+    print(res.report())
+    if truth is not None:
+        c = res.camera
+        print(f"  vs rendering camera: fx {100 * (c.fx / truth.fx - 1):+.3f} %"
+              f"  fy {100 * (c.fy / truth.fy - 1):+.3f} %"
+              f"  cx {c.cx - truth.cx:+.3f} px  cy {c.cy - truth.cy:+.3f} px")
+    cams = dict(base.cameras) if base is not None else {}
+    cams[args.id] = res.camera
+    rig = Rig(name=base.name if base is not None else args.rig_name, cameras=cams)
+    _write_rig(rig, args.out)
+    return 0
+
+
+# ----------------------------------------------------------------------------- extrinsics
+
+
+def _ring_or_file(text: str) -> Rig:
+    if text.startswith("ring:"):
+        from services.calibrate.sim import ring_rig
+
+        return ring_rig(int(text.split(":", 1)[1]))
+    return load_rig(text)
+
+
+def cmd_extrinsics(args) -> int:
+    spec = _spec(args)
+    truth: Rig | None = None
+    if args.sim:
+        from services.calibrate.sim import extrinsic_board_poses, render_extrinsic_views
+
+        truth = _ring_or_file(args.sim_rig) if args.sim_rig else load_rig(default_sim_rig_path())
+        ref_id = args.reference or truth.reference_camera_id
+        # Intrinsics as rendered; only the reference camera keeps its pose (fixes the world).
+        rig = Rig(truth.name, {c: CameraModel(c, m.width_px, m.height_px, m.K, m.dist,
+                                              m.cam2world if c == ref_id else None)
+                               for c, m in truth.cameras.items()})
+        poses = extrinsic_board_poses(truth, spec, args.views, seed=args.seed)
+        images = render_extrinsic_views(truth, spec, poses, seed=args.seed)
+        _save_images(args.save_images, images)
+    else:
+        if args.images is None or args.rig is None:
+            raise CalibrationError("give --rig FILE (intrinsics) and --images DIR (DIR/<cam_id>/<view>.png), "
+                                   "or --sim")
+        rig = load_rig(args.rig)
+        images = _load_synchronized(args.images, rig)
+    from tqdm import tqdm
+
+    dets = {c: [detect_board(im, spec) if im is not None else None for im in ims]
+            for c, ims in tqdm(images.items(), desc="detect board", unit="cam")}
+    res = calibrate_extrinsics(rig, dets, spec, reference_id=args.reference, min_corners=args.min_corners)
+    print(res.report())
+    if truth is not None:
+        print("  vs rendering rig:")
+        for cid, cam in res.rig.cameras.items():
+            E = invert_transform(truth.cameras[cid].cam2world) @ cam.cam2world
+            ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
+            dt = np.linalg.norm(cam.cam2world[:3, 3] - truth.cameras[cid].cam2world[:3, 3]) * 1000
+            print(f"    {cid:<8} rotation {ang:.3f} deg  translation {dt:.2f} mm")
+    _write_rig(res.rig, args.out)
+    return 0
+
+
+def _load_synchronized(folder: Path, rig: Rig) -> dict[str, list[np.ndarray | None]]:
+    if not folder.is_dir():
+        raise CalibrationError(f"image folder {str(folder)!r} does not exist")
+    per_cam: dict[str, dict[str, Path]] = {}
+    for cid in rig.camera_ids:
+        sub = folder / cid
+        if not sub.is_dir():
+            raise CalibrationError(f"no folder {str(sub)!r} for camera {cid} "
+                                   "(expected DIR/<cam_id>/<view>.png)")
+        per_cam[cid] = {p.stem: p for p in list_images(sub)}
+    stems = sorted(set().union(*[set(v) for v in per_cam.values()]))
+    return {cid: [read_image(files[s]) if s in files else None for s in stems]
+            for cid, files in per_cam.items()}
+
+
+# ----------------------------------------------------------------------------- hand, glove
+
+
+def cmd_hand(args) -> int:
+    from services.calibrate import hand as H
+
+    return H.run(args)
+
+
+def cmd_glove(args) -> int:
+    from common.hand_model import load_hand_model
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    if args.frames < 1:
+        raise CalibrationError("--frames must be >= 1")
+    t0 = time.perf_counter()
+    hand = load_hand_model(args.hand)
+    clf = RingClassifier.train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
+    out = args.out or default_classifier_path()
+    clf.save(out)
+    print(f"glove colours: trained in {time.perf_counter() - t0:.0f} s, samples per class "
+          f"{clf.info['class_counts']}; wrote {out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="handtrack-calibrate", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    pi = sub.add_parser("intrinsics", help="camera intrinsics from ChArUco views")
+    pi.add_argument("--images", type=Path, help="folder of board images")
+    pi.add_argument("--id", default="cam0", help="camera id in the rig file")
+    pi.add_argument("--size", type=_size, help="expected image size WIDTHxHEIGHT")
+    pi.add_argument("--out", type=Path, required=True, help="rig file to write (updated if it exists)")
+    pi.add_argument("--rig", type=Path, help="rig file to start from if --out does not exist")
+    pi.add_argument("--rig-name", default="default")
+    pi.add_argument("--min-corners", type=int, default=8)
+    pi.add_argument("--reject-k", type=float, default=3.0, help="reject views with error > k x median")
+    pi.add_argument("--dist-coeffs", type=int, default=5, choices=(4, 5, 8))
+    pi.add_argument("--sim", action="store_true",
+                    help="render views of the board from the sim rig camera --id")
+    pi.add_argument("--sim-rig", type=Path, help="rig to render from (default: the shipped sim rig)")
+    pi.add_argument("--views", type=int, default=40, help="--sim: number of views")
+    pi.add_argument("--seed", type=int, default=0)
+    pi.add_argument("--save-images", type=Path, help="--sim: also write the rendered views here")
+    _add_board_args(pi)
+    pi.set_defaults(func=cmd_intrinsics)
+
+    pe = sub.add_parser("extrinsics", help="camera poses from synchronized ChArUco views")
+    pe.add_argument("--images", type=Path, help="folder DIR/<cam_id>/<view>.png (same names = same instant)")
+    pe.add_argument("--rig", type=Path, help="rig file with the cameras' intrinsics")
+    pe.add_argument("--out", type=Path, required=True)
+    pe.add_argument("--reference", help="reference camera (default: the rig's first); its frame (or its "
+                                        "cam2world in --rig, if given) is the world")
+    pe.add_argument("--min-corners", type=int, default=6)
+    pe.add_argument("--sim", action="store_true")
+    pe.add_argument("--sim-rig", help="rig FILE or ring:N to render from (default: the shipped sim rig)")
+    pe.add_argument("--views", type=int, default=32)
+    pe.add_argument("--seed", type=int, default=0)
+    pe.add_argument("--save-images", type=Path)
+    _add_board_args(pe)
+    pe.set_defaults(func=cmd_extrinsics)
+
+    ph = sub.add_parser("hand", help="palm-marker-to-root transform (T2) and link-length scaling")
+    from services.calibrate.hand import add_arguments
+
+    add_arguments(ph)
+    ph.set_defaults(func=cmd_hand)
+
+    pg = sub.add_parser("glove", help="train the glove-colour (fingertip ring) classifier on renders")
+    pg.add_argument("--seed", type=int, default=101)
+    pg.add_argument("--frames", type=int, default=600)
+    pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
+    pg.add_argument("--out", type=Path, help="model file (default: the shipped model)")
+    pg.set_defaults(func=cmd_glove)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CalibrationError, ConfigError) as exc:
+        print(f"handtrack-calibrate {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
