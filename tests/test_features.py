@@ -7,6 +7,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 import pytest
+from sim_poses import facing_pose
 
 from common.geometry import matrix_to_rotvec
 from common.hand_model import FINGERS, load_hand_model
@@ -57,22 +58,6 @@ def extractor(hand, classifier):
 @pytest.fixture(scope="module")
 def scene():
     return R.Scene(seed=5)
-
-
-def facing_pose(towards_m, fingers, palm_centre_m=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Root pose with the back of the hand (root +z) facing `towards_m`, fingers up."""
-    centre = np.asarray(palm_centre_m, dtype=float)
-    z = np.asarray(towards_m, dtype=float) - centre
-    z /= np.linalg.norm(z)
-    up = np.array([0.0, 0.0, 1.0])
-    x = up - (up @ z) * z
-    x /= np.linalg.norm(x)
-    rot = np.stack([x, np.cross(z, x), z], axis=1)
-    pose = np.zeros(26)
-    pose[3:6] = matrix_to_rotvec(rot)
-    pose[0:3] = centre - rot @ np.array([0.05, 0.0, 0.0])
-    pose[6:] = fingers
-    return pose
 
 
 def frontal_frame(rig, hand, scene, distance_m: float, posture: str = "spread", rng: int = 3):
