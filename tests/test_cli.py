@@ -49,6 +49,12 @@ def test_agent_bad_sources_and_rig_errors(tmp_path):
     assert res.returncode == 2 and str(bad_rig) in res.stderr and "fx" in res.stderr
 
 
+def test_agent_rejects_a_missing_ring_classifier(tmp_path):
+    res = _run("services.camera_agent.agent", "--id", "cam0", "--source", "sim",
+               "--ring-classifier", str(tmp_path / "model.yml.gz"))
+    assert res.returncode == 2 and "model.yml.gz" in res.stderr
+
+
 def test_fusion_and_eval_reject_bad_files(tmp_path):
     res = _run("services.fusion.service", "--rig", str(tmp_path / "nope.toml"))
     assert res.returncode == 2 and "nope.toml" in res.stderr

@@ -220,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the shipped two-camera sim rig")
     p.add_argument("--hand", type=Path, default=None,
                    help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--ring-classifier", type=Path, default=None,
+                   help="fingertip ring classifier (from `handtrack-calibrate glove`; default: the shipped "
+                        "model, trained on the simulated glove)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate for sim, folders and files (30)")
     p.add_argument("--seed", type=int, default=0,
                    help="sim: seed of the glove motion; every agent of a rig must use the same (0)")
@@ -284,9 +287,10 @@ def main(argv: list[str] | None = None) -> int:
             from services.camera_agent.features import FeatureExtractor
             from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
 
-            extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
+            extractor = FeatureExtractor(hand, RingClassifier.load(args.ring_classifier
+                                                                   or default_classifier_path()))
         zconf = zenoh_config_from_args(args)
-    except (ConfigError, SourceError, ValueError) as exc:
+    except (ConfigError, SourceError, ValueError, OSError) as exc:
         print(f"camera-agent: error: {exc}", file=sys.stderr)
         return 2
     publish_reference = args.reference if args.reference is not None else (
