@@ -119,9 +119,17 @@ def cmd_intrinsics(args) -> int:
                   for v in tqdm(views, desc="render board", unit="img")]
         _save_images(args.save_images, images)
         names, dets, size = detect_all(images, spec)
+    elif args.live:
+        from common.transport import zenoh_config_from_args
+        from services.calibrate.live import collect_live_views
+
+        images = collect_live_views(zenoh_config_from_args(args), args.rig_name, args.id, spec, args.views,
+                                    min_corners=args.min_corners, timeout_s=args.timeout_s)
+        _save_images(args.save_images, images)
+        names, dets, size = detect_all(images, spec)
     else:
         if args.images is None:
-            raise CalibrationError("give --images DIR (or --sim)")
+            raise CalibrationError("give --images DIR, --live or --sim")
         names, dets, size = detect_all(list_images(args.images), spec)
     if args.size is not None and tuple(args.size) != tuple(size):
         raise CalibrationError(f"--size {args.size[0]}x{args.size[1]} but the images are {size[0]}x{size[1]}")
@@ -245,17 +253,22 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--size", type=_size, help="expected image size WIDTHxHEIGHT")
     pi.add_argument("--out", type=Path, required=True, help="rig file to write (updated if it exists)")
     pi.add_argument("--rig", type=Path, help="rig file to start from if --out does not exist")
-    pi.add_argument("--rig-name", default="default")
     pi.add_argument("--min-corners", type=int, default=8)
     pi.add_argument("--reject-k", type=float, default=3.0, help="reject views with error > k x median")
     pi.add_argument("--dist-coeffs", type=int, default=5, choices=(4, 5, 8))
     pi.add_argument("--sim", action="store_true",
                     help="render views of the board from the sim rig camera --id")
     pi.add_argument("--sim-rig", type=Path, help="rig to render from (default: the shipped sim rig)")
-    pi.add_argument("--views", type=int, default=40, help="--sim: number of views")
+    pi.add_argument("--live", action="store_true",
+                    help="collect board views from camera --id's frame stream (a running camera-agent)")
+    pi.add_argument("--timeout-s", type=float, default=120.0, help="--live: give up after this long (120)")
+    pi.add_argument("--views", type=int, default=40, help="--sim / --live: number of views")
     pi.add_argument("--seed", type=int, default=0)
-    pi.add_argument("--save-images", type=Path, help="--sim: also write the rendered views here")
+    pi.add_argument("--save-images", type=Path, help="--sim / --live: also write the views here")
     _add_board_args(pi)
+    from common.transport import add_zenoh_args
+
+    add_zenoh_args(pi)  # --live; also gives --rig-name (the rig's name, in the file too)
     pi.set_defaults(func=cmd_intrinsics)
 
     pe = sub.add_parser("extrinsics", help="camera poses from synchronized ChArUco views")
