@@ -232,7 +232,26 @@ def cmd_glove(args) -> int:
         raise CalibrationError("--frames must be >= 1")
     t0 = time.perf_counter()
     hand = load_hand_model(args.hand)
-    clf = RingClassifier.train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
+    if args.images is not None or args.labels is not None:
+        from services.calibrate.glove import read_ring_labels, training_data_from_labels
+
+        if args.images is None or args.labels is None:
+            raise CalibrationError("give both --images DIR and --labels FILE "
+                                   "(or neither, to train on renders)")
+        if args.out is None:
+            raise CalibrationError("--out FILE is required when training on your own frames")
+        X, y, stats = training_data_from_labels(hand, args.images, read_ring_labels(args.labels),
+                                                match_px=args.match_px)
+        print(f"glove frames: {stats}")
+        if stats["rings_matched"] < 0.8 * stats["rings_labelled"]:
+            raise CalibrationError(f"only {stats['rings_matched']} of {stats['rings_labelled']} labelled "
+                                   f"rings were found as blobs within {args.match_px} px: check the labels")
+        clf = RingClassifier().train(X, y)
+        counts = np.bincount(y, minlength=6)
+        clf.info = {"source": f"{args.images} with {args.labels}",
+                    "class_counts": ",".join(str(int(c)) for c in counts)}
+    else:
+        clf = RingClassifier.train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
     out = args.out or default_classifier_path()
     clf.save(out)
     print(f"glove colours: trained in {time.perf_counter() - t0:.0f} s, samples per class "
@@ -292,7 +311,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(ph)
     ph.set_defaults(func=cmd_hand)
 
-    pg = sub.add_parser("glove", help="train the glove-colour (fingertip ring) classifier on renders")
+    pg = sub.add_parser("glove", help="train the fingertip ring classifier: on renders of the sim glove, "
+                        "or on your frames with --images DIR --labels FILE")
+    pg.add_argument("--images", type=Path, help="folder of frames of the real glove")
+    pg.add_argument("--labels", type=Path,
+                    help='JSON {"frame.png": [[x_px, y_px, finger 0..4], ...]}: the rings visible in '
+                         'each frame')
+    pg.add_argument("--match-px", type=float, default=4.0, help="blob-to-label distance (4 px)")
     pg.add_argument("--seed", type=int, default=101)
     pg.add_argument("--frames", type=int, default=600)
     pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
