@@ -53,6 +53,9 @@ def test_agent_rejects_a_missing_ring_classifier(tmp_path):
     res = _run("services.camera_agent.agent", "--id", "cam0", "--source", "sim",
                "--ring-classifier", str(tmp_path / "model.yml.gz"))
     assert res.returncode == 2 and "model.yml.gz" in res.stderr
+    res = _run("services.camera_agent.agent", "--id", "cam0", "--source", "sim",
+               "--glove-colour", str(tmp_path / "glove.json"))
+    assert res.returncode == 2 and "glove.json" in res.stderr
 
 
 def test_fusion_and_eval_reject_bad_files(tmp_path):

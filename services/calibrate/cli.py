@@ -259,6 +259,34 @@ def cmd_glove(args) -> int:
     return 0
 
 
+def cmd_glove_colour(args) -> int:
+    from services.calibrate.glove_colour import learn_glove_colour, save_glove_colour, sim_glove_frames
+
+    if args.sim:
+        images, masks = sim_glove_frames(args.seed, args.frames)
+        source = f"simulated glove, seed {args.seed}, {args.frames} frames per camera"
+    else:
+        if args.images is None or args.masks is None:
+            raise CalibrationError("give --images DIR and --masks DIR (same file names; white = glove), "
+                                   "or --sim")
+        paths = list_images(args.images)
+        images, masks = [], []
+        for p in paths:
+            m = args.masks / p.name
+            if not m.exists():
+                raise CalibrationError(f"no glove mask {m} for image {p}")
+            images.append(read_image(p))
+            masks.append(cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 127)
+        source = f"{args.images} with masks {args.masks}"
+    model = learn_glove_colour(images, masks, source)
+    save_glove_colour(model, args.out)
+    print(f"glove colour from {model['pixels']} glove pixels in {len(images)} frames:")
+    print(f"  tight HSV range  {model['tight_hsv'][0]} .. {model['tight_hsv'][1]}")
+    print(f"  coarse HSV range {model['coarse_hsv'][0]} .. {model['coarse_hsv'][1]}")
+    print(f"wrote {args.out} (camera-agent --glove-colour {args.out})")
+    return 0
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -323,6 +351,17 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
     pg.add_argument("--out", type=Path, help="model file (default: the shipped model)")
     pg.set_defaults(func=cmd_glove)
+
+    pc = sub.add_parser("glove-colour", help="the glove's colour histogram and segmentation ranges, from "
+                        "frames with glove masks (or the simulated glove)")
+    pc.add_argument("--images", type=Path, help="folder of frames")
+    pc.add_argument("--masks", type=Path,
+                    help="folder of glove masks with the frames' file names (white = glove)")
+    pc.add_argument("--sim", action="store_true", help="learn from renders of the simulated glove")
+    pc.add_argument("--seed", type=int, default=101)
+    pc.add_argument("--frames", type=int, default=60)
+    pc.add_argument("--out", type=Path, required=True, help="glove colour file (JSON) to write")
+    pc.set_defaults(func=cmd_glove_colour)
     return p
 
 

@@ -223,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ring-classifier", type=Path, default=None,
                    help="fingertip ring classifier (from `handtrack-calibrate glove`; default: the shipped "
                         "model, trained on the simulated glove)")
+    p.add_argument("--glove-colour", type=Path, default=None,
+                   help="glove colour model (from `handtrack-calibrate glove-colour`; default: the "
+                        "simulated glove's ranges)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate for sim, folders and files (30)")
     p.add_argument("--seed", type=int, default=0,
                    help="sim: seed of the glove motion; every agent of a rig must use the same (0)")
@@ -287,8 +290,14 @@ def main(argv: list[str] | None = None) -> int:
             from services.camera_agent.features import FeatureExtractor
             from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
 
+            config = None
+            if args.glove_colour is not None:
+                from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+                from services.camera_agent.features import FeatureConfig
+
+                config = feature_config_with(FeatureConfig(), load_glove_colour(args.glove_colour))
             extractor = FeatureExtractor(hand, RingClassifier.load(args.ring_classifier
-                                                                   or default_classifier_path()))
+                                                                   or default_classifier_path()), config)
         zconf = zenoh_config_from_args(args)
     except (ConfigError, SourceError, ValueError, OSError) as exc:
         print(f"camera-agent: error: {exc}", file=sys.stderr)
