@@ -84,6 +84,16 @@ class HandModel:
         return self.ring_fraction * self.link_lengths_m[:, 2]
 
     @property
+    def palm_box_root(self) -> tuple[np.ndarray, np.ndarray]:
+        """Palm box in the root frame, (lo (3,), hi (3,)): x from the wrist (0) to the palm
+        length, y centred on the four MCP bases, z within +- half the thickness."""
+        base_y = self.base2root[1:, 1, 3]
+        yc = 0.5 * (float(base_y.min()) + float(base_y.max()))
+        lo = np.array([0.0, yc - self.palm_width_m / 2, -self.palm_thickness_m / 2])
+        hi = np.array([self.palm_length_m, yc + self.palm_width_m / 2, self.palm_thickness_m / 2])
+        return lo, hi
+
+    @property
     def dof_limits_rad(self) -> np.ndarray:
         """(20, 2) limits of the finger DOF in pose-vector order."""
         return self.limits_rad.reshape(20, 2)

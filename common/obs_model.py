@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from common.camera import CameraModel
+from common.geometry import invert_transform
 from common.hand_model import HandModel
 from common.kinematics import N_POINTS, POINT_RING, chain_points
 from common.observation import CameraObservation
@@ -46,6 +47,7 @@ class ObsModelConfig:
     tip_sigma_px: float = 3.0
     tip_q: float = 0.2  # fingertip feature missed or occluded
     tip_lambda_per_px2: float = 2e-4  # clutter density of fingertip features
+    occlusion_aware_tip: bool = True  # eq 12's q applies only to rings the hypothesis shows
     prediction_sigma_rad: float = 0.08  # at zero extrapolation period
     prediction_sigma_rate_rad_per_s: float = 1.5
     weight_edge: float = 1.0
@@ -132,6 +134,18 @@ class CameraEvidence:
         return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]))
 
 
+def _behind_palm(root2cam: np.ndarray, points_root: np.ndarray, hand: HandModel) -> np.ndarray:
+    """(H,) True where the line of sight from the camera to a point crosses the palm box."""
+    lo, hi = hand.palm_box_root
+    c = invert_transform(root2cam)[:3, 3]
+    d = points_root - c  # (H, 3), the point at t = 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - c) / d, (hi - c) / d
+    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    return (t_near < t_far) & (t_far > 0.0) & (t_near < 1.0 - 1e-6)
+
+
 def _bordered(image: np.ndarray) -> np.ndarray:
     """A one-pixel False border: lookups clip into it instead of testing bounds."""
     out = np.zeros((image.shape[0] + 2, image.shape[1] + 2), dtype=bool)
@@ -189,6 +203,12 @@ class ObservationModel:
             s = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=1)
             s = np.where(np.isfinite(s), s, 0.0)
             out["tip"] = np.log1p(s / (2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2))
+        if cfg.occlusion_aware_tip:
+            # A ring the hypothesis shows to the camera is missed with probability q; one it
+            # hides behind the palm (or puts outside the image) explains a missing feature.
+            shown = ev.cam.in_image(ring_px) & ~_behind_palm(ev.root2cam, pts_root[:, POINT_RING],
+                                                             self.hand)
+            out["tip"] = out.get("tip", 0.0) + np.where(shown, np.log(cfg.tip_q), 0.0)
         if not sampled:
             return out
         # The link axis samples and the two outline points at +- the projected radius.

@@ -52,7 +52,8 @@ def scene(hand, cam):
 
 @pytest.fixture(scope="module")
 def model(hand) -> ObservationModel:
-    return ObservationModel(hand)
+    """The terms exactly as eq 12 writes them (the occlusion-aware miss term off; tested below)."""
+    return ObservationModel(hand, ObsModelConfig(occlusion_aware_tip=False))
 
 
 def ring_px(model, cam, root2cam, finger, angles):
@@ -452,3 +453,36 @@ def test_score_is_vectorised_and_equals_row_by_row(hand, cam, scene):
     heavy = ObservationModel(hand, ObsModelConfig().replace(weight_tip=3.0), prior=model.prior)
     t3, terms3 = heavy.score(finger, angles, evidence, pred)
     assert np.allclose(t3 - total, 2.0 * terms3["tip"])
+
+
+def test_occlusion_aware_tip_term_penalises_a_shown_ring_that_was_not_detected(hand, cam, scene):
+    root2cam, truth = scene
+    aware = ObservationModel(hand)  # the default
+    assert aware.config.occlusion_aware_tip
+    finger = np.array([INDEX, INDEX])
+    shown = truth[INDEX].copy()
+    curled = np.array([0.0, 1.5, 1.7, 1.1])  # the ring curls in towards the palm
+    obs = CameraEvidence.build(cam, root2cam, tip_obs(cam, [], []))
+    _, terms = aware.score(finger, np.stack([shown, curled]), [obs])
+    pts = aware.finger_points(finger, np.stack([shown, curled]))
+    from common.obs_model import _behind_palm
+
+    hidden = _behind_palm(root2cam, pts[:, 4], hand)
+    # No feature detected: a hypothesis that shows its ring pays log q, a hidden ring pays nothing.
+    expected = np.where(hidden, 0.0, np.log(aware.config.tip_q))
+    assert np.allclose(terms["tip"], expected)
+    assert not hidden[0]
+
+
+def test_behind_palm_line_of_sight(hand, cam, scene):
+    from common.geometry import invert_transform
+    from common.obs_model import _behind_palm
+
+    root2cam, _ = scene
+    lo, hi = hand.palm_box_root
+    centre = (lo + hi) / 2
+    cam_root = invert_transform(root2cam)[:3, 3]
+    behind = centre + 0.5 * (centre - cam_root)  # beyond the palm, on the camera's line of sight
+    in_front = centre + 0.5 * (cam_root - centre)  # between the camera and the palm
+    beside = centre + np.array([0.0, 0.2, 0.0])
+    assert _behind_palm(root2cam, np.stack([behind, in_front, beside]), hand).tolist() == [True, False, False]

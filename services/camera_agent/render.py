@@ -247,15 +247,8 @@ class Scene:
 
 
 def palm_box_root(hand: HandModel) -> tuple[np.ndarray, np.ndarray]:
-    """Palm box in the root frame: (lo (3,), hi (3,)) corners.
-
-    x from the wrist (0) to palm_length; y centred on the range of the four MCP bases;
-    z within +-thickness / 2 (the palm markers of the default hand lie on its faces)."""
-    base_y = hand.base2root[1:, 1, 3]
-    yc = 0.5 * (float(base_y.min()) + float(base_y.max()))
-    lo = np.array([0.0, yc - hand.palm_width_m / 2, -hand.palm_thickness_m / 2])
-    hi = np.array([hand.palm_length_m, yc + hand.palm_width_m / 2, hand.palm_thickness_m / 2])
-    return lo, hi
+    """Palm box in the root frame: (lo (3,), hi (3,)) corners (see HandModel.palm_box_root)."""
+    return hand.palm_box_root
 
 
 def _box_faces(lo: np.ndarray, hi: np.ndarray):
