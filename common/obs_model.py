@@ -47,7 +47,9 @@ class ObsModelConfig:
     tip_sigma_px: float = 3.0
     tip_q: float = 0.2  # fingertip feature missed or occluded
     tip_lambda_per_px2: float = 2e-4  # clutter density of fingertip features
-    occlusion_aware_tip: bool = True  # eq 12's q applies only to rings the hypothesis shows
+    # eq 12's q only for rings a hypothesis shows: type2 worst-DOF RMSE 0.270 -> 0.255 rad on the
+    # default sequence, but +1 ms per frame set, which the latency budget cannot spare yet.
+    occlusion_aware_tip: bool = False
     prediction_sigma_rad: float = 0.08  # at zero extrapolation period
     prediction_sigma_rate_rad_per_s: float = 1.5
     weight_edge: float = 1.0

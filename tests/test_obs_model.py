@@ -457,8 +457,7 @@ def test_score_is_vectorised_and_equals_row_by_row(hand, cam, scene):
 
 def test_occlusion_aware_tip_term_penalises_a_shown_ring_that_was_not_detected(hand, cam, scene):
     root2cam, truth = scene
-    aware = ObservationModel(hand)  # the default
-    assert aware.config.occlusion_aware_tip
+    aware = ObservationModel(hand, ObsModelConfig(occlusion_aware_tip=True))
     finger = np.array([INDEX, INDEX])
     shown = truth[INDEX].copy()
     curled = np.array([0.0, 1.5, 1.7, 1.1])  # the ring curls in towards the palm
