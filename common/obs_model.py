@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -64,25 +65,64 @@ class ObsModelConfig:
 
 @dataclass(frozen=True)
 class PosturePrior:
-    """Canonical posture prior (paper III-A-4): one Gaussian per finger over its 4 DOF."""
+    """Canonical posture prior (paper III-A-4): one Gaussian per finger over its 4 DOF, and
+    (from version 2 files) the joint Gaussian over all 20 finger DOF.
+
+    The joint Gaussian carries the coupling between fingers (the ring finger curls with the
+    middle and little fingers): `conditional(fingers)` gives each finger's Gaussian given the
+    other four fingers' angles, which settles a finger that no camera sees."""
 
     mean_rad: np.ndarray  # (5, 4)
     precision: np.ndarray  # (5, 4, 4) inverse covariance
     log_norm: np.ndarray  # (5,)
     source: str = ""
+    joint_cov: np.ndarray | None = None  # (20, 20) covariance of all finger DOF, floor included
 
     @staticmethod
     def fit(finger_angles_rad: np.ndarray, source: str = "", floor_rad: float = 0.02) -> PosturePrior:
         """Fit on (N, 20) or (N, 5, 4) postures; `floor_rad` keeps every variance above floor^2."""
-        a = np.asarray(finger_angles_rad, dtype=float).reshape(-1, 5, 4)
+        a = np.asarray(finger_angles_rad, dtype=float).reshape(-1, 20)
         if len(a) < 10:
             raise ValueError(f"posture prior needs at least 10 postures, got {len(a)}")
-        mean = a.mean(axis=0)
-        d = a - mean
-        cov = np.einsum("nfi,nfj->fij", d, d) / (len(a) - 1) + floor_rad**2 * np.eye(4)
-        precision = np.linalg.inv(cov)
+        joint = np.cov(a, rowvar=False) + floor_rad**2 * np.eye(20)
+        return PosturePrior._from_joint(a.mean(axis=0), joint, source)
+
+    @staticmethod
+    def _from_joint(mean20: np.ndarray, joint_cov: np.ndarray, source: str) -> PosturePrior:
+        cov = np.stack([joint_cov[4 * f:4 * f + 4, 4 * f:4 * f + 4] for f in range(5)])
         log_norm = -0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(cov)[1])
-        return PosturePrior(mean, precision, log_norm, source)
+        return PosturePrior(mean20.reshape(5, 4), np.linalg.inv(cov), log_norm, source, joint_cov)
+
+    @cached_property
+    def _conditional_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per finger: the other fingers' DOF (5, 16), the gain (5, 4, 16) on their deviation
+        from the mean, the conditional precision (5, 4, 4) and log normaliser (5,)."""
+        C = self.joint_cov
+        rests, gains, precisions, log_norms = [], [], [], []
+        for f in range(5):
+            own = np.arange(4 * f, 4 * f + 4)
+            rest = np.setdiff1d(np.arange(20), own)
+            gain = np.linalg.solve(C[np.ix_(rest, rest)], C[np.ix_(rest, own)]).T  # (4, 16)
+            cov = C[np.ix_(own, own)] - gain @ C[np.ix_(rest, own)]
+            rests.append(rest)
+            gains.append(gain)
+            precisions.append(np.linalg.inv(cov))
+            log_norms.append(-0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(cov)[1]))
+        return np.stack(rests), np.stack(gains), np.stack(precisions), np.array(log_norms)
+
+    @property
+    def has_joint(self) -> bool:
+        return self.joint_cov is not None
+
+    def conditional(self, fingers_rad: np.ndarray) -> PosturePrior:
+        """Each finger's Gaussian given the other fingers at `fingers_rad` (5, 4): a per-finger
+        prior (without a joint part). Needs the joint covariance."""
+        if self.joint_cov is None:
+            raise ValueError("this posture prior has no joint covariance (a version 1 file); refit it")
+        rest, gain, precision, log_norm = self._conditional_terms
+        dev = (np.asarray(fingers_rad, float) - self.mean_rad).reshape(20)
+        mean = self.mean_rad + np.einsum("fij,fj->fi", gain, dev[rest])
+        return PosturePrior(mean, precision, log_norm, self.source)
 
     def log_prob(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """Per-row log density: finger (H,) int, angles (H, 4) -> (H,)."""
@@ -90,10 +130,12 @@ class PosturePrior:
         return self.log_norm[finger] - 0.5 * np.einsum("hi,hij,hj->h", d, self.precision[finger], d)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps({
-            "kind": "handtrack.posture_prior", "version": 1, "source": self.source,
-            "mean_rad": self.mean_rad.tolist(), "precision": self.precision.tolist(),
-            "log_norm": self.log_norm.tolist()}, indent=1))
+        data = {"kind": "handtrack.posture_prior", "version": 2 if self.has_joint else 1,
+                "source": self.source, "mean_rad": self.mean_rad.tolist(),
+                "precision": self.precision.tolist(), "log_norm": self.log_norm.tolist()}
+        if self.has_joint:
+            data["joint_cov_rad2"] = self.joint_cov.tolist()
+        Path(path).write_text(json.dumps(data, indent=1))
 
     @staticmethod
     def load(path: str | Path) -> PosturePrior:
@@ -101,9 +143,16 @@ class PosturePrior:
             data = json.loads(Path(path).read_text())
             if not isinstance(data, dict) or data.get("kind") != "handtrack.posture_prior":
                 raise ValueError("not a handtrack posture prior file")
+            if data.get("version", 1) not in (1, 2):
+                raise ValueError(f"unknown version {data.get('version')!r} (this build reads 1 and 2)")
             prior = PosturePrior(np.asarray(data["mean_rad"], float).reshape(5, 4),
                                  np.asarray(data["precision"], float).reshape(5, 4, 4),
                                  np.asarray(data["log_norm"], float).reshape(5), data.get("source", ""))
+            if "joint_cov_rad2" in data:
+                joint = np.asarray(data["joint_cov_rad2"], float).reshape(20, 20)
+                if not np.allclose(joint, joint.T) or np.any(np.linalg.eigvalsh(joint) <= 0):
+                    raise ValueError("joint_cov_rad2 is not a covariance (symmetric, positive definite)")
+                prior = PosturePrior(prior.mean_rad, prior.precision, prior.log_norm, prior.source, joint)
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"{path}: cannot read posture prior ({exc})") from None
         return prior
@@ -235,8 +284,10 @@ class ObservationModel:
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
-              prediction: Prediction | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Total log-score (H,) of finger hypotheses on all cameras, and the per-term sums."""
+              prediction: Prediction | None = None, prior: PosturePrior | None = None
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Total log-score (H,) of finger hypotheses on all cameras, and the per-term sums.
+        `prior` replaces the model's posture prior for this call (e.g. a conditional one)."""
         cfg = self.config
         finger = np.asarray(finger, dtype=np.int64)
         angles_rad = np.asarray(angles_rad, dtype=float)
@@ -251,8 +302,9 @@ class ObservationModel:
             d2 = np.sum((angles_rad[None] - mu) ** 2, axis=-1) / sigma[:, None] ** 2
             logn = -0.5 * d2 - 4 * np.log(sigma[:, None])
             terms["prediction"] = np.logaddexp.reduce(logn, axis=0) - np.log(len(sigma))
-        if self.prior is not None:
-            terms["prior"] = self.prior.log_prob(finger, angles_rad)
+        prior = prior or self.prior
+        if prior is not None:
+            terms["prior"] = prior.log_prob(finger, angles_rad)
         weights = {"edge": cfg.weight_edge, "silhouette": cfg.weight_silhouette, "tip": cfg.weight_tip,
                    "prediction": cfg.weight_prediction, "prior": cfg.weight_prior}
         total = np.zeros(len(finger))

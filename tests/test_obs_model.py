@@ -363,6 +363,58 @@ def test_posture_prior_save_load_round_trip(tmp_path):
     assert np.array_equal(PosturePrior.load(str(path)).mean_rad, prior.mean_rad)
 
 
+def test_posture_prior_conditional_is_the_gaussian_regression_on_the_other_fingers():
+    rng = np.random.default_rng(5)
+    n = 4000
+    base = rng.normal(0.5, 0.4, (n, 1))  # one shared curl drives every finger
+    x = base[:, :, None] * np.linspace(0.6, 1.4, 4)[None, None] + rng.normal(0, 0.05, (n, 5, 4))
+    prior = PosturePrior.fit(x.reshape(n, 20), floor_rad=0.02)
+    assert prior.has_joint and prior.joint_cov.shape == (20, 20)
+    # The per-finger Gaussians are the joint's diagonal blocks.
+    for f in range(5):
+        block = prior.joint_cov[4 * f:4 * f + 4, 4 * f:4 * f + 4]
+        assert np.allclose(np.linalg.inv(prior.precision[f]), block)
+    now = prior.mean_rad + 0.3  # every finger curled 0.3 rad past the mean
+    cond = prior.conditional(now)
+    assert not cond.has_joint
+    C, mu = prior.joint_cov, prior.mean_rad.reshape(20)
+    own, rest = np.arange(12, 16), np.r_[0:12, 16:20]
+    dev_rest = now.reshape(20)[rest] - mu[rest]
+    expected = mu[own] + C[np.ix_(own, rest)] @ np.linalg.solve(C[np.ix_(rest, rest)], dev_rest)
+    assert np.allclose(cond.mean_rad[3], expected)
+    # The others move the hidden finger with them, and pin it down far tighter than its own prior.
+    assert np.all(cond.mean_rad - prior.mean_rad > 0.15)
+    assert np.all(np.linalg.det(cond.precision) > 100 * np.linalg.det(prior.precision))
+    f = np.arange(5)
+    assert np.all(cond.log_prob(f, cond.mean_rad) > cond.log_prob(f, prior.mean_rad))
+
+
+def test_posture_prior_joint_part_survives_save_and_load(tmp_path):
+    _, _, x = gaussian_samples(np.random.default_rng(3), n=500)
+    prior = PosturePrior.fit(x)
+    path = tmp_path / "prior.json"
+    prior.save(path)
+    assert json.loads(path.read_text())["version"] == 2
+    back = PosturePrior.load(path)
+    assert np.array_equal(back.joint_cov, prior.joint_cov)
+    now = prior.mean_rad - 0.1
+    assert np.allclose(back.conditional(now).mean_rad, prior.conditional(now).mean_rad)
+    # A version 1 file (per-finger Gaussians only) loads and says what it lacks.
+    v1 = PosturePrior(prior.mean_rad, prior.precision, prior.log_norm, "v1")
+    v1.save(path)
+    assert json.loads(path.read_text())["version"] == 1
+    old = PosturePrior.load(path)
+    assert not old.has_joint
+    with pytest.raises(ValueError, match="no joint covariance"):
+        old.conditional(now)
+    # A joint covariance that is no covariance is refused with the file's name.
+    data = json.loads(json.dumps({**json.loads(path.read_text()), "version": 2,
+                                  "joint_cov_rad2": (-np.eye(20)).tolist()}))
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="prior.json.*positive definite"):
+        PosturePrior.load(path)
+
+
 @pytest.mark.parametrize("text", ["{not json", json.dumps({"kind": "something else"}),
                                   json.dumps({"kind": "handtrack.posture_prior", "mean_rad": [1, 2]}),
                                   json.dumps({"kind": "handtrack.posture_prior", "version": 1,
@@ -386,6 +438,7 @@ def test_default_prior_loads_and_is_not_fitted_on_the_evaluation_seed(hand):
     assert prior.mean_rad.shape == (5, 4)
     assert prior.source
     assert not re.search(r"seed\s*7(?!\d)", prior.source), prior.source
+    assert prior.has_joint  # the tracker's coupled refinement needs it
     # A plausible posture prior: symmetric positive-definite precisions, means inside the limits.
     assert np.allclose(prior.precision, np.swapaxes(prior.precision, 1, 2))
     assert np.all(np.linalg.eigvalsh(prior.precision) > 0)

@@ -230,3 +230,26 @@ def test_type1_reference_camera_option(hand, model, seq, rig):
     assert r.frame_id == "cam1"
     truth = pose_in_frame(seq.poses_world[4][None], rig.cameras["cam1"].world2cam)[0]
     assert np.linalg.norm(r.pose[0:3] - truth[0:3]) < 0.01
+
+
+def _without_finger(obs: CameraObservation, finger: int) -> CameraObservation:
+    keep = np.argmax(obs.tip_probs, axis=1) != finger
+    return dataclasses.replace(obs, tip_centers_px=obs.tip_centers_px[keep], tip_probs=obs.tip_probs[keep],
+                               tip_areas_px=obs.tip_areas_px[keep])
+
+
+def test_a_finger_no_camera_sees_follows_the_others_through_the_joint_prior(hand, model, seq, rig):
+    # The sequence goes from the open hand to "victory": ring and little curl together.
+    little = 4
+    assert GloveMotion(hand, seed=SEED).posture_name(int(seq.t_ns[-1])) == "victory"
+    assert model.prior.has_joint
+    obs = {c: [_without_finger(o, little) for o in seq.obs[c]] for c in seq.obs}
+
+    def little_error(**cfg):
+        e = errors(run(hand, model, seq, dict(rig.cameras), Mode.TYPE2, obs=obs, **cfg), seq, rig,
+                   range(30, N_FRAMES))
+        return np.median([v["median_abs_rad"] for k, v in e["per_dof"].items() if k.startswith("little")])
+
+    coupled, alone = little_error(), little_error(coupled_prior=False)
+    assert coupled < 0.3
+    assert coupled < 0.5 * alone  # alone, the hidden finger stays open (the last posture)

@@ -68,8 +68,10 @@ class TrackerConfig:
     ray_step_m: float = 0.002  # reachable-segment sampling step
     min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
-    refine_rounds: int = 1  # local coordinate search rounds around each finger's best (2: +4 ms, same error)
+    refine_rounds: int = 2  # local coordinate search rounds around each finger's best
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
+    # Refine with each finger's prior conditioned on the other fingers (needs a joint prior).
+    coupled_prior: bool = True
     # Every hypothesis is scored on every camera by the cheap terms (end effector, prediction,
     # prior); the image terms then score the best 16 per finger (measured: 1.5 ms less per
     # frame set, median error 0.0419 -> 0.0427 rad on rendered type2). 0 scores all fully.
@@ -111,6 +113,7 @@ class Tracker:
         # Last two measured roots per frame ("world" or a camera id), for the root prior.
         self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._local_cams: dict[str, CameraModel] = {}
+        self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -189,21 +192,36 @@ class Tracker:
         _, postures, periods = self.fingers.extrapolations(t_ns)
         return Prediction(postures.reshape(-1, 5, 4), np.asarray(periods, float))
 
-    def _refine(self, best: np.ndarray, score: np.ndarray, evidence, prediction
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Coordinate search around each finger's best posture, all fingers in one batch."""
+    def _refine(self, best: np.ndarray, score: np.ndarray, evidence, prediction, unseen: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Coordinate search around each finger's best posture, all fingers in one batch.
+
+        With a joint posture prior, each round scores every finger with its prior conditioned
+        on the other fingers' current angles, and the `unseen` fingers (no fingertip feature
+        in any camera) also try that conditional mean: a hidden finger follows the fingers it
+        moves with. Seen fingers do not jump to it (measured: with one camera a wrong finger
+        then pulled a right one to the depth-ambiguous curled solution)."""
         angles = best.copy()
         lim = self.hand.limits_rad
+        prior = self.model.prior
+        scored = 0
+        coupled = self.config.coupled_prior and prior is not None and prior.has_joint
         for step in self.config.refine_steps_rad[: self.config.refine_rounds]:
-            offsets = np.concatenate([np.zeros((1, 4)), step * np.eye(4), -step * np.eye(4)])  # (9, 4)
-            cand = np.clip(angles[:, None, :] + offsets[None], lim[:, None, :, 0], lim[:, None, :, 1])
-            finger = np.repeat(np.arange(5), len(offsets))
-            total, _ = self.model.score(finger, cand.reshape(-1, 4), evidence, prediction)
-            total = total.reshape(5, len(offsets))
+            cond = prior.conditional(angles) if coupled else None
+            cand = angles[:, None, :] + step * self._refine_offsets[None]  # (5, 9, 4)
+            if cond is not None:  # the conditional mean for unseen fingers (seen: the current angles)
+                jump = np.where(unseen[:, None], cond.mean_rad, angles)
+                cand = np.concatenate([cand, jump[:, None]], axis=1)
+            cand = np.clip(cand, lim[:, None, :, 0], lim[:, None, :, 1])
+            n = cand.shape[1]
+            scored += 5 * n
+            total, _ = self.model.score(np.repeat(np.arange(5), n), cand.reshape(-1, 4), evidence,
+                                        prediction, prior=cond)
+            total = total.reshape(5, n)
             pick = np.argmax(total, axis=1)
             angles = cand[np.arange(5), pick]
             score = total[np.arange(5), pick]
-        return angles, score
+        return angles, score, scored
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
              cameras: dict[str, CameraModel]) -> TrackResult:
@@ -279,7 +297,10 @@ class Tracker:
         timings["score_ms"] = (time.perf_counter() - t2) * 1e3
         t3 = time.perf_counter()
         finger_scores = np.where(has, total[np.maximum(best, 0)], 0.0)
-        fingers, finger_scores = self._refine(fingers, finger_scores, evidence, prediction)
+        unseen = np.ones(5, bool)
+        for cid in seen:
+            unseen &= ~np.any(observations[cid].tip_probs >= cfg.min_tip_prob, axis=0)
+        fingers, finger_scores, n_refined = self._refine(fingers, finger_scores, evidence, prediction, unseen)
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
@@ -295,7 +316,6 @@ class Tracker:
         pose[6:] = fingers.reshape(20)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         used = tuple(sorted(cid for cid in root2cam if cid in observations))
-        n_refined = 5 * 9 * min(cfg.refine_rounds, len(cfg.refine_steps_rad))
         return TrackResult(t_ns, pose, frame_id, status, used, len(hyps) + n_refined,
                            float(np.sum(finger_scores)), timings, root2cam)
 
