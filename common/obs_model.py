@@ -204,15 +204,19 @@ def _bordered(image: np.ndarray) -> np.ndarray:
     return out
 
 
-def _lookup(bordered: np.ndarray, origin_xy: tuple[int, int], px: np.ndarray) -> np.ndarray:
-    """Values of a bordered ROI image at pixel positions (..., 2); outside or NaN -> False."""
+def _lookup(bordered: np.ndarray, origin_xy: tuple[int, int], x_px: np.ndarray, y_px: np.ndarray
+            ) -> np.ndarray:
+    """Values of a bordered ROI image at finite pixel positions x, y (same shape); outside
+    the ROI lands on the False border. Rounds half up (floor(x + 0.5))."""
     h, w = bordered.shape
-    with np.errstate(invalid="ignore"):
-        x = np.clip(np.rint(px[..., 0] - (origin_xy[0] - 1)), 0, w - 1)  # NaN stays NaN ...
-        y = np.clip(np.rint(px[..., 1] - (origin_xy[1] - 1)), 0, h - 1)
-    x = np.nan_to_num(x, nan=0.0).astype(np.intp)  # ... and lands on the border
-    y = np.nan_to_num(y, nan=0.0).astype(np.intp)
-    return bordered[y, x]
+    xi = np.clip(x_px - (origin_xy[0] - 1.5), 0.0, w - 0.5).astype(np.intp)
+    yi = np.clip(y_px - (origin_xy[1] - 1.5), 0.0, h - 0.5).astype(np.intp)
+    yi *= w
+    yi += xi
+    return bordered.ravel()[yi]
+
+
+_FAR_PX = 1e6  # where unprojectable points (behind the camera) are put: outside every image
 
 
 @dataclass
@@ -220,6 +224,15 @@ class ObservationModel:
     hand: HandModel
     config: ObsModelConfig = field(default_factory=ObsModelConfig)
     prior: PosturePrior | None = None
+
+    def __post_init__(self):
+        cfg = self.config
+        S = cfg.samples_per_link
+        self._axis_fractions = np.linspace(0.0, 1.0, S + 2)[1:-1]  # interior samples of each link
+        self._edge_offsets_px = np.arange(-cfg.edge_search_px, cfg.edge_search_px + 1, dtype=float)
+        c = 1.0 / (_SQRT_2PI * cfg.edge_sigma_px * cfg.edge_q * cfg.edge_lambda_per_px)
+        self._edge_weights = c * np.exp(-self._edge_offsets_px**2 / (2 * cfg.edge_sigma_px**2))
+        self._sides = np.array([-1.0, 1.0])[:, None, None, None]
 
     def finger_points(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """(H,) finger ids and (H, 4) angles -> (H, 5, 3) chain points in the root frame."""
@@ -232,27 +245,27 @@ class ObservationModel:
         cfg = self.config
         R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
         pts_cam = pts_root @ R.T + t  # (H, 5, 3)
+        n = len(pts_cam)
         out: dict[str, np.ndarray] = {}
         sampled = ev.edges is not None or ev.mask is not None
         S = cfg.samples_per_link
         if sampled:  # one projection for the ring, the link ends and the link axis samples
-            f = np.linspace(0.0, 1.0, S + 2)[1:-1]  # interior fractions
             a, b = pts_cam[:, 0:3], pts_cam[:, 1:4]  # (H, 3 links, 3)
-            axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f[None, None, :, None]  # (H, 3, S, 3)
+            f = self._axis_fractions[:, None]
+            axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f  # (H, 3, S, 3)
             stacked = np.concatenate([pts_cam[:, POINT_RING:POINT_RING + 1], a, b,
-                                      axis_cam.reshape(len(pts_cam), 3 * S, 3)], axis=1)
-            px = ev.cam.project(stacked)
-            ring_px, a_px, b_px = px[:, 0], px[:, 1:4], px[:, 4:7]
-            axis_px = px[:, 7:].reshape(len(pts_cam), 3, S, 2)
+                                      axis_cam.reshape(n, 3 * S, 3)], axis=1)
         else:
-            ring_px = ev.cam.project(pts_cam[:, POINT_RING])  # (H, 2)
+            stacked = pts_cam[:, POINT_RING:POINT_RING + 1]
+        # Points behind the camera (NaN) go far outside the image: no feature, edge or mask there.
+        px = np.clip(np.nan_to_num(ev.cam.project(stacked), nan=-_FAR_PX), -_FAR_PX, _FAR_PX)
+        ring_px = px[:, 0]
         # End effector: eq 12 form over all detected fingertip features.
         obs = ev.obs
         if obs.n_tips:
             d2 = np.sum((ring_px[:, None, :] - obs.tip_centers_px[None]) ** 2, axis=-1)  # (H, n)
             w = obs.tip_probs[:, finger].T  # (H, n)
             s = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=1)
-            s = np.where(np.isfinite(s), s, 0.0)
             out["tip"] = np.log1p(s / (2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2))
         if cfg.occlusion_aware_tip:
             # A ring the hypothesis shows to the camera is missed with probability q; one it
@@ -262,25 +275,28 @@ class ObservationModel:
             out["tip"] = out.get("tip", 0.0) + np.where(shown, np.log(cfg.tip_q), 0.0)
         if not sampled:
             return out
-        # The link axis samples and the two outline points at +- the projected radius.
-        tangent_px = (b_px - a_px)[:, :, None, :]
-        norm = np.linalg.norm(tangent_px, axis=-1, keepdims=True)
-        normal = np.concatenate([-tangent_px[..., 1:2], tangent_px[..., 0:1]], -1) / np.maximum(norm, 1e-9)
-        radius_m = self.hand.link_radii_m[finger][:, :, None]  # (H, 3, 1)
-        radius_px = ev.cam.K[0, 0] * radius_m / np.maximum(axis_cam[..., 2], 1e-6)  # (H, 3, S)
+        # Pixel x and y apart (contiguous): link ends (H, 3), axis samples (H, 3, S).
+        px_x, px_y = np.ascontiguousarray(px[..., 0]), np.ascontiguousarray(px[..., 1])
+        axis_x, axis_y = px_x[:, 7:].reshape(n, 3, S), px_y[:, 7:].reshape(n, 3, S)
         if ev.mask is not None:
-            inside = _lookup(ev.mask, ev.roi_xy, axis_px)  # (H, 3, S)
+            inside = _lookup(ev.mask, ev.roi_xy, axis_x, axis_y)  # (H, 3, S)
             p_in = cfg.silhouette_inside_prob
-            out["silhouette"] = np.sum(np.where(inside, np.log(p_in), np.log(1 - p_in)), axis=(1, 2))
+            log_in, log_out = np.log(p_in), np.log(1 - p_in)
+            out["silhouette"] = log_out * (3 * S) + (log_in - log_out) * np.count_nonzero(inside, axis=(1, 2))
         if ev.edges is not None:
-            k = np.arange(-cfg.edge_search_px, cfg.edge_search_px + 1, dtype=float)  # (K,)
-            gauss = np.exp(-k**2 / (2 * cfg.edge_sigma_px**2))
-            c = 1.0 / (_SQRT_2PI * cfg.edge_sigma_px * cfg.edge_q * cfg.edge_lambda_per_px)
-            side = np.array([-1.0, 1.0])[:, None, None, None, None]
-            outline = axis_px + side * radius_px[..., None] * normal  # (2, H, 3, S, 2)
-            probes = outline[..., None, :] + k[:, None] * normal[..., None, :]  # (2, H, 3, S, K, 2)
-            hit = _lookup(ev.edges, ev.roi_xy, probes)
-            out["edge"] = np.sum(np.log1p(c * (hit * gauss).sum(-1)), axis=(0, 2, 3))
+            # The two outline points at +- the projected radius, probed along the link normal.
+            tx, ty = px_x[:, 4:7] - px_x[:, 1:4], px_y[:, 4:7] - px_y[:, 1:4]  # (H, 3)
+            inv_len = 1.0 / np.maximum(np.sqrt(tx * tx + ty * ty), 1e-9)
+            nx, ny = (-ty * inv_len)[:, :, None], (tx * inv_len)[:, :, None]  # (H, 3, 1)
+            radius_px = ev.cam.K[0, 0] * self.hand.link_radii_m[finger][:, :, None] / np.maximum(
+                axis_cam[..., 2], 1e-6)  # (H, 3, S)
+            k = self._edge_offsets_px  # (K,)
+            side = self._sides  # (2, 1, 1, 1)
+            probe_x = (axis_x + side * (radius_px * nx))[..., None] + k * nx[..., None]  # (2, H, 3, S, K)
+            probe_y = (axis_y + side * (radius_px * ny))[..., None] + k * ny[..., None]
+            hit = _lookup(ev.edges, ev.roi_xy, probe_x, probe_y)
+            found = hit.reshape(-1, len(k)).view(np.uint8) @ self._edge_weights  # c * sum_k gauss(k)
+            out["edge"] = np.log1p(found).reshape(2, n, 3 * S).sum(axis=(0, 2))
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
