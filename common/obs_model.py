@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from common.camera import CameraModel
-from common.geometry import invert_transform
 from common.hand_model import HandModel
 from common.kinematics import N_POINTS, POINT_RING, chain_points
 from common.observation import CameraObservation
@@ -185,15 +184,16 @@ class CameraEvidence:
         return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]))
 
 
-def _behind_palm(root2cam: np.ndarray, points_root: np.ndarray, hand: HandModel) -> np.ndarray:
-    """(H,) True where the line of sight from the camera to a point crosses the palm box."""
+def _behind_palm(cam_centre_root: np.ndarray, points_root: np.ndarray, hand: HandModel) -> np.ndarray:
+    """(C, H) True where the line of sight from camera centre c (C, 3) to a point (H, 3)
+    crosses the palm box (all in the root frame)."""
     lo, hi = hand.palm_box_root
-    c = invert_transform(root2cam)[:3, 3]
-    d = points_root - c  # (H, 3), the point at t = 1
+    c = cam_centre_root[:, None, :]  # (C, 1, 3)
+    d = points_root[None] - c  # (C, H, 3), the point at t = 1
     with np.errstate(divide="ignore", invalid="ignore"):
         t1, t2 = (lo - c) / d, (hi - c) / d
-    t_near = np.nanmax(np.minimum(t1, t2), axis=1)
-    t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+    t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
+    t_far = np.nanmin(np.maximum(t1, t2), axis=-1)
     return (t_near < t_far) & (t_far > 0.0) & (t_near < 1.0 - 1e-6)
 
 
@@ -204,16 +204,78 @@ def _bordered(image: np.ndarray) -> np.ndarray:
     return out
 
 
-def _lookup(bordered: np.ndarray, origin_xy: tuple[int, int], x_px: np.ndarray, y_px: np.ndarray
-            ) -> np.ndarray:
-    """Values of a bordered ROI image at finite pixel positions x, y (same shape); outside
-    the ROI lands on the False border. Rounds half up (floor(x + 0.5))."""
-    h, w = bordered.shape
-    xi = np.clip(x_px - (origin_xy[0] - 1.5), 0.0, w - 0.5).astype(np.intp)
-    yi = np.clip(y_px - (origin_xy[1] - 1.5), 0.0, h - 0.5).astype(np.intp)
-    yi *= w
-    yi += xi
-    return bordered.ravel()[yi]
+def _per_camera(values: np.ndarray, ndim: int) -> np.ndarray:
+    """(C,) -> (C, 1, ..., 1) with `ndim` axes, to broadcast against per-camera arrays."""
+    return values.reshape((-1,) + (1,) * (ndim - 1))
+
+
+@dataclass(frozen=True)
+class _ImageStack:
+    """Several cameras' bordered ROI images in one flat buffer, for one lookup over all."""
+
+    flat: np.ndarray  # (N,) bool
+    offset: np.ndarray  # (C,) int: start of each camera's image
+    width: np.ndarray  # (C,) bordered width
+    height: np.ndarray  # (C,)
+    origin_xy: np.ndarray  # (C, 2): image pixel of the ROI's (0, 0)
+
+    @staticmethod
+    def build(images: list[np.ndarray], origins_xy: list[tuple[int, int]]) -> _ImageStack:
+        sizes = np.array([im.size for im in images])
+        return _ImageStack(np.concatenate([im.ravel() for im in images]), np.cumsum(sizes) - sizes,
+                           np.array([im.shape[1] for im in images]), np.array([im.shape[0] for im in images]),
+                           np.asarray(origins_xy, dtype=float).reshape(-1, 2))
+
+    def lookup(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
+        """Values at finite pixel positions (C, ...); outside a camera's ROI lands on its False
+        border. Rounds half up (floor(x + 0.5))."""
+        nd = x_px.ndim
+        w, h = _per_camera(self.width, nd), _per_camera(self.height, nd)
+        xi = np.clip(x_px - _per_camera(self.origin_xy[:, 0] - 1.5, nd), 0.0, w - 0.5).astype(np.intp)
+        yi = np.clip(y_px - _per_camera(self.origin_xy[:, 1] - 1.5, nd), 0.0, h - 0.5).astype(np.intp)
+        yi *= w
+        yi += xi
+        yi += _per_camera(self.offset, nd)
+        return self.flat[yi]
+
+
+@dataclass(frozen=True)
+class _CameraStack:
+    """Cameras with the same kinds of evidence, stacked (C leading) for one vectorised pass."""
+
+    evidence: tuple[CameraEvidence, ...]
+    R: np.ndarray  # (C, 3, 3) root2cam rotations
+    t: np.ndarray  # (C, 3)
+    cam_centre_root: np.ndarray  # (C, 3)
+    fx: np.ndarray  # (C,)
+    tip_px: np.ndarray  # (C, T, 2), padded far outside the image
+    tip_probs: np.ndarray  # (C, T, 5), padded with 0
+    edges: _ImageStack | None
+    mask: _ImageStack | None
+
+    @staticmethod
+    def build(evidence: list[CameraEvidence]) -> _CameraStack:
+        T = np.stack([ev.root2cam for ev in evidence])
+        n_tips = max(ev.obs.n_tips for ev in evidence)
+        tip_px = np.full((len(evidence), n_tips, 2), -_FAR_PX)
+        tip_probs = np.zeros((len(evidence), n_tips, 5))
+        for c, ev in enumerate(evidence):
+            tip_px[c, :ev.obs.n_tips] = ev.obs.tip_centers_px
+            tip_probs[c, :ev.obs.n_tips] = ev.obs.tip_probs
+        origins = [ev.roi_xy for ev in evidence]
+        first = evidence[0]
+        edges = None if first.edges is None else _ImageStack.build([ev.edges for ev in evidence], origins)
+        mask = None if first.mask is None else _ImageStack.build([ev.mask for ev in evidence], origins)
+        R = T[:, :3, :3]
+        return _CameraStack(tuple(evidence), R, T[:, :3, 3], -np.einsum("cji,cj->ci", R, T[:, :3, 3]),
+                            np.array([ev.cam.K[0, 0] for ev in evidence]), tip_px, tip_probs, edges, mask)
+
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """(C, ..., 3) camera-frame points -> pixels (C, ..., 2), each by its own camera."""
+        return np.stack([ev.cam.project(p) for ev, p in zip(self.evidence, points_cam, strict=True)])
+
+    def in_image(self, px: np.ndarray) -> np.ndarray:
+        return np.stack([ev.cam.in_image(p) for ev, p in zip(self.evidence, px, strict=True)])
 
 
 _FAR_PX = 1e6  # where unprojectable points (behind the camera) are put: outside every image
@@ -232,7 +294,8 @@ class ObservationModel:
         self._edge_offsets_px = np.arange(-cfg.edge_search_px, cfg.edge_search_px + 1, dtype=float)
         c = 1.0 / (_SQRT_2PI * cfg.edge_sigma_px * cfg.edge_q * cfg.edge_lambda_per_px)
         self._edge_weights = c * np.exp(-self._edge_offsets_px**2 / (2 * cfg.edge_sigma_px**2))
-        self._sides = np.array([-1.0, 1.0])[:, None, None, None]
+        self._sides = np.array([-1.0, 1.0])[None, :, None, None, None]
+        self._stack_cache: list[tuple[tuple[int, ...], list[_CameraStack]]] = []
 
     def finger_points(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """(H,) finger ids and (H, 4) angles -> (H, 5, 3) chain points in the root frame."""
@@ -240,63 +303,83 @@ class ObservationModel:
         return chain_points(angles_rad, h.base2root[finger], h.link_lengths_m[finger],
                             h.ring_offsets_m[finger])
 
+    def _stacks(self, cameras: list[CameraEvidence]) -> list[_CameraStack]:
+        """The cameras grouped by the kinds of evidence they have, stacked; the last few
+        groupings are kept, as one frame set scores the same evidence several times."""
+        key = tuple(id(ev) for ev in cameras)
+        for k, stacks in self._stack_cache:
+            if k == key:
+                return stacks
+        groups: dict[tuple[bool, bool], list[CameraEvidence]] = {}
+        for ev in cameras:
+            groups.setdefault((ev.edges is not None, ev.mask is not None), []).append(ev)
+        stacks = [_CameraStack.build(g) for g in groups.values()]
+        self._stack_cache = [(key, stacks)] + self._stack_cache[:3]  # the stacks hold the evidence
+        return stacks
+
     def score_camera(self, ev: CameraEvidence, finger: np.ndarray, pts_root: np.ndarray) -> dict:
-        """Per-term log-likelihoods (H,) of the hypotheses' chain points on one camera."""
+        """Per-term log-likelihoods (H,) of the hypotheses' chain points (H, 5, 3) on one camera."""
+        return self._score_stack(_CameraStack.build([ev]), finger, pts_root)
+
+    def _score_stack(self, st: _CameraStack, finger: np.ndarray, pts_root: np.ndarray) -> dict:
+        """Per-term log-likelihoods (H,), summed over the stacked cameras."""
         cfg = self.config
-        R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
-        pts_cam = pts_root @ R.T + t  # (H, 5, 3)
-        n = len(pts_cam)
+        pts_cam = np.einsum("cij,hpj->chpi", st.R, pts_root) + st.t[:, None, None, :]  # (C, H, 5, 3)
+        C, n = pts_cam.shape[:2]
         out: dict[str, np.ndarray] = {}
-        sampled = ev.edges is not None or ev.mask is not None
+        sampled = st.edges is not None or st.mask is not None
         S = cfg.samples_per_link
         if sampled:  # one projection for the ring, the link ends and the link axis samples
-            a, b = pts_cam[:, 0:3], pts_cam[:, 1:4]  # (H, 3 links, 3)
+            a, b = pts_cam[:, :, 0:3], pts_cam[:, :, 1:4]  # (C, H, 3 links, 3)
             f = self._axis_fractions[:, None]
-            axis_cam = a[:, :, None, :] + (b - a)[:, :, None, :] * f  # (H, 3, S, 3)
-            stacked = np.concatenate([pts_cam[:, POINT_RING:POINT_RING + 1], a, b,
-                                      axis_cam.reshape(n, 3 * S, 3)], axis=1)
+            axis_cam = a[..., None, :] + (b - a)[..., None, :] * f  # (C, H, 3, S, 3)
+            stacked = np.concatenate([pts_cam[:, :, POINT_RING:POINT_RING + 1], a, b,
+                                      axis_cam.reshape(C, n, 3 * S, 3)], axis=2)
         else:
-            stacked = pts_cam[:, POINT_RING:POINT_RING + 1]
+            stacked = pts_cam[:, :, POINT_RING:POINT_RING + 1]
         # Points behind the camera (NaN) go far outside the image: no feature, edge or mask there.
-        px = np.clip(np.nan_to_num(ev.cam.project(stacked), nan=-_FAR_PX), -_FAR_PX, _FAR_PX)
-        ring_px = px[:, 0]
+        px = np.fmin(np.fmax(st.project(stacked), -_FAR_PX), _FAR_PX)  # fmax(NaN, x) = x
+        ring_px = px[:, :, 0]  # (C, H, 2)
         # End effector: eq 12 form over all detected fingertip features.
-        obs = ev.obs
-        if obs.n_tips:
-            d2 = np.sum((ring_px[:, None, :] - obs.tip_centers_px[None]) ** 2, axis=-1)  # (H, n)
-            w = obs.tip_probs[:, finger].T  # (H, n)
-            s = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=1)
-            out["tip"] = np.log1p(s / (2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2))
+        if st.tip_px.shape[1]:
+            d2 = np.sum((ring_px[:, :, None, :] - st.tip_px[:, None]) ** 2, axis=-1)  # (C, H, T)
+            w = np.swapaxes(st.tip_probs[:, :, finger], 1, 2)  # (C, H, T)
+            found = np.sum(w * np.exp(-d2 / (2 * cfg.tip_sigma_px**2)), axis=2)
+            norm = 2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2
+            out["tip"] = np.log1p(found / norm).sum(axis=0)
         if cfg.occlusion_aware_tip:
             # A ring the hypothesis shows to the camera is missed with probability q; one it
             # hides behind the palm (or puts outside the image) explains a missing feature.
-            shown = ev.cam.in_image(ring_px) & ~_behind_palm(ev.root2cam, pts_root[:, POINT_RING],
-                                                             self.hand)
-            out["tip"] = out.get("tip", 0.0) + np.where(shown, np.log(cfg.tip_q), 0.0)
+            hidden = _behind_palm(st.cam_centre_root, pts_root[:, POINT_RING], self.hand)
+            shown = st.in_image(ring_px) & ~hidden
+            out["tip"] = out.get("tip", 0.0) + np.log(cfg.tip_q) * np.count_nonzero(shown, axis=0)
         if not sampled:
             return out
-        # Pixel x and y apart (contiguous): link ends (H, 3), axis samples (H, 3, S).
+        # Pixel x and y apart (contiguous): link ends (C, H, 3), axis samples (C, H, 3, S).
         px_x, px_y = np.ascontiguousarray(px[..., 0]), np.ascontiguousarray(px[..., 1])
-        axis_x, axis_y = px_x[:, 7:].reshape(n, 3, S), px_y[:, 7:].reshape(n, 3, S)
-        if ev.mask is not None:
-            inside = _lookup(ev.mask, ev.roi_xy, axis_x, axis_y)  # (H, 3, S)
+        axis_x, axis_y = px_x[:, :, 7:].reshape(C, n, 3, S), px_y[:, :, 7:].reshape(C, n, 3, S)
+        if st.mask is not None:
+            inside = st.mask.lookup(axis_x, axis_y)  # (C, H, 3, S)
             p_in = cfg.silhouette_inside_prob
             log_in, log_out = np.log(p_in), np.log(1 - p_in)
-            out["silhouette"] = log_out * (3 * S) + (log_in - log_out) * np.count_nonzero(inside, axis=(1, 2))
-        if ev.edges is not None:
+            n_in = np.count_nonzero(inside, axis=(0, 2, 3))
+            out["silhouette"] = log_out * (C * 3 * S) + (log_in - log_out) * n_in
+        if st.edges is not None:
             # The two outline points at +- the projected radius, probed along the link normal.
-            tx, ty = px_x[:, 4:7] - px_x[:, 1:4], px_y[:, 4:7] - px_y[:, 1:4]  # (H, 3)
+            tx, ty = px_x[:, :, 4:7] - px_x[:, :, 1:4], px_y[:, :, 4:7] - px_y[:, :, 1:4]  # (C, H, 3)
             inv_len = 1.0 / np.maximum(np.sqrt(tx * tx + ty * ty), 1e-9)
-            nx, ny = (-ty * inv_len)[:, :, None], (tx * inv_len)[:, :, None]  # (H, 3, 1)
-            radius_px = ev.cam.K[0, 0] * self.hand.link_radii_m[finger][:, :, None] / np.maximum(
-                axis_cam[..., 2], 1e-6)  # (H, 3, S)
+            nx, ny = (-ty * inv_len)[..., None], (tx * inv_len)[..., None]  # (C, H, 3, 1)
+            radius_px = _per_camera(st.fx, 4) * self.hand.link_radii_m[finger][:, :, None] / np.maximum(
+                axis_cam[..., 2], 1e-6)  # (C, H, 3, S)
             k = self._edge_offsets_px  # (K,)
-            side = self._sides  # (2, 1, 1, 1)
-            probe_x = (axis_x + side * (radius_px * nx))[..., None] + k * nx[..., None]  # (2, H, 3, S, K)
-            probe_y = (axis_y + side * (radius_px * ny))[..., None] + k * ny[..., None]
-            hit = _lookup(ev.edges, ev.roi_xy, probe_x, probe_y)
+            side = self._sides  # (1, 2, 1, 1, 1)
+            outline_x = axis_x[:, None] + side * (radius_px * nx)[:, None]  # (C, 2, H, 3, S)
+            outline_y = axis_y[:, None] + side * (radius_px * ny)[:, None]
+            probe_x = outline_x[..., None] + k * nx[:, None, ..., None]  # (C, 2, H, 3, S, K)
+            probe_y = outline_y[..., None] + k * ny[:, None, ..., None]
+            hit = st.edges.lookup(probe_x, probe_y)  # (C, 2, H, 3, S, K)
             found = hit.reshape(-1, len(k)).view(np.uint8) @ self._edge_weights  # c * sum_k gauss(k)
-            out["edge"] = np.log1p(found).reshape(2, n, 3 * S).sum(axis=(0, 2))
+            out["edge"] = np.log1p(found).reshape(C, 2, n, 3 * S).sum(axis=(0, 1, 3))
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
@@ -309,8 +392,8 @@ class ObservationModel:
         angles_rad = np.asarray(angles_rad, dtype=float)
         pts = self.finger_points(finger, angles_rad)
         terms: dict[str, np.ndarray] = {}
-        for ev in cameras:
-            for name, value in self.score_camera(ev, finger, pts).items():
+        for st in self._stacks(cameras):
+            for name, value in self._score_stack(st, finger, pts).items():
                 terms[name] = terms.get(name, 0.0) + value
         if prediction is not None and len(prediction.periods_s):
             sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s
