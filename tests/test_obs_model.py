@@ -517,9 +517,10 @@ def test_occlusion_aware_tip_term_penalises_a_shown_ring_that_was_not_detected(h
     obs = CameraEvidence.build(cam, root2cam, tip_obs(cam, [], []))
     _, terms = aware.score(finger, np.stack([shown, curled]), [obs])
     pts = aware.finger_points(finger, np.stack([shown, curled]))
+    from common.geometry import invert_transform
     from common.obs_model import _behind_palm
 
-    hidden = _behind_palm(root2cam, pts[:, 4], hand)
+    hidden = _behind_palm(invert_transform(root2cam)[None, :3, 3], pts[:, 4], hand)[0]
     # No feature detected: a hypothesis that shows its ring pays log q, a hidden ring pays nothing.
     expected = np.where(hidden, 0.0, np.log(aware.config.tip_q))
     assert np.allclose(terms["tip"], expected)
@@ -537,4 +538,8 @@ def test_behind_palm_line_of_sight(hand, cam, scene):
     behind = centre + 0.5 * (centre - cam_root)  # beyond the palm, on the camera's line of sight
     in_front = centre + 0.5 * (cam_root - centre)  # between the camera and the palm
     beside = centre + np.array([0.0, 0.2, 0.0])
-    assert _behind_palm(root2cam, np.stack([behind, in_front, beside]), hand).tolist() == [True, False, False]
+    points = np.stack([behind, in_front, beside])
+    assert _behind_palm(cam_root[None], points, hand).tolist() == [[True, False, False]]
+    # Several cameras at once: from the far side the palm hides what is in front of it.
+    far_side = centre + 2 * (centre - cam_root)
+    assert _behind_palm(np.stack([cam_root, far_side]), points, hand)[1].tolist() == [False, True, False]
