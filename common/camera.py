@@ -52,6 +52,80 @@ def _readonly(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def _horner(r2: np.ndarray, coeffs: tuple[float, ...]) -> np.ndarray:
+    """coeffs[0] + coeffs[1] r2 + coeffs[2] r2^2 + ... (Horner's scheme)."""
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = c + r2 * acc
+    return acc
+
+
+def _trimmed(coeffs: tuple[float, ...]) -> tuple[float, ...]:
+    """Polynomial coefficients without the trailing zeros (at least one kept). Horner on the
+    rest is exact for finite r2 (each dropped term would add a zero)."""
+    n = len(coeffs)
+    while n > 1 and coeffs[n - 1] == 0.0:
+        n -= 1
+    return coeffs[:n]
+
+
+def _keep_better(better: np.ndarray, cand: tuple, current: tuple) -> tuple:
+    """The candidate arrays where `better`, the current ones elsewhere."""
+    if better.all():
+        return cand
+    return tuple(np.where(better, c, v) for c, v in zip(cand, current, strict=True))
+
+
+@dataclass(frozen=True)
+class _DistortionModel:
+    """The OpenCV model as Python floats (cheaper than numpy scalars in per-call arithmetic).
+
+    radial(r2) = num(r2) / den(r2), the polynomials in r2 without their zero high-order
+    terms; a zero denominator part (den = 1) or tangential part is skipped (exact: it would
+    divide by 1 or add 0)."""
+
+    num: tuple[float, ...]  # 1, k1, k2, k3
+    den: tuple[float, ...]  # 1, k4, k5, k6
+    dnum: tuple[float, ...]  # d num / d r2: k1, 2 k2, 3 k3
+    dden: tuple[float, ...]  # d den / d r2: k4, 2 k5, 3 k6
+    p1: float
+    p2: float
+
+    @classmethod
+    def from_dist(cls, dist: np.ndarray) -> _DistortionModel:
+        k1, k2, p1, p2, k3, k4, k5, k6 = dist.tolist()
+        return cls(_trimmed((1.0, k1, k2, k3)), _trimmed((1.0, k4, k5, k6)),
+                   _trimmed((k1, 2.0 * k2, 3.0 * k3)), _trimmed((k4, 2.0 * k5, 3.0 * k6)), p1, p2)
+
+    @property
+    def rational(self) -> bool:
+        return len(self.den) > 1
+
+    @property
+    def tangential(self) -> bool:
+        return bool(self.p1 or self.p2)
+
+    @property
+    def identity(self) -> bool:
+        return len(self.num) == 1 and not self.rational and not self.tangential
+
+    def radial(self, r2: np.ndarray) -> np.ndarray:
+        num = _horner(r2, self.num)
+        return num / _horner(r2, self.den) if self.rational else num
+
+    def inverse_radial(self, r2: np.ndarray) -> np.ndarray:
+        """1 / radial(r2), computed as OpenCV's fixed point does."""
+        num = _horner(r2, self.num)
+        return _horner(r2, self.den) / num if self.rational else 1.0 / num
+
+    def radial_slope(self, r2: np.ndarray, radial: np.ndarray) -> np.ndarray:
+        """d radial / d r2, given radial(r2)."""
+        slope = _horner(r2, self.dnum)
+        if self.rational:
+            slope = (slope - radial * _horner(r2, self.dden)) / _horner(r2, self.den)
+        return slope
+
+
 @dataclass(frozen=True, eq=False)
 class CameraModel:
     """One calibrated camera.
@@ -147,35 +221,44 @@ class CameraModel:
         return _readonly(invert_transform(self.cam2world))
 
     # -- distortion in normalized image coordinates
+    @cached_property
+    def _model(self) -> _DistortionModel:
+        return _DistortionModel.from_dist(self.dist)
+
+    def _distortion(self, x: np.ndarray, y: np.ndarray, jacobian: bool = False) -> tuple[np.ndarray, ...]:
+        """Undistorted normalized coordinates x, y (arrays of one shape) -> distorted (xd, yd);
+        with `jacobian` also d(xd)/dx, d(xd)/dy = d(yd)/dx and d(yd)/dy."""
+        m = self._model
+        xx, yy = x * x, y * y
+        r2 = xx + yy
+        radial = m.radial(r2)
+        if m.tangential:
+            xy2 = 2.0 * x * y
+            xd = x * radial + m.p1 * xy2 + m.p2 * (r2 + 2.0 * xx)
+            yd = y * radial + m.p1 * (r2 + 2.0 * yy) + m.p2 * xy2
+        else:
+            xd, yd = x * radial, y * radial
+        if not jacobian:
+            return xd, yd
+        slope = m.radial_slope(r2, radial)
+        j00 = radial + 2.0 * xx * slope
+        j01 = 2.0 * x * y * slope
+        j11 = radial + 2.0 * yy * slope
+        if m.tangential:
+            p1, p2 = m.p1, m.p2
+            j00 = j00 + (2.0 * p1 * y + 6.0 * p2 * x)
+            j01 = j01 + (2.0 * p1 * x + 2.0 * p2 * y)
+            j11 = j11 + (6.0 * p1 * y + 2.0 * p2 * x)
+        return xd, yd, j00, j01, j11
+
     def _distort(self, xy: np.ndarray) -> np.ndarray:
         """Undistorted (..., 2) -> distorted (..., 2) normalized coordinates."""
-        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        xy2 = 2.0 * x * y
-        xd = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + p2 * xy2
-        return np.stack([xd, yd], axis=-1)
+        return np.stack(self._distortion(xy[..., 0], xy[..., 1]), axis=-1)
 
     def _distort_with_jacobian(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distorted coordinates (..., 2) and their Jacobian d(distorted)/d(xy) (..., 2, 2)."""
-        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
-        x, y = xy[..., 0], xy[..., 1]
-        r2 = x * x + y * y
-        num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
-        dnum = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3)
-        dden = k4 + r2 * (2.0 * k5 + r2 * 3.0 * k6)
-        radial = num / den
-        dradial = (dnum * den - num * dden) / (den * den)  # d radial / d r2
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        j00 = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        j01 = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        j10 = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        j11 = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-        J = np.stack([np.stack([j00, j01], -1), np.stack([j10, j11], -1)], -2)
+        xd, yd, j00, j01, j11 = self._distortion(xy[..., 0], xy[..., 1], jacobian=True)
+        J = np.stack([np.stack([j00, j01], -1), np.stack([j01, j11], -1)], -2)
         return np.stack([xd, yd], axis=-1), J
 
     # -- public API
@@ -186,13 +269,13 @@ class CameraModel:
         """
         p = check_shape("points_cam", points_cam, (3,))
         z = p[..., 2]
-        front = z > 0
+        z_front = np.where(z > 0, z, np.nan)
         with np.errstate(divide="ignore", invalid="ignore"):
-            xy = p[..., :2] / np.where(front, z, np.nan)[..., None]
-        d = self._distort(xy)
-        u = self.K[0, 0] * d[..., 0] + self.K[0, 2]
-        v = self.K[1, 1] * d[..., 1] + self.K[1, 2]
-        return np.stack([u, v], axis=-1)
+            xd, yd = self._distortion(p[..., 0] / z_front, p[..., 1] / z_front)
+        out = np.empty(p.shape[:-1] + (2,))
+        out[..., 0] = self.K[0, 0] * xd + self.K[0, 2]
+        out[..., 1] = self.K[1, 1] * yd + self.K[1, 2]
+        return out
 
     def project_world(self, points_world: np.ndarray) -> np.ndarray:
         """World-frame points (..., 3) -> pixels (..., 2); needs `cam2world`."""
@@ -204,57 +287,84 @@ class CameraModel:
         T = self.world2cam
         return p @ T[:3, :3].T + T[:3, 3]
 
+    def _undistort_xy(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`undistort_pixels` as separate x and y arrays (...)."""
+        px = check_shape("pixels", pixels, (2,))
+        tx = (px[..., 0] - self.K[0, 2]) / self.K[0, 0]  # the distorted target
+        ty = (px[..., 1] - self.K[1, 2]) / self.K[1, 1]
+        m = self._model
+        if m.identity:
+            return tx, ty
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if not m.tangential:
+                return self._undistort_radial(tx, ty)
+            # Fixed point, as OpenCV: xy = (target - tangential(xy)) / radial(xy).
+            x, y = tx, ty
+            for _ in range(_FIXED_POINT_ITERS):
+                r2 = x * x + y * y
+                icdist = m.inverse_radial(r2)
+                dx = 2.0 * m.p1 * x * y + m.p2 * (r2 + 2.0 * x * x)
+                dy = m.p1 * (r2 + 2.0 * y * y) + 2.0 * m.p2 * x * y
+                x, y = (tx - dx) * icdist, (ty - dy) * icdist
+            # Newton on distort(xy) - target = 0 with a closed-form 2x2 solve.
+            xd, yd = self._distortion(x, y)
+            rx, ry = xd - tx, yd - ty
+            err = rx * rx + ry * ry
+            for _ in range(_NEWTON_ITERS):
+                if not (err >= 1e-30).any():  # converged everywhere (NaN cannot improve)
+                    break
+                _, _, j00, j01, j11 = self._distortion(x, y, jacobian=True)
+                det = j00 * j11 - j01 * j01
+                cand_x = x - (j11 * rx - j01 * ry) / det
+                cand_y = y - (j00 * ry - j01 * rx) / det
+                xd, yd = self._distortion(cand_x, cand_y)
+                cand_rx, cand_ry = xd - tx, yd - ty
+                cand_err = cand_rx * cand_rx + cand_ry * cand_ry
+                # Keep the step only where it reduces the residual (False for NaN).
+                x, y, rx, ry, err = _keep_better(cand_err < err, (cand_x, cand_y, cand_rx, cand_ry, cand_err),
+                                                 (x, y, rx, ry, err))
+        return x, y
+
+    def _undistort_radial(self, tx: np.ndarray, ty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_undistort_xy` without tangential distortion: a point only moves along its ray from
+        the centre, so (x, y) = s (tx, ty), with the scale s solving s radial(s^2 |t|^2) = 1.
+        The same iterations as the 2-D case, on s."""
+        m = self._model
+        t2 = tx * tx + ty * ty
+        s = 1.0
+        for _ in range(_FIXED_POINT_ITERS):  # s = 1 / radial(xy)
+            s = m.inverse_radial(t2 * (s * s))
+        r2 = t2 * (s * s)
+        radial = m.radial(r2)
+        miss = s * radial - 1.0  # the distorted point misses the target by miss * |t|
+        err = miss * miss * t2
+        for _ in range(_NEWTON_ITERS):
+            if not (err >= 1e-30).any():  # converged everywhere (NaN cannot improve)
+                break
+            cand_s = s - miss / (radial + 2.0 * r2 * m.radial_slope(r2, radial))
+            cand_r2 = t2 * (cand_s * cand_s)
+            cand_radial = m.radial(cand_r2)
+            cand_miss = cand_s * cand_radial - 1.0
+            cand_err = cand_miss * cand_miss * t2
+            s, r2, radial, miss, err = _keep_better(cand_err < err, (cand_s, cand_r2, cand_radial, cand_miss,
+                                                                     cand_err), (s, r2, radial, miss, err))
+        return tx * s, ty * s
+
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (..., 2) -> undistorted normalized coordinates (x/z, y/z) (..., 2).
 
         Like `cv2.undistortPoints` (no R, P) but converged to ~1e-15: fixed-point
         iterations, then Newton steps that are kept only where they reduce the residual.
         """
-        px = check_shape("pixels", pixels, (2,))
-        f = np.array([self.K[0, 0], self.K[1, 1]])
-        c = np.array([self.K[0, 2], self.K[1, 2]])
-        target = (px - c) / f
-        if not np.any(self.dist):
-            return target
-        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
-        xy = target.copy()
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            # Fixed point, as OpenCV: xy = (target - tangential(xy)) / radial(xy).
-            for _ in range(_FIXED_POINT_ITERS):
-                x, y = xy[..., 0], xy[..., 1]
-                r2 = x * x + y * y
-                icdist = (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))) / (
-                    1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                )
-                dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-                dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-                xy = np.stack([(target[..., 0] - dx) * icdist, (target[..., 1] - dy) * icdist], -1)
-            # Newton on distort(xy) - target = 0 with a closed-form 2x2 solve.
-            d, J = self._distort_with_jacobian(xy)
-            res = d - target
-            err = np.einsum("...i,...i->...", res, res)
-            for _ in range(_NEWTON_ITERS):
-                if np.all(err < 1e-30):  # converged everywhere (NaN never passes)
-                    break
-                det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-                step_x = (J[..., 1, 1] * res[..., 0] - J[..., 0, 1] * res[..., 1]) / det
-                step_y = (J[..., 0, 0] * res[..., 1] - J[..., 1, 0] * res[..., 0]) / det
-                cand = xy - np.stack([step_x, step_y], -1)
-                d_c, J_c = self._distort_with_jacobian(cand)
-                res_c = d_c - target
-                err_c = np.einsum("...i,...i->...", res_c, res_c)
-                better = err_c < err  # False for NaN: keep the previous estimate
-                xy = np.where(better[..., None], cand, xy)
-                res = np.where(better[..., None], res_c, res)
-                J = np.where(better[..., None, None], J_c, J)
-                err = np.where(better, err_c, err)
-        return xy
+        return np.stack(self._undistort_xy(pixels), axis=-1)
 
     def pixels_to_rays(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (..., 2) -> unit ray directions in the camera frame (..., 3)."""
-        xy = self.undistort_pixels(pixels)
-        rays = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
-        return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        x, y = self._undistort_xy(pixels)
+        norm = np.sqrt(x * x + y * y + 1.0)
+        rays = np.empty(x.shape + (3,))
+        rays[..., 0], rays[..., 1], rays[..., 2] = x / norm, y / norm, 1.0 / norm
+        return rays
 
     def in_image(self, pixels: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """Pixels (..., 2) -> bool mask (...): inside the image, `margin_px` from the border.

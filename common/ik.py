@@ -20,32 +20,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from common.geometry import check_shape, invert_transform
 from common.hand_model import FINGERS, HandModel
 from common.kinematics import POINT_BASE, POINT_RING, chain_points
 
 THUMB = 0
-_NEWTON_ITERATIONS = 4  # from the 512-entry table, Newton converges in 3 (measured)
+_NEWTON_ITERATIONS = 4  # at most: from the 512-entry table, Newton converges in 2-3 (measured)
+_NEWTON_DONE_STEP_RAD = 1e-9  # after a step this small the next is ~1e-18 rad (quadratic convergence)
 _TABLE_SIZE = 512
 _G_SHIFT = 10.0  # m: larger than any finger's G range, to stack the per-finger tables
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products over the last axis (np.cross has a large per-call overhead)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
-def _solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched 3x3 solve A x = b by the adjugate (np.linalg.solve is slow on tiny systems)."""
-    c0 = _cross(A[..., 1, :], A[..., 2, :])
-    c1 = _cross(A[..., 2, :], A[..., 0, :])
-    c2 = _cross(A[..., 0, :], A[..., 1, :])
-    det = np.einsum("...i,...i->...", A[..., 0, :], c0)
-    inv_t = np.stack([c0, c1, c2], axis=-1) / det[..., None, None]  # inverse = adj / det
-    return np.einsum("...ij,...j->...i", inv_t, b)
 
 
 def _wrap(angle_rad: np.ndarray) -> np.ndarray:
@@ -121,17 +106,26 @@ class FingerIK:
         self.tolerance_m = tolerance_m
         self._models = {f: _error_model(hand, f) for f in range(1, 5)}
         ms = [self._models.get(f) or self._models[1] for f in range(5)]  # row 0 unused (thumb)
-        self._L1 = np.array([m.L1 for m in ms])
-        self._L2 = np.array([m.L2 for m in ms])
-        self._r = np.array([m.r for m in ms])
-        self._g = 1.0 + hand.dip_over_pip
+        L1, L2, r = (np.array([getattr(m, a) for m in ms]) for a in ("L1", "L2", "r"))
+        self._L1, self._L2, self._r = L1, L2, r
+        self._g = g = 1.0 + hand.dip_over_pip
         self._pip_max = np.array([m.pip_max_rad for m in ms])
         self._reach_max = np.array([m.reach_max_m for m in ms])
         self._dG0 = np.array([m.dG0 for m in ms])
+        # Newton on PIP: the six angles whose sines H and dH/dpip need are these multiples of
+        # PIP; H and dH are these per-finger combinations (rows) of the first and last three
+        # sines (squared for H): see _FingerErrorModel.H.
+        self._pip_angle_mult = np.array([0.5, g / 2, (g - 1) / 2, 1.0, g, g - 1])[:, None]
+        self._H_coef = 4.0 * np.stack([L1 * L2, L1 * r, L2 * r])  # (3, 5)
+        self._dH_coef = 2.0 * np.stack([L1 * L2, L1 * r * g, L2 * r * (g - 1)])
         # One monotone table for all fingers: finger f's G values shifted by f * _G_SHIFT.
         self._G_cat = np.concatenate([ms[f].G_table + f * _G_SHIFT for f in range(5)])
         self._pip_cat = np.concatenate([ms[f].pip_table for f in range(5)])
-        self._root2base = invert_transform(hand.base2root)
+        root2base = invert_transform(hand.base2root)
+        self._root2base_rot = np.ascontiguousarray(root2base[:, :3, :3])
+        self._root2base_m = np.ascontiguousarray(root2base[:, :3, 3])
+        self._abd_lo, self._abd_hi = hand.limits_rad[:, 0, 0], hand.limits_rad[:, 0, 1]
+        self._mcp_lo, self._mcp_hi = hand.limits_rad[:, 1, 0], hand.limits_rad[:, 1, 1]
 
     def reach_m(self, finger: int) -> tuple[float, float]:
         """Min and max ring-marker distance from the MCP joint."""
@@ -139,50 +133,66 @@ class FingerIK:
         return m.reach_min_m, m.reach_max_m
 
     def _pip_from_distance(self, f: np.ndarray, d_m: np.ndarray) -> np.ndarray:
-        L1, L2, r, g = self._L1[f], self._L2[f], self._r[f], self._g
-        d0 = L1 + L2 + r
+        """PIP (n,) that puts the ring marker of fingers f (n,) at distances d_m (n,) from the
+        MCP (clipped to the reachable PIP range): table interpolation, then Newton."""
+        d0 = self._reach_max[f]
         G_target = np.sqrt(np.maximum(d0**2 - d_m**2, 0.0))
         pip = np.interp(G_target + f * _G_SHIFT, self._G_cat, self._pip_cat)
+        H_coef, dH_coef = self._H_coef[:, f], self._dH_coef[:, f]
+        dG0, pip_max = self._dG0[f], self._pip_max[f]
         for _ in range(_NEWTON_ITERATIONS):  # Newton on G(pip) = sqrt(H): a simple root at 0
-            s1, sg, sg1 = np.sin(pip / 2), np.sin(g * pip / 2), np.sin((g - 1) * pip / 2)
-            H = 4.0 * (L1 * L2 * s1**2 + L1 * r * sg**2 + L2 * r * sg1**2)
-            dH = 2.0 * (L1 * L2 * np.sin(pip) + L1 * r * g * np.sin(g * pip)
-                        + L2 * r * (g - 1) * np.sin((g - 1) * pip))
+            s = np.sin(self._pip_angle_mult * pip)  # (6, n)
+            H = np.einsum("kn,kn->n", H_coef, s[:3] * s[:3])
+            dH = np.einsum("kn,kn->n", dH_coef, s[3:])
             G = np.sqrt(H)
-            dG = np.where(G > 1e-12, dH / (2.0 * np.maximum(G, 1e-300)), self._dG0[f])
-            pip = np.clip(pip - (G - G_target) / dG, 0.0, self._pip_max[f])
+            dG = np.where(G > 1e-12, dH / (2.0 * np.maximum(G, 1e-300)), dG0)
+            new_pip = np.minimum(np.maximum(pip - (G - G_target) / dG, 0.0), pip_max)  # np.clip, faster
+            converged = np.max(np.abs(new_pip - pip), initial=0.0) < _NEWTON_DONE_STEP_RAD
+            pip = new_pip
+            if converged:
+                break
         return pip
 
     def solve(self, finger: int | np.ndarray, targets_root_m: np.ndarray) -> IKResult:
         """Ring-marker targets (..., 3) in the root frame -> 4 DOF of `finger` (1..4; one id,
         or an int array of the targets' batch shape)."""
         targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
-        f = np.broadcast_to(np.asarray(finger, dtype=np.int64), targets_root_m.shape[:-1])
-        if np.any((f < 1) | (f > 4)):
+        shape = targets_root_m.shape[:-1]
+        f = np.asarray(finger, dtype=np.int64)
+        if f.size and (f.min() < 1 or f.max() > 4):
             raise ValueError(f"FingerIK solves fingers 1..4 (index..little), got {np.unique(f).tolist()}")
-        T = self._root2base[f]
-        q = np.einsum("...ij,...j->...i", T[..., :3, :3], targets_root_m) + T[..., :3, 3]
-        lim = self.hand.limits_rad[f]  # (..., 4, 2)
+        f = (f if f.shape == shape else np.broadcast_to(f, shape)).ravel()
+        t = targets_root_m.reshape(-1, 3)
+        q = np.einsum("nij,nj->ni", self._root2base_rot[f], t) + self._root2base_m[f]  # base frame
+        q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
+        abd_lo, abd_hi = self._abd_lo[f], self._abd_hi[f]
         # Step 1, straight finger (PIP = DIP = 0): abduction and MCP point at the target.
-        abd = np.arctan2(q[..., 1], q[..., 0])
-        flipped = np.arctan2(-q[..., 1], -q[..., 0])  # the finger curled past 90 deg
-        use_flip = (abd < lim[..., 0, 0]) | (abd > lim[..., 0, 1])
-        abd = np.where(use_flip, flipped, abd)
-        u = q[..., 0] * np.cos(abd) + q[..., 1] * np.sin(abd)
-        mcp_straight = np.arctan2(-q[..., 2], u)
+        abd = np.arctan2(q1, q0)
+        use_flip = (abd < abd_lo) | (abd > abd_hi)
+        abd = np.where(use_flip, np.arctan2(-q1, -q0), abd)  # the finger curled past 90 deg
+        ca, sa = np.cos(abd), np.sin(abd)
+        u = q0 * ca + q1 * sa  # the target in the finger's plane: (u, -q2); off the plane by v
+        v = q1 * ca - q0 * sa
+        mcp_straight = np.arctan2(-q2, u)
         # Step 2, error model: distance -> PIP (with DIP = k PIP), correct the MCP estimate.
-        d = np.sqrt(u**2 + q[..., 2] ** 2)
+        d = np.sqrt(u**2 + q2**2)
         pip = self._pip_from_distance(f, np.minimum(d, self._reach_max[f]))
         L1, L2, r, g = self._L1[f], self._L2[f], self._r[f], self._g
-        chain = np.arctan2(L2 * np.sin(pip) + r * np.sin(g * pip),
-                           L1 + L2 * np.cos(pip) + r * np.cos(g * pip))
-        mcp = _wrap(mcp_straight - chain)
-        angles = np.stack([abd, mcp, pip, self.hand.dip_over_pip * pip], axis=-1)
-        reached = chain_points(angles, self.hand.base2root[f], self.hand.link_lengths_m[f],
-                               self.hand.ring_offsets_m[f])[..., POINT_RING, :]
-        residual = np.linalg.norm(reached - targets_root_m, axis=-1)
-        inside = np.all((angles >= lim[..., 0] - 1e-9) & (angles <= lim[..., 1] + 1e-9), axis=-1)
-        return IKResult(angles, inside & (residual <= self.tolerance_m), residual)
+        # The curled chain from the MCP, in the frame of its first link: (along, across).
+        along = L1 + L2 * np.cos(pip) + r * np.cos(g * pip)
+        across = L2 * np.sin(pip) + r * np.sin(g * pip)
+        mcp = _wrap(mcp_straight - np.arctan2(across, along))
+        angles = np.empty((len(f), 4))
+        angles[:, 0], angles[:, 1], angles[:, 2] = abd, mcp, pip
+        angles[:, 3] = self.hand.dip_over_pip * pip
+        # The chain points along the target's direction in the plane, so the ring marker misses
+        # the target by the difference in distance and by the target's offset from the plane.
+        residual = np.sqrt((d - np.sqrt(along**2 + across**2)) ** 2 + v**2)
+        # PIP and DIP are within their limits by construction (the PIP range of the model).
+        inside = ((abd >= abd_lo - 1e-9) & (abd <= abd_hi + 1e-9)
+                  & (mcp >= self._mcp_lo[f] - 1e-9) & (mcp <= self._mcp_hi[f] + 1e-9))
+        feasible = inside & (residual <= self.tolerance_m)
+        return IKResult(angles.reshape(shape + (4,)), feasible.reshape(shape), residual.reshape(shape))
 
 
 @dataclass(frozen=True)
@@ -226,61 +236,111 @@ class ThumbIK:
 
     def __post_init__(self):
         self.table = build_thumb_table(self.hand, self.step_rad)
-        self._ring_f32 = self.table.ring_root_m.astype(np.float32)
-        self._base_m = self.hand.base2root[THUMB, :3, 3]
+        self._angles_by_joint = np.ascontiguousarray(self.table.angles_rad.T)  # (4, M)
+        self._ring_by_axis_f32 = np.ascontiguousarray(self.table.ring_root_m.T, dtype=np.float32)
+        self._ring_windows_f32 = np.zeros((3, 0, 0), np.float32)  # built by _windows
+        B = self.hand.base2root[THUMB]
+        self._base_rot, self._base_m = B[:3, :3], B[:3, 3]
+        L1, L2, _ = self.hand.link_lengths_m[THUMB]
+        r = self.hand.ring_offsets_m[THUMB]
+        # _link_angle_mix @ angles = abduction, then the absolute angles of the proximal, middle
+        # and distal links in the flexion plane (sums of the flexions up to each link).
+        self._link_angle_mix = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 1, 1, 0], [0, 1, 1, 1]], float)
+        # _lever_mix_m @ (cos or sin of those link angles) = the ring marker's offsets from the
+        # CMC, MCP and IP flexion joints along the finger (or below it).
+        self._lever_mix_m = np.array([[L1, L2, r], [0.0, L2, r], [0.0, 0.0, r]])
 
-    def _points(self, angles: np.ndarray) -> np.ndarray:
-        return chain_points(angles, self.hand.base2root[THUMB], self.hand.link_lengths_m[THUMB],
-                            self.hand.ring_offsets_m[THUMB])
+    def _windows(self) -> np.ndarray:
+        """Every window of `window` consecutive table ring positions, per coordinate:
+        (3, M - w + 1, w) float32 views (rebuilt only when `window` changes)."""
+        w = min(self.window, len(self.table.distance_m))
+        if self._ring_windows_f32.shape[-1] != w:
+            self._ring_windows_f32 = sliding_window_view(self._ring_by_axis_f32, w, axis=1)
+        return self._ring_windows_f32
 
-    def _ring(self, angles: np.ndarray) -> np.ndarray:
-        return self._points(angles)[..., POINT_RING, :]
+    def _nearest(self, t: np.ndarray, seeds: int) -> np.ndarray:
+        """Table indices (n, seeds) of the postures nearest to targets (n, 3), nearest first:
+        binary search on the distance from the thumb base, then the nearest in 3-D within
+        the window of table entries around that position."""
+        windows = self._windows()
+        n_table, w = len(self.table.distance_m), windows.shape[-1]
+        # (np.linalg.norm, as the table: the sorted distances come in blocks of equal values)
+        centre = np.searchsorted(self.table.distance_m, np.linalg.norm(t - self._base_m, axis=-1))
+        start = np.minimum(np.maximum(centre - w // 2, 0), n_table - w)  # np.clip, faster on ints
+        diff = windows[:, start] - t.T.astype(np.float32)[:, :, None]  # (3, n, w)
+        err = np.einsum("knw,knw->nw", diff, diff)  # squared distances rank the same
+        best = np.empty((len(t), min(seeds, w)), dtype=np.int64)
+        for k in range(best.shape[1]):  # a few argmins beat partitioning every window
+            best[:, k] = np.argmin(err, axis=1)
+            if k + 1 < best.shape[1]:
+                err[np.arange(len(t)), best[:, k]] = np.inf
+        return start[:, None] + best
 
     def lookup(self, targets_root_m: np.ndarray, seeds: int = 1) -> np.ndarray:
         """The `seeds` nearest table postures to each target (..., seeds, 4): binary search
         on the distance from the thumb base, then the nearest within a window."""
         targets_root_m = np.asarray(targets_root_m, dtype=float)
-        t = targets_root_m.reshape(-1, 3)
-        d = np.linalg.norm(t - self._base_m, axis=-1)
-        n = len(self.table.distance_m)
-        w = min(self.window, n)
-        seeds = min(seeds, w)
-        centre = np.searchsorted(self.table.distance_m, d)
-        start = np.clip(centre - w // 2, 0, n - w)
-        idx = start[:, None] + np.arange(w)
-        diff = self._ring_f32[idx] - t[:, None, :].astype(np.float32)
-        err = np.einsum("nwk,nwk->nw", diff, diff)  # squared distances rank the same
-        nearest = np.argpartition(err, seeds - 1, axis=1)[:, :seeds] if seeds < w else \
-            np.argsort(err, axis=1)
-        best = np.take_along_axis(idx, nearest, axis=1)
-        return self.table.angles_rad[best].reshape(targets_root_m.shape[:-1] + (seeds, 4))
+        idx = self._nearest(targets_root_m.reshape(-1, 3), seeds)
+        return self.table.angles_rad[idx].reshape(targets_root_m.shape[:-1] + idx.shape[1:] + (4,))
+
+    def _ring_offsets(self, angles: np.ndarray, targets_base_m: np.ndarray):
+        """The planar chains of postures (4, n) (joint-major) in their abducted base frames
+        (x along the straight thumb, y the flexion axis, z the base z axis), and the targets'
+        errors there; targets (3, n) in the base frame.
+
+        Returns the ring marker's offsets from the CMC, MCP and IP flexion joints along x and
+        along -z, (2, 3, n) (so [:, 0] is the ring marker relative to the base), and the target
+        minus the ring marker (ex, ey, ez; each (n,)).
+        """
+        link_angles = self._link_angle_mix @ angles
+        trig = np.empty((2,) + link_angles.shape)
+        np.cos(link_angles, out=trig[0])
+        np.sin(link_angles, out=trig[1])
+        levers = self._lever_mix_m @ trig[:, 1:]
+        c, s = trig[0, 0], trig[1, 0]
+        q0, q1, q2 = targets_base_m
+        ex = q0 * c + q1 * s - levers[0, 0]
+        ey = q1 * c - q0 * s
+        ez = q2 + levers[1, 0]
+        return levers, ex, ey, ez
+
+    def _refine(self, angles: np.ndarray, targets_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Damped least squares from postures (4, n) towards base-frame targets (3, n): the
+        refined postures (4, n) and their residuals (n,)."""
+        lo, hi = self.hand.limits_rad[THUMB, :, :1], self.hand.limits_rad[THUMB, :, 1:]
+        lam = self.damping
+        for _ in range(self.refine_iterations):
+            levers, ex, ey, ez = self._ring_offsets(angles, targets_base_m)
+            # Analytic Jacobian (revolute joints: axis x lever) in the abducted frame: the
+            # abduction moves the ring along y by its x offset u from the base; flexion k along
+            # (-h_k, 0, -u_k) for its offsets (u_k, h_k) = levers[:, k]. So J J^T + lambda I is
+            # block diagonal: y alone, and a 2x2 system in x, z.
+            u, h = levers
+            gram = np.einsum("akn,bkn->abn", levers, levers)
+            a_xx, a_zz, a_xz = gram[1, 1] + lam, gram[0, 0] + lam, gram[0, 1]
+            det = a_xx * a_zz - a_xz * a_xz
+            # Damped minimum-norm step J^T (J J^T + lambda I)^-1 e, (x, z) part negated.
+            zx_neg = (a_xz * ez - a_zz * ex) / det
+            zz_neg = (a_xz * ex - a_xx * ez) / det
+            step = np.empty_like(angles)
+            step[0] = u[0] * ey / (u[0] * u[0] + lam)
+            np.add(h * zx_neg, u * zz_neg, out=step[1:])
+            angles = angles + step
+            np.minimum(np.maximum(angles, lo, out=angles), hi, out=angles)  # np.clip, faster
+        _, ex, ey, ez = self._ring_offsets(angles, targets_base_m)
+        return angles, np.sqrt(ex * ex + ey * ey + ez * ez)
 
     def solve(self, targets_root_m: np.ndarray) -> IKResult:
         targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
-        lim = self.hand.limits_rad[THUMB]
-        targets = targets_root_m[..., None, :]  # (..., 1, 3) against (..., seeds, 4)
-        angles = self.lookup(targets_root_m, self.seeds)
-        B = self.hand.base2root[THUMB]
-        for _ in range(self.refine_iterations):
-            pts = self._points(angles)  # (..., seeds, 5, 3)
-            ring = pts[..., POINT_RING, :]
-            r = targets - ring  # (..., seeds, 3)
-            # Analytic Jacobian of revolute joints: d ring / d theta_i = axis_i x (ring - joint_i).
-            ca, sa = np.cos(angles[..., 0:1]), np.sin(angles[..., 0:1])
-            y_axis = B[:3, 1] * ca - B[:3, 0] * sa  # flexion axis after abduction
-            z_axis = np.broadcast_to(B[:3, 2], y_axis.shape)
-            lever = ring[..., None, :] - pts[..., [POINT_BASE, POINT_BASE, 1, 2], :]  # (..., 4, 3)
-            axes = np.stack([z_axis, y_axis, y_axis, y_axis], axis=-2)
-            J = np.swapaxes(_cross(axes, lever), -1, -2)  # (..., 3, 4)
-            # Damped minimum-norm step J^T (J J^T + lambda I)^-1 r: a 3x3 system, solved in closed form.
-            A = J @ np.swapaxes(J, -1, -2) + self.damping * np.eye(3)
-            step = np.einsum("...ji,...j->...i", J, _solve3(A, r))
-            angles = np.clip(angles + step, lim[:, 0], lim[:, 1])
-        residual = np.linalg.norm(self._ring(angles) - targets, axis=-1)
-        best = np.argmin(residual, axis=-1)[..., None]
-        residual = np.take_along_axis(residual, best, axis=-1)[..., 0]
-        angles = np.take_along_axis(angles, best[..., None], axis=-2)[..., 0, :]
-        return IKResult(angles, residual <= self.tolerance_m, residual)
+        t = targets_root_m.reshape(-1, 3)
+        idx = self._nearest(t, self.seeds)
+        seeds = idx.shape[1]
+        q = np.repeat(((t - self._base_m) @ self._base_rot).T, seeds, axis=1)  # (3, n seeds), base frame
+        angles, residual = self._refine(self._angles_by_joint[:, idx.ravel()], q)
+        best = np.argmin(residual.reshape(-1, seeds), axis=-1) + seeds * np.arange(len(t))
+        shape = targets_root_m.shape[:-1]
+        residual = residual[best].reshape(shape)
+        return IKResult(angles[:, best].T.reshape(shape + (4,)), residual <= self.tolerance_m, residual)
 
 
 class HandIK:
@@ -290,6 +350,8 @@ class HandIK:
         self.hand = hand
         self.fingers = FingerIK(hand)
         self.thumb = thumb or ThumbIK(hand)
+        # (5, 2) min and max ring-marker distance from each finger's base joint (see reach_m).
+        self.reach_table_m = np.array([self.reach_m(f) for f in range(5)])
 
     @staticmethod
     def for_hypotheses(hand: HandModel) -> HandIK:
@@ -308,10 +370,12 @@ class HandIK:
         angles = np.zeros((len(fingers), 4))
         feasible = np.zeros(len(fingers), dtype=bool)
         residual = np.zeros(len(fingers))
-        for rows, solve in ((fingers == THUMB, self.thumb.solve),
-                            (fingers != THUMB, lambda t, f=fingers: self.fingers.solve(f[f != THUMB], t))):
-            if np.any(rows):
-                res = solve(targets_root_m[rows])
+        is_thumb = fingers == THUMB
+        for rows, solve in ((np.flatnonzero(is_thumb), lambda rows: self.thumb.solve(targets_root_m[rows])),
+                            (np.flatnonzero(~is_thumb),
+                             lambda rows: self.fingers.solve(fingers[rows], targets_root_m[rows]))):
+            if len(rows):
+                res = solve(rows)
                 angles[rows], feasible[rows], residual[rows] = res.angles_rad, res.feasible, res.residual_m
         return IKResult(angles, feasible, residual)
 
@@ -371,7 +435,7 @@ def ray_samples_batch(ik: HandIK, fingers: np.ndarray, origins_root_m: np.ndarra
     o = check_shape("origins_root_m", origins_root_m, (3,)).reshape(-1, 3)
     d = check_shape("dirs_root", dirs_root, (3,)).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    reach = np.array([ik.reach_m(f) for f in range(5)])[fingers]  # (m, 2)
+    reach = ik.reach_table_m[fingers]  # (m, 2)
     oc = o - ik.hand.base2root[fingers, :3, 3]
     b = np.einsum("mi,mi->m", oc, d)
     c0 = np.einsum("mi,mi->m", oc, oc)
@@ -381,15 +445,17 @@ def ray_samples_batch(ik: HandIK, fingers: np.ndarray, origins_root_m: np.ndarra
     s_in = np.sqrt(np.maximum(disc_in, 0.0))
     hits_in = (disc_in >= 0) & (reach[:, 0] > 0)
     # Up to two intervals per ray: [outer entry, inner entry] and [inner exit, outer exit].
-    start = np.stack([-b - s_out, np.where(hits_in, -b + s_in, np.inf)], axis=1)
-    end = np.stack([np.where(hits_in, -b - s_in, -b + s_out), -b + s_out], axis=1)
-    start = np.maximum(start, 0.0)
+    start, end = np.empty((len(b), 2)), np.empty((len(b), 2))
+    start[:, 0] = np.maximum(-b - s_out, 0.0)
+    start[:, 1] = np.where(hits_in, np.maximum(s_in - b, 0.0), np.inf)
+    end[:, 0] = np.where(hits_in, -b - s_in, s_out - b)
+    end[:, 1] = s_out - b
     ok = (disc_out >= 0)[:, None] & (end > start)
     span = np.where(ok, end - start, 0.0)
     counts = np.where(ok, np.floor((span + 1e-12) / step_m).astype(np.int64) + 1, 0).ravel()
     interval = np.repeat(np.arange(counts.size), counts)
     first = np.repeat(np.cumsum(counts) - counts, counts)
-    t = np.where(ok, start, 0.0).ravel()[interval] + (np.arange(counts.sum()) - first) * step_m
+    t = np.where(ok, start, 0.0).ravel()[interval] + (np.arange(len(interval)) - first) * step_m
     ray = interval // 2
     return ray, t, o[ray] + t[:, None] * d[ray]
 

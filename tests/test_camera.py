@@ -11,6 +11,9 @@ from common.geometry import invert_transform, matrix_to_rotvec, pose_to_transfor
 
 WEBCAM_DIST = (-0.05, 0.01, 0.0008, -0.0005, 0.002)  # k1, k2, p1, p2, k3
 RATIONAL_DIST = (-0.12, 0.03, 0.001, -0.0008, 0.004, 0.02, -0.004, 0.001)
+# Without tangential terms (undistortion then solves for a scale along the ray).
+RADIAL_DIST = (-0.05, 0.01, 0.0, 0.0)
+RADIAL_RATIONAL_DIST = (-0.12, 0.03, 0.0, 0.0, 0.004, 0.02, -0.004, 0.001)
 CAM2WORLD = pose_to_transform(np.array([-1.9, 0.7, -0.45]), np.array([-0.4, -0.45, 0.3]))
 
 
@@ -165,7 +168,7 @@ def test_project_world_matches_cv2_with_pose(rng):
     np.testing.assert_allclose(cam.project_world(pts_world), cam.project(pts_cam), atol=1e-8)
 
 
-@pytest.mark.parametrize("dist", [WEBCAM_DIST, RATIONAL_DIST])
+@pytest.mark.parametrize("dist", [WEBCAM_DIST, RATIONAL_DIST, RADIAL_DIST, RADIAL_RATIONAL_DIST])
 def test_undistort_matches_cv2(dist, rng):
     cam = webcam(dist=dist)
     px = cam.project(points_in_view(rng, 2000))
@@ -182,7 +185,7 @@ def test_undistort_matches_cv2(dist, rng):
 # --- round trips --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("dist", [(), WEBCAM_DIST, RATIONAL_DIST])
+@pytest.mark.parametrize("dist", [(), WEBCAM_DIST, RATIONAL_DIST, RADIAL_DIST, RADIAL_RATIONAL_DIST])
 def test_project_then_undistort_recovers_normalized_coords(dist, rng):
     cam = webcam(dist=dist)
     pts = points_in_view(rng, 5000)
@@ -207,9 +210,10 @@ def test_distortion_actually_moves_pixels():
     assert np.all(np.linalg.norm(moved, axis=-1) > 1e-3)
 
 
-def test_distortion_jacobian_matches_finite_differences(rng):
+@pytest.mark.parametrize("dist", [RATIONAL_DIST, RADIAL_RATIONAL_DIST, (-0.3, 0.1, 0.0, 0.0)])
+def test_distortion_jacobian_matches_finite_differences(dist, rng):
     # The Newton steps in undistort_pixels rely on this (private) Jacobian.
-    cam = webcam(dist=RATIONAL_DIST)
+    cam = webcam(dist=dist)
     xy = rng.uniform(-0.5, 0.5, (50, 2))
     d, J = cam._distort_with_jacobian(xy)
     np.testing.assert_allclose(d, cam._distort(xy), atol=1e-15)
@@ -219,6 +223,30 @@ def test_distortion_jacobian_matches_finite_differences(rng):
         step[k] = h
         fd = (cam._distort(xy + step) - cam._distort(xy - step)) / (2 * h)
         np.testing.assert_allclose(J[..., :, k], fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("dist", [(), WEBCAM_DIST, RADIAL_DIST])
+def test_undistort_nan_pixels_stay_nan_alone(dist):
+    cam = webcam(dist=dist)
+    px = np.array([[10.0, 10.0], [np.nan, 200.0], [600.0, 400.0]])
+    xy = cam.undistort_pixels(px)
+    assert np.isnan(xy[1, 0]) and np.all(np.isfinite(xy[[0, 2]]))
+    np.testing.assert_array_equal(xy[[0, 2]], cam.undistort_pixels(px[[0, 2]]))
+    assert np.all(np.isnan(cam.pixels_to_rays(px)[1]))
+
+
+def test_zero_distortion_terms_are_skipped_exactly(rng):
+    # Coefficients that are zero are left out of the arithmetic; the result must be the one
+    # of the full formula (which adds zeros and divides by one).
+    cam = webcam(dist=RADIAL_DIST)
+    xy = rng.uniform(-0.6, 0.6, (500, 2))
+    k1, k2 = RADIAL_DIST[:2]
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * 0.0))) / (1.0 + r2 * (0.0 + r2 * (0.0 + r2 * 0.0)))
+    full = np.stack([x * radial + 0.0 * (2.0 * x * y) + 0.0 * (r2 + 2.0 * x * x),
+                     y * radial + 0.0 * (r2 + 2.0 * y * y) + 0.0 * (2.0 * x * y)], -1)
+    np.testing.assert_array_equal(cam._distort(xy), full)
 
 
 def test_rays_are_unit_and_point_at_the_points(rng):

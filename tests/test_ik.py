@@ -252,6 +252,88 @@ def test_thumb_lookup_returns_table_entries(thumb_ik, hand):
     assert np.median(np.linalg.norm(near - targets, axis=-1)) < 0.01
 
 
+def window_lookup_reference(thumb_ik: ThumbIK, targets: np.ndarray, seeds: int) -> np.ndarray:
+    """Table indices (n, seeds) of the paper's lookup, written plainly: binary search on the
+    distance from the base, then the nearest (float32 squared distance) within the window."""
+    table = thumb_ik.table
+    n, w = len(table.distance_m), min(thumb_ik.window, len(table.distance_m))
+    d = np.linalg.norm(targets - thumb_ik.hand.base2root[0, :3, 3], axis=-1)
+    start = np.clip(np.searchsorted(table.distance_m, d) - w // 2, 0, n - w)
+    idx = start[:, None] + np.arange(w)
+    diff = table.ring_root_m.astype(np.float32)[idx] - targets[:, None, :].astype(np.float32)
+    err = np.einsum("nwk,nwk->nw", diff, diff)
+    return np.take_along_axis(idx, np.argsort(err, axis=1, kind="stable")[:, :seeds], axis=1)
+
+
+@pytest.mark.parametrize("window, seeds", [(1024, 3), (200, 2), (50, 1)])
+def test_thumb_lookup_is_the_nearest_within_the_window(hand, window, seeds):
+    thumb_ik = ThumbIK(hand, window=window, seeds=seeds)
+    rng = np.random.default_rng(504)
+    targets = ring_of(hand, 0, random_thumb(rng, hand, 400)) + rng.normal(0, 0.003, (400, 3))
+    expected = thumb_ik.table.angles_rad[window_lookup_reference(thumb_ik, targets, seeds)]
+    got = thumb_ik.lookup(targets, seeds)
+    assert got.shape == (400, seeds, 4)
+    # The same postures, nearest first (the order only matters for exact ties).
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_thumb_window_can_change_after_construction(hand):
+    thumb_ik = ThumbIK(hand)
+    targets = ring_of(hand, 0, random_thumb(np.random.default_rng(505), hand, 50))
+    thumb_ik.window = 40
+    np.testing.assert_array_equal(thumb_ik.lookup(targets, 2), ThumbIK(hand, window=40).lookup(targets, 2))
+
+
+def test_thumb_refinement_matches_plain_damped_least_squares(hand):
+    """The planar closed-form refinement against the textbook one: the 3x4 Jacobian from
+    revolute-joint cross products in the root frame and a 3x3 solve, from the same seed."""
+    thumb_ik = ThumbIK(hand, seeds=1, refine_iterations=4)
+    rng = np.random.default_rng(506)
+    targets = ring_of(hand, 0, random_thumb(rng, hand, 300)) + rng.normal(0, 0.002, (300, 3))
+    angles = thumb_ik.lookup(targets, 1)[:, 0]
+    B, lim = hand.base2root[0], hand.limits_rad[0]
+    for _ in range(4):
+        pts = chain_points(angles, B, hand.link_lengths_m[0], hand.ring_offsets_m[0])
+        ring = pts[:, POINT_RING]
+        c, s = np.cos(angles[:, 0:1]), np.sin(angles[:, 0:1])
+        y_axis = B[:3, 1] * c - B[:3, 0] * s  # the flexion axis after abduction
+        axes = np.stack([np.broadcast_to(B[:3, 2], y_axis.shape), y_axis, y_axis, y_axis], axis=1)
+        joints = pts[:, [POINT_BASE, POINT_BASE, 1, 2]]
+        J = np.swapaxes(np.cross(axes, ring[:, None] - joints), 1, 2)  # (n, 3, 4)
+        A = J @ np.swapaxes(J, 1, 2) + thumb_ik.damping * np.eye(3)
+        step = np.einsum("nji,nj->ni", J, np.linalg.solve(A, (targets - ring)[..., None])[..., 0])
+        angles = np.clip(angles + step, lim[:, 0], lim[:, 1])
+    res = thumb_ik.solve(targets)
+    np.testing.assert_allclose(res.angles_rad, angles, atol=1e-9)
+    reached = ring_of(hand, 0, res.angles_rad)
+    np.testing.assert_allclose(res.residual_m, np.linalg.norm(reached - targets, axis=-1), atol=1e-15)
+
+
+@pytest.mark.parametrize("shape", [(), (0,), (3, 5)])
+def test_thumb_ik_batch_shapes(thumb_ik, hand, shape):
+    n = int(np.prod(shape, dtype=int))
+    targets = ring_of(hand, 0, random_thumb(np.random.default_rng(507), hand, n)).reshape(shape + (3,))
+    res = thumb_ik.solve(targets)
+    assert res.angles_rad.shape == shape + (4,)
+    assert res.feasible.shape == res.residual_m.shape == shape
+
+
+def test_finger_ik_residual_is_the_distance_for_any_target(hand_ik, hand):
+    # The residual is computed in the finger's plane; it must still be the 3-D distance of the
+    # reached ring marker, also for targets off every reachable posture.
+    rng = np.random.default_rng(508)
+    fingers = rng.integers(1, 5, 2000)
+    targets = hand.base2root[fingers, :3, 3] + rng.normal(0, 0.06, (2000, 3))
+    res = hand_ik.fingers.solve(fingers, targets)
+    reached = chain_points(res.angles_rad, hand.base2root[fingers], hand.link_lengths_m[fingers],
+                           hand.ring_offsets_m[fingers])[:, POINT_RING]
+    np.testing.assert_allclose(res.residual_m, np.linalg.norm(reached - targets, axis=-1), atol=1e-15)
+    assert 0 < res.feasible.sum() < 2000
+    lim = hand.limits_rad[fingers]
+    inside = np.all((res.angles_rad >= lim[..., 0] - 1e-9) & (res.angles_rad <= lim[..., 1] + 1e-9), axis=-1)
+    np.testing.assert_array_equal(res.feasible, inside & (res.residual_m <= FINGER_TOL_M))
+
+
 def test_hand_ik_dispatches(hand_ik, hand):
     rng = np.random.default_rng(503)
     t_thumb = ring_of(hand, 0, random_thumb(rng, hand, 20))
@@ -261,6 +343,7 @@ def test_hand_ik_dispatches(hand_ik, hand):
     np.testing.assert_array_equal(hand_ik.solve(3, t_ring).angles_rad,
                                   hand_ik.fingers.solve(3, t_ring).angles_rad)
     assert hand_ik.reach_m(0) == hand_ik.thumb.table.reach_m
+    np.testing.assert_array_equal(hand_ik.reach_table_m, [hand_ik.reach_m(f) for f in range(5)])
 
 
 # --- ray / shell intervals -----------------------------------------------------------------
