@@ -383,14 +383,15 @@ class ObservationModel:
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
-              prediction: Prediction | None = None, prior: PosturePrior | None = None
-              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+              prediction: Prediction | None = None, prior: PosturePrior | None = None,
+              points_root: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total log-score (H,) of finger hypotheses on all cameras, and the per-term sums.
-        `prior` replaces the model's posture prior for this call (e.g. a conditional one)."""
+        `prior` replaces the model's posture prior for this call (e.g. a conditional one);
+        `points_root` are the hypotheses' chain points if already computed (`finger_points`)."""
         cfg = self.config
         finger = np.asarray(finger, dtype=np.int64)
         angles_rad = np.asarray(angles_rad, dtype=float)
-        pts = self.finger_points(finger, angles_rad)
+        pts = self.finger_points(finger, angles_rad) if points_root is None else points_root
         terms: dict[str, np.ndarray] = {}
         for st in self._stacks(cameras):
             for name, value in self._score_stack(st, finger, pts).items():

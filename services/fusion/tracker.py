@@ -284,12 +284,14 @@ class Tracker:
         evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
                     for cid in sorted(root2cam) if cid in observations]
         prediction = self._prediction(t_ns)
+        points = self.model.finger_points(hyps.finger, hyps.angles_rad)
         if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
             # Cheap terms first (end effector, prediction, prior); image terms on the best few.
             cheap = [replace(ev, edges=None, mask=None) for ev in evidence]
-            rough, _ = self.model.score(hyps.finger, hyps.angles_rad, cheap, prediction)
-            hyps = hyps.subset(top_per_group(hyps.finger, rough, cfg.prune_per_finger))
-        total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction)
+            rough, _ = self.model.score(hyps.finger, hyps.angles_rad, cheap, prediction, points_root=points)
+            keep = top_per_group(hyps.finger, rough, cfg.prune_per_finger)
+            hyps, points = hyps.subset(keep), points[keep]
+        total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction, points_root=points)
         best = best_per_finger(hyps.finger, total)
         fingers = self._last_fingers.copy()
         has = best >= 0
