@@ -225,6 +225,19 @@ class PosturePredictor:
         periods_s = np.array([(t_ns - int(f)) * 1e-9 for f in first_ns])
         return orders, raw, periods_s
 
+    def forecast(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """`predict` and `extrapolations` from one snapshot and one extrapolation table:
+        (damped prediction (dof,), raw P_i(t) (K, dof), periods_s (K,)); None when empty.
+        `t_ns` must be >= the latest time."""
+        orders, raw, periods_s = self.extrapolations(t_ns)
+        if len(orders) == 0:
+            return None
+        t_s = periods_s[0]  # order 0 uses the latest sample only
+        if t_s < 0.0:
+            raise ValueError(f"t_ns: expected >= latest sample time, got {t_ns}")
+        damped = combination_weights(np.asarray(t_s), len(orders), self.damping_s) @ raw
+        return damped, raw, periods_s
+
     def predict(self, t_ns: int) -> np.ndarray | None:
         """Damped prediction (dof,) at `t_ns` >= latest time; None when the FIFO is empty."""
         out = self.predict_batch(np.array([operator.index(t_ns)], dtype=np.int64))

@@ -403,3 +403,18 @@ def test_concurrent_push_and_predict_stay_consistent():
     assert t_ns[-1] == max(accepted)
     assert set(t_ns.tolist()) <= set(accepted)
     np.testing.assert_allclose(postures, np.stack([g(int(t)) for t in t_ns]), atol=1e-12)
+
+
+def test_forecast_is_predict_and_extrapolations_in_one():
+    pred = PosturePredictor(dof=3)
+    assert pred.forecast(10) is None
+    rng = np.random.default_rng(8)
+    for k in range(6):
+        pred.push(k * 33_333_333, rng.normal(size=3))
+    t = 5 * 33_333_333 + 20_000_000
+    damped, raw, periods = pred.forecast(t)
+    orders, raw_ref, periods_ref = pred.extrapolations(t)
+    assert np.array_equal(raw, raw_ref) and np.array_equal(periods, periods_ref)
+    assert np.allclose(damped, pred.predict(t), atol=1e-12)
+    with pytest.raises(ValueError, match="latest"):
+        pred.forecast(4 * 33_333_333)

@@ -186,11 +186,15 @@ class Tracker:
         return T
 
     # --- fingers ---------------------------------------------------------------------
-    def _prediction(self, t_ns: int) -> Prediction | None:
-        if len(self.fingers) == 0:
-            return None
-        _, postures, periods = self.fingers.extrapolations(t_ns)
-        return Prediction(postures.reshape(-1, 5, 4), np.asarray(periods, float))
+    def _forecast(self, t_ns: int) -> tuple[np.ndarray | None, Prediction | None]:
+        """The damped eq-10 prediction of the fingers (5, 4) and its raw extrapolations."""
+        if len(self.fingers) and self.fingers.last()[0] >= t_ns:
+            self.fingers.clear()  # a repeated or earlier frame set: start the history over
+        forecast = self.fingers.forecast(t_ns) if len(self.fingers) else None
+        if forecast is None:
+            return None, None
+        damped, raw, periods_s = forecast
+        return damped.reshape(5, 4), Prediction(raw.reshape(-1, 5, 4), periods_s)
 
     def _refine(self, best: np.ndarray, score: np.ndarray, evidence, prediction, unseen: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -272,10 +276,9 @@ class Tracker:
                               root2cam[c]) for c in seen]
         extra = triangulated_targets(bundles) if mode == Mode.TYPE2 and len(bundles) >= 2 else None
         parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m, extra)]
-        predicted = self.fingers.predict(t_ns) if len(self.fingers) else None
+        predicted, prediction = self._forecast(t_ns)
         if predicted is not None:
-            parts.append(FingerHypotheses.from_postures(
-                self.hand.clip_fingers(predicted.reshape(5, 4)), SOURCE_PREDICTED))
+            parts.append(FingerHypotheses.from_postures(self.hand.clip_fingers(predicted), SOURCE_PREDICTED))
         parts.append(FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST))
         hyps = FingerHypotheses.concat(parts)
         timings["hypotheses_ms"] = (time.perf_counter() - t1) * 1e3
@@ -283,7 +286,6 @@ class Tracker:
         t2 = time.perf_counter()
         evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
                     for cid in sorted(root2cam) if cid in observations]
-        prediction = self._prediction(t_ns)
         points = self.model.finger_points(hyps.finger, hyps.angles_rad)
         if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
             # Cheap terms first (end effector, prediction, prior); image terms on the best few.
@@ -306,8 +308,6 @@ class Tracker:
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
-        if len(self.fingers) and self.fingers.last()[0] >= t_ns:
-            self.fingers.clear()
         self.fingers.push(t_ns, fingers.reshape(20))
         self._root2frame, self._frame_id = root2frame, frame_id
         if status == Status.TRACKING:
