@@ -5,6 +5,7 @@ fingertip triangulation. Pure math on arrays.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,6 @@ from common.geometry import (
     matrix_to_rotvec,
     rotation_angle_rad,
     rotvec_to_matrix,
-    transform_points,
 )
 from common.hand_model import HandModel
 from common.ik import HandIK, ray_samples_batch
@@ -37,18 +37,19 @@ class RootCandidate:
 
 def root_candidates(obs: CameraObservation, cam: CameraModel, hand: HandModel) -> list[RootCandidate]:
     """Both N-vector solutions (refined) of every known palm marker the camera sees."""
+    seen = [(marker_id, hand.palm_markers[marker_id], corners_px)
+            for marker_id, corners_px in obs.markers.items() if marker_id in hand.palm_markers]
+    if not seen:
+        return []
+    corners_norm = cam.undistort_pixels(np.array([px for _, _, px in seen], dtype=float))  # (k, 4, 2)
     out: list[RootCandidate] = []
-    for marker_id, corners_px in obs.markers.items():
-        marker = hand.palm_markers.get(marker_id)
-        if marker is None:
-            continue
-        corners_norm = cam.undistort_pixels(np.asarray(corners_px, dtype=float))
-        T, valid, err = marker_poses(corners_norm, marker.side_m)
-        root2marker = invert_transform(marker.marker2root)
+    for (marker_id, marker, _), corners in zip(seen, corners_norm, strict=True):
+        T, valid, err = marker_poses(corners, marker.side_m)
+        root2cam = T @ invert_transform(marker.marker2root)
         for rank in range(2):
             if valid[rank]:
-                out.append(RootCandidate(obs.cam_id, marker_id, rank, T[rank] @ root2marker,
-                                         float(err[rank] * cam.fx)))
+                err_px = float(err[rank] * cam.fx)
+                out.append(RootCandidate(obs.cam_id, marker_id, rank, root2cam[rank], err_px))
     return out
 
 
@@ -67,31 +68,101 @@ def choose_candidate(cands: list[RootCandidate], previous_root2cam: np.ndarray |
     return close[int(np.argmin(angles))]
 
 
+@dataclass(frozen=True)
+class MarkerCorners:
+    """Every seen palm marker of all cameras, stacked one row per (camera, marker) in
+    observation order, with its camera's model, so all cameras project in one pass. Camera
+    arrays have one row per marker, or a single row when one camera saw them all."""
+
+    obj_root_h: np.ndarray  # (k, 4, 4) homogeneous corner coordinates (column per corner), root frame
+    px: np.ndarray  # (k, 4, 2) observed distorted pixels
+    world2cam: np.ndarray  # (k | 1, 3, 4) rows of the marker's camera's world2cam
+    focal_px: np.ndarray  # (k | 1, 2, 1) fx, fy
+    center_px: np.ndarray  # (k | 1, 2, 1) cx, cy
+    dist: np.ndarray  # (8, k | 1, 1) OpenCV distortion coefficients (CameraModel order)
+    terms: frozenset[str]  # distortion terms with a non-zero coefficient: "k3", "rational", "tangential"
+
+    def __len__(self) -> int:
+        """Number of corners."""
+        return 4 * len(self.px)
+
+    def project(self, root2world: np.ndarray) -> np.ndarray:
+        """Pixels (B, k, 4, 2) of the corners for root poses (B, 4, 4); NaN behind a camera.
+
+        CameraModel.project's model (OpenCV rational + tangential distortion) for all cameras
+        at once; terms whose coefficients are all zero are skipped (they add exact zeros)."""
+        p = (self.world2cam @ root2world[:, None]) @ self.obj_root_h  # (B, k, 3, 4 corners)
+        z = p[:, :, 2:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = p[:, :, :2] / np.where(z > 0, z, np.nan)
+        x, y = xy[:, :, 0], xy[:, :, 1]
+        k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
+        r2 = x * x + y * y
+        if "k3" in self.terms:
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        else:
+            radial = 1.0 + r2 * (k1 + r2 * k2)
+        if "rational" in self.terms:
+            radial = radial / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xy = xy * radial[:, :, None]
+        if "tangential" in self.terms:
+            xy2 = 2.0 * x * y
+            xy[:, :, 0] = xy[:, :, 0] + p1 * xy2 + p2 * (r2 + 2.0 * x * x)
+            xy[:, :, 1] = xy[:, :, 1] + p1 * (r2 + 2.0 * y * y) + p2 * xy2
+        return (xy * self.focal_px + self.center_px).transpose(0, 1, 3, 2)
+
+
+@functools.lru_cache(maxsize=32)
+def _camera_arrays(cam: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, frozenset[str]]:
+    """A camera's rows for MarkerCorners: world2cam (3, 4), focal (2, 1) and centre (2, 1) px,
+    distortion (8, 1) and its non-zero terms (cameras are immutable)."""
+    dist = cam.dist
+    terms = {"k3": dist[4] != 0, "rational": np.any(dist[5:]), "tangential": np.any(dist[2:4])}
+    return (cam.world2cam[:3], np.array([[cam.fx], [cam.fy]]), np.array([[cam.cx], [cam.cy]]), dist[:, None],
+            frozenset(name for name, used in terms.items() if used))
+
+
 def marker_observations(observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
-                         hand: HandModel):
-    """Stacked (object points in root frame, camera, observed px) for every seen corner."""
-    rows = []
+                        hand: HandModel) -> MarkerCorners:
+    """All cameras' seen palm markers with their corners' object points and cameras, stacked."""
+    obj, px, cams = [], [], []
     for cam_id, obs in observations.items():
-        cam = cameras[cam_id]
         for marker_id, corners_px in obs.markers.items():
             marker = hand.palm_markers.get(marker_id)
             if marker is None:
                 continue
-            obj_root = transform_points(marker.marker2root, marker_corners_marker_frame(marker.side_m))
-            rows.append((cam, obj_root, np.asarray(corners_px, dtype=float)))
-    return rows
+            obj.append(marker.marker2root @ _marker_corners_h(marker.side_m))
+            px.append(corners_px)
+            cams.append(cameras[cam_id])
+    if cams and all(c is cams[0] for c in cams):  # one camera: its rows broadcast over markers
+        world2cam, focal, center, dist, terms = _camera_arrays(cams[0])
+        world2cam, focal, center, dist = world2cam[None], focal[None], center[None], dist[:, None]
+    else:
+        blocks = [_camera_arrays(c) for c in cams]
+        world2cam, focal, center, dist = (np.array([b[i] for b in blocks]).reshape((-1,) + shape)
+                                          for i, shape in enumerate([(3, 4), (2, 1), (2, 1), (8, 1)]))
+        dist = dist.transpose(1, 0, 2)
+        terms = frozenset().union(*(b[4] for b in blocks))
+    return MarkerCorners(np.array(obj).reshape(-1, 4, 4), np.array(px, dtype=float).reshape(-1, 4, 2),
+                         world2cam, focal, center, dist, terms)
 
 
-def multi_camera_rms_px(root2world: np.ndarray, rows) -> np.ndarray:
+@functools.lru_cache(maxsize=8)
+def _marker_corners_h(side_m: float) -> np.ndarray:
+    """(4, 4) homogeneous marker-frame corners (observation's ArUco order), one column each."""
+    out = np.ones((4, 4))
+    out[:3] = marker_corners_marker_frame(side_m).T
+    out.setflags(write=False)
+    return out
+
+
+def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners) -> np.ndarray:
     """RMS reprojection error (px) of all cameras' palm-marker corners for root poses
     (..., 4, 4) -> (...); inf where a corner does not project."""
-    errs = []
-    for cam, obj_root, px in rows:
-        proj = cam.project(transform_points(cam.world2cam @ root2world, obj_root))  # (..., 4, 2)
-        errs.append(np.sum((proj - px) ** 2, axis=-1))
-    e = np.concatenate(errs, axis=-1)
-    rms = np.sqrt(np.mean(e, axis=-1))
-    return np.where(np.isfinite(rms), rms, np.inf)
+    T = np.asarray(root2world, dtype=float)
+    err = (corners.project(T.reshape(-1, 4, 4)) - corners.px).reshape(-1, 2 * len(corners))
+    rms = np.sqrt(np.add.reduce(err * err, axis=-1) / len(corners))
+    return np.where(np.isfinite(rms), rms, np.inf).reshape(T.shape[:-2])
 
 
 @dataclass(frozen=True)
@@ -122,24 +193,38 @@ def predict_root(history: list[tuple[int, np.ndarray]], t_ns: int) -> np.ndarray
     return make_transform(R, T1[:3, 3] + (T1[:3, 3] - T0[:3, 3]) * ratio)
 
 
+# Forward differences of refine_root_world: pose variants rot(delta_w) R, t + delta_t for
+# delta = 0 and eps along each of the 6 coordinates.
+_FD_EPS = 1e-6
+_FD_DELTAS = np.vstack([np.zeros(6), _FD_EPS * np.eye(6)])
+_FD_ROTATIONS = rotvec_to_matrix(_FD_DELTAS[:, :3])  # (7, 3, 3)
+
+
+def _pose_variants(T: np.ndarray) -> np.ndarray:
+    """(7, 4, 4): T itself, then T perturbed by eps along each coordinate."""
+    out = np.zeros((7, 4, 4))
+    out[:, :3, :3] = _FD_ROTATIONS @ T[:3, :3]
+    out[:, :3, 3] = T[:3, 3] + _FD_DELTAS[:, 3:]
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
                       cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 2,
                       damping: float = 1e-3, prior: RootPrior | None = None,
                       corner_sigma_px: float = 0.3) -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px), with
-    an optional prior on the pose. The Jacobian is by forward differences, all 7 pose variants
-    projected in one batch. Returns the pose and the corners' RMS reprojection error (px)."""
-    rows = marker_observations(observations, cameras, hand)
-    if not rows:
+    an optional prior on the pose. The Jacobian is by forward differences: each evaluation
+    projects the pose and its 6 variants in one batch (the variants of an accepted pose are
+    the next iteration's Jacobian). Returns the pose and the corners' RMS reprojection error
+    (px)."""
+    corners = marker_observations(observations, cameras, hand)
+    n_px = len(corners)
+    if not n_px:
         return root2world, float("inf")
-    n_px = sum(len(px) for _, _, px in rows)
-    eps = 1e-6
 
     def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M [+ 6])
-        res = []
-        for cam, obj_root, px in rows:
-            pts = transform_points(cam.world2cam @ T_batch, obj_root)  # (B, 4, 3)
-            res.append((cam.project(pts) - px).reshape(len(T_batch), -1) / corner_sigma_px)
+        res = [((corners.project(T_batch) - corners.px) / corner_sigma_px).reshape(len(T_batch), -1)]
         if prior is not None:
             P = prior.root2world
             dR = np.swapaxes(T_batch[:, :3, :3], -1, -2) @ P[:3, :3]
@@ -147,33 +232,27 @@ def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObse
             res.append((T_batch[:, :3, 3] - P[:3, 3]) / prior.sigma_m)
         return np.concatenate(res, axis=1)
 
-    def perturb(T: np.ndarray, delta: np.ndarray) -> np.ndarray:  # delta (B, 6): rotvec, trans
-        R = rotvec_to_matrix(delta[:, :3]) @ T[:3, :3]
-        return make_transform(R, T[:3, 3] + delta[:, 3:])
-
     T = np.asarray(root2world, dtype=float)
     lam = damping
-    r_best = residuals(T[None])[0]
-    cost = float(r_best @ r_best)
+    r = residuals(_pose_variants(T))  # row 0: T itself
+    cost = float(r[0] @ r[0])
     for _ in range(iterations):
-        deltas = np.vstack([np.zeros(6), eps * np.eye(6)])
-        r = residuals(perturb(T, deltas))
         if not np.all(np.isfinite(r)):
             break
-        J = (r[1:] - r[0]).T / eps  # (2M, 6)
+        J = (r[1:] - r[0]).T / _FD_EPS  # (2M, 6)
         JtJ = J.T @ J
         step = -np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), J.T @ r[0])
-        T_new = perturb(T, step[None])[0]
-        r_new = residuals(T_new[None])[0]
-        cost_new = float(r_new @ r_new)
+        T_new = make_transform(rotvec_to_matrix(step[:3]) @ T[:3, :3], T[:3, 3] + step[3:])
+        r_new = residuals(_pose_variants(T_new))
+        cost_new = float(r_new[0] @ r_new[0])
         if np.isfinite(cost_new) and cost_new < cost:
             converged = cost - cost_new < 1e-6 * cost
-            T, cost, lam, r_best = T_new, cost_new, max(lam / 3, 1e-9), r_new
+            T, cost, lam, r = T_new, cost_new, max(lam / 3, 1e-9), r_new
             if converged:
                 break
         else:
             lam *= 10
-    corner_res = r_best[: 2 * n_px] * corner_sigma_px
+    corner_res = r[0, : 2 * n_px] * corner_sigma_px
     return T, float(np.sqrt(np.sum(corner_res**2) / n_px))
 
 

@@ -16,6 +16,7 @@ from common.geometry import (
     rot_x,
     rotation_angle_rad,
     rotvec_to_matrix,
+    transform_points,
 )
 from common.hand_model import HandModel, load_hand_model
 from common.hypotheses import (
@@ -37,7 +38,7 @@ from common.hypotheses import (
 from common.ik import HandIK
 from common.kinematics import POINT_RING, chain_points, forward_kinematics
 from common.motion import GloveMotion
-from common.observation import ideal_observation
+from common.observation import ideal_observation, marker_corners_marker_frame
 from common.rig import default_sim_rig_path, load_rig
 
 T0_NS = 1_800_000_000_000_000_000
@@ -222,6 +223,54 @@ def test_refine_root_world_converges_to_the_truth_on_ideal_corners(hand, rig):
              for cid, cam in rig.cameras.items()}
     T0, e0 = refine_root_world(start, empty, rig.cameras, hand)
     assert np.array_equal(T0, start) and e0 == float("inf")
+
+
+def test_marker_corners_project_like_the_camera_model(hand, rig):
+    """The stacked all-camera projection is CameraModel.project, whichever distortion terms the
+    cameras use (here one camera with every term, one with k1, k2 only), NaN behind a camera."""
+    cams = dict(rig.cameras)
+    cams["cam0"] = dataclasses.replace(cams["cam0"], dist=np.array([-0.05, 0.01, 1e-3, -2e-3, 3e-3,
+                                                                    0.01, -2e-3, 1e-3]))
+    t, poses = motion_poses(hand, seed=11, n=40)
+    checked = 0
+    for x, p in zip(t, poses, strict=True):
+        obs = {cid: ideal_observation(p, cam, hand, int(x)) for cid, cam in cams.items()}
+        corners = marker_observations(obs, cams, hand)
+        if not len(corners):
+            continue
+        truth = pose_to_transform(p[3:6], p[0:3])
+        moved = truth @ pose_to_transform(np.array([0.02, -0.01, 0.0]), np.array([0.003, 0.0, 0.0]))
+        T = np.stack([truth, moved])
+        markers = [(cams[cid], hand.palm_markers[mid]) for cid, o in obs.items() for mid in o.markers]
+        expected = [cam.project(transform_points(cam.world2cam @ T @ m.marker2root,
+                                                 marker_corners_marker_frame(m.side_m)))
+                    for cam, m in markers]
+        np.testing.assert_allclose(corners.project(T), np.stack(expected, axis=1), atol=1e-9)
+        assert multi_camera_rms_px(truth, corners) < 1e-9
+        checked += 1
+    assert checked >= 30
+    seen_by = next(cid for cid, o in obs.items() if o.markers)
+    behind = cams[seen_by].cam2world @ make_transform(np.eye(3), np.array([0.0, 0.0, -0.5]))
+    assert np.isnan(corners.project(behind[None])).any()
+    assert multi_camera_rms_px(behind, corners) == np.inf
+
+
+def test_root_candidates_of_two_markers_in_one_camera(hand, rig):
+    """Several markers of one camera are undistorted together; each gets its own candidates."""
+    cam = rig.cameras["cam0"]
+    _, poses = motion_poses(hand, seed=11, n=5)
+    obs = ideal_observation(poses[0], cam, hand, T0_NS, noise_px=0.3, rng=np.random.default_rng(4))
+    assert DORSAL in obs.markers
+    other = next(m for m in hand.palm_markers if m != DORSAL)
+    two = dataclasses.replace(obs, markers={DORSAL: obs.markers[DORSAL], other: obs.markers[DORSAL] + 2.0})
+    cands = root_candidates(two, cam, hand)
+    for mid in (DORSAL, other):
+        alone = root_candidates(dataclasses.replace(obs, markers={mid: two.markers[mid]}), cam, hand)
+        mine = [c for c in cands if c.marker_id == mid]
+        assert [c.rank for c in mine] == [c.rank for c in alone] and alone
+        for a, b in zip(mine, alone, strict=True):
+            np.testing.assert_allclose(a.root2cam, b.root2cam, atol=1e-9)
+            assert a.err_px == pytest.approx(b.err_px, rel=1e-6, abs=1e-9)
 
 
 # --- root prediction ----------------------------------------------------------------------------

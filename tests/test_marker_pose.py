@@ -213,6 +213,19 @@ def test_degenerate_and_nonfinite_corners_are_invalid_not_raised():
     assert not np.any(valid_raw[1:3])
 
 
+def test_poses_behind_the_camera_or_nan_are_rejected():
+    T = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([0.02, -0.01, 0.5]))
+    corners = px_to_norm(project_px(T))
+    behind = T.copy()
+    behind[2, 3] = -0.5
+    nan_pose = np.full((4, 4), np.nan)
+    rms = corner_reprojection_rms(np.stack([T, behind, nan_pose]), corners, SIDE_M)
+    assert rms[0] < 1e-12 and rms[1] == np.inf and np.isnan(rms[2])
+    T_ref, err = refine_marker_pose(np.stack([T, behind, nan_pose]), corners, SIDE_M)
+    assert err[0] < 1e-12 and np.all(np.isinf(err[1:]))
+    assert np.all(np.isfinite(T_ref[0])) and np.all(np.isnan(T_ref[1:]))
+
+
 # ---------------------------------------------------------------------------------------------
 # noise-free exactness
 
