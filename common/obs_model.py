@@ -226,17 +226,29 @@ class _ImageStack:
                            np.array([im.shape[1] for im in images]), np.array([im.shape[0] for im in images]),
                            np.asarray(origins_xy, dtype=float).reshape(-1, 2))
 
+    def to_image(self, x_px: np.ndarray, y_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel positions (C, ...) -> each camera's bordered-image coordinates, + 0.5 (so
+        that truncation rounds half up)."""
+        nd = x_px.ndim
+        return (x_px - _per_camera(self.origin_xy[:, 0] - 1.5, nd),
+                y_px - _per_camera(self.origin_xy[:, 1] - 1.5, nd))
+
     def lookup(self, x_px: np.ndarray, y_px: np.ndarray) -> np.ndarray:
         """Values at finite pixel positions (C, ...); outside a camera's ROI lands on its False
         border. Rounds half up (floor(x + 0.5))."""
-        nd = x_px.ndim
-        w, h = _per_camera(self.width, nd), _per_camera(self.height, nd)
-        xi = np.clip(x_px - _per_camera(self.origin_xy[:, 0] - 1.5, nd), 0.0, w - 0.5).astype(np.intp)
-        yi = np.clip(y_px - _per_camera(self.origin_xy[:, 1] - 1.5, nd), 0.0, h - 0.5).astype(np.intp)
-        yi *= w
-        yi += xi
-        yi += _per_camera(self.offset, nd)
-        return self.flat[yi]
+        return self.lookup_image(*self.to_image(x_px, y_px))
+
+    def lookup_image(self, x_img: np.ndarray, y_img: np.ndarray) -> np.ndarray:
+        """`lookup` on `to_image` coordinates, which it clips in place."""
+        nd = x_img.ndim
+        w = _per_camera(self.width, nd)
+        np.clip(x_img, 0.0, w - 0.5, out=x_img)
+        np.clip(y_img, 0.0, _per_camera(self.height, nd) - 0.5, out=y_img)
+        index = y_img.astype(np.intp)
+        index *= w
+        index += x_img.astype(np.intp)
+        index += _per_camera(self.offset, nd)
+        return self.flat[index]
 
 
 @dataclass(frozen=True)
@@ -373,11 +385,12 @@ class ObservationModel:
                 axis_cam[..., 2], 1e-6)  # (C, H, 3, S)
             k = self._edge_offsets_px  # (K,)
             side = self._sides  # (1, 2, 1, 1, 1)
-            outline_x = axis_x[:, None] + side * (radius_px * nx)[:, None]  # (C, 2, H, 3, S)
-            outline_y = axis_y[:, None] + side * (radius_px * ny)[:, None]
+            img_x, img_y = st.edges.to_image(axis_x, axis_y)
+            outline_x = img_x[:, None] + side * (radius_px * nx)[:, None]  # (C, 2, H, 3, S)
+            outline_y = img_y[:, None] + side * (radius_px * ny)[:, None]
             probe_x = outline_x[..., None] + k * nx[:, None, ..., None]  # (C, 2, H, 3, S, K)
             probe_y = outline_y[..., None] + k * ny[:, None, ..., None]
-            hit = st.edges.lookup(probe_x, probe_y)  # (C, 2, H, 3, S, K)
+            hit = st.edges.lookup_image(probe_x, probe_y)  # (C, 2, H, 3, S, K)
             found = hit.reshape(-1, len(k)).view(np.uint8) @ self._edge_weights  # c * sum_k gauss(k)
             out["edge"] = np.log1p(found).reshape(C, 2, n, 3 * S).sum(axis=(0, 1, 3))
         return out
