@@ -22,7 +22,7 @@ N_POINTS = 5
 
 
 def _chain_frames(angles_rad, base2root, link_lengths_m, ring_offset_m):
-    """Abducted finger frame (x axis, z axis, origin; each (..., 3)) and the planar
+    """Abducted finger frame (x axis (..., 3); z axis and origin broadcastable to it) and the planar
     coordinates (u, w; each (..., 5)) of the chain points in it."""
     L = np.asarray(link_lengths_m, dtype=float)
     ring_offset_m = np.asarray(ring_offset_m, dtype=float)
@@ -32,8 +32,7 @@ def _chain_frames(angles_rad, base2root, link_lengths_m, ring_offset_m):
     c, s = np.cos(phi), np.sin(phi)
     # Columns of base2root @ Rz(abd): x and z axes (y is not needed: points have y = 0).
     x_axis = B[..., :3, 0] * c[..., 0, None] + B[..., :3, 1] * s[..., 0, None]
-    z_axis = np.broadcast_to(B[..., :3, 2], x_axis.shape)
-    origin = np.broadcast_to(B[..., :3, 3], x_axis.shape)
+    z_axis, origin = B[..., :3, 2], B[..., :3, 3]  # broadcast against x_axis where used
     shape = angles_rad.shape[:-1] + (N_POINTS,)
     u, w = np.zeros(shape), np.zeros(shape)
     # Planar chain: link k runs along (cos phi_k, 0, -sin phi_k) in the abducted frame.
@@ -109,6 +108,7 @@ def forward_kinematics(pose: np.ndarray, hand: HandModel) -> HandPoints:
     root2parent = pose_to_transform(rotvec, t_m)
     x_axis, z_axis, origin, u, w = _chain_frames(fingers, hand.base2root, hand.link_lengths_m,
                                                  hand.ring_offsets_m)
+    z_axis, origin = np.broadcast_to(z_axis, x_axis.shape), np.broadcast_to(origin, x_axis.shape)
     R_t = np.swapaxes(root2parent[..., :3, :3], -1, -2)
     x_axis, z_axis = x_axis @ R_t, z_axis @ R_t
     origin = origin @ R_t + t_m[..., None, :]
