@@ -68,7 +68,10 @@ class TrackerConfig:
     ray_step_m: float = 0.002  # reachable-segment sampling step
     min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
-    refine_rounds: int = 2  # local coordinate search rounds around each finger's best
+    # Local coordinate search rounds around each finger's best. Measured on the default
+    # sequence (type2): 2 rounds give finger median 0.038 rad / worst-DOF RMSE 0.125 rad but
+    # cost 1.6 ms more per frame set than 1 round (0.042 / 0.136), which the 10 ms budget needs.
+    refine_rounds: int = 1
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     # Refine with each finger's prior conditioned on the other fingers (needs a joint prior).
     coupled_prior: bool = True
