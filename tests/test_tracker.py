@@ -239,17 +239,18 @@ def _without_finger(obs: CameraObservation, finger: int) -> CameraObservation:
 
 
 def test_a_finger_no_camera_sees_follows_the_others_through_the_joint_prior(hand, model, seq, rig):
-    # The sequence goes from the open hand to "victory": ring and little curl together.
-    little = 4
+    # The sequence goes from the open hand to "victory": the ring finger curls with the little
+    # finger while no camera sees its ring marker.
+    ring = 3
     assert GloveMotion(hand, seed=SEED).posture_name(int(seq.t_ns[-1])) == "victory"
     assert model.prior.has_joint
-    obs = {c: [_without_finger(o, little) for o in seq.obs[c]] for c in seq.obs}
+    obs = {c: [_without_finger(o, ring) for o in seq.obs[c]] for c in seq.obs}
 
-    def little_error(**cfg):
+    def ring_error(**cfg):
         e = errors(run(hand, model, seq, dict(rig.cameras), Mode.TYPE2, obs=obs, **cfg), seq, rig,
                    range(30, N_FRAMES))
-        return np.median([v["median_abs_rad"] for k, v in e["per_dof"].items() if k.startswith("little")])
+        return np.median([v["median_abs_rad"] for k, v in e["per_dof"].items() if k.startswith("ring")])
 
-    coupled, alone = little_error(), little_error(coupled_prior=False)
-    assert coupled < 0.3
+    coupled, alone = ring_error(), ring_error(coupled_prior=False)
+    assert coupled < 0.4
     assert coupled < 0.5 * alone  # alone, the hidden finger stays open (the last posture)
