@@ -349,19 +349,21 @@ def triangulated_targets(bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
                          min_prob: float = 0.5) -> dict[int, np.ndarray]:
     """Type 2: the most probable feature of each finger in each camera (bundles in one shared
     root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3)."""
-    out: dict[int, np.ndarray] = {}
-    for f in range(5):
-        origins, dirs = [], []
-        for b in bundles:
-            if len(b.probs) == 0:
-                continue
-            j = int(np.argmax(b.probs[:, f]))
-            if b.probs[j, f] >= min_prob:
-                origins.append(b.origin_root_m)
-                dirs.append(b.dirs_root[j])
-        if len(origins) < 2:
-            continue
-        x, gap = triangulate_midpoint(np.array(origins), np.array(dirs))
-        if gap <= max_ray_gap_m:
-            out[f] = x[None]
-    return out
+    bundles = [b for b in bundles if len(b.probs)]
+    if len(bundles) < 2:
+        return {}
+    best = [np.argmax(b.probs, axis=0) for b in bundles]  # per camera, the best feature of each finger
+    use = np.stack([b.probs[j, np.arange(5)] >= min_prob
+                    for b, j in zip(bundles, best, strict=True)])  # (B, 5)
+    fingers = np.flatnonzero(use.sum(axis=0) >= 2)
+    if len(fingers) == 0:
+        return {}
+    origins = np.stack([b.origin_root_m for b in bundles])  # (B, 3)
+    dirs = np.stack([b.dirs_root[j] for b, j in zip(bundles, best, strict=True)])[:, fingers]  # (B, F, 3)
+    dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    # Midpoint of each finger's rays: sum_b P_b (x - o_b) = 0 with P_b = I - d d^T over its cameras.
+    P = (np.eye(3) - dirs[..., :, None] * dirs[..., None, :]) * use[:, fingers, None, None]  # (B, F, 3, 3)
+    x = np.linalg.solve(P.sum(axis=0), np.einsum("bfij,bj->fi", P, origins)[..., None])[..., 0]  # (F, 3)
+    off_ray = np.einsum("bfij,bfj->bfi", P, x[None] - origins[:, None])  # 0 for unused cameras
+    gap = np.sqrt(np.sum(off_ray**2, axis=(0, 2)) / use[:, fingers].sum(axis=0))
+    return {int(f): x[i][None] for i, f in enumerate(fingers) if gap[i] <= max_ray_gap_m}
