@@ -5,6 +5,7 @@ features message codec, as `handtrack-eval fusion` does. The figure is the wall 
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -24,6 +25,7 @@ def bench_fusion() -> dict:
     hand = load_hand_model()
     rig = load_rig(default_sim_rig_path())
     seq = generate_sequence(hand, rig, SEED, FRAMES, progress=False)
+    gc.freeze()  # as `handtrack-eval fusion`: the sequence's objects are not rescanned per step
     model = ObservationModel(hand, prior=load_default_prior())
     passes = []
     for _ in range(PASSES):

@@ -8,6 +8,7 @@ codec, so this is the pipeline the services run, minus the network.
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 
@@ -163,6 +164,7 @@ def evaluate_fusion(hand: HandModel, rig: Rig, prior: PosturePrior | None, frame
                     conditions=CONDITIONS, progress: bool = True, figures_dir=None) -> dict:
     rendered = any(c != "phase1" for c in conditions)
     seq = generate_sequence(hand, rig, seed, frames, rendered=rendered, progress=progress)
+    gc.freeze()  # the sequence's many objects stay put: the collector need not rescan them per step
     results = {}
     for name in conditions:
         results[name] = run_condition(name, seq, hand, rig, prior, progress)
