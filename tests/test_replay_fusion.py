@@ -74,6 +74,9 @@ def test_replay_into_fresh_fusion_reproduces_poses(tmp_path):
     # Same frame sets: (nearly) every recorded pose is re-computed; the first set may differ,
     # since a replay carries no liveliness and the first frame set can close before cam1's frame.
     assert len(common) >= len(recorded) - 2, (len(common), len(recorded))
-    diffs = np.array([np.max(np.abs(recorded[t][6:] - replayed[t][6:])) for t in common])
+    # A different first set changes the tracker's history (the eq 10 prediction FIFO, the root
+    # prior) for the next few sets (measured: up to 5 of them), so the first 2 s are skipped.
+    settled = common[10:]
+    diffs = np.array([np.max(np.abs(recorded[t][6:] - replayed[t][6:])) for t in settled])
     same = np.mean(diffs <= 1e-6)
     assert same >= 0.95, (same, diffs.round(3).tolist()[:20])
