@@ -543,3 +543,21 @@ def test_behind_palm_line_of_sight(hand, cam, scene):
     # Several cameras at once: from the far side the palm hides what is in front of it.
     far_side = centre + 2 * (centre - cam_root)
     assert _behind_palm(np.stack([cam_root, far_side]), points, hand)[1].tolist() == [False, True, False]
+
+
+def test_fit_prior_command_writes_a_joint_prior(tmp_path, capsys):
+    from services.eval.cli import main
+
+    out = tmp_path / "prior.json"
+    assert main(["fit-prior", "--out", str(out), "--frames", "900", "--seed", "1000"]) == 0
+    assert "seed 1000" in capsys.readouterr().out
+    prior = PosturePrior.load(out)
+    assert prior.has_joint and "seed 1000" in prior.source
+    # The simulated glove curls the ring with the middle and little fingers: given those two
+    # curled, the ring's conditional mean is curled far beyond its own mean.
+    fist = prior.mean_rad.copy()
+    fist[2] = fist[4] = [0.0, 1.3, 1.5, 1.0]
+    ring_pip = 2
+    assert prior.conditional(fist).mean_rad[3, ring_pip] > prior.mean_rad[3, ring_pip] + 0.3
+    assert main(["fit-prior", "--out", str(out), "--frames", "5"]) == 2  # too few postures: a clear error
+    assert "at least 10" in capsys.readouterr().err

@@ -128,12 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--json", type=Path, default=None)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=_cmd_detector)
-    q = sub.add_parser("fit-prior", help="fit the canonical posture prior (sim motion or a recording)")
-    q.add_argument("--out", type=Path, required=True)
+    q = sub.add_parser("fit-prior", help="fit the canonical posture prior (sim motion or a recording)",
+                       description="Fit the posture prior: a Gaussian per finger and the joint Gaussian "
+                                   "over all 20 finger DOF (prior file version 2), from the simulated "
+                                   "glove's motion or a recording's reference pose stream.")
+    q.add_argument("--out", type=Path, required=True, help="prior JSON to write (fusion-service --prior)")
     q.add_argument("--recording", type=Path, default=None, help="an MCAP with a reference pose stream")
-    q.add_argument("--seed", type=int, default=PRIOR_TRAINING_SEED)
-    q.add_argument("--frames", type=int, default=36000)
-    q.add_argument("--hand", type=Path, default=None)
+    q.add_argument("--seed", type=int, default=PRIOR_TRAINING_SEED,
+                   help=f"sim motion seed ({PRIOR_TRAINING_SEED}; keep it apart from evaluation seeds)")
+    q.add_argument("--frames", type=int, default=36000, help="sim postures at 30 fps (36000 = 20 min)")
+    q.add_argument("--hand", type=Path, default=None, help="hand-model file (default: shipped)")
     q.set_defaults(func=_cmd_fit_prior)
     return p
 
