@@ -255,6 +255,14 @@ def test_replay_reproduces_the_raw_streams_in_order_with_their_timing(recording)
            if ch.message_encoding == "msgpack"]
     expected = [r for r in raw if "/fusion/" not in r[0]]  # fusion outputs are not replayed by default
     assert {k for k, _, _ in got} == {k for k, _, _ in expected}
+    # First each camera's first info message (a fresh fusion learns every camera before any
+    # frame), then the recorded streams.
+    first_info = {}
+    for k, p, _ in expected:
+        if k.endswith("/info"):
+            first_info.setdefault(k, p)
+    assert first_info and {(k, p) for k, p, _ in got[:len(first_info)]} == set(first_info.items())
+    got = got[len(first_info):]
     by_key_got, by_key_exp = defaultdict(list), defaultdict(list)
     for k, p, _ in got:
         by_key_got[k].append(p)

@@ -30,6 +30,7 @@ log = logging.getLogger("recorder")
 
 FUSION_KINDS = frozenset({KeyKind.FUSION_POSE, KeyKind.FUSION_STATUS})
 LINGER_S = 0.3  # after the last put, give Zenoh time to send what it has queued before closing
+PREAMBLE_S = 0.2  # after announcing the cameras' info, before the first timed message
 
 
 @dataclass
@@ -79,6 +80,21 @@ def select_topics(channels: list[tuple[str, str]], opts: ReplayOptions) -> tuple
     return chosen, skipped
 
 
+def _announce_cameras(reader, pubs: dict, topics: list[str]) -> int:
+    """Publish the first recorded info message of every replayed camera, before the timed
+    replay; returns how many."""
+    info_topics = [t for t in topics if keys.parse_key(t).kind == keys.KeyKind.INFO]
+    seen: set[str] = set()
+    if info_topics:
+        for _schema, channel, message in reader.iter_messages(topics=info_topics, log_time_order=True):
+            if channel.topic not in seen:
+                seen.add(channel.topic)
+                pubs[channel.topic].put_payload(message.data)
+            if len(seen) == len(info_topics):
+                break
+    return len(seen)
+
+
 def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
            stop: threading.Event | None = None) -> int:
     """Publish the selected raw streams of `path`; returns the number of messages sent."""
@@ -109,7 +125,10 @@ def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
                 time.sleep(0.01)
             if not any(p.matching for p in pubs.values()):
                 log.warning("no subscriber matches the replayed keys yet; publishing anyway")
-            sent = 0
+            sent = _announce_cameras(reader, pubs, topics)
+            if sent:  # a replay carries no liveliness: a fresh fusion learns every camera first
+                time.sleep(PREAMBLE_S)
+                sent = 0
             bar = tqdm(total=None if opts.loop else per_pass, unit="msg", desc="replay", file=sys.stderr,
                        disable=not opts.progress, mininterval=0.5, dynamic_ncols=True)
             with bar:
