@@ -18,7 +18,7 @@ $(STAMP): $(PY) pyproject.toml
 venv: $(STAMP)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check common services tests bench
+	$(VENV)/bin/ruff check common services sim tests bench
 
 test: lint
 	$(PY) -m pytest -q

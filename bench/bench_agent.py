@@ -20,9 +20,9 @@ JPEG_QUALITY = 90
 
 
 def _rig_frames(hand, rig, n_frames: int, dolly: bool) -> list[np.ndarray]:
-    from common.motion import GloveMotion
-    from services.camera_agent import render as R
-    from services.camera_agent.detector_eval import FRAME_STEP_NS, render_sequence
+    from sim import render as R
+    from sim.motion import GloveMotion
+    from sim.sequence import FRAME_STEP_NS, render_sequence
 
     if dolly:
         return [ef.render.image_bgr for ef in render_sequence(hand, SEED, n_frames, rig)]
@@ -56,9 +56,9 @@ def bench_agent() -> dict:
     the close-up dolly sequence; and the extraction alone."""
     from common.hand_model import load_hand_model
     from common.rig import load_rig
-    from services.camera_agent.detector_eval import default_rig_path
     from services.camera_agent.features import FeatureExtractor
     from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.sequence import default_rig_path
 
     hand = load_hand_model()
     rig = load_rig(default_rig_path())

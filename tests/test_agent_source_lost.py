@@ -11,7 +11,8 @@ from common.hand_model import load_hand_model
 from common.rig import default_sim_rig_path, load_rig
 from common.transport import find_free_tcp_port, loopback_config, open_session, subscribe_alive
 from services.camera_agent.agent import AgentConfig, CameraAgent
-from services.camera_agent.sources import SimSource, SourceLost
+from services.camera_agent.sources import SourceLost
+from sim.source import SimSource
 
 
 class FlakySource:

@@ -24,7 +24,7 @@ from services.calibrate.extrinsics import calibrate_extrinsics
 from services.calibrate.hand import read_hand_dict, scale_hand_dict, to_toml
 from services.calibrate.intrinsics import calibrate_intrinsics, detect_all
 from services.calibrate.sim import extrinsic_board_poses, render_extrinsic_views, ring_rig, strip_extrinsics
-from services.camera_agent.render import make_background
+from sim.render import make_background
 
 NOISE_PX = 0.2  # Gaussian noise (per axis) added to the detected corners on top of the rendering
 

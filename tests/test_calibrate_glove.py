@@ -11,9 +11,9 @@ import numpy as np
 from common.hand_model import load_hand_model
 from common.rig import default_sim_rig_path, load_rig
 from services.calibrate import cli
-from services.camera_agent.detector_eval import blob_truth, render_sequence
 from services.camera_agent.features import CLUTTER_CLASS, FeatureExtractor
 from services.camera_agent.ring_classifier import RingClassifier
+from sim.sequence import blob_truth, render_sequence
 
 MIN_VISIBLE_PX = 8
 

@@ -13,8 +13,8 @@ from common.rig import default_sim_rig_path, load_rig
 from common.transport import find_free_tcp_port
 from services.calibrate import cli
 from services.calibrate.board import BoardSpec, random_intrinsics_views, render_board
-from services.camera_agent.render import make_background
 from services.lifecycle import stop_processes
+from sim.render import make_background
 
 
 def test_live_intrinsics_from_an_agent_stream(tmp_path):

@@ -12,15 +12,7 @@ from sim_poses import facing_pose
 from common.geometry import matrix_to_rotvec
 from common.hand_model import FINGERS, load_hand_model
 from common.messages import decode_mask_png, encode_mask_png
-from common.motion import POSTURES
 from common.rig import load_rig
-from services.camera_agent import render as R
-from services.camera_agent.detector_eval import (
-    blob_truth,
-    default_rig_path,
-    dolly_camera,
-    render_sequence,
-)
 from services.camera_agent.features import (
     BLOB_FEATURE_NAMES,
     FeatureConfig,
@@ -33,6 +25,9 @@ from services.camera_agent.ring_classifier import (
     RingClassifier,
     default_classifier_path,
 )
+from sim import render as R
+from sim.motion import POSTURES
+from sim.sequence import blob_truth, default_rig_path, dolly_camera, render_sequence
 
 
 @pytest.fixture(scope="module")

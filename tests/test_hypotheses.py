@@ -37,9 +37,9 @@ from common.hypotheses import (
 )
 from common.ik import HandIK
 from common.kinematics import POINT_RING, chain_points, forward_kinematics
-from common.motion import GloveMotion
 from common.observation import ideal_observation, marker_corners_marker_frame
 from common.rig import default_sim_rig_path, load_rig
+from sim.motion import GloveMotion
 
 T0_NS = 1_800_000_000_000_000_000
 FRAME_NS = 33_333_333

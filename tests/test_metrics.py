@@ -16,7 +16,7 @@ from common.geometry import (
 )
 from common.hand_model import FINGERS, JOINT_DOF_NAMES, HandModel, load_hand_model
 from common.metrics import curvature_errors, finger_dof_errors, pose_in_frame, root_errors
-from common.motion import GloveMotion
+from sim.motion import GloveMotion
 
 
 @pytest.fixture(scope="module")

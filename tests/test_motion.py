@@ -11,9 +11,9 @@ import pytest
 
 from common.geometry import rotation_angle_rad, rotvec_to_matrix
 from common.hand_model import HandModel, load_hand_model
-from common.motion import POSTURES, GloveMotion, MotionConfig, frame_time_ns, segment_start_ns
 from common.observation import ideal_observation
 from common.rig import default_sim_rig_path, load_rig
+from sim.motion import POSTURES, GloveMotion, MotionConfig, frame_time_ns, segment_start_ns
 
 T0_NS = 1_800_000_000_000_000_000
 FPS = 30.0
@@ -54,7 +54,7 @@ def test_another_process_computes_the_same_pose(hand):
     t = T0_NS + 123_456_789_012
     code = ("import numpy as np\n"
             "from common.hand_model import load_hand_model\n"
-            "from common.motion import GloveMotion\n"
+            "from sim.motion import GloveMotion\n"
             f"print(GloveMotion(load_hand_model(), seed=9).pose({t}).tobytes().hex())\n")
     env = dict(os.environ, PYTHONHASHSEED="12345")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,

@@ -13,7 +13,6 @@ import pytest
 from common.geometry import pose_to_transform
 from common.hand_model import HandModel, load_hand_model
 from common.kinematics import POINT_RING
-from common.motion import GloveMotion, segment_start_ns
 from common.obs_model import (
     CameraEvidence,
     ObservationModel,
@@ -25,6 +24,7 @@ from common.obs_model import (
 )
 from common.observation import CameraObservation
 from common.rig import default_sim_rig_path, load_rig
+from sim.motion import GloveMotion, segment_start_ns
 
 T0_NS = 1_800_000_000_000_000_000
 INDEX = 1

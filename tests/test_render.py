@@ -11,9 +11,9 @@ from sim_poses import facing_pose
 
 from common.geometry import matrix_to_rotvec
 from common.hand_model import N_FINGERS, load_hand_model
-from common.motion import POSTURES
 from common.rig import load_rig
-from services.camera_agent import render as R
+from sim import render as R
+from sim.motion import POSTURES
 
 RIG_PATH = Path(__file__).resolve().parents[1] / "common" / "data" / "sim-2cam.toml"
 EXAMPLE_PNG = Path("/tmp/render_example.png")

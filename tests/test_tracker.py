@@ -11,11 +11,11 @@ import pytest
 from common.geometry import pose_to_transform
 from common.hand_model import HandModel, load_hand_model
 from common.metrics import finger_dof_errors, pose_in_frame, root_errors
-from common.motion import GloveMotion, segment_start_ns
 from common.obs_model import ObservationModel, load_default_prior
 from common.observation import CameraObservation, ideal_observation
 from common.rig import default_sim_rig_path, load_rig
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig, TrackResult
+from sim.motion import GloveMotion, segment_start_ns
 
 T0_NS = 1_800_000_000_000_000_000
 FRAME_NS = 33_333_333

@@ -110,7 +110,7 @@ def cmd_intrinsics(args) -> int:
         truth = sim_rig.cameras[args.id]
         from tqdm import tqdm
 
-        from services.camera_agent.render import make_background
+        from sim.render import make_background
 
         views = random_intrinsics_views(spec, truth, args.views, seed=args.seed, min_visible=0.5)
         bg = make_background(truth.width_px, truth.height_px, [args.seed, 7])
@@ -227,6 +227,7 @@ def cmd_hand(args) -> int:
 def cmd_glove(args) -> int:
     from common.hand_model import load_hand_model
     from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.training import train_from_renders
 
     if args.frames < 1:
         raise CalibrationError("--frames must be >= 1")
@@ -251,7 +252,7 @@ def cmd_glove(args) -> int:
         clf.info = {"source": f"{args.images} with {args.labels}",
                     "class_counts": ",".join(str(int(c)) for c in counts)}
     else:
-        clf = RingClassifier.train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
+        clf = train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
     out = args.out or default_classifier_path()
     clf.save(out)
     print(f"glove colours: trained in {time.perf_counter() - t0:.0f} s, samples per class "

@@ -83,7 +83,7 @@ def sim_glove_frames(seed: int, n_frames: int):
     """Rendered frames of the simulated glove and their glove masks (the labels buffer)."""
     from common.hand_model import load_hand_model
     from common.rig import default_sim_rig_path, load_rig
-    from services.camera_agent.detector_eval import render_sequence
+    from sim.sequence import render_sequence
 
     hand = load_hand_model()
     rig = load_rig(default_sim_rig_path())

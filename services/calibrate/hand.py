@@ -232,7 +232,7 @@ def simulate_t2_frames(hand: HandModel, cam: CameraModel, marker_id: int, root_i
                        ) -> list[np.ndarray]:
     """Frames of the palm marker and the root marker (the glove's body is not drawn), hand
     back facing the camera within ~35 deg, 0.3..0.5 m away."""
-    from services.camera_agent.render import make_background
+    from sim.render import make_background
 
     rng = np.random.default_rng(seed)
     bg = make_background(cam.width_px, cam.height_px, [seed, 3])

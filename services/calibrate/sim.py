@@ -9,7 +9,7 @@ from common.camera import CameraModel
 from common.geometry import make_transform, rot_x, rot_y, rot_z
 from common.rig import Rig
 from services.calibrate.board import BoardSpec, board_centre_transform, look_at, render_board
-from services.camera_agent.render import make_background
+from sim.render import make_background
 
 
 def ring_rig(n: int = 4, radius_m: float = 0.7, height_m: float = 0.35, name: str = "sim-ring") -> Rig:

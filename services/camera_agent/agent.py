@@ -48,7 +48,6 @@ from common.transport import (
 from services.camera_agent.sources import (
     DeviceSource,
     ImageFolderSource,
-    SimSource,
     SourceError,
     SourceLost,
     VideoFileSource,
@@ -252,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
 def open_source(args, cam: CameraModel, hand: HandModel):
     source = args.source
     if source == "sim":
+        from sim.source import SimSource  # the simulated glove: not needed by a real camera
+
         return SimSource(cam, hand, seed=args.seed, fps=args.fps, ideal=args.ideal,
                          duration_s=args.duration_s, prerender_frames=args.prerender_frames)
     if source.isdigit() or source.startswith("/dev/video"):

@@ -74,7 +74,7 @@ def _cmd_fusion(args) -> int:
 
 
 def _cmd_detector(args) -> int:
-    from services.camera_agent.detector_eval import evaluate_detector
+    from services.eval.detector_eval import evaluate_detector
 
     report = evaluate_detector(n_frames=args.frames, seed=args.seed, progress=not args.quiet)
     for k, v in report.items():
@@ -93,7 +93,7 @@ def _cmd_fit_prior(args) -> int:
         poses = reference_poses(args.recording)
         source = f"reference stream of {args.recording} ({len(poses)} postures)"
     else:
-        from common.motion import GloveMotion
+        from sim.motion import GloveMotion
 
         t = 1_700_000_000_000_000_000 + np.arange(args.frames, dtype=np.int64) * 33_333_333
         poses = GloveMotion(hand, seed=args.seed).pose(t)

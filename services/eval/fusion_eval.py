@@ -17,11 +17,11 @@ import numpy as np
 from common.hand_model import JOINT_DOF_NAMES, HandModel
 from common.messages import decode
 from common.metrics import curvature_errors, finger_dof_errors, pose_in_frame, root_errors
-from common.motion import GloveMotion, segment_start_ns
 from common.obs_model import ObservationModel, PosturePrior
 from common.observation import CameraObservation, ideal_observation
 from common.rig import Rig
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
+from sim.motion import GloveMotion, segment_start_ns
 
 CONDITIONS = ("phase1", "single", "type1", "type2")
 SEQUENCE_START_NS = 1_800_000_000_000_000_000  # any instant; the sequence starts at an open hand after it
@@ -60,8 +60,8 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
         from services.camera_agent.agent import observation_to_msg
         from services.camera_agent.features import FeatureExtractor
         from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
-        from services.camera_agent.sources import SimSource
         from services.fusion.service import observation_from_msg
+        from sim.source import SimSource
 
         extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
         for cam_id, cam in rig.cameras.items():

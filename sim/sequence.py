@@ -1,0 +1,123 @@
+"""Rendered sequences of the simulated glove with their ground truth, shared by the detector
+evaluation, the ring-classifier training, the calibration renders and the benches.
+
+The dollied sequence: the simulated glove (`GloveMotion(hand, seed)`, frames every
+`FRAME_STEP_NS`) seen by the sim rig's cameras, each camera DOLLIED along its optical axis so
+that its distance to the workspace centre follows `eval_distance_m` between 0.3 and 0.7 m (a
+cosine per camera, cameras out of phase). Moving the cameras rather than the hand keeps the
+glove's own motion exactly the library motion, and lets both cameras see the hand close up in
+turn. `blob_truth` labels detected blobs from the renderer's labels buffer.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.camera import CameraModel
+from common.hand_model import N_FINGERS, HandModel
+from common.rig import Rig
+from sim.motion import GloveMotion
+
+FRAME_STEP_NS = 100_000_000  # 0.1 s between evaluated frames: a new posture every 15 frames
+EVAL_DISTANCE_RANGE_M = (0.3, 0.7)
+DOLLY_PERIOD_FRAMES = 50
+
+
+def default_rig_path() -> Path:
+    try:
+        from common.rig import default_sim_rig_path
+    except ImportError:  # older layout
+        return Path(__file__).resolve().parents[2] / "deploy" / "rigs" / "sim-2cam.toml"
+    return default_sim_rig_path()
+
+
+def dolly_camera(cam: CameraModel, distance_m: float, target_world=(0.0, 0.0, 0.0)) -> CameraModel:
+    """`cam` moved along its optical axis so the axis point nearest `target_world` is
+    `distance_m` in front of it (same orientation and intrinsics)."""
+    T = np.array(cam.cam2world, dtype=float)
+    z = T[:3, 2]
+    t = T[:3, 3]
+    d0 = float(np.dot(np.asarray(target_world, float) - t, z))
+    T[:3, 3] = t + z * (d0 - distance_m)
+    return CameraModel(cam.cam_id, cam.width_px, cam.height_px, cam.K, cam.dist, T)
+
+
+def eval_distance_m(frame: int, cam_index: int, distance_range_m=EVAL_DISTANCE_RANGE_M,
+                    period_frames: int = DOLLY_PERIOD_FRAMES) -> float:
+    """Camera-to-workspace distance of camera `cam_index` at frame `frame` (a cosine between
+    the range ends, starting at the far end; camera k lags by k quarter periods)."""
+    lo, hi = distance_range_m
+    phase = 2 * math.pi * frame / period_frames + cam_index * math.pi / 2
+    return 0.5 * (lo + hi) + 0.5 * (hi - lo) * math.cos(phase)
+
+
+@dataclass
+class EvalFrame:
+    frame: int
+    t_ns: int
+    cam: CameraModel
+    distance_m: float
+    render: object  # RenderResult
+
+
+def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
+                    distance_range_m=EVAL_DISTANCE_RANGE_M, noise_sigma: float = 2.0,
+                    t0_ns: int = 0, n_backgrounds: int | None = None) -> Iterator[EvalFrame]:
+    """The dollied sequence: for each frame, every rig camera (rig order). Backgrounds: the
+    scene's one per camera (`Scene(seed)`), or with `n_backgrounds` a pool of that many
+    seeded backgrounds used in turn (more clutter variety, for training)."""
+    from sim import render as R
+
+    motion = GloveMotion(hand, seed=seed)
+    scene = R.Scene(seed=seed)
+    appearance = R.GloveAppearance.from_hand(hand)
+    pool: dict[int, np.ndarray] = {}
+    n_cams = len(rig.cameras)
+    for i in range(n_frames):
+        t_ns = t0_ns + i * FRAME_STEP_NS
+        pose = motion.pose(t_ns)
+        for k, cam in enumerate(rig.cameras.values()):
+            if n_backgrounds:
+                j = (i * n_cams + k) % n_backgrounds
+                if j not in pool:
+                    pool[j] = R.make_background(cam.width_px, cam.height_px, [int(seed), 0xBA, j])
+                background = pool[j]
+            else:
+                background = scene.background(cam)
+            d = eval_distance_m(i, k, distance_range_m)
+            c = dolly_camera(cam, d)
+            rng = np.random.default_rng([seed, i, k])
+            res = R.render(pose, c, hand, background, appearance, rng=rng, noise_sigma=noise_sigma)
+            yield EvalFrame(i, t_ns, c, d, res)
+
+
+def blob_truth(dbg, labels: np.ndarray) -> np.ndarray:
+    """(n_blobs,) true class of each candidate blob of `dbg` (FeatureDebug): f when most of
+    its pixels are labelled ring_label(f), else 5 (clutter)."""
+    from sim.render import LABEL_RING_BASE
+
+    clutter_class = N_FINGERS  # the ring classifier's clutter class follows the fingers
+
+    n = len(dbg.blob_areas_px)
+    out = np.full(n, clutter_class, np.int32)
+    if n == 0:
+        return out
+    x0, y0, w, h = dbg.roi0_xywh_px
+    lab = labels[y0:y0 + h, x0:x0 + w]
+    bl = dbg.blob_labels_roi0
+    ys, xs = np.nonzero(bl)
+    b = bl[ys, xs] - 1
+    truth = lab[ys, xs].astype(np.int64) - LABEL_RING_BASE
+    truth = np.where((truth >= 0) & (truth < N_FINGERS), truth, N_FINGERS)  # N_FINGERS = other
+    counts = np.zeros((n, N_FINGERS + 1), np.int64)
+    np.add.at(counts, (b, truth), 1)
+    total = counts.sum(axis=1)
+    best = np.argmax(counts[:, :N_FINGERS], axis=1)
+    major = counts[np.arange(n), best] * 2 > total
+    out[major] = best[major]
+    return out

@@ -1,0 +1,96 @@
+"""Ring-classifier training data from the renderer: every candidate blob of the real feature
+extractor on rendered frames, labelled by the renderer's labels buffer (`sim.sequence.blob_truth`).
+
+`python -m sim.training --seed 101 --frames 600 --out FILE` makes a model like the shipped one.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from common.hand_model import HandModel
+from common.rig import load_rig
+from services.camera_agent.features import FeatureExtractor
+from services.camera_agent.ring_classifier import CLUTTER, N_CLASSES, RingClassifier, default_classifier_path
+from sim import render as R
+from sim.sequence import blob_truth, default_rig_path, render_sequence
+
+
+def train_from_renders(hand: HandModel, seed: int = 101, n_frames: int = 600, rig=None,
+                       config=None, n_backgrounds: int = 24, n_background_only: int | None = None,
+                       progress: bool = False, **model_kwargs) -> RingClassifier:
+    """Render the simulated glove (`GloveMotion(hand, seed)`, the detector-evaluation
+    dolly between 0.3 and 0.7 m on every camera of `rig`, default the sim rig) over
+    `n_backgrounds` seeded cluttered backgrounds, run the extractor without a classifier
+    and label each candidate blob from the renderer's labels buffer (most pixels
+    ring_label(f) -> f, else clutter); add the blobs of `n_background_only` frames with
+    no hand (default n_frames / 10: fallback segments of dark clutter); train."""
+    X, y = training_data_from_renders(hand, seed, n_frames, rig, config, n_backgrounds, n_background_only,
+                                      progress)
+    clf = RingClassifier(**model_kwargs)
+    clf.train(X, y, rng_seed=seed)
+    counts = np.bincount(y, minlength=N_CLASSES)
+    clf.info = {"seed": str(seed), "n_frames": str(n_frames), "n_backgrounds": str(n_backgrounds),
+                "class_counts": ",".join(str(int(c)) for c in counts)}
+    return clf
+
+
+def training_data_from_renders(hand: HandModel, seed: int, n_frames: int, rig=None, config=None,
+                               n_backgrounds: int = 24, n_background_only: int | None = None,
+                               progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(N, D) blob attributes and (N,) labels for `train_from_renders`."""
+    rig = rig or load_rig(default_rig_path())
+    ex = FeatureExtractor(hand, None, config)
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    seq = render_sequence(hand, seed, n_frames, rig, n_backgrounds=n_backgrounds)
+    total = n_frames * len(rig.cameras)
+    if progress:
+        from tqdm import tqdm
+
+        seq = tqdm(seq, total=total, desc="ring classifier data", unit="img", leave=False)
+    for ef in seq:
+        _obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+        if len(dbg.blob_areas_px):
+            xs.append(dbg.blob_features)
+            ys.append(blob_truth(dbg, ef.render.labels))
+    n_bg = n_frames // 10 if n_background_only is None else n_background_only
+    cam = next(iter(rig.cameras.values()))
+    for j in range(n_bg):
+        bg = R.make_background(cam.width_px, cam.height_px, [int(seed), 0xB6, j])
+        img = R._add_noise(bg, 2.0, np.random.default_rng([seed, j]))  # the renderer's sensor noise
+        _obs, dbg = ex.extract(img, cam.cam_id, 0)
+        if len(dbg.blob_areas_px):
+            xs.append(dbg.blob_features)
+            ys.append(np.full(len(dbg.blob_areas_px), CLUTTER, np.int32))
+    if not xs:
+        raise RuntimeError("no candidate blobs in the rendered frames")
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int32)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import time
+
+    from common.hand_model import load_hand_model
+
+    p = argparse.ArgumentParser(description="Train the fingertip-ring classifier on rendered frames")
+    p.add_argument("--seed", type=int, default=101)
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--out", type=Path, default=None, help="model file (default: the shipped model)")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames,
+                                            progress=True)
+    out = args.out or default_classifier_path()
+    clf.save(out)
+    print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "
+          f"({math.ceil(out.stat().st_size / 1024)} KiB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
