@@ -20,6 +20,7 @@ import threading
 
 from common.config import ConfigError
 from common.transport import add_zenoh_args, open_session, zenoh_config_from_args
+from services.cli import ArgumentParser, console_main
 from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("handtrack-router")
@@ -27,8 +28,9 @@ log = logging.getLogger("handtrack-router")
 ACL_DENIALS_LOG = "zenoh::net::routing::interceptor::access_control=trace"
 
 
+@console_main("handtrack-router")
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="handtrack-router", description=__doc__,
+    p = ArgumentParser(prog="handtrack-router", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     p.add_argument("--zenoh-log", default=None, metavar="FILTER",

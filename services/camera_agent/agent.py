@@ -54,6 +54,14 @@ from services.camera_agent.sources import (
     VideoFileSource,
     first_video_device,
 )
+from services.cli import (
+    ArgumentParser,
+    console_main,
+    int_range,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+)
 from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("camera-agent")
@@ -209,7 +217,7 @@ def _encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="camera-agent", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--id", dest="cam_id", required=True, help="camera id, as in the rig file (e.g. cam0)")
     p.add_argument("--source", default=None,
@@ -226,21 +234,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--glove-colour", type=Path, default=None,
                    help="glove colour model (from `handtrack-calibrate glove-colour`; default: the "
                         "simulated glove's ranges)")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate for sim, folders and files (30)")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--fps", type=positive_float, default=30.0,
+                   help="frame rate for sim, folders and files (30)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
                    help="sim: seed of the glove motion; every agent of a rig must use the same (0)")
     p.add_argument("--ideal", action="store_true",
                    help="sim: publish ideal projected features without images (the paper's Phase 1)")
-    p.add_argument("--ideal-noise-px", type=float, default=0.3, help="sim --ideal: pixel noise sigma (0.3)")
+    p.add_argument("--ideal-noise-px", type=non_negative_float, default=0.3,
+                   help="sim --ideal: pixel noise sigma (0.3)")
     p.add_argument("--no-frames", action="store_true", help="publish features only, no JPEG frames")
-    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of published frames (90)")
-    p.add_argument("--info-period-s", type=float, default=1.0, help="camera info re-publish period (1 s)")
+    p.add_argument("--jpeg-quality", type=int_range(0, 100), default=90,
+                   help="JPEG quality of published frames (90)")
+    p.add_argument("--info-period-s", type=positive_float, default=1.0,
+                   help="camera info re-publish period (1 s)")
     p.add_argument("--reference", dest="reference", action="store_true", default=None,
                    help="sim: publish the true pose on handtrack/<rig>/reference/pose (default: only the "
                         "rig's first camera does)")
     p.add_argument("--no-reference", dest="reference", action="store_false")
-    p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run)")
-    p.add_argument("--prerender-frames", type=int, default=0,
+    p.add_argument("--duration-s", type=positive_float, default=None,
+                   help="stop after this long (default: run)")
+    p.add_argument("--prerender-frames", type=non_negative_int, default=0,
                    help="sim: render this many frames first, then replay them with fresh stamps "
                         "(measures the processing path without rendering; no reference pose)")
     p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
@@ -264,6 +277,7 @@ def open_source(args, cam: CameraModel, hand: HandModel):
                       "file or a folder of images)")
 
 
+@console_main("camera-agent")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),

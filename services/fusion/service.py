@@ -45,6 +45,7 @@ from common.transport import (
     subscribe_messages,
     zenoh_config_from_args,
 )
+from services.cli import ArgumentParser, console_main, non_negative_float, positive_float
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from services.lifecycle import stop_on_signals
 
@@ -217,7 +218,7 @@ class FusionService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fusion-service", description=__doc__,
+    p = ArgumentParser(prog="fusion-service", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mode", choices=[m.value for m in Mode], default=Mode.TYPE2.value,
                    help="single: one camera; type1: extrinsics unknown, every hypothesis scored on every "
@@ -230,17 +231,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="canonical posture prior (JSON from `handtrack-eval fit-prior`; default: shipped)")
     p.add_argument("--reference-cam", default=None,
                    help="single/type1: camera whose frame the pose is reported in (default: the first)")
-    p.add_argument("--tolerance-ms", type=float, default=5.0,
-                   help="frames whose t_capture_ns differ by at most this form one frame set (5 ms)")
-    p.add_argument("--deadline-ms", type=float, default=40.0,
+    p.add_argument("--tolerance-ms", type=non_negative_float, default=5.0,
+                   help="frames whose t_capture_ns differ by at most this form one frame set (5 ms; "
+                        "0: identical stamps only)")
+    p.add_argument("--deadline-ms", type=positive_float, default=40.0,
                    help="a frame set waits at most this long for late cameras (40 ms)")
-    p.add_argument("--max-predict-s", type=float, default=0.5,
+    p.add_argument("--max-predict-s", type=positive_float, default=0.5,
                    help="marker lost: predict for this long, then report the hand lost (0.5 s)")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
     return p
 
 
+@console_main("fusion-service")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),

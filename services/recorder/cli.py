@@ -27,8 +27,15 @@ from typing import Any
 from common.config import ConfigError
 from common.hand_model import load_hand_model
 from common.transport import TransportError, add_zenoh_args, open_session, zenoh_config_from_args
+from services.cli import ArgumentParser, console_main, non_negative_float, positive_float, positive_int
 from services.lifecycle import stop_on_signals
-from services.recorder.mcapio import COMPRESSIONS, RecordingFileError, inspect_file, recover_file
+from services.recorder.mcapio import (
+    COMPRESSIONS,
+    RecordingFileError,
+    corrupt_chunk_advice,
+    inspect_file,
+    recover_file,
+)
 from services.recorder.recorder import Recorder, RecorderConfig, summary_line
 from services.recorder.replay import ReplayOptions, replay
 
@@ -59,7 +66,7 @@ about the last second is lost and `recorder recover` makes the rest readable aga
 _EPILOG = """\
 other commands (each has --help):
   recorder replay FILE [--rate R | --fast] [--loop] [--topics KEYEXPR ...] [--include-fusion]
-  recorder info FILE [--json] [--verify]
+  recorder info FILE [--json] [--no-verify]
   recorder recover IN OUT
 
 exit codes: 0 success; 1 bad or unfinished recording, or recording failed (I/O error);
@@ -71,40 +78,14 @@ def _wrap(text: str) -> str:
     return textwrap.fill(text, 90)
 
 
-def _positive_float(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
-    if not x > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value!r}")
-    return x
-
-
-def _non_negative_float(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {value!r}") from None
-    if not x >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}")
-    return x
+_non_negative_float = non_negative_float
+_positive_int = positive_int
 
 
 def _flush_interval(value: str) -> float:
-    x = _positive_float(value)
+    x = positive_float(value)
     if x > 1.0:
         raise argparse.ArgumentTypeError(f"expected at most 1 s (crash safety), got {value!r}")
-    return x
-
-
-def _positive_int(value: str) -> int:
-    try:
-        x = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {value!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value!r}")
     return x
 
 
@@ -114,7 +95,7 @@ def _log_level_arg(p: argparse.ArgumentParser) -> None:
 
 
 def build_record_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="recorder", usage="recorder [record] --out FILE [options]",
+    p = ArgumentParser(prog="recorder", usage="recorder [record] --out FILE [options]",
                                 description=_RECORD_DESCRIPTION, epilog=_EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-o", "--out", type=Path, required=True, metavar="FILE", help="MCAP file to write")
@@ -155,7 +136,7 @@ def build_record_parser() -> argparse.ArgumentParser:
 
 
 def build_replay_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="recorder replay", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_wrap("Publish the raw streams of a recording (its msgpack channels) to their original "
                     "Zenoh keys, in recorded order, with the recorded timing divided by --rate, so a fusion "
@@ -188,23 +169,27 @@ def build_replay_parser() -> argparse.ArgumentParser:
 
 
 def build_info_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="recorder info", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_wrap("Summarise a recording: every topic with its encoding, schema, message count and "
-                    "rate; duration; and the recorder's own counters (received, recorded, dropped because "
+                    "rate (- for fewer than 5 messages or under 1 s); duration; and the recorder's own "
+                    "counters (received, recorded, dropped because "
                     "the write queue was full, invalid samples, seq gaps). An unfinished (killed) or corrupt "
                     "file is an error (exit 1) that says how to recover it."),
         epilog=_EPILOG.split("\n\n", 1)[1])
     p.add_argument("file", type=Path, metavar="FILE")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    p.add_argument("--verify", action="store_true",
-                   help="also read every chunk and check its CRC (reads the whole file)")
+    p.add_argument("--no-verify", dest="verify", action="store_false",
+                   help="read only the summary and index; do not read every chunk and check its CRC "
+                        "(by default info reads the whole file, so a corrupt chunk is an error, exit 1)")
+    p.add_argument("--verify", dest="verify", action="store_true", default=True,
+                   help="check every chunk's CRC (the default; kept for scripts)")
     _log_level_arg(p)
     return p
 
 
 def build_recover_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="recorder recover", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_wrap("Rewrite every complete record of IN (typically a recording whose recorder was "
                     "killed, so the file has no summary or index and ends inside a record) into a new, "
@@ -227,7 +212,7 @@ PARSERS = {"record": build_record_parser, "replay": build_replay_parser, "info":
 
 
 def _error(cmd: str, text: str) -> None:
-    print(f"recorder {cmd}: error: {text}", file=sys.stderr)
+    print(f"recorder{' ' + cmd if cmd else ''}: error: {text}", file=sys.stderr)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -242,15 +227,14 @@ def cmd_record(args: argparse.Namespace) -> int:
         flush_interval_s=args.flush_interval_s, queue_size=args.queue_size, queue_bytes=args.queue_mb << 20,
         annotation_hold_s=args.annotation_hold_ms / 1e3, match_tolerance_s=args.match_tolerance_ms / 1e3,
         raw_only=args.raw_only, overwrite=args.overwrite, fsync=not args.no_fsync)
-    try:
-        recorder = Recorder(config, hand)
-    except RecordingFileError as exc:
-        _error("record", str(exc))
-        return exc.exit_code
+    if config.out.exists() and not config.overwrite:  # before the session: a usage error at once
+        _error("record", f"{config.out}: already exists (use --overwrite to replace it)")
+        return EXIT_USAGE
     stop = threading.Event()
+    recorder: Recorder | None = None
 
     def on_signal(signum, _frame):  # (not lifecycle.stop_on_signals: a second signal aborts the drain)
-        if stop.is_set():
+        if stop.is_set() and recorder is not None:
             log.warning("signal %d again: stopping without writing what is still queued", signum)
             recorder.abort()
         else:
@@ -260,7 +244,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
+        # The session first, then the file: a session that fails to open leaves no file behind.
         with open_session(zconf) as session:
+            recorder = Recorder(config, hand)
             recorder.start(session)
             log.info("recording %s to %s", recorder.key_expr, config.out)
             deadline = time.monotonic() + args.duration_s if args.duration_s > 0 else None
@@ -270,8 +256,12 @@ def cmd_record(args: argparse.Namespace) -> int:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
             stats = recorder.stop()
+    except RecordingFileError as exc:
+        _error("record", str(exc))
+        return exc.exit_code
     except TransportError as exc:
-        recorder.stop()
+        if recorder is not None:
+            recorder.stop()
         _error("record", str(exc))
         return EXIT_USAGE
     line = summary_line(stats, config.out)
@@ -360,7 +350,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         _error("info", str(exc))
         return exc.exit_code
     print(json.dumps(info, indent=2, sort_keys=True) if args.json else format_info(info))
-    return EXIT_BAD_FILE if info["corrupt_chunks"] else EXIT_OK
+    if info["corrupt_chunks"]:
+        sys.stdout.flush()
+        _error("info", f"{args.file}: {len(info['corrupt_chunks'])} of {info['chunks']} chunks are corrupt "
+                       f"({info['corrupt_messages']} messages unreadable; listed above); "
+                       f"{corrupt_chunk_advice(args.file)}")
+        return EXIT_BAD_FILE
+    return EXIT_OK
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -383,11 +379,16 @@ def cmd_recover(args: argparse.Namespace) -> int:
 COMMANDS = {"record": cmd_record, "replay": cmd_replay, "info": cmd_info, "recover": cmd_recover}
 
 
+@console_main("recorder")
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     cmd = "record"
     if argv and argv[0] in SUBCOMMANDS:
         cmd = argv.pop(0)
+    elif argv and not argv[0].startswith("-"):  # `record` takes no positional argument
+        _error("", f"unknown command {argv[0]!r}; choose from {', '.join(SUBCOMMANDS)} "
+                   f"(or none, to record: recorder --out FILE)")
+        return EXIT_USAGE
     args = PARSERS[cmd]().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return COMMANDS[cmd](args)

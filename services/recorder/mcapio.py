@@ -92,17 +92,17 @@ class RecordingFileError(Exception):
 def close_open_chunk(writer: Writer) -> None:
     """Write the chunk in progress (if it holds a message) to the writer's stream.
 
-    mcap 1.3's Python Writer closes a chunk only once it outgrows `chunk_size` and has no
-    public call to close it earlier (the C++ writer has closeLastChunk(); a Python
-    `Writer.flush()` is proposed upstream). Use that public call when the installed mcap
-    has it, else the Writer's own chunk finaliser: pyproject pins mcap, and
-    tests/test_recorder.py checks that a timed close really writes the chunk.
+    `Writer.flush()` (public API of mcap 1.6, which pyproject pins) finishes the open chunk
+    and flushes the stream; tests/test_recorder.py checks that a timed close really writes
+    the chunk.
     """
-    public_flush = getattr(writer, "flush", None)
-    if callable(public_flush):
-        public_flush()
-        return
-    writer._Writer__finalize_chunk()  # type: ignore[attr-defined]
+    writer.flush()
+
+
+def _require_writer_flush() -> None:
+    if not callable(getattr(Writer, "flush", None)):
+        raise RecordingFileError(f"the installed python mcap {mcap.__version__} has no Writer.flush(); "
+                                 f"install the pinned version (pip install -e ., or make venv)", 2)
 
 
 class _Syncer(threading.Thread):
@@ -148,6 +148,7 @@ class McapSink:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression: expected one of {sorted(COMPRESSIONS)}, got {compression!r}")
         self.path = Path(path)
+        _require_writer_flush()
         try:
             self._file: IO[bytes] = open(self.path, "wb" if overwrite else "xb")
         except FileExistsError:
@@ -312,8 +313,9 @@ def _unfinished_text(path: Path, f: IO[bytes], size: int, why: str) -> str:
             f"into a readable, indexed file.")
 
 
-def open_summary(path: str | Path) -> tuple[IO[bytes], SeekingReader, Summary]:
-    """(open file, reader, summary) of a finished recording; RecordingFileError otherwise."""
+def open_summary(path: str | Path, validate_crcs: bool = False) -> tuple[IO[bytes], SeekingReader, Summary]:
+    """(open file, reader, summary) of a finished recording; RecordingFileError otherwise.
+    `validate_crcs`: the reader checks each chunk's CRC as it reads it (see `checked_messages`)."""
     p = Path(path)
     f, size = _open_mcap(p)
     try:
@@ -321,7 +323,7 @@ def open_summary(path: str | Path) -> tuple[IO[bytes], SeekingReader, Summary]:
         if size < 2 * MAGIC_SIZE + 1 + 8 or f.read(MAGIC_SIZE) != MAGIC:
             raise RecordingFileError(_unfinished_text(p, f, size, "it does not end with a footer"))
         f.seek(0)
-        reader = SeekingReader(f, record_size_limit=size)
+        reader = SeekingReader(f, record_size_limit=size, validate_crcs=validate_crcs)
         try:
             summary = reader.get_summary()
         except (McapError, EndOfFile, struct.error, ValueError, UnicodeDecodeError) as exc:
@@ -333,6 +335,28 @@ def open_summary(path: str | Path) -> tuple[IO[bytes], SeekingReader, Summary]:
     except BaseException:
         f.close()
         raise
+
+
+class CorruptChunkError(RecordingFileError):
+    """A chunk of a finished file fails its CRC or does not decompress (exit code 1)."""
+
+
+def corrupt_chunk_advice(path: str | Path) -> str:
+    return (f"`recorder recover {path} FIXED.mcap` rewrites every readable chunk into a new file, "
+            f"skipping the corrupt ones")
+
+
+def checked_messages(path: str | Path, messages: Iterator[Any]) -> Iterator[Any]:
+    """`messages` (a reader's iter_messages) with any read failure of a chunk (CRC mismatch,
+    decompression error, a broken record inside it) raised as a CorruptChunkError."""
+    while True:
+        try:
+            item = next(messages)
+        except StopIteration:
+            return
+        except Exception as exc:  # zstd / lz4 / CRC / record errors all mean a damaged chunk
+            raise CorruptChunkError(f"{path}: corrupt chunk ({type(exc).__name__}: {exc})") from None
+        yield item
 
 
 @dataclass
@@ -413,20 +437,29 @@ def stats_to_metadata(stats: dict[str, Any], extra: dict[str, str] | None = None
     return md
 
 
-def inspect_file(path: str | Path, verify: bool = False) -> dict[str, Any]:
-    """What `recorder info` prints, as data. RecordingFileError for a bad or unfinished file."""
+# A rate from fewer messages or a shorter span is noise (2 messages 17 ms apart are not 58 Hz).
+MIN_RATE_MESSAGES = 5
+MIN_RATE_SPAN_S = 1.0
+
+
+def inspect_file(path: str | Path, verify: bool = True) -> dict[str, Any]:
+    """What `recorder info` prints, as data. RecordingFileError for a bad or unfinished file.
+    `verify`: also read every chunk and check its CRC; the damaged ones are in `corrupt_chunks`."""
     p = Path(path)
     f, reader, summary = open_summary(p)
     try:
         stats = summary.statistics
         assert stats is not None
         spans: dict[int, list[int]] = {}
+        chunk_messages: dict[int, int] = {}  # chunk start offset -> messages in it
         try:
             for ci in summary.chunk_indexes:
                 for cid, offset in ci.message_index_offsets.items():
                     index = _read_message_index(f, offset)
                     if index is None or not index.records:
                         continue
+                    chunk_messages[ci.chunk_start_offset] = \
+                        chunk_messages.get(ci.chunk_start_offset, 0) + len(index.records)
                     times = [t for t, _ in index.records]
                     lo, hi = min(times), max(times)
                     span = spans.setdefault(cid, [lo, hi])
@@ -439,8 +472,8 @@ def inspect_file(path: str | Path, verify: bool = False) -> dict[str, Any]:
             schema = summary.schemas.get(ch.schema_id)
             count = stats.channel_message_counts.get(cid, 0)
             first, last = spans.get(cid, (None, None))
-            rate = (count - 1) / ((last - first) / 1e9) if count > 1 and first is not None and last > first \
-                else None
+            span_s = (last - first) / 1e9 if first is not None else 0.0
+            rate = (count - 1) / span_s if count >= MIN_RATE_MESSAGES and span_s >= MIN_RATE_SPAN_S else None
             channels.append({
                 "topic": ch.topic, "message_encoding": ch.message_encoding,
                 "schema": schema.name if schema else "", "schema_encoding": schema.encoding if schema else "",
@@ -460,13 +493,18 @@ def inspect_file(path: str | Path, verify: bool = False) -> dict[str, Any]:
                 stats_source = f"last {STATS_TOPIC} message (the recording was not finished cleanly)"
                 break
         corrupt: list[str] = []
+        corrupt_messages = 0
         if verify:
             for ci in summary.chunk_indexes:
                 try:
                     f.seek(ci.chunk_start_offset + 1 + 8)
                     breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
                 except Exception as exc:  # report every failure as a corrupt chunk
-                    corrupt.append(f"chunk at offset {ci.chunk_start_offset}: {type(exc).__name__}: {exc}")
+                    n = chunk_messages.get(ci.chunk_start_offset, 0)
+                    corrupt_messages += n
+                    t0, t1 = _utc_text(ci.message_start_time), _utc_text(ci.message_end_time)
+                    corrupt.append(f"chunk at offset {ci.chunk_start_offset} ({n} messages, {t0} .. {t1}): "
+                                   f"{type(exc).__name__}: {exc}")
         header = reader.get_header()
         start, end = stats.message_start_time, stats.message_end_time
         return {
@@ -478,9 +516,16 @@ def inspect_file(path: str | Path, verify: bool = False) -> dict[str, Any]:
             "duration_s": (end - start) / 1e9 if stats.message_count else 0.0,
             "recorder_stats": recorder_stats, "recorder_stats_source": stats_source,
             "recovered": RECOVERY_METADATA in metadata, "verified": verify, "corrupt_chunks": corrupt,
+            "corrupt_messages": corrupt_messages,
         }
     finally:
         f.close()
+
+
+def _utc_text(t_ns: int) -> str:
+    import datetime as _dt
+
+    return _dt.datetime.fromtimestamp(t_ns / 1e9, tz=_dt.UTC).strftime("%H:%M:%S.%f")[:-3]
 
 
 def iter_indexed_messages(reader: SeekingReader, topics: list[str]) -> Iterator[tuple[Channel, Message]]:
@@ -589,7 +634,8 @@ def read_all_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel
 
 
 __all__ = [
-    "JSON", "JSONSCHEMA", "MSGPACK", "PROTOBUF", "STATS_METADATA", "STATS_TOPIC", "McapSink",
+    "JSON", "JSONSCHEMA", "MSGPACK", "PROTOBUF", "STATS_METADATA", "STATS_TOPIC", "CorruptChunkError",
+    "McapSink", "checked_messages", "corrupt_chunk_advice",
     "RecordingFileError", "inspect_file", "open_summary", "read_all_messages", "recover_file",
     "reference_poses", "scan_records", "stats_to_metadata",
 ]

@@ -24,7 +24,14 @@ from tqdm import tqdm
 from common import keys
 from common.keys import KeyKind
 from common.transport import QOS_BY_KIND, QoS, declare_publisher
-from services.recorder.mcapio import MSGPACK, RecordingFileError, open_summary
+from services.recorder.mcapio import (
+    MSGPACK,
+    CorruptChunkError,
+    RecordingFileError,
+    checked_messages,
+    corrupt_chunk_advice,
+    open_summary,
+)
 
 log = logging.getLogger("recorder")
 
@@ -80,13 +87,14 @@ def select_topics(channels: list[tuple[str, str]], opts: ReplayOptions) -> tuple
     return chosen, skipped
 
 
-def _announce_cameras(reader, pubs: dict, topics: list[str]) -> int:
+def _announce_cameras(path, reader, pubs: dict, topics: list[str]) -> int:
     """Publish the first recorded info message of every replayed camera, before the timed
     replay; returns how many."""
     info_topics = [t for t in topics if keys.parse_key(t).kind == keys.KeyKind.INFO]
     seen: set[str] = set()
     if info_topics:
-        for _schema, channel, message in reader.iter_messages(topics=info_topics, log_time_order=True):
+        for _schema, channel, message in checked_messages(
+                path, reader.iter_messages(topics=info_topics, log_time_order=True)):
             if channel.topic not in seen:
                 seen.add(channel.topic)
                 pubs[channel.topic].put_payload(message.data)
@@ -97,9 +105,12 @@ def _announce_cameras(reader, pubs: dict, topics: list[str]) -> int:
 
 def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
            stop: threading.Event | None = None) -> int:
-    """Publish the selected raw streams of `path`; returns the number of messages sent."""
+    """Publish the selected raw streams of `path`; returns the number of messages sent.
+
+    Every chunk's CRC is checked as it is read; at a corrupt chunk the replay stops with a
+    CorruptChunkError that says how many messages were sent."""
     stop = stop or threading.Event()
-    f, reader, summary = open_summary(path)
+    f, reader, summary = open_summary(path, validate_crcs=True)
     try:
         channels = [(ch.topic, ch.message_encoding) for ch in summary.channels.values()]
         topics, skipped = select_topics(channels, opts)
@@ -125,7 +136,7 @@ def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
                 time.sleep(0.01)
             if not any(p.matching for p in pubs.values()):
                 log.warning("no subscriber matches the replayed keys yet; publishing anyway")
-            sent = _announce_cameras(reader, pubs, topics)
+            sent = _announce_cameras(path, reader, pubs, topics)
             if sent:  # a replay carries no liveliness: a fresh fusion learns every camera first
                 time.sleep(PREAMBLE_S)
                 sent = 0
@@ -135,19 +146,26 @@ def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
                 while not stop.is_set():
                     start_mono = time.monotonic()
                     first_log: int | None = None
-                    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-                        if first_log is None:
-                            first_log = message.log_time
-                        if opts.rate > 0:
-                            delay = start_mono + (message.log_time - first_log) / 1e9 / opts.rate \
-                                - time.monotonic()
-                            if delay > 0 and stop.wait(delay):
+                    messages = checked_messages(path, reader.iter_messages(topics=topics,
+                                                                           log_time_order=True))
+                    try:
+                        for _schema, channel, message in messages:
+                            if first_log is None:
+                                first_log = message.log_time
+                            if opts.rate > 0:
+                                delay = start_mono + (message.log_time - first_log) / 1e9 / opts.rate \
+                                    - time.monotonic()
+                                if delay > 0 and stop.wait(delay):
+                                    break
+                            if stop.is_set():
                                 break
-                        if stop.is_set():
-                            break
-                        pubs[channel.topic].put_payload(message.data)
-                        sent += 1
-                        bar.update(1)
+                            pubs[channel.topic].put_payload(message.data)
+                            sent += 1
+                            bar.update(1)
+                    except CorruptChunkError as exc:
+                        time.sleep(LINGER_S)
+                        raise CorruptChunkError(f"{exc}; replay stopped there after {sent} messages. "
+                                                f"{corrupt_chunk_advice(path)}") from None
                     if not opts.loop or first_log is None:
                         break
             time.sleep(LINGER_S)
