@@ -19,8 +19,26 @@ from common.config import ConfigError
 from common.hand_model import load_hand_model
 from common.obs_model import PosturePrior, load_default_prior
 from common.rig import default_sim_rig_path, load_rig
+from services.cli import ArgumentParser, UsageError, console_main, non_negative_int, positive_int
 
 PRIOR_TRAINING_SEED = 1000  # never an evaluation seed
+
+
+def _nan_figures(figures: dict, prefix: str = "") -> list[str]:
+    """Names of the NaN numbers in a (nested) report: figures with nothing to measure."""
+    out = []
+    for k, v in figures.items():
+        if isinstance(v, dict):
+            out += _nan_figures(v, f"{prefix}{k}.")
+        elif isinstance(v, float) and v != v:
+            out.append(prefix + k)
+    return out
+
+
+def _too_few_frames(frames: int, nan: list[str], default: int) -> UsageError:
+    shown = ", ".join(nan[:4]) + (f" and {len(nan) - 4} more" if len(nan) > 4 else "")
+    return UsageError(f"--frames {frames} left nothing to measure for {shown}; use more frames "
+                      f"(default {default})")
 
 
 def _print_table(report: dict) -> None:
@@ -64,6 +82,9 @@ def _cmd_fusion(args) -> int:
     report = evaluate_fusion(hand, rig, prior, frames=args.frames, seed=args.seed,
                              conditions=tuple(args.conditions), progress=not args.quiet,
                              figures_dir=args.figures)
+    nan = _nan_figures(report["conditions"])
+    if nan:  # per condition: a condition with no scored frame has every figure NaN
+        raise _too_few_frames(args.frames, sorted({n.split(".")[0] + " (no tracked frame)" for n in nan}), 600)
     _print_table(report)
     if args.markdown:
         print(markdown_table(report))
@@ -77,6 +98,9 @@ def _cmd_detector(args) -> int:
     from services.camera_agent.detector_eval import evaluate_detector
 
     report = evaluate_detector(n_frames=args.frames, seed=args.seed, progress=not args.quiet)
+    nan = _nan_figures(report)
+    if nan:
+        raise _too_few_frames(args.frames, nan, 300)
     for k, v in report.items():
         print(f"{k:28s} {v}")
     if args.json:
@@ -88,9 +112,12 @@ def _cmd_detector(args) -> int:
 def _cmd_fit_prior(args) -> int:
     hand = load_hand_model(args.hand)
     if args.recording:
-        from services.recorder.mcapio import reference_poses
+        from services.recorder.mcapio import RecordingFileError, reference_poses
 
-        poses = reference_poses(args.recording)
+        try:
+            poses = reference_poses(args.recording)
+        except RecordingFileError as exc:  # missing, not MCAP, truncated, corrupt: the user's input
+            raise UsageError(str(exc)) from None
         source = f"reference stream of {args.recording} ({len(poses)} postures)"
     else:
         from common.motion import GloveMotion
@@ -105,14 +132,15 @@ def _cmd_fit_prior(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="handtrack-eval", description=__doc__,
+    p = ArgumentParser(prog="handtrack-eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fusion", help="the paper's conditions on one generated sequence")
     f.add_argument("--conditions", nargs="+", default=["phase1", "single", "type1", "type2"],
                    choices=["phase1", "single", "type1", "type2"])
-    f.add_argument("--frames", type=int, default=600, help="sequence length at 30 fps (600)")
-    f.add_argument("--seed", type=int, default=7, help="motion seed (7; the prior is fitted on 1000)")
+    f.add_argument("--frames", type=positive_int, default=600, help="sequence length at 30 fps (600)")
+    f.add_argument("--seed", type=non_negative_int, default=7,
+                   help="motion seed (7; the prior is fitted on 1000)")
     f.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped sim rig)")
     f.add_argument("--hand", type=Path, default=None, help="hand-model file")
     f.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
@@ -123,8 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=_cmd_fusion)
     d = sub.add_parser("detector", help="feature-extraction accuracy on a rendered sequence")
-    d.add_argument("--frames", type=int, default=300)
-    d.add_argument("--seed", type=int, default=7)
+    d.add_argument("--frames", type=positive_int, default=300, help="rendered frames per camera (300)")
+    d.add_argument("--seed", type=non_negative_int, default=7, help="motion seed (7)")
     d.add_argument("--json", type=Path, default=None)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=_cmd_detector)
@@ -134,14 +162,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "glove's motion or a recording's reference pose stream.")
     q.add_argument("--out", type=Path, required=True, help="prior JSON to write (fusion-service --prior)")
     q.add_argument("--recording", type=Path, default=None, help="an MCAP with a reference pose stream")
-    q.add_argument("--seed", type=int, default=PRIOR_TRAINING_SEED,
+    q.add_argument("--seed", type=non_negative_int, default=PRIOR_TRAINING_SEED,
                    help=f"sim motion seed ({PRIOR_TRAINING_SEED}; keep it apart from evaluation seeds)")
-    q.add_argument("--frames", type=int, default=36000, help="sim postures at 30 fps (36000 = 20 min)")
+    q.add_argument("--frames", type=positive_int, default=36000,
+                   help="sim postures at 30 fps (36000 = 20 min)")
     q.add_argument("--hand", type=Path, default=None, help="hand-model file (default: shipped)")
     q.set_defaults(func=_cmd_fit_prior)
     return p
 
 
+@console_main("handtrack-eval")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:

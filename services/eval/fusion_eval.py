@@ -168,7 +168,8 @@ def evaluate_fusion(hand: HandModel, rig: Rig, prior: PosturePrior | None, frame
     results = {}
     for name in conditions:
         results[name] = run_condition(name, seq, hand, rig, prior, progress)
-    figures = draw_figures(results, hand, figures_dir) if figures_dir else []
+    empty = [name for name, r in results.items() if not len(r["_errors_rad"])]
+    figures = draw_figures(results, hand, figures_dir) if figures_dir and not empty else []
     for r in results.values():
         r.pop("_errors_rad")
     return {"sequence": {"seed": seed, "frames": frames, "fps": 30.0, "rig": rig.name,

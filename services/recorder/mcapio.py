@@ -625,10 +625,11 @@ def recover_file(src: str | Path, dst: str | Path, overwrite: bool = False,
 
 
 def read_all_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Every message of a finished file in log-time order (for tools and tests)."""
-    f, reader, _summary = open_summary(path)
+    """Every message of a finished file in log-time order (for tools and tests); a corrupt
+    chunk raises CorruptChunkError."""
+    f, reader, _summary = open_summary(path, validate_crcs=True)
     try:
-        yield from reader.iter_messages(log_time_order=True)
+        yield from checked_messages(path, reader.iter_messages(log_time_order=True))
     finally:
         f.close()
 
