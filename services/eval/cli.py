@@ -84,7 +84,8 @@ def _cmd_fusion(args) -> int:
                              figures_dir=args.figures)
     nan = _nan_figures(report["conditions"])
     if nan:  # per condition: a condition with no scored frame has every figure NaN
-        raise _too_few_frames(args.frames, sorted({n.split(".")[0] + " (no tracked frame)" for n in nan}), 600)
+        conditions = sorted({n.split(".")[0] + " (no tracked frame)" for n in nan})
+        raise _too_few_frames(args.frames, conditions, 600)
     _print_table(report)
     if args.markdown:
         print(markdown_table(report))
