@@ -186,9 +186,15 @@ def test_cli_hand_sim_t2(tmp_path, capsys):
     assert "T2 (marker 0 -> root)" in capsys.readouterr().out
 
 
-def test_cli_glove_trains_classifier(tmp_path):
+def test_cli_glove_trains_classifier(tmp_path, capsys):
     out = tmp_path / "glove.yml.gz"
-    assert cli.main(["glove", "--seed", "3", "--frames", "4", "--out", str(out)]) == 0
+    argv = ["glove", "--seed", "3", "--frames", "4", "--out", str(out)]
+    # 4 frames give a few blobs per finger: refused (no file) unless the minimum is lowered on purpose
+    assert cli.main(argv) == 2 and not out.exists()
+    assert "too few training samples" in capsys.readouterr().err
+    assert cli.main([*argv, "--min-samples-per-class", "3"]) == 0
     from services.camera_agent.ring_classifier import RingClassifier
 
     assert RingClassifier.load(out).is_trained
+    assert cli.main([*argv, "--min-samples-per-class", "3"]) == 2  # exists: --force replaces it
+    assert "already exists" in capsys.readouterr().err

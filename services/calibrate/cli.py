@@ -30,6 +30,21 @@ from services.calibrate.board import (
 )
 from services.calibrate.extrinsics import calibrate_extrinsics
 from services.calibrate.intrinsics import calibrate_intrinsics, detect_all, list_images, read_image
+from services.cli import (
+    ArgumentParser,
+    console_main,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
+
+DEFAULT_GLOVE_OUT = Path("ring_classifier.yml.gz")  # in the working directory, never the package
+# Fewest training blobs per class (each finger and clutter) for a model the agents may load.
+# Measured: 86..113 per finger (80 labelled frames per camera, tests/test_calibrate_glove.py)
+# classify another seed's rings at >= 98 %; 50 is about half that. Empty or tiny classes
+# (7,0,0,0,3,33 from a 1-frame run) teach the forest nothing about the missing fingers: one
+# such model cut ring recall from 1.0 to 0.21 (issue 14). The shipped model has 613..916.
+MIN_SAMPLES_PER_CLASS = 50
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -55,8 +70,8 @@ def _squares(text: str) -> tuple[int, int]:
 def _add_board_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("board")
     g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default 9x6)")
-    g.add_argument("--square-mm", type=float, default=30.0)
-    g.add_argument("--marker-mm", type=float, default=22.0)
+    g.add_argument("--square-mm", type=positive_float, default=30.0, help="square side (30 mm)")
+    g.add_argument("--marker-mm", type=positive_float, default=22.0, help="ArUco marker side (22 mm)")
     g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES))
 
 
@@ -224,12 +239,48 @@ def cmd_hand(args) -> int:
     return H.run(args)
 
 
+def _inside_package(path: Path) -> Path | None:
+    """The handtrack package folder `path` would land in, if any."""
+    import common
+    import services
+
+    target = path.resolve()
+    for pkg in (services, common):
+        root = Path(pkg.__file__).resolve().parent
+        if target.is_relative_to(root):
+            return root
+    return None
+
+
+def _check_glove_out(out: Path, force: bool) -> None:
+    root = _inside_package(out)
+    if root is not None:
+        raise CalibrationError(f"--out {out} is inside the installed package ({root}); write the model "
+                               "elsewhere and pass it to camera-agent --ring-classifier (the shipped model "
+                               "is rebuilt only by `python -m services.camera_agent.ring_classifier`)")
+    if out.exists() and not force:
+        raise CalibrationError(f"{out} already exists (--force replaces it)")
+
+
+def check_class_counts(counts: np.ndarray, minimum: int) -> None:
+    """CalibrationError naming every class with fewer than `minimum` training samples."""
+    from common.hand_model import FINGERS
+
+    names = [*FINGERS, "clutter"]
+    low = [n for n, c in zip(names, counts, strict=True) if c < minimum]
+    if low:
+        every = ", ".join(f"{n} {int(c)}" for n, c in zip(names, counts, strict=True))
+        raise CalibrationError(f"too few training samples for {', '.join(low)}: samples per class {every} "
+                               f"(need >= {minimum} of each); use more --frames (or label more frames); "
+                               "no model written")
+
+
 def cmd_glove(args) -> int:
     from common.hand_model import load_hand_model
-    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from services.camera_agent.ring_classifier import RingClassifier
 
-    if args.frames < 1:
-        raise CalibrationError("--frames must be >= 1")
+    out = args.out or DEFAULT_GLOVE_OUT
+    _check_glove_out(out, args.force)
     t0 = time.perf_counter()
     hand = load_hand_model(args.hand)
     if args.images is not None or args.labels is not None:
@@ -238,21 +289,21 @@ def cmd_glove(args) -> int:
         if args.images is None or args.labels is None:
             raise CalibrationError("give both --images DIR and --labels FILE "
                                    "(or neither, to train on renders)")
-        if args.out is None:
-            raise CalibrationError("--out FILE is required when training on your own frames")
         X, y, stats = training_data_from_labels(hand, args.images, read_ring_labels(args.labels),
                                                 match_px=args.match_px)
         print(f"glove frames: {stats}")
         if stats["rings_matched"] < 0.8 * stats["rings_labelled"]:
             raise CalibrationError(f"only {stats['rings_matched']} of {stats['rings_labelled']} labelled "
                                    f"rings were found as blobs within {args.match_px} px: check the labels")
-        clf = RingClassifier().train(X, y)
         counts = np.bincount(y, minlength=6)
+        check_class_counts(counts, args.min_samples_per_class)
+        clf = RingClassifier().train(X, y)
         clf.info = {"source": f"{args.images} with {args.labels}",
                     "class_counts": ",".join(str(int(c)) for c in counts)}
     else:
         clf = RingClassifier.train_from_renders(hand, seed=args.seed, n_frames=args.frames, progress=True)
-    out = args.out or default_classifier_path()
+        check_class_counts(np.array([int(c) for c in clf.info["class_counts"].split(",")]),
+                           args.min_samples_per_class)
     clf.save(out)
     print(f"glove colours: trained in {time.perf_counter() - t0:.0f} s, samples per class "
           f"{clf.info['class_counts']}; wrote {out}")
@@ -291,7 +342,7 @@ def cmd_glove_colour(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="handtrack-calibrate", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="handtrack-calibrate", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     pi = sub.add_parser("intrinsics", help="camera intrinsics from ChArUco views")
@@ -300,17 +351,19 @@ def build_parser() -> argparse.ArgumentParser:
     pi.add_argument("--size", type=_size, help="expected image size WIDTHxHEIGHT")
     pi.add_argument("--out", type=Path, required=True, help="rig file to write (updated if it exists)")
     pi.add_argument("--rig", type=Path, help="rig file to start from if --out does not exist")
-    pi.add_argument("--min-corners", type=int, default=8)
-    pi.add_argument("--reject-k", type=float, default=3.0, help="reject views with error > k x median")
+    pi.add_argument("--min-corners", type=positive_int, default=8, help="corners a view needs (8)")
+    pi.add_argument("--reject-k", type=positive_float, default=3.0,
+                    help="reject views with error > k x median")
     pi.add_argument("--dist-coeffs", type=int, default=5, choices=(4, 5, 8))
     pi.add_argument("--sim", action="store_true",
                     help="render views of the board from the sim rig camera --id")
     pi.add_argument("--sim-rig", type=Path, help="rig to render from (default: the shipped sim rig)")
     pi.add_argument("--live", action="store_true",
                     help="collect board views from camera --id's frame stream (a running camera-agent)")
-    pi.add_argument("--timeout-s", type=float, default=120.0, help="--live: give up after this long (120)")
-    pi.add_argument("--views", type=int, default=40, help="--sim / --live: number of views")
-    pi.add_argument("--seed", type=int, default=0)
+    pi.add_argument("--timeout-s", type=positive_float, default=120.0,
+                    help="--live: give up after this long (120)")
+    pi.add_argument("--views", type=positive_int, default=40, help="--sim / --live: number of views")
+    pi.add_argument("--seed", type=non_negative_int, default=0)
     pi.add_argument("--save-images", type=Path, help="--sim / --live: also write the views here")
     _add_board_args(pi)
     from common.transport import add_zenoh_args
@@ -324,11 +377,11 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--out", type=Path, required=True)
     pe.add_argument("--reference", help="reference camera (default: the rig's first); its frame (or its "
                                         "cam2world in --rig, if given) is the world")
-    pe.add_argument("--min-corners", type=int, default=6)
+    pe.add_argument("--min-corners", type=positive_int, default=6)
     pe.add_argument("--sim", action="store_true")
     pe.add_argument("--sim-rig", help="rig FILE or ring:N to render from (default: the shipped sim rig)")
-    pe.add_argument("--views", type=int, default=32)
-    pe.add_argument("--seed", type=int, default=0)
+    pe.add_argument("--views", type=positive_int, default=32)
+    pe.add_argument("--seed", type=non_negative_int, default=0)
     pe.add_argument("--save-images", type=Path)
     _add_board_args(pe)
     pe.set_defaults(func=cmd_extrinsics)
@@ -345,11 +398,17 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--labels", type=Path,
                     help='JSON {"frame.png": [[x_px, y_px, finger 0..4], ...]}: the rings visible in '
                          'each frame')
-    pg.add_argument("--match-px", type=float, default=4.0, help="blob-to-label distance (4 px)")
-    pg.add_argument("--seed", type=int, default=101)
-    pg.add_argument("--frames", type=int, default=600)
+    pg.add_argument("--match-px", type=positive_float, default=4.0, help="blob-to-label distance (4 px)")
+    pg.add_argument("--seed", type=non_negative_int, default=101, help="render seed (101)")
+    pg.add_argument("--frames", type=positive_int, default=600, help="rendered frames per camera (600)")
     pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
-    pg.add_argument("--out", type=Path, help="model file (default: the shipped model)")
+    pg.add_argument("--out", type=Path,
+                    help=f"model file to write (default: ./{DEFAULT_GLOVE_OUT}; never inside the package); "
+                         "use it with camera-agent --ring-classifier FILE")
+    pg.add_argument("--force", action="store_true", help="replace --out if it exists")
+    pg.add_argument("--min-samples-per-class", type=positive_int, default=MIN_SAMPLES_PER_CLASS, metavar="N",
+                    help=f"refuse to write a model with fewer than N training blobs of any finger or of "
+                         f"clutter ({MIN_SAMPLES_PER_CLASS})")
     pg.set_defaults(func=cmd_glove)
 
     pc = sub.add_parser("glove-colour", help="the glove's colour histogram and segmentation ranges, from "
@@ -358,13 +417,14 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--masks", type=Path,
                     help="folder of glove masks with the frames' file names (white = glove)")
     pc.add_argument("--sim", action="store_true", help="learn from renders of the simulated glove")
-    pc.add_argument("--seed", type=int, default=101)
-    pc.add_argument("--frames", type=int, default=60)
+    pc.add_argument("--seed", type=non_negative_int, default=101)
+    pc.add_argument("--frames", type=positive_int, default=60)
     pc.add_argument("--out", type=Path, required=True, help="glove colour file (JSON) to write")
     pc.set_defaults(func=cmd_glove_colour)
     return p
 
 
+@console_main("handtrack-calibrate")
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:

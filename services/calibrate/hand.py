@@ -29,6 +29,7 @@ from common.camera import CameraModel
 from common.geometry import invert_transform, make_transform, matrix_to_rotvec
 from common.hand_model import HandModel, hand_from_dict, load_hand_model
 from services.calibrate.board import CalibrationError, draw_planar
+from services.cli import non_negative_int, positive_float, positive_int
 
 PALM_DICT = cv2.aruco.DICT_4X4_50
 DEFAULT_ROOT_MARKER_ID = 10
@@ -262,14 +263,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--images", type=Path, help="frames with the palm marker and the root marker")
     p.add_argument("--rig", type=Path, help="rig file with the camera's intrinsics")
     p.add_argument("--cam", default=None, help="camera id in --rig (default: the first)")
-    p.add_argument("--marker-id", type=int, default=0, help="palm marker to calibrate (DICT_4X4_50)")
-    p.add_argument("--root-marker-id", type=int, default=DEFAULT_ROOT_MARKER_ID)
-    p.add_argument("--root-marker-mm", type=float, default=30.0)
+    p.add_argument("--marker-id", type=non_negative_int, default=0,
+                   help="palm marker to calibrate (DICT_4X4_50)")
+    p.add_argument("--root-marker-id", type=non_negative_int, default=DEFAULT_ROOT_MARKER_ID)
+    p.add_argument("--root-marker-mm", type=positive_float, default=30.0)
     p.add_argument("--root-offset-mm", type=float, nargs=3, default=(0.0, 0.0, 0.0),
                    help="root marker centre in the root frame (axes aligned with the root frame)")
     p.add_argument("--sim", action="store_true", help="render frames with the hand model's own T2")
-    p.add_argument("--frames", type=int, default=20, help="--sim: frames to render")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=positive_int, default=20, help="--sim: frames to render")
+    p.add_argument("--seed", type=non_negative_int, default=0)
 
 
 def run(args) -> int:

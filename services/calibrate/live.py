@@ -33,8 +33,8 @@ def collect_live_views(zenoh_config, rig_name: str, cam_id: str, spec: BoardSpec
     kept_corners: list[tuple[np.ndarray, np.ndarray]] = []  # (ids, corners) of each kept view
     frames = 0
     deadline = time.monotonic() + timeout_s
-    bar = tqdm(total=n_views, desc=f"board views from {cam_id}", unit="view", disable=not progress)
-    with open_session(zenoh_config) as session:
+    with open_session(zenoh_config) as session:  # (the bar after it: a failed open is one line)
+        bar = tqdm(total=n_views, desc=f"board views from {cam_id}", unit="view", disable=not progress)
         sub = subscribe_ring(session, key, capacity=2)
         try:
             while len(views) < n_views and time.monotonic() < deadline:
