@@ -38,14 +38,20 @@ USER_ERRORS: dict[str, tuple[str, ...]] = {
 }
 
 
-class UsageError(Exception):
+class CliError(Exception):
+    """An error a tool reports as one line, with its own `exit_code`."""
+
+    exit_code = 1
+
+
+class UsageError(CliError):
     """A bad combination of options or a bad input found after parsing; exit code 2."""
 
     exit_code = EXIT_USAGE
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    found: list[type[BaseException]] = [UsageError]
+    found: list[type[BaseException]] = [CliError]
     for module_name, names in USER_ERRORS.items():
         module = sys.modules.get(module_name)
         for name in names if module is not None else ():
@@ -194,7 +200,8 @@ def float_at_least(lo: float) -> Callable[[str], float]:
 
 
 __all__ = [
-    "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USAGE", "USER_ERRORS", "ArgumentParser", "UsageError",
+    "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USAGE", "USER_ERRORS", "ArgumentParser", "CliError",
+    "UsageError",
     "console_main", "error_text", "float_at_least", "int_range", "non_negative_float", "non_negative_int",
     "positive_float", "positive_int", "quiet_opencv", "run_console",
 ]

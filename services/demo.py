@@ -6,12 +6,20 @@ process holds a Zenoh router session they all connect to, watches the streams fo
 20 s with a progress display, stops everything cleanly, and prints (and writes to
 demo-summary.json) frames per camera, poses, tracked share, errors against the reference,
 capture-to-pose latency and drops.
+
+The timed run starts once every process is up: fusion's first status, the recorder
+recording and each camera's first features (a busy machine can take many seconds to start
+them; --startup-timeout-s bounds the wait). A process that exits or does not come up, or a
+run without a single pose, is one line naming the process and its log file, exit code 1.
+The default outputs (demo.mcap, demo-summary.json) are replaced on every run; an --out or
+--summary you name is not replaced unless --force.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -23,19 +31,32 @@ import numpy as np
 
 from common.geometry import pose_to_transform, rotation_angle_rad
 from common.messages import MessageError, decode
-from common.transport import find_free_tcp_port
+from common.transport import find_free_tcp_port, open_session
+from services.cli import ArgumentParser, CliError, UsageError, console_main, non_negative_int, positive_float
 
 RIG_NAME = "demo"
+DEFAULT_OUT = Path("demo.mcap")
+DEFAULT_SUMMARY = Path("demo-summary.json")
+# A camera imports OpenCV, loads its models and renders its first frame: seconds, more on a busy machine.
+DEFAULT_STARTUP_TIMEOUT_S = 120.0
+RECORDER_READY_TEXT = "recording handtrack/"  # the recorder logs this once it is subscribed
+
+
+class DemoError(CliError):
+    """A demo process failed or never came up; the text names it and its log file (exit code 1)."""
+
+    exit_code = 1
 
 
 def _zenoh_router(port: int):
+    """The demo's router session (a context manager); TransportError if it cannot listen."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return open_session(conf)
 
 
 class Watcher:
@@ -48,6 +69,7 @@ class Watcher:
         self.poses: list[tuple[int, int, object]] = []  # (t_capture_ns, t_receive_ns, msg)
         self.status = None
         self.bad = 0
+        self.status_seen = 0
 
     def on_sample(self, sample) -> None:
         t_rx = time.time_ns()
@@ -67,6 +89,7 @@ class Watcher:
                 self.poses.append((msg.t_capture_ns, t_rx, msg))
             elif key.endswith("/fusion/status"):
                 self.status = msg
+                self.status_seen += 1
 
     def summary(self, recorder_drops: int) -> dict:
         with self.lock:
@@ -111,8 +134,41 @@ def _spawn(args: list[str], log_dir: Path, name: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT)
 
 
+def _log_tail(path: Path) -> str:
+    """The last non-empty line of a process log (its error, usually)."""
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1][-300:] if lines else ""
+
+
+def _wait_until(what: dict[str, object], procs: dict[str, subprocess.Popen], log_dir: Path,
+                timeout_s: float) -> None:
+    """Wait until every `what[name]()` is true; DemoError naming the first process that exits
+    or is not up within `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    pending = dict(what)
+    while pending:
+        for name in list(pending):
+            if pending[name]():
+                del pending[name]
+        for name, p in procs.items():
+            if p.poll() is not None:
+                log = log_dir / f"{name}.log"
+                raise DemoError(f"{name} exited with code {p.returncode} while starting; see {log}: "
+                                f"{_log_tail(log)}")
+        if not pending:
+            return
+        if time.monotonic() > deadline:
+            name = next(iter(pending))
+            raise DemoError(f"{name} did not come up within {timeout_s:g} s (no first message; a busy "
+                            f"machine? raise --startup-timeout-s); see {log_dir / (name + '.log')}")
+        time.sleep(0.1)
+
+
 def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_dir: Path,
-             seed: int) -> int:
+             seed: int, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> int:
     from tqdm import tqdm
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -127,15 +183,23 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                                "recorder"),
             "fusion": _spawn(["services.fusion.service", "--mode", "type2", *zargs], log_dir, "fusion"),
         }
-        time.sleep(1.0)  # let fusion and the recorder subscribe before the cameras start
-        for cam in ("cam0", "cam1"):
-            procs[cam] = _spawn(["services.camera_agent.agent", "--id", cam, "--source", "sim",
-                                 "--fps", str(fps), "--seed", str(seed), *zargs], log_dir, cam)
         failed = None
+        startup_error = None
+        seconds = max(1, math.ceil(duration_s))
         try:
-            with tqdm(total=int(duration_s), desc="demo", unit="s",
+            # Fusion and the recorder subscribe before the cameras start; the timed run starts
+            # once every camera publishes (however long this machine takes to start them).
+            _wait_until({"fusion": lambda: watcher.status_seen > 0,
+                         "recorder": lambda: RECORDER_READY_TEXT in (log_dir / "recorder.log").read_text()},
+                        procs, log_dir, startup_timeout_s)
+            for cam in ("cam0", "cam1"):
+                procs[cam] = _spawn(["services.camera_agent.agent", "--id", cam, "--source", "sim",
+                                     "--fps", str(fps), "--seed", str(seed), *zargs], log_dir, cam)
+            _wait_until({cam: (lambda c=cam: watcher.summary(0)["frames_per_camera"].get(c, 0) > 0)
+                         for cam in ("cam0", "cam1")}, procs, log_dir, startup_timeout_s)
+            with tqdm(total=seconds, desc="demo", unit="s",
                       bar_format="{desc}: {n}/{total} s |{bar}| {postfix}") as bar:
-                for _ in range(int(duration_s)):
+                for _ in range(seconds):
                     time.sleep(1.0)
                     s = watcher.summary(0)
                     bar.set_postfix_str(f"poses {s['poses']}, tracked {s['tracked_share']:.2f}, "
@@ -147,10 +211,12 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                         break
         except KeyboardInterrupt:
             print("interrupted: stopping", file=sys.stderr)
+        except DemoError as exc:
+            startup_error = exc  # reported once the processes are stopped
         finally:
             for name in ("cam0", "cam1", "fusion", "recorder"):
-                p = procs[name]
-                if p.poll() is None:
+                p = procs.get(name)
+                if p is not None and p.poll() is None:
                     p.send_signal(signal.SIGTERM)
             codes = {}
             for name, p in procs.items():
@@ -160,6 +226,8 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                     p.kill()
                     codes[name] = "killed"
             sub.undeclare()
+    if startup_error is not None:
+        raise startup_error
     recorder_drops = _recorder_drops(log_dir / "recorder.log")
     summary = watcher.summary(recorder_drops)
     summary["exit_codes"] = codes
@@ -167,12 +235,17 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     _print_summary(summary, out, summary_path)
     if failed:
-        print(f"demo: {', '.join(failed)} stopped early; see {log_dir}/", file=sys.stderr)
-        return 1
+        name = failed[0]
+        raise DemoError(f"{', '.join(failed)} stopped early (exit code {codes[name]}); see "
+                        f"{log_dir / (name + '.log')}: {_log_tail(log_dir / (name + '.log'))}")
+    if not summary["poses"]:
+        raise DemoError(f"fusion published no pose in {duration_s:g} s although both cameras ran; "
+                        f"see {log_dir / 'fusion.log'}")
     bad = {n: c for n, c in codes.items() if c != 0}
     if bad:
-        print(f"demo: processes exited with errors {bad}; see {log_dir}/", file=sys.stderr)
-        return 1
+        name = next(iter(bad))
+        raise DemoError(f"{name} exited with code {bad[name]} when stopped (all: {bad}); see "
+                        f"{log_dir / (name + '.log')}: {_log_tail(log_dir / (name + '.log'))}")
     return 0
 
 
@@ -203,18 +276,31 @@ def _print_summary(s: dict, out: Path, summary_path: Path) -> None:
     print("deploy/foxglove/handtrack-layout.json. Or: recorder info " + str(out))
 
 
+@console_main("handtrack-demo")
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="handtrack-demo", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--duration-s", type=float, default=20.0, help="how long to run (20 s)")
-    p.add_argument("--out", type=Path, default=Path("demo.mcap"), help="recording (demo.mcap)")
-    p.add_argument("--summary", type=Path, default=Path("demo-summary.json"))
-    p.add_argument("--fps", type=float, default=20.0, help="camera frame rate (20: two rendering "
+    p = ArgumentParser(prog="handtrack-demo", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration-s", type=positive_float, default=20.0,
+                   help="how long to run once every process is up (20 s)")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"recording (default {DEFAULT_OUT}, replaced on every run)")
+    p.add_argument("--summary", type=Path, default=None,
+                   help=f"summary JSON (default {DEFAULT_SUMMARY}, replaced on every run)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an --out or --summary you named if it exists")
+    p.add_argument("--fps", type=positive_float, default=20.0, help="camera frame rate (20: two rendering "
                    "cameras, fusion and the recorder share this machine's cores)")
-    p.add_argument("--seed", type=int, default=7, help="glove motion seed (7)")
+    p.add_argument("--seed", type=non_negative_int, default=7, help="glove motion seed (7)")
     p.add_argument("--log-dir", type=Path, default=Path("demo-logs"), help="per-process logs (demo-logs/)")
+    p.add_argument("--startup-timeout-s", type=positive_float, default=DEFAULT_STARTUP_TIMEOUT_S,
+                   help=f"give up if a process is not up this long after it started "
+                        f"({DEFAULT_STARTUP_TIMEOUT_S:.0f} s)")
     args = p.parse_args(argv)
-    return run_demo(args.duration_s, args.out, args.summary, args.fps, args.log_dir, args.seed)
+    for given, flag in ((args.out, "--out"), (args.summary, "--summary")):
+        if given is not None and given.exists() and not args.force:
+            raise UsageError(f"{flag} {given} already exists (--force replaces it)")
+    return run_demo(args.duration_s, args.out or DEFAULT_OUT, args.summary or DEFAULT_SUMMARY, args.fps,
+                    args.log_dir, args.seed, args.startup_timeout_s)
 
 
 if __name__ == "__main__":
