@@ -6,6 +6,7 @@ port)."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 import socket
@@ -67,7 +68,9 @@ def files(tmp_path_factory):
     exists.write_bytes(b"mine")
     glove_cwd = tmp / "glove"
     glove_cwd.mkdir()
-    return {"tmp": tmp, "good": good, "truncated": truncated, "corrupt": corrupt, "two": two, "text": text,
+    shipped = hashlib.sha256(default_classifier_path().read_bytes()).hexdigest()
+    return {"shipped_model_sha256": shipped,
+            "tmp": tmp, "good": good, "truncated": truncated, "corrupt": corrupt, "two": two, "text": text,
             "exists": exists, "glove_cwd": glove_cwd}
 
 
@@ -78,7 +81,10 @@ def _cases(f) -> dict[str, tuple]:
     listen = ["--listen", f"tcp/127.0.0.1:{busy}", "--no-multicast-scouting"]
     unreachable = ["--zenoh-mode", "client", "--connect", f"tcp/127.0.0.1:{f['closed_port']}",
                    "--no-multicast-scouting"]
-    quiet_peer = ["--listen", f"tcp/127.0.0.1:{find_free_tcp_port()}", "--no-multicast-scouting"]
+    def listen_free() -> list[str]:
+        return ["--listen", f"tcp/127.0.0.1:{find_free_tcp_port()}", "--no-multicast-scouting"]
+
+    quiet_peer = listen_free()
     agent = ["--id", "cam0", "--source", "sim", "--ideal"]
     in_use, no_router = "Address already in use", "Unable to connect"
     c: dict[str, tuple] = {}
@@ -90,6 +96,10 @@ def _cases(f) -> dict[str, tuple]:
         c[f"calibrate-live-{name}"] = ("handtrack-calibrate", ["intrinsics", "--live", "--out",
                                                                str(tmp / "rig.toml"), *zargs], 2, why, None)
     c["router-busy-port"] = ("handtrack-router", listen, 2, in_use, None)
+    # OpenCV's own "[ WARN:0@...] global cap_v4l.cpp ..." lines are off: only the tool's error remains
+    c["agent-no-device"] = ("camera-agent", ["--id", "cam0", "--source", "9", "--rig",
+                                             str(REPO / "common/data/sim-2cam.toml"), *listen_free()], 2,
+                            "cannot open video device 9", None)
     c["agent-fps-0"] = ("camera-agent", [*agent, "--fps", "0"], 2, "--fps", None)
     c["agent-fps-negative"] = ("camera-agent", [*agent, "--fps", "-5"], 2, "--fps", None)
     c["fusion-tolerance-negative"] = ("fusion-service", ["--tolerance-ms", "-1"], 2, "--tolerance-ms", None)
@@ -105,13 +115,15 @@ def _cases(f) -> dict[str, tuple]:
     c["recorder-unknown-command"] = ("recorder", ["inof", str(f["good"])], 2, "unknown command 'inof'", None)
     c["info-truncated"] = ("recorder", ["info", str(f["truncated"])], 1, "recorder recover", None)
     c["info-corrupt"] = ("recorder", ["info", str(f["corrupt"])], 1, "corrupt", None)
-    c["replay-corrupt"] = ("recorder", ["replay", str(f["corrupt"]), "--fast", "--wait-s", "0", "--no-progress",
-                                        "--log-level", "ERROR", *quiet_peer], 1, "corrupt chunk", None)
-    c["glove-tiny-classes"] = ("handtrack-calibrate", ["glove", "--frames", "1"], 2, "too few training samples",
-                               f["glove_cwd"])
+    c["replay-corrupt"] = ("recorder", ["replay", str(f["corrupt"]), "--fast", "--wait-s", "0",
+                                        "--no-progress", "--log-level", "ERROR", *quiet_peer], 1,
+                           "corrupt chunk", None)
+    c["glove-tiny-classes"] = ("handtrack-calibrate", ["glove", "--frames", "1"], 2,
+                               "too few training samples", f["glove_cwd"])
     c["glove-into-package"] = ("handtrack-calibrate", ["glove", "--out", str(default_classifier_path())], 2,
                                "inside the installed package", None)
-    c["glove-exists"] = ("handtrack-calibrate", ["glove", "--out", str(f["exists"])], 2, "already exists", None)
+    c["glove-exists"] = ("handtrack-calibrate", ["glove", "--out", str(f["exists"])], 2, "already exists",
+                         None)
     c["demo-out-exists"] = ("handtrack-demo", ["--out", str(f["exists"])], 2, "already exists", None)
     c["demo-not-up"] = ("handtrack-demo", ["--startup-timeout-s", "0.2", "--duration-s", "1", "--out",
                                            str(tmp / "demo.mcap"), "--summary", str(tmp / "demo.json"),
@@ -136,7 +148,8 @@ def results(files):
     try:
         cases = _cases({**files, "busy_port": busy.getsockname()[1], "closed_port": find_free_tcp_port()})
         with ThreadPoolExecutor(max_workers=4) as pool:
-            futures = {cid: pool.submit(_run, prog, args, cwd) for cid, (prog, args, _, _, cwd) in cases.items()}
+            futures = {cid: pool.submit(_run, prog, args, cwd)
+                       for cid, (prog, args, _, _, cwd) in cases.items()}
             out = {cid: (cases[cid], fut.result()) for cid, fut in futures.items()}
     finally:
         busy.close()
@@ -159,7 +172,8 @@ def test_what_a_failed_command_leaves_behind(results, files):
         assert not (tmp / f"rec-{name}.mcap").exists()
     assert list(files["glove_cwd"].iterdir()) == []  # the refused model was not written
     assert files["exists"].read_bytes() == b"mine"  # neither glove nor the demo replaced it
-    assert results["glove-into-package"][1].returncode == 2 and default_classifier_path().stat().st_size > 50_000
+    shipped = hashlib.sha256(default_classifier_path().read_bytes()).hexdigest()
+    assert results["glove-into-package"][1].returncode == 2 and shipped == files["shipped_model_sha256"]
 
 
 def test_closed_stdout_exits_quietly(files):
