@@ -173,6 +173,16 @@ def non_negative_int(value: str) -> int:
     return x
 
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+
+def log_level(value: str) -> str:
+    """A logging level name, any case (DEBUG, INFO, WARNING, ERROR)."""
+    if value.upper() not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(LOG_LEVELS)}, got {value!r}")
+    return value.upper()
+
+
 def int_range(lo: int, hi: int) -> Callable[[str], int]:
     """An int in lo..hi (inclusive)."""
 
@@ -202,6 +212,7 @@ def float_at_least(lo: float) -> Callable[[str], float]:
 __all__ = [
     "EXIT_BROKEN_PIPE", "EXIT_INTERRUPTED", "EXIT_USAGE", "USER_ERRORS", "ArgumentParser", "CliError",
     "UsageError",
-    "console_main", "error_text", "float_at_least", "int_range", "non_negative_float", "non_negative_int",
+    "console_main", "error_text", "float_at_least", "int_range", "log_level", "non_negative_float",
+    "non_negative_int",
     "positive_float", "positive_int", "quiet_opencv", "run_console",
 ]

@@ -20,7 +20,7 @@ import threading
 
 from common.config import ConfigError
 from common.transport import add_zenoh_args, open_session, zenoh_config_from_args
-from services.cli import ArgumentParser, console_main
+from services.cli import ArgumentParser, console_main, log_level
 from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("handtrack-router")
@@ -32,7 +32,7 @@ ACL_DENIALS_LOG = "zenoh::net::routing::interceptor::access_control=trace"
 def main(argv: list[str] | None = None) -> int:
     p = ArgumentParser(prog="handtrack-router", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    p.add_argument("--log-level", type=log_level, default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     p.add_argument("--zenoh-log", default=None, metavar="FILTER",
                    help="Zenoh's own log, as a RUST_LOG filter (default: $RUST_LOG, else errors only). "
                         "Access-control denials are logged at trace: "

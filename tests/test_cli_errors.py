@@ -104,6 +104,7 @@ def _cases(f) -> dict[str, tuple]:
     c["agent-fps-negative"] = ("camera-agent", [*agent, "--fps", "-5"], 2, "--fps", None)
     c["fusion-tolerance-negative"] = ("fusion-service", ["--tolerance-ms", "-1"], 2, "--tolerance-ms", None)
     c["fusion-deadline-0"] = ("fusion-service", ["--deadline-ms", "0"], 2, "--deadline-ms", None)
+    c["router-log-level"] = ("handtrack-router", ["--log-level", "loud"], 2, "--log-level", None)
     for name in ("missing", "text", "truncated"):
         path = str(tmp / "missing.mcap") if name == "missing" else str(f[name])
         c[f"fit-prior-{name}"] = ("handtrack-eval", ["fit-prior", "--out", str(tmp / "prior.json"),

@@ -58,6 +58,7 @@ from services.cli import (
     ArgumentParser,
     console_main,
     int_range,
+    log_level,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -257,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim: render this many frames first, then replay them with fresh stamps "
                         "(measures the processing path without rendering; no reference pose)")
     p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    p.add_argument("--log-level", type=log_level, default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
     return p
 

@@ -45,7 +45,7 @@ from common.transport import (
     subscribe_messages,
     zenoh_config_from_args,
 )
-from services.cli import ArgumentParser, console_main, non_negative_float, positive_float
+from services.cli import ArgumentParser, console_main, log_level, non_negative_float, positive_float
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from services.lifecycle import stop_on_signals
 
@@ -219,7 +219,7 @@ class FusionService:
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="fusion-service", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mode", choices=[m.value for m in Mode], default=Mode.TYPE2.value,
                    help="single: one camera; type1: extrinsics unknown, every hypothesis scored on every "
                         "camera; type2: extrinsics known, shared world root pose (default)")
@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a frame set waits at most this long for late cameras (40 ms)")
     p.add_argument("--max-predict-s", type=positive_float, default=0.5,
                    help="marker lost: predict for this long, then report the hand lost (0.5 s)")
-    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
+    p.add_argument("--log-level", type=log_level, default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
     return p
 
