@@ -173,7 +173,10 @@ def _ring_or_file(text: str) -> Rig:
     if text.startswith("ring:"):
         from services.calibrate.sim import ring_rig
 
-        return ring_rig(int(text.split(":", 1)[1]))
+        n = text.split(":", 1)[1]
+        if not n.isdigit() or int(n) < 1:
+            raise CalibrationError(f"--sim-rig {text!r}: expected ring:N with N >= 1 cameras, or a rig file")
+        return ring_rig(int(n))
     return load_rig(text)
 
 

@@ -41,6 +41,12 @@ def _too_few_frames(frames: int, nan: list[str], default: int) -> UsageError:
                       f"(default {default})")
 
 
+def _check_json_out(path: Path | None) -> None:
+    """Before a long run: the --json file's folder must exist."""
+    if path is not None and not path.parent.is_dir():
+        raise UsageError(f"--json {path}: no folder {path.parent}")
+
+
 def _print_table(report: dict) -> None:
     rows = [("condition", "finger med (rad)", "worst RMSE (rad)", "root rot (deg)", "root pos (mm)",
              "continuity", "fusion p50/p99 (ms)")]
@@ -74,6 +80,7 @@ def markdown_table(report: dict) -> str:
 def _cmd_fusion(args) -> int:
     from services.eval.fusion_eval import evaluate_fusion
 
+    _check_json_out(args.json)
     hand = load_hand_model(args.hand)
     rig = load_rig(args.rig or default_sim_rig_path())
     prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
@@ -98,6 +105,7 @@ def _cmd_fusion(args) -> int:
 def _cmd_detector(args) -> int:
     from services.camera_agent.detector_eval import evaluate_detector
 
+    _check_json_out(args.json)
     report = evaluate_detector(n_frames=args.frames, seed=args.seed, progress=not args.quiet)
     nan = _nan_figures(report)
     if nan:
