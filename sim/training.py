@@ -14,7 +14,7 @@ import numpy as np
 from common.hand_model import HandModel
 from common.rig import load_rig
 from services.camera_agent.features import FeatureExtractor
-from services.camera_agent.ring_classifier import CLUTTER, N_CLASSES, RingClassifier, default_classifier_path
+from services.camera_agent.ring_classifier import CLUTTER, N_CLASSES, RingClassifier
 from sim import render as R
 from sim.sequence import blob_truth, default_rig_path, render_sequence
 
@@ -80,12 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="Train the fingertip-ring classifier on rendered frames")
     p.add_argument("--seed", type=int, default=101)
     p.add_argument("--frames", type=int, default=600)
-    p.add_argument("--out", type=Path, default=None, help="model file (default: the shipped model)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="model file (the shipped one: services/camera_agent/data/ring_classifier.yml.gz)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames,
                                             progress=True)
-    out = args.out or default_classifier_path()
+    out = args.out
     clf.save(out)
     print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "
           f"({math.ceil(out.stat().st_size / 1024)} KiB)")
