@@ -60,6 +60,16 @@ new `add`: 0 if a pending set is ready now, else the time to the earliest deadli
 None if nothing is pending. A new `add` may make a set complete sooner, so the waiter
 should also be woken on `add`.
 
+Reference camera (`reference_cam`, optional): free-running cameras are paired with the
+reference camera's frames. When the reference camera's item joins a set, the set's reference
+time becomes that item's `t_capture_ns` (a set opened by another camera has a provisional
+reference time until then), so emitted sets carry the reference camera's stamp, and with
+`tolerance_ns` = half a frame period every other camera's frame joins the set of the
+reference frame nearest to it. Each item joins at most one set.
+
+`set_tolerance_ns(ns)` changes the tolerance for later items (the fusion service derives it
+from the measured frame period).
+
 `reset()` forgets pending sets and the late horizon (keeps cameras and counters): use it
 when the capture timeline restarts (a replay loops back), or every item would be late.
 """
@@ -70,6 +80,8 @@ import bisect
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+
+import numpy as np
 
 COUNTER_NAMES = ("emitted_complete", "emitted_partial", "late", "duplicate", "superseded", "overflow")
 
@@ -103,7 +115,8 @@ class _Pending:
 class FrameSetSync:
     """Groups per-camera items into frame sets; see the module docstring for semantics."""
 
-    def __init__(self, tolerance_ns: int, deadline_ns: int, max_pending: int = 8):
+    def __init__(self, tolerance_ns: int, deadline_ns: int, max_pending: int = 8,
+                 reference_cam: str | None = None):
         if int(tolerance_ns) < 0:
             raise ValueError(f"tolerance_ns must be >= 0, got {tolerance_ns}")
         if int(deadline_ns) < 0:
@@ -113,6 +126,7 @@ class FrameSetSync:
         self.tolerance_ns = int(tolerance_ns)
         self.deadline_ns = int(deadline_ns)
         self.max_pending = int(max_pending)
+        self.reference_cam = reference_cam
         self._lock = threading.Lock()
         self._expected: set[str] = set()
         self._down: set[str] = set()  # declared down: items do not make them expected
@@ -120,6 +134,16 @@ class FrameSetSync:
         self._refs: list[int] = []  # t_ref_ns of _pending, for bisect
         self._horizon_ns: int | None = None  # newest set emitted or dropped by overflow
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+
+    def set_tolerance_ns(self, tolerance_ns: int) -> None:
+        if int(tolerance_ns) < 0:
+            raise ValueError(f"tolerance_ns must be >= 0, got {tolerance_ns}")
+        with self._lock:
+            self.tolerance_ns = int(tolerance_ns)
+
+    def set_reference_cam(self, cam_id: str | None) -> None:
+        with self._lock:
+            self.reference_cam = cam_id
 
     # --- expected cameras -------------------------------------------------------------
 
@@ -180,13 +204,25 @@ class FrameSetSync:
                 self._counters["duplicate"] += 1
             target.items[cam_id] = item
             target.t_by_cam[cam_id] = t
+            if cam_id == self.reference_cam and target.t_ref_ns != t:
+                self._move_ref(target, t)
+
+    def _move_ref(self, p: _Pending, t: int) -> None:
+        """Re-anchor a pending set on its reference camera's stamp (kept sorted)."""
+        i = self._pending.index(p)
+        del self._pending[i], self._refs[i]
+        p.t_ref_ns = t
+        j = bisect.bisect_left(self._refs, t)
+        self._refs.insert(j, t)
+        self._pending.insert(j, p)
 
     def _nearest(self, t: int) -> _Pending | None:
         """Pending set nearest to t within tolerance (ties to the earlier), or None."""
         i = bisect.bisect_left(self._refs, t)
         best: _Pending | None = None
         best_d = self.tolerance_ns + 1
-        for j in (i - 1, i):  # refs are > tolerance apart: only the neighbours can match
+        # Refs are > tolerance apart (re-anchored ones nearly so): the neighbours can match.
+        for j in (i - 2, i - 1, i, i + 1):
             if 0 <= j < len(self._refs):
                 d = abs(t - self._refs[j])
                 if d < best_d:
@@ -260,3 +296,78 @@ class FrameSetSync:
             self._pending.clear()
             self._refs.clear()
             self._horizon_ns = None
+
+
+class PairingMonitor:
+    """What free-running cameras are doing, from the frame sets fusion forms (pure, no clock).
+
+    `observe(cam, seq, t_capture_ns)` every frame: the measured frame period and rate of each
+    camera from its (seq, stamp) history (seq counts skipped and lost frames, so gaps do not
+    bias the rate). `observe_set(frame_set_stamps, seqs, ref_cam)` every set with several
+    cameras: each camera's phase offset to the reference camera (median of t_cam - t_ref over
+    the last `window` sets) and the seq offset of paired frames. A seq offset that stays the
+    same over the whole window and is at least `min_seq_offset` frames is what two files that
+    start at different moments give (issue 13: frame N of cam1 always with N+26 of cam0);
+    `constant_seq_offsets()` returns them.
+    """
+
+    def __init__(self, window: int = 60, min_seq_offset: int = 2):
+        self.window, self.min_seq_offset = int(window), int(min_seq_offset)
+        self._frames: dict[str, list[tuple[int, int]]] = {}  # cam -> [(seq, t_ns)]
+        self._phase: dict[str, list[int]] = {}  # cam -> [t_cam - t_ref]
+        self._seq_off: dict[str, list[int]] = {}  # cam -> [seq_cam - seq_ref]
+
+    def observe(self, cam_id: str, seq: int, t_capture_ns: int) -> None:
+        hist = self._frames.setdefault(cam_id, [])
+        if hist and (seq <= hist[-1][0] or t_capture_ns <= hist[-1][1]):
+            hist.clear()  # a restarted camera or a looped file: a new timeline
+        hist.append((int(seq), int(t_capture_ns)))
+        del hist[:-10 * self.window]
+
+    def observe_set(self, t_by_cam: dict[str, int], seq_by_cam: dict[str, int], ref_cam: str) -> None:
+        if ref_cam not in t_by_cam:
+            return
+        for cam_id, t in t_by_cam.items():
+            if cam_id == ref_cam:
+                continue
+            ph = self._phase.setdefault(cam_id, [])
+            ph.append(int(t) - int(t_by_cam[ref_cam]))
+            del ph[:-self.window]
+            if cam_id in seq_by_cam and ref_cam in seq_by_cam:
+                so = self._seq_off.setdefault(cam_id, [])
+                so.append(int(seq_by_cam[cam_id]) - int(seq_by_cam[ref_cam]))
+                del so[:-self.window]
+
+    def frame_period_ns(self, cam_id: str) -> float | None:
+        """Measured frame period (ns) of a camera: stamps over seq, None below 3 frames."""
+        hist = self._frames.get(cam_id, [])
+        if len(hist) < 3:
+            return None
+        (s0, t0), (s1, t1) = hist[0], hist[-1]
+        return (t1 - t0) / (s1 - s0)
+
+    def rate_fps(self) -> dict[str, float]:
+        out = {}
+        for cam_id in self._frames:
+            period = self.frame_period_ns(cam_id)
+            if period:
+                out[cam_id] = 1e9 / period
+        return out
+
+    def phase_ms(self) -> dict[str, float]:
+        return {c: float(np.median(v)) / 1e6 for c, v in self._phase.items() if v}
+
+    def seq_offsets(self) -> dict[str, int]:
+        """The latest seq offset (seq_cam - seq_ref) of each camera's paired frames."""
+        return {c: v[-1] for c, v in self._seq_off.items() if v}
+
+    def constant_seq_offsets(self) -> dict[str, int]:
+        """Cameras whose paired frames were the same >= min_seq_offset frames apart over a
+        full window of sets."""
+        return {c: v[-1] for c, v in self._seq_off.items()
+                if len(v) >= self.window and len(set(v)) == 1 and abs(v[-1]) >= self.min_seq_offset}
+
+    def forget(self) -> None:
+        self._frames.clear()
+        self._phase.clear()
+        self._seq_off.clear()

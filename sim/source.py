@@ -13,28 +13,80 @@ import numpy as np
 from common.camera import CameraModel
 from common.hand_model import HandModel
 from services.camera_agent.sources import Capture, SourceError, sleep_until
-from sim.motion import GloveMotion, frame_time_ns, segment_start_ns
+from sim.motion import GloveMotion, segment_start_ns
 
 PRERENDER_START_NS = 1_800_000_000_000_000_000  # the evaluation sequence's start instant
+
+
+class FreeRunClock:
+    """Exposure instants of a free-running camera: slot k (counted from the Unix epoch) at
+    `phase_ns + k * period`, period = 1 / (fps * (1 + rate_ppm * 1e-6)), plus a seeded
+    Gaussian jitter per slot (clipped to a quarter period, so frames stay in order).
+
+    With phase, rate error and jitter 0 the slots are `frame_time_ns`'s wall-clock slots of
+    1/fps, so cameras with equal settings stamp the same instants on any machine.
+    29.97 fps is `fps=29.97` or `fps=30, rate_ppm=-1000`.
+    """
+
+    def __init__(self, fps: float = 30.0, phase_ms: float = 0.0, rate_ppm: float = 0.0,
+                 jitter_ms: float = 0.0, seed: int = 0):
+        rate_fps = float(fps) * (1.0 + float(rate_ppm) * 1e-6)
+        if not (np.isfinite(rate_fps) and rate_fps > 0):
+            raise SourceError(f"frame rate must be > 0 (fps {fps}, rate error {rate_ppm} ppm)")
+        if not (np.isfinite(jitter_ms) and jitter_ms >= 0):
+            raise SourceError(f"--jitter-ms must be >= 0, got {jitter_ms}")
+        self.rate_fps = rate_fps
+        self.period_ns = 1e9 / rate_fps  # float: 29.97 fps has no integer period
+        self.phase_ns = int(round(float(phase_ms) * 1e6))
+        self.jitter_ns = float(jitter_ms) * 1e6
+        self.seed = int(seed)
+        # Without a rate error the period is frame_time_ns's integer one (its exact slots).
+        self._int_period = rate_ppm == 0
+        if self._int_period:
+            self.period_ns = float(int(round(1e9 / float(fps))))
+
+    def slot(self, t_ns: int) -> int:
+        """Index of the last slot starting at or before t_ns (ignoring jitter)."""
+        if self._int_period:
+            return (int(t_ns) - self.phase_ns) // int(self.period_ns)
+        return int(np.floor((int(t_ns) - self.phase_ns) / self.period_ns))
+
+    def slot_time_ns(self, k: int) -> int:
+        """Exposure instant of slot k (with its jitter)."""
+        if self._int_period:
+            t = self.phase_ns + int(k) * int(self.period_ns)
+        else:
+            t = self.phase_ns + int(round(int(k) * self.period_ns))
+        if self.jitter_ns > 0:
+            rng = np.random.default_rng([self.seed, int(k) & ((1 << 62) - 1), 0x71]).standard_normal()
+            t += int(round(float(np.clip(rng * self.jitter_ns, -self.period_ns / 4, self.period_ns / 4))))
+        return t
 
 
 class SimSource:
     """The simulated glove seen by one rig camera: rendered images, or ideal features only.
 
-    Frames are stamped on wall-clock slots of 1/fps (`frame_time_ns`), so sim agents started
-    separately render the same hand at the same `t_capture_ns`.
+    Frames are exposed on the slots of a `FreeRunClock`. By default (no phase, rate error or
+    jitter) these are the wall-clock slots of 1/fps (`frame_time_ns`), so sim agents started
+    separately render the same hand at the same `t_capture_ns`; with `phase_ms`, `rate_ppm`
+    or `jitter_ms` the camera runs free, like a real webcam. Every frame is rendered at the
+    instant it is stamped with (the truth at `t_capture_ns`).
     """
 
     kind = "sim"
 
     def __init__(self, cam: CameraModel, hand: HandModel, seed: int = 0, fps: float = 30.0,
                  ideal: bool = False, noise_sigma: float = 2.0, duration_s: float | None = None,
-                 prerender_frames: int = 0):
+                 prerender_frames: int = 0, phase_ms: float = 0.0, rate_ppm: float = 0.0,
+                 jitter_ms: float = 0.0):
         if cam.cam2world is None:
             raise SourceError(f"--source sim needs extrinsics (cam2world) for {cam.cam_id} in the rig file")
         self.cam, self.hand, self.fps, self.ideal = cam, hand, fps, ideal
         self.seed, self.noise_sigma, self.duration_s = seed, noise_sigma, duration_s
         self.motion = GloveMotion(hand, seed=seed)
+        self.clock = FreeRunClock(fps, phase_ms, rate_ppm, jitter_ms,
+                                  seed=zlib.crc32(f"{seed}/{cam.cam_id}/clock".encode()))
+        self.skipped = 0  # slots not rendered because the agent fell behind
         if not ideal:
             from sim import render
 
@@ -69,18 +121,27 @@ class SimSource:
         return Capture(t_ns, result.image_bgr, truth)
 
     def frames(self) -> Iterator[Capture]:
-        period_ns = int(round(1e9 / self.fps))
+        clock = self.clock
         t_end = None if self.duration_s is None else time.time_ns() + int(self.duration_s * 1e9)
-        t_ns = frame_time_ns(time.time_ns(), self.fps) + period_ns
-        while t_end is None or t_ns <= t_end:
+        k = clock.slot(time.time_ns()) + 1
+        while True:
+            t_ns = clock.slot_time_ns(k)
+            if t_end is not None and t_ns > t_end:
+                return
             sleep_until(t_ns)
-            now = time.time_ns()
-            if now - t_ns > period_ns:  # fell behind: skip to the current slot, never queue
-                t_ns = frame_time_ns(now, self.fps)
+            now_k = clock.slot(time.time_ns())
+            skipped = 0
+            if now_k > k:  # fell behind (a newer slot is exposed): skip to the current slot, never queue
+                skipped = now_k - k
+                self.skipped += skipped
+                k = now_k
+                t_ns = clock.slot_time_ns(k)
             if self._cache:
-                cached = self._cache[(t_ns // period_ns) % len(self._cache)]
+                cached = self._cache[k % len(self._cache)]
                 yield Capture(t_ns, cached.image_bgr, {"pose_world": cached.truth["pose_world"],
-                                                       "prerendered": True})
+                                                       "prerendered": True}, skipped_before=skipped)
             else:
-                yield self.capture(t_ns)
-            t_ns += period_ns
+                cap = self.capture(t_ns)
+                cap.skipped_before = skipped
+                yield cap
+            k += 1

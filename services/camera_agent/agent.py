@@ -52,6 +52,7 @@ from services.camera_agent.sources import (
     SourceLost,
     VideoFileSource,
     first_video_device,
+    parse_start_at,
 )
 from services.lifecycle import stop_on_signals
 
@@ -112,7 +113,7 @@ class CameraAgent:
         self.config, self.cam, self.source = config, cam, source
         self.extractor = extractor
         self.stop_event = threading.Event()
-        self.counters = {"frames": 0, "published": 0, "feature_errors": 0, "source_lost": 0}
+        self.counters = {"frames": 0, "published": 0, "feature_errors": 0, "source_lost": 0, "skipped": 0}
         self._rng = np.random.default_rng([config.seed, 17])
 
     def _features(self, capture) -> tuple[CameraObservation, dict[str, float]]:
@@ -153,6 +154,9 @@ class CameraAgent:
                                 self.cam, time.time_ns(), source=self.source.kind))
                             info_due = now + cfg.info_period_s
                         self.counters["frames"] += 1
+                        if capture.skipped_before:  # the source skipped frames to stay current
+                            self.counters["skipped"] += capture.skipped_before
+                            seq += capture.skipped_before  # consumers see the skip as a seq gap
                         try:
                             obs, timings = self._features(capture)
                         except Exception:  # a bad frame must not stop the camera
@@ -225,7 +229,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--glove-colour", type=Path, default=None,
                    help="glove colour model (from `handtrack-calibrate glove-colour`; default: the "
                         "simulated glove's ranges)")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate for sim, folders and files (30)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="frame rate of sim and folders (30; 29.97 works); a video file: stamp frames by "
+                        "index / fps instead of the file's own timestamps")
+    p.add_argument("--phase-ms", type=float, default=0.0,
+                   help="sim: free-running camera, its frame slots shifted by this much (0: the shared "
+                        "wall-clock slots of 1/fps, all sim cameras in phase)")
+    p.add_argument("--rate-ppm", type=float, default=0.0,
+                   help="sim: clock rate error in parts per million (-1000 runs 30 fps at 29.97) (0)")
+    p.add_argument("--jitter-ms", type=float, default=0.0,
+                   help="sim: Gaussian jitter (sigma) of each exposure instant; the image is rendered at "
+                        "the jittered instant it is stamped with (0)")
+    p.add_argument("--start-at", default=None,
+                   help="video file or folder: the wall-clock instant of the file's first frame, as unix "
+                        "seconds, an ISO time (2026-12-17T03:00:00Z) or now+5s; agents given the same "
+                        "instant replay their files in step (clocks synchronised by NTP/PTP). "
+                        "Frames whose instant has passed are skipped. Default: when the agent starts")
     p.add_argument("--seed", type=int, default=0,
                    help="sim: seed of the glove motion; every agent of a rig must use the same (0)")
     p.add_argument("--ideal", action="store_true",
@@ -250,17 +269,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 def open_source(args, cam: CameraModel, hand: HandModel):
     source = args.source
+    fps = args.fps or 30.0
+    if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
+        raise SourceError(f"--fps must be > 0, got {args.fps}")
+    start_at = getattr(args, "start_at", None)
     if source == "sim":
         from sim.source import SimSource  # the simulated glove: not needed by a real camera
 
-        return SimSource(cam, hand, seed=args.seed, fps=args.fps, ideal=args.ideal,
-                         duration_s=args.duration_s, prerender_frames=args.prerender_frames)
+        if start_at is not None:
+            raise SourceError("--start-at is for video files and image folders (sim cameras stamp the "
+                              "wall clock)")
+        return SimSource(cam, hand, seed=args.seed, fps=fps, ideal=args.ideal,
+                         duration_s=args.duration_s, prerender_frames=args.prerender_frames,
+                         phase_ms=args.phase_ms, rate_ppm=args.rate_ppm, jitter_ms=args.jitter_ms)
+    if args.phase_ms or args.rate_ppm or args.jitter_ms:
+        raise SourceError("--phase-ms, --rate-ppm and --jitter-ms are for --source sim")
+    start_ns = None
+    if start_at is not None:
+        try:
+            start_ns = parse_start_at(start_at)
+        except ValueError as exc:
+            raise SourceError(str(exc)) from None
     if source.isdigit() or source.startswith("/dev/video"):
-        return DeviceSource(source, cam.width_px, cam.height_px, args.fps)
+        if start_ns is not None:
+            raise SourceError("--start-at is for video files and image folders, not a live device")
+        return DeviceSource(source, cam.width_px, cam.height_px, fps)
     if os.path.isdir(source):
-        return ImageFolderSource(source, fps=args.fps, loop=args.loop)
+        return ImageFolderSource(source, fps=fps, loop=args.loop, start_at_ns=start_ns)
     if os.path.isfile(source):
-        return VideoFileSource(source, fps=args.fps if args.fps != 30.0 else None, loop=args.loop)
+        return VideoFileSource(source, fps=args.fps, loop=args.loop, start_at_ns=start_ns)
     raise SourceError(f"source {source!r}: no such file or folder (expected 'sim', a V4L2 device, a video "
                       "file or a folder of images)")
 
@@ -306,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     publish_reference = args.reference if args.reference is not None else (
         args.source == "sim" and rig.reference_camera_id == args.cam_id and not args.prerender_frames)
     config = AgentConfig(cam_id=args.cam_id, source=args.source or "device", rig_name=args.rig_name,
-                         rig=rig, hand=hand, fps=args.fps, seed=args.seed, ideal=args.ideal,
+                         rig=rig, hand=hand, fps=args.fps or 30.0, seed=args.seed, ideal=args.ideal,
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
                          publish_frames=not args.no_frames, info_period_s=args.info_period_s,
                          publish_reference=publish_reference, duration_s=args.duration_s, loop=args.loop)

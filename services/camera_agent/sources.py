@@ -35,6 +35,7 @@ class Capture:
     t_capture_ns: int
     image_bgr: np.ndarray | None  # None in the ideal-features sim mode
     truth: dict = field(default_factory=dict)  # sim only: reference pose, render ground truth
+    skipped_before: int = 0  # frames the source dropped just before this one to stay current
 
 
 def sleep_until(t_wall_ns: int) -> None:
@@ -89,48 +90,81 @@ class DeviceSource:
 
 
 class VideoFileSource:
-    """A video file played at its own (or a given) frame rate, optionally looping."""
+    """A video file played live: frame k is stamped `start + pts_k` (the container's
+    timestamps, CAP_PROP_POS_MSEC, relative to the first frame; index / fps when the file has
+    none or `fps` is given) and published at that wall-clock instant.
+
+    `start_at_ns` (wall clock) is the shared start instant: several agents given the same one
+    (`camera-agent --start-at`) replay their files in step, on one machine or several with
+    synchronised clocks. Default: when playback begins. Live playback never falls behind the
+    clock: a frame whose instant passed more than `max_late_s` ago is skipped (grabbed, not
+    decoded), counted in `skipped` and in the next capture's `skipped_before`, so an agent that
+    starts late or cannot keep up jumps to the current frame."""
 
     kind = "video"
 
-    def __init__(self, path: str, fps: float | None = None, loop: bool = False):
+    def __init__(self, path: str, fps: float | None = None, loop: bool = False,
+                 start_at_ns: int | None = None, max_late_s: float | None = None):
         self.path = path
         cap = cv2.VideoCapture(path)
         if not cap.isOpened():
             raise SourceError(f"cannot open video file {path} (missing, or not a video OpenCV can read)")
         file_fps = cap.get(cv2.CAP_PROP_FPS)
         cap.release()
+        self.use_pts = fps is None
         self.fps = fps or (file_fps if file_fps and file_fps > 0 else 30.0)
         self.loop = loop
+        self.start_at_ns = start_at_ns
+        # Half a frame late is "current" (a frame being processed is at most that old).
+        self.max_late_ns = int((0.5 / self.fps if max_late_s is None else max_late_s) * 1e9)
+        self.skipped = 0
 
     def close(self) -> None:
         pass
 
+    def _offset_ns(self, cap, k: int, last_ns: int | None) -> int:
+        """Frame k's time from the start (ns): its PTS if usable, else k / fps."""
+        if self.use_pts:
+            pts_ns = int(round(cap.get(cv2.CAP_PROP_POS_MSEC) * 1e6))
+            if k == 0 or (last_ns is not None and pts_ns > last_ns):
+                return pts_ns
+        return int(round(k * 1e9 / self.fps))
+
     def frames(self) -> Iterator[Capture]:
-        period_ns = int(round(1e9 / self.fps))
+        start = self.start_at_ns if self.start_at_ns is not None else time.time_ns()
+        loop_ns = 0  # a loop restarts the file's timeline after its last frame
         while True:
             cap = cv2.VideoCapture(self.path)
-            t0 = time.time_ns()
-            k = 0
-            while True:
-                ok, image = cap.read()
-                if not ok:
-                    break
-                t_ns = t0 + k * period_ns
-                sleep_until(t_ns)
-                yield Capture(t_ns, image)
+            k, last_ns, first_ns, skipped = 0, None, None, 0
+            while cap.grab():
+                off = self._offset_ns(cap, k, last_ns)
+                first_ns = off if first_ns is None else first_ns
+                last_ns = off
+                t_ns = start + loop_ns + off - first_ns
                 k += 1
+                if time.time_ns() - t_ns > self.max_late_ns:
+                    skipped += 1  # its instant has passed: skip it to stay current
+                    self.skipped += 1
+                    continue
+                ok, image = cap.retrieve()
+                if not ok or image is None:
+                    continue
+                sleep_until(t_ns)
+                yield Capture(t_ns, image, skipped_before=skipped)
+                skipped = 0
             cap.release()
-            if not self.loop:
+            if not self.loop or last_ns is None:
                 return
+            loop_ns += last_ns - first_ns + int(round(1e9 / self.fps))
 
 
 class ImageFolderSource:
-    """Sorted images of a folder at a fixed frame rate, optionally looping."""
+    """Sorted images of a folder at a fixed frame rate, optionally looping; image k is stamped
+    `start + k / fps`, skipped when its instant has passed (as `VideoFileSource`)."""
 
     kind = "folder"
 
-    def __init__(self, folder: str, fps: float = 30.0, loop: bool = False):
+    def __init__(self, folder: str, fps: float = 30.0, loop: bool = False, start_at_ns: int | None = None):
         files = sorted(f for f in glob.glob(os.path.join(folder, "*"))
                        if f.lower().endswith(IMAGE_EXTENSIONS))
         if not Path(folder).is_dir():
@@ -138,23 +172,64 @@ class ImageFolderSource:
         if not files:
             raise SourceError(f"image folder {folder} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
         self.files, self.fps, self.loop = files, fps, loop
+        self.start_at_ns = start_at_ns
+        self.skipped = 0
 
     def close(self) -> None:
         pass
 
     def frames(self) -> Iterator[Capture]:
-        period_ns = int(round(1e9 / self.fps))
+        period_ns = 1e9 / self.fps
+        start = self.start_at_ns if self.start_at_ns is not None else time.time_ns()
+        n = 0  # images of every pass so far: a loop continues the timeline
         while True:
-            t0 = time.time_ns()
-            for k, f in enumerate(self.files):
+            skipped = 0
+            for f in self.files:
+                t_ns = start + int(round(n * period_ns))
+                n += 1
+                if time.time_ns() - t_ns > period_ns / 2:
+                    skipped += 1  # its instant has passed: skip it to stay current
+                    self.skipped += 1
+                    continue
                 image = cv2.imread(f, cv2.IMREAD_COLOR)
                 if image is None:
                     continue  # unreadable file: skipped, the agent counts frames
-                t_ns = t0 + k * period_ns
                 sleep_until(t_ns)
-                yield Capture(t_ns, image)
+                yield Capture(t_ns, image, skipped_before=skipped)
+                skipped = 0
             if not self.loop:
                 return
+
+
+def parse_start_at(text: str, now_ns: int | None = None) -> int:
+    """`--start-at` -> wall-clock ns: unix seconds (`1765900000.5`), an ISO time
+    (`2026-12-17T03:00:00Z`; no zone = UTC), or `now+5s` / `now+500ms` / `now`."""
+    import datetime as dt
+    import re
+
+    now_ns = time.time_ns() if now_ns is None else int(now_ns)
+    t = text.strip()
+    m = re.fullmatch(r"now(?:\s*\+\s*([0-9]*\.?[0-9]+)\s*(ms|s)?)?", t)
+    if m:
+        if m.group(1) is None:
+            return now_ns
+        return now_ns + int(round(float(m.group(1)) * (1e6 if m.group(2) == "ms" else 1e9)))
+    try:
+        value = float(t)
+    except ValueError:
+        pass
+    else:
+        if not np.isfinite(value) or value <= 0:
+            raise ValueError(f"--start-at {text!r}: unix seconds must be > 0")
+        return int(round(value * 1e9))
+    try:
+        when = dt.datetime.fromisoformat(t.replace("Z", "+00:00"))
+    except ValueError:
+        raise ValueError(f"--start-at {text!r}: expected unix seconds, an ISO time "
+                         "(2026-12-17T03:00:00Z) or now+5s") from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=dt.UTC)
+    return int(round(when.timestamp() * 1e9))
 
 
 def first_video_device() -> str | None:

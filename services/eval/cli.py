@@ -37,7 +37,8 @@ def _print_table(report: dict) -> None:
 
 CONDITION_TITLES = {"phase1": "phase1 (ideal features, 1 camera)", "single": "single (rendered, 1 camera)",
                     "type1": "type1 (rendered, 2 cameras, no extrinsics)",
-                    "type2": "type2 (rendered, 2 cameras, extrinsics)"}
+                    "type2": "type2 (rendered, 2 cameras, extrinsics)",
+                    "type2-async": "type2-async (free-running cameras, 30 / 29.97 fps)"}
 
 
 def markdown_table(report: dict) -> str:
@@ -110,7 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fusion", help="the paper's conditions on one generated sequence")
     f.add_argument("--conditions", nargs="+", default=["phase1", "single", "type1", "type2"],
-                   choices=["phase1", "single", "type1", "type2"])
+                   choices=["phase1", "single", "type1", "type2", "type2-async"],
+                   help="type2-async: free-running cameras (30 and 29.97 fps, random phase), paired by "
+                        "nearest capture time (default: the four paper conditions)")
     f.add_argument("--frames", type=int, default=600, help="sequence length at 30 fps (600)")
     f.add_argument("--seed", type=int, default=7, help="motion seed (7; the prior is fitted on 1000)")
     f.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped sim rig)")

@@ -23,7 +23,7 @@ from common.rig import Rig
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from sim.motion import GloveMotion, segment_start_ns
 
-CONDITIONS = ("phase1", "single", "type1", "type2")
+CONDITIONS = ("phase1", "single", "type1", "type2", "type2-async")
 SEQUENCE_START_NS = 1_800_000_000_000_000_000  # any instant; the sequence starts at an open hand after it
 
 
@@ -33,6 +33,7 @@ class Sequence:
     poses_world: np.ndarray  # (N, 26) reference
     ideal: dict[str, list[CameraObservation]] = field(default_factory=dict)
     rendered: dict[str, list[CameraObservation]] = field(default_factory=dict)
+    seed: int | None = None  # the motion's seed (type2-async renders more frames of it)
 
 
 def _progress(iterable, enabled: bool, desc: str, total: int | None = None):
@@ -51,7 +52,7 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
     t0 = segment_start_ns(motion, "open", SEQUENCE_START_NS)  # the paper starts from the open hand
     t_ns = t0 + period_ns * np.arange(frames, dtype=np.int64)
     poses = motion.pose(t_ns)
-    seq = Sequence(t_ns, poses)
+    seq = Sequence(t_ns, poses, seed=seed)
     rng = np.random.default_rng([seed, 99])
     for cam_id, cam in rig.cameras.items():
         seq.ideal[cam_id] = [ideal_observation(p, cam, hand, int(t), ideal_noise_px, rng)
@@ -79,6 +80,8 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
 
 def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: PosturePrior | None,
                   progress: bool = True) -> dict:
+    if name == "type2-async":
+        return run_async_condition(seq, hand, rig, prior, progress)
     ref_cam = rig.reference_camera_id
     if name == "phase1":
         mode, cams, source = Mode.SINGLE, {ref_cam: rig.cameras[ref_cam]}, seq.ideal
@@ -121,6 +124,126 @@ def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: Po
     out["frames"] = len(seq.t_ns)
     out["_errors_rad"] = (est_a[:, 6:] - ref_a[:, 6:])  # for the figures, dropped from JSON
     return out
+
+
+# --- type2-async: free-running cameras ---------------------------------------------------------
+ASYNC_FPS = (30.0, 29.97)  # the reference camera's rate, the other cameras' (NTSC video)
+ASYNC_LATENCY_NS = 3_000_000  # capture -> fusion arrival on the virtual clock of the pairing
+
+
+def async_stamps(seq: Sequence, rig: Rig) -> dict[str, np.ndarray]:
+    """Capture instants of free-running cameras over the sequence: the reference camera on the
+    sequence's own 30 fps instants (the same motion and truth as type2), every other camera at
+    29.97 fps from a random phase of 0-33 ms (seeded by the sequence's seed)."""
+    ref = rig.reference_camera_id
+    rng = np.random.default_rng([seq.seed or 0, 0xA5])
+    n = len(seq.t_ns)
+    out = {ref: seq.t_ns.copy()}
+    for cid in rig.cameras:
+        if cid != ref:
+            phase_ns = rng.uniform(0.0, 1e9 / ASYNC_FPS[0])
+            out[cid] = (seq.t_ns[0] + np.round(phase_ns + np.arange(n) * 1e9 / ASYNC_FPS[1])).astype(np.int64)
+    return out
+
+
+def _async_features(seq: Sequence, hand: HandModel, rig: Rig, stamps: dict[str, np.ndarray],
+                    progress: bool) -> dict[str, list[CameraObservation]]:
+    """Rendered-and-extracted features at each camera's own instants (the reference camera's
+    are the sequence's own)."""
+    from services.camera_agent.agent import observation_to_msg
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from services.fusion.service import observation_from_msg
+    from sim.source import SimSource
+
+    ref = rig.reference_camera_id
+    out = {ref: seq.rendered[ref]}
+    extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
+    for cid, t_cam in stamps.items():
+        if cid == ref:
+            continue
+        cam = rig.cameras[cid]
+        source = SimSource(cam, hand, seed=seq.seed or 0)
+        obs = []
+        for k in _progress(range(len(t_cam)), progress, f"render+features {cid} (async)"):
+            cap = source.capture(int(t_cam[k]))
+            o, _ = extractor.extract(cap.image_bgr, cid, int(t_cam[k]))
+            msg = decode(observation_to_msg(o, k, cam.width_px, cam.height_px, {}).encode())
+            obs.append(observation_from_msg(msg))
+        out[cid] = obs
+    return out
+
+
+def pair_async(stamps: dict[str, np.ndarray], ref_cam: str, deadline_ms: float = 40.0):
+    """The fusion service's pairing (FrameSetSync, tolerance half the reference period) on a
+    virtual clock: each frame arrives ASYNC_LATENCY_NS after its capture. Frame sets whose items
+    are frame indices."""
+    from common.sync import FrameSetSync
+
+    sync = FrameSetSync(tolerance_ns=int(0.5e9 / ASYNC_FPS[0]), deadline_ns=int(deadline_ms * 1e6),
+                        reference_cam=ref_cam)
+    sync.set_cameras(stamps)
+    events = sorted((int(t) + ASYNC_LATENCY_NS, cid, k, int(t))
+                    for cid, ts in stamps.items() for k, t in enumerate(ts))
+    sets = []
+    for now, cid, k, t in events:
+        sets += sync.poll(now)  # what became ready before this arrival
+        sync.add(cid, t, k, now)
+        sets += sync.poll(now)
+    sets += sync.poll(events[-1][0] + 10**12)
+    return sets, sync.counters()
+
+
+def run_async_condition(seq: Sequence, hand: HandModel, rig: Rig, prior: PosturePrior | None,
+                        progress: bool = True) -> dict:
+    """type2 on free-running cameras: paired by nearest capture time, each camera scored at
+    its own instant (TrackerConfig.per_camera_time), the pose compared with the truth at the
+    frame set's stamp. Also reports the same sets fused as if simultaneous."""
+    if not seq.rendered:
+        raise ValueError("condition type2-async needs rendered features")
+    ref = rig.reference_camera_id
+    stamps = async_stamps(seq, rig)
+    features = _async_features(seq, hand, rig, stamps, progress)
+    sets, counters = pair_async(stamps, ref)
+    motion = GloveMotion(hand, seed=seq.seed or 0)
+    cams = dict(rig.cameras)
+    out: dict = {}
+    for variant, per_cam in (("simultaneous", False), ("per_camera_time", True)):
+        tracker = Tracker(hand, ObservationModel(hand, prior=prior),
+                          TrackerConfig(mode=Mode.TYPE2, reference_cam=ref, per_camera_time=per_cam))
+        est, truth_t, fusion_ms, status, n_cams = [], [], [], [], []
+        for fs in _progress(sets, progress, f"type2-async {variant}"):
+            obs = {cid: features[cid][k] for cid, k in fs.items.items()}
+            t0 = time.perf_counter()
+            res = tracker.step(fs.t_capture_ns, obs, cams, t_capture_ns_by_cam=dict(fs.t_capture_ns_by_cam))
+            fusion_ms.append((time.perf_counter() - t0) * 1e3)
+            status.append(res.status)
+            n_cams.append(len(fs.items))
+            if res.status != Status.LOST:
+                est.append(res.pose)
+                truth_t.append(fs.t_capture_ns)
+        est_a = np.array(est).reshape(-1, 26)
+        ref_a = motion.pose(np.array(truth_t, dtype=np.int64)).reshape(-1, 26)
+        r = finger_dof_errors(est_a, ref_a, hand)
+        r.update(root_errors(est_a, ref_a))
+        r["curvature"] = curvature_errors(est_a, ref_a, hand)
+        r["continuity"] = float(np.mean([s != Status.LOST for s in status]))
+        r["tracking_share"] = float(np.mean([s == Status.TRACKING for s in status]))
+        r["both_cameras_share"] = float(np.mean(np.array(n_cams) >= len(cams)))
+        r["fusion_ms_p50"] = float(np.percentile(fusion_ms, 50))
+        r["fusion_ms_p99"] = float(np.percentile(fusion_ms, 99))
+        r["frames"] = len(sets)
+        r["_errors_rad"] = est_a[:, 6:] - ref_a[:, 6:]
+        out[variant] = r
+    chosen = out["per_camera_time" if TrackerConfig().per_camera_time else "simultaneous"]
+    result = dict(chosen)
+    other = out["simultaneous" if TrackerConfig().per_camera_time else "per_camera_time"]
+    result["other_variant"] = {k: v for k, v in other.items() if not k.startswith("_") and k != "curvature"}
+    result["other_variant"]["per_camera_time"] = not TrackerConfig().per_camera_time
+    phases = {cid: float((stamps[cid][0] - stamps[ref][0]) / 1e6) for cid in stamps if cid != ref}
+    result["async"] = {"rates_fps": {cid: ASYNC_FPS[0] if cid == ref else ASYNC_FPS[1] for cid in stamps},
+                       "start_phase_ms": phases, "sync_counters": counters}
+    return result
 
 
 def draw_figures(results: dict[str, dict], hand: HandModel, out_dir) -> list[str]:

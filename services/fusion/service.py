@@ -35,7 +35,7 @@ from common.messages import (
 from common.obs_model import ObservationModel, PosturePrior, load_default_prior
 from common.observation import CameraObservation
 from common.rig import load_rig
-from common.sync import FrameSetSync
+from common.sync import FrameSetSync, PairingMonitor
 from common.transport import (
     DropCounter,
     add_zenoh_args,
@@ -49,6 +49,8 @@ from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("fusion-service")
+
+DEFAULT_TOLERANCE_MS = 1e3 / 30 / 2  # half a 30 fps frame, until the cameras' period is measured
 
 
 def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
@@ -66,7 +68,8 @@ def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
 
 class FusionService:
     def __init__(self, tracker: Tracker, mode: Mode, rig_name: str, sync: FrameSetSync,
-                 rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0):
+                 rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0,
+                 auto_tolerance: bool = False, reference_cam: str | None = None):
         self.tracker, self.mode, self.rig_name, self.sync = tracker, mode, rig_name, sync
         self.rig_cameras = rig_cameras or {}
         self.info_cameras: dict[str, CameraModel] = {}
@@ -80,9 +83,19 @@ class FusionService:
         self._alive: set[str] = set()
         self._liveliness_seen: set[str] = set()
         self._warned: dict[str, float] = {}
+        # Free-running cameras: measured rates and phases; the tolerance follows the period.
+        self.monitor = PairingMonitor()
+        self.auto_tolerance = auto_tolerance
+        self.reference_cam = reference_cam  # None: the first camera id (sorted)
+        self._source_kind: dict[str, str] = {}
 
     # --- callbacks: decode (done by the transport) and enqueue ---------------------------
     def on_features(self, _key: str, msg: FeaturesMsg) -> None:
+        with self._lock:
+            self.monitor.observe(msg.cam_id, msg.seq, msg.t_capture_ns)
+            if self.reference_cam is None and (self.sync.reference_cam is None
+                                               or msg.cam_id < self.sync.reference_cam):
+                self.sync.set_reference_cam(msg.cam_id)
         self.sync.add(msg.cam_id, msg.t_capture_ns, msg, time.monotonic_ns())
         with self._wake:
             self._wake.notify()
@@ -96,6 +109,7 @@ class FusionService:
             return
         with self._lock:
             self.info_cameras[msg.cam_id] = cam
+            self._source_kind[msg.cam_id] = msg.source
             heard_alive = msg.cam_id in self._liveliness_seen
         # A camera known only from its info (a replayed recording carries no liveliness) is
         # waited for too; liveliness, when present, decides.
@@ -149,7 +163,9 @@ class FusionService:
         if not usable:
             return None
         observations = {cid: observation_from_msg(frame_set.items[cid]) for cid in usable}
-        result = self.tracker.step(frame_set.t_capture_ns, observations, usable)
+        self._watch_pairing(frame_set)
+        result = self.tracker.step(frame_set.t_capture_ns, observations, usable,
+                                   t_capture_ns_by_cam=dict(frame_set.t_capture_ns_by_cam))
         self.counters["poses"] += 1
         timings = dict(result.timings_ms)
         timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
@@ -158,6 +174,29 @@ class FusionService:
             mode=self.mode.value, frame_id=result.frame_id, seq=self.counters["poses"],
             status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
             log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0, timings_ms=timings)
+
+    def _watch_pairing(self, frame_set) -> None:
+        """Phase, rate and seq offsets of the paired cameras; the tolerance follows the
+        measured frame period; a constant seq offset between file sources is warned about."""
+        ref = self.sync.reference_cam
+        seqs = {c: int(getattr(m, "seq", 0)) for c, m in frame_set.items.items()}
+        with self._lock:
+            if len(frame_set.items) > 1 and ref is not None:
+                self.monitor.observe_set(frame_set.t_capture_ns_by_cam, seqs, ref)
+            periods = [p for p in (self.monitor.frame_period_ns(c) for c in frame_set.items) if p]
+            constant = self.monitor.constant_seq_offsets()
+            kinds = dict(self._source_kind)
+        if self.auto_tolerance and periods:
+            tol = int(0.5 * min(periods))  # half a frame: each frame pairs with the nearest one
+            if abs(tol - self.sync.tolerance_ns) > 0.02 * self.sync.tolerance_ns:
+                self.sync.set_tolerance_ns(tol)
+                log.info("pairing tolerance %.1f ms (half the measured frame period)", tol / 1e6)
+        files = ("video", "folder")
+        for cam_id, n in constant.items():
+            if kinds.get(cam_id) in files and kinds.get(ref) in files:
+                self._warn(f"seq_offset/{cam_id}", "frame k of %s always pairs with frame k%+d of %s: the "
+                           "two files look started %d frames apart; replay them with one --start-at (or "
+                           "give an offset when processing them)", ref, n, cam_id, abs(n))
 
     def status_msg(self) -> StatusMsg:
         cams = self.cameras()
@@ -168,7 +207,17 @@ class FusionService:
         counters = dict(self.counters)
         counters.update({f"sync_{k}": v for k, v in self.sync.counters().items()})
         counters.update({f"drop_{k}": v for k, v in self.drops.counts().items()})
-        return StatusMsg(time.time_ns(), "fusion", counters, cam_state, {"mode": self.mode.value})
+        detail: dict[str, float | int | str] = {"mode": self.mode.value,
+                                                "tolerance_ms": round(self.sync.tolerance_ns / 1e6, 3)}
+        if self.sync.reference_cam is not None:
+            detail["reference_cam"] = self.sync.reference_cam
+        with self._lock:
+            phases, rates = self.monitor.phase_ms(), self.monitor.rate_fps()
+            seq_offsets = self.monitor.seq_offsets()
+        detail.update({f"phase_ms.{c}": round(v, 3) for c, v in sorted(phases.items())})
+        detail.update({f"rate_fps.{c}": round(v, 4) for c, v in sorted(rates.items())})
+        detail.update({f"seq_offset.{c}": v for c, v in sorted(seq_offsets.items())})
+        return StatusMsg(time.time_ns(), "fusion", counters, cam_state, detail)
 
     def run_loop(self, pub_pose, pub_status) -> None:
         status_due = 0.0
@@ -229,9 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior", type=Path, default=None,
                    help="canonical posture prior (JSON from `handtrack-eval fit-prior`; default: shipped)")
     p.add_argument("--reference-cam", default=None,
-                   help="single/type1: camera whose frame the pose is reported in (default: the first)")
-    p.add_argument("--tolerance-ms", type=float, default=5.0,
-                   help="frames whose t_capture_ns differ by at most this form one frame set (5 ms)")
+                   help="camera whose frames the others pair with and whose stamp poses carry; single/"
+                        "type1: also the frame the pose is reported in (default: the first camera id)")
+    p.add_argument("--tolerance-ms", type=float, default=None,
+                   help="a camera's frame joins the frame set of the reference camera's frame nearest "
+                        "to it if their t_capture_ns differ by at most this (default: half the measured "
+                        "frame period, 16.7 ms at 30 fps, so free-running cameras always pair)")
     p.add_argument("--deadline-ms", type=float, default=40.0,
                    help="a frame set waits at most this long for late cameras (40 ms)")
     p.add_argument("--max-predict-s", type=float, default=0.5,
@@ -257,8 +309,15 @@ def main(argv: list[str] | None = None) -> int:
     tracker = Tracker(hand, ObservationModel(hand, prior=prior),
                       TrackerConfig(mode=mode, max_predict_s=args.max_predict_s,
                                     reference_cam=args.reference_cam))
-    sync = FrameSetSync(tolerance_ns=int(args.tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6))
-    service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras)
+    auto = args.tolerance_ms is None
+    tolerance_ms = DEFAULT_TOLERANCE_MS if auto else args.tolerance_ms
+    if not (np.isfinite(tolerance_ms) and tolerance_ms >= 0):
+        print(f"fusion-service: error: --tolerance-ms must be >= 0, got {tolerance_ms}", file=sys.stderr)
+        return 2
+    sync = FrameSetSync(tolerance_ns=int(tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6),
+                        reference_cam=args.reference_cam)
+    service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras, auto_tolerance=auto,
+                            reference_cam=args.reference_cam)
 
     stop_on_signals(service.stop_event, log)
     with open_session(zconf) as session:

@@ -20,7 +20,13 @@ from enum import StrEnum
 import numpy as np
 
 from common.camera import CameraModel
-from common.geometry import matrix_to_rotvec, rotation_angle_rad
+from common.geometry import (
+    invert_transform,
+    make_transform,
+    matrix_to_rotvec,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+)
 from common.hand_model import N_DOF, HandModel
 from common.hypotheses import (
     SOURCE_LAST,
@@ -86,6 +92,13 @@ class TrackerConfig:
     # 10 mm gave a 0.24 deg type2 median on rendered images).
     root_prior_sigma_rad: float = 0.1
     root_prior_sigma_m: float = 0.01
+    # Free-running cameras (a frame set's cameras exposed at different instants): type2 scores
+    # each camera at its own t_capture_ns, the world root moved to it by the root velocity (a
+    # camera seeing the root moved by D over its dt is a camera moved by D^-1), and reports
+    # the pose at the set's (reference camera's) stamp. Cameras more than this far from the
+    # stamp are scored as simultaneous. MEASURED below (type2-async).
+    per_camera_time: bool = True
+    max_camera_dt_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -137,6 +150,37 @@ class Tracker:
         if pred is None:
             return None
         return RootPrior(pred, self.config.root_prior_sigma_rad, self.config.root_prior_sigma_m)
+
+    def _at_capture_times(self, t_ns: int, cameras: dict[str, CameraModel],
+                          t_by_cam: dict[str, int]) -> dict[str, CameraModel]:
+        """type2: each camera moved so the world root at `t_ns` appears to it as the root at
+        its own capture time (constant velocity from the last two world roots)."""
+        hist = self._root_history.get("world", [])
+        if len(hist) < 2 or hist[-1][0] <= hist[-2][0]:
+            return cameras
+        (t0, T0), (t1, T1) = hist[-2], hist[-1]
+        span = t1 - t0
+        if span > 3 * self.config.max_camera_dt_s * 1e9:
+            return cameras  # too old to give a velocity
+        w = matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])  # body-frame rotation over the span
+        v = T1[:3, 3] - T0[:3, 3]
+
+        def root_at(t: int) -> np.ndarray:
+            r = (t - t1) / span
+            return make_transform(T1[:3, :3] @ rotvec_to_matrix(w * r), T1[:3, 3] + v * r)
+
+        max_dt = self.config.max_camera_dt_s * 1e9
+        ref_inv = None
+        out = dict(cameras)
+        for cid, t_c in t_by_cam.items():
+            cam = cameras.get(cid)
+            if cam is None or cam.cam2world is None or t_c == t_ns or abs(t_c - t_ns) > max_dt:
+                continue
+            if ref_inv is None:
+                ref_inv = invert_transform(root_at(t_ns))
+            motion = root_at(int(t_c)) @ ref_inv  # world root at t_ns -> at t_c
+            out[cid] = replace(cam, cam2world=invert_transform(motion) @ cam.cam2world)
+        return out
 
     def _local(self, cam: CameraModel) -> CameraModel:
         """The camera with cam2world = identity: its own frame as the 'world' of a refinement."""
@@ -231,12 +275,17 @@ class Tracker:
         return angles, score, scored
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
-             cameras: dict[str, CameraModel]) -> TrackResult:
+             cameras: dict[str, CameraModel], t_capture_ns_by_cam: dict[str, int] | None = None
+             ) -> TrackResult:
+        """One frame set at `t_ns` (the reference camera's stamp; the pose is reported there).
+        `t_capture_ns_by_cam`: each camera's own stamp, when the cameras run free."""
         cfg = self.config
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         observations = {k: v for k, v in observations.items() if k in cameras}
         mode = cfg.mode
+        if mode == Mode.TYPE2 and cfg.per_camera_time and t_capture_ns_by_cam:
+            cameras = self._at_capture_times(t_ns, cameras, t_capture_ns_by_cam)
         ref_cam = cfg.reference_cam or (sorted(cameras)[0] if cameras else "")
         # 1. Root pose per camera (root2cam for every camera that can score).
         root2cam: dict[str, np.ndarray] = {}
