@@ -175,13 +175,18 @@ class CameraEvidence:
     edges: np.ndarray | None = None  # (h + 2, w + 2) bool: the ROI with a False border
     mask: np.ndarray | None = None  # (h + 2, w + 2) bool: the ROI with a False border
     roi_xy: tuple[int, int] = (0, 0)
+    # (5, 4) finger angles added to every hypothesis before this camera scores it: the
+    # predicted finger motion between the frame set's stamp and this camera's exposure.
+    angle_shift_rad: np.ndarray | None = None
 
     @staticmethod
-    def build(cam: CameraModel, root2cam: np.ndarray, obs: CameraObservation) -> CameraEvidence:
+    def build(cam: CameraModel, root2cam: np.ndarray, obs: CameraObservation,
+              angle_shift_rad: np.ndarray | None = None) -> CameraEvidence:
         roi = obs.roi_xywh_px or (0, 0, 0, 0)
         edges = None if obs.edges is None else _bordered(obs.edges)
         mask = None if obs.hand_mask is None else _bordered(obs.hand_mask)
-        return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]))
+        return CameraEvidence(cam, np.asarray(root2cam, float), obs, edges, mask, (roi[0], roi[1]),
+                              angle_shift_rad)
 
 
 def _behind_palm(cam_centre_root: np.ndarray, points_root: np.ndarray, hand: HandModel) -> np.ndarray:
@@ -189,7 +194,7 @@ def _behind_palm(cam_centre_root: np.ndarray, points_root: np.ndarray, hand: Han
     crosses the palm box (all in the root frame)."""
     lo, hi = hand.palm_box_root
     c = cam_centre_root[:, None, :]  # (C, 1, 3)
-    d = points_root[None] - c  # (C, H, 3), the point at t = 1
+    d = (points_root if points_root.ndim == 3 else points_root[None]) - c  # (C, H, 3), the point at t = 1
     with np.errstate(divide="ignore", invalid="ignore"):
         t1, t2 = (lo - c) / d, (hi - c) / d
     t_near = np.nanmax(np.minimum(t1, t2), axis=-1)
@@ -336,7 +341,9 @@ class ObservationModel:
     def _score_stack(self, st: _CameraStack, finger: np.ndarray, pts_root: np.ndarray) -> dict:
         """Per-term log-likelihoods (H,), summed over the stacked cameras."""
         cfg = self.config
-        pts_cam = np.einsum("cij,hpj->chpi", st.R, pts_root) + st.t[:, None, None, :]  # (C, H, 5, 3)
+        # pts_root (H, 5, 3), or (C, H, 5, 3) when each camera scores shifted angles.
+        spec = "cij,chpj->chpi" if pts_root.ndim == 4 else "cij,hpj->chpi"
+        pts_cam = np.einsum(spec, st.R, pts_root) + st.t[:, None, None, :]  # (C, H, 5, 3)
         C, n = pts_cam.shape[:2]
         out: dict[str, np.ndarray] = {}
         sampled = st.edges is not None or st.mask is not None
@@ -362,7 +369,7 @@ class ObservationModel:
         if cfg.occlusion_aware_tip:
             # A ring the hypothesis shows to the camera is missed with probability q; one it
             # hides behind the palm (or puts outside the image) explains a missing feature.
-            hidden = _behind_palm(st.cam_centre_root, pts_root[:, POINT_RING], self.hand)
+            hidden = _behind_palm(st.cam_centre_root, pts_root[..., POINT_RING, :], self.hand)
             shown = st.in_image(ring_px) & ~hidden
             out["tip"] = out.get("tip", 0.0) + np.log(cfg.tip_q) * np.count_nonzero(shown, axis=0)
         if not sampled:
@@ -407,7 +414,13 @@ class ObservationModel:
         pts = self.finger_points(finger, angles_rad) if points_root is None else points_root
         terms: dict[str, np.ndarray] = {}
         for st in self._stacks(cameras):
-            for name, value in self._score_stack(st, finger, pts).items():
+            st_pts = pts
+            if any(ev.angle_shift_rad is not None for ev in st.evidence):
+                lim = self.hand.limits_rad[finger]  # (H, 4, 2)
+                st_pts = np.stack([pts if ev.angle_shift_rad is None else self.finger_points(
+                    finger, np.clip(angles_rad + ev.angle_shift_rad[finger], lim[..., 0], lim[..., 1]))
+                    for ev in st.evidence])
+            for name, value in self._score_stack(st, finger, st_pts).items():
                 terms[name] = terms.get(name, 0.0) + value
         if prediction is not None and len(prediction.periods_s):
             sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s

@@ -62,8 +62,9 @@ should also be woken on `add`.
 
 Reference camera (`reference_cam`, optional): free-running cameras are paired with the
 reference camera's frames. When the reference camera's item joins a set, the set's reference
-time becomes that item's `t_capture_ns` (a set opened by another camera has a provisional
-reference time until then), so emitted sets carry the reference camera's stamp, and with
+time becomes that item's `t_capture_ns` (a set opened by another camera's item gets a
+provisional reference time until then: the predicted stamp of the reference frame nearest to
+that item, from the reference camera's last stamp and measured period), so emitted sets carry the reference camera's stamp, and with
 `tolerance_ns` = half a frame period every other camera's frame joins the set of the
 reference frame nearest to it. Each item joins at most one set.
 
@@ -127,6 +128,8 @@ class FrameSetSync:
         self.deadline_ns = int(deadline_ns)
         self.max_pending = int(max_pending)
         self.reference_cam = reference_cam
+        self._ref_last_ns: int | None = None  # newest reference-camera stamp
+        self._ref_period_ns: float | None = None  # its measured frame period
         self._lock = threading.Lock()
         self._expected: set[str] = set()
         self._down: set[str] = set()  # declared down: items do not make them expected
@@ -189,9 +192,9 @@ class FrameSetSync:
                     self._counters["late"] += 1
                     return
             if target is None:
-                target = _Pending(t_ref_ns=t, opened_ns=now)
-                i = bisect.bisect_left(self._refs, t)
-                self._refs.insert(i, t)
+                target = _Pending(t_ref_ns=self._snap(cam_id, t), opened_ns=now)
+                i = bisect.bisect_left(self._refs, target.t_ref_ns)
+                self._refs.insert(i, target.t_ref_ns)
                 self._pending.insert(i, target)
                 if len(self._pending) > self.max_pending:
                     dropped = self._pending.pop(0)
@@ -202,10 +205,44 @@ class FrameSetSync:
                         return
             elif cam_id in target.items:
                 self._counters["duplicate"] += 1
+                if (self.reference_cam is not None and cam_id != self.reference_cam
+                        and abs(t - target.t_ref_ns) >= abs(target.t_by_cam[cam_id] - target.t_ref_ns)):
+                    return  # free-running: the frame nearer the reference frame stays
             target.items[cam_id] = item
             target.t_by_cam[cam_id] = t
-            if cam_id == self.reference_cam and target.t_ref_ns != t:
-                self._move_ref(target, t)
+            if cam_id == self.reference_cam:
+                self._observe_ref(t)
+                if target.t_ref_ns != t:
+                    self._move_ref(target, t)
+
+    def _observe_ref(self, t: int) -> None:
+        """The reference camera's frame period (EMA of its stamp steps, a lost frame counting
+        as several steps), to place sets its frames will anchor."""
+        last = self._ref_last_ns
+        self._ref_last_ns = t if last is None else max(last, t)
+        if last is None or t <= last:
+            return
+        d = t - last
+        est = self._ref_period_ns
+        if est is None:
+            self._ref_period_ns = float(d)
+            return
+        n = max(1, round(d / est))
+        if n <= 4:
+            self._ref_period_ns = 0.9 * est + 0.1 * d / n
+
+    def _snap(self, cam_id: str, t: int) -> int:
+        """Where a set opened by another camera's frame goes: at the predicted stamp of the
+        reference frame nearest to it, so every camera's frame for that reference frame joins
+        the same set before the reference frame arrives (and the set is re-anchored on it)."""
+        if self.reference_cam is None or cam_id == self.reference_cam or self._ref_period_ns is None:
+            return t
+        period, last = self._ref_period_ns, self._ref_last_ns
+        n = round((t - last) / period)
+        if abs(n) > 30:  # a stale estimate (the reference camera stopped): no prediction
+            return t
+        snapped = int(last + n * period)
+        return snapped if abs(snapped - t) <= self.tolerance_ns else t
 
     def _move_ref(self, p: _Pending, t: int) -> None:
         """Re-anchor a pending set on its reference camera's stamp (kept sorted)."""

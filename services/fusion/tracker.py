@@ -98,6 +98,9 @@ class TrackerConfig:
     # the pose at the set's (reference camera's) stamp. Cameras more than this far from the
     # stamp are scored as simultaneous. MEASURED below (type2-async).
     per_camera_time: bool = True
+    per_camera_fingers: bool = True  # the fingers too: shifted by their eq-10 motion over dt
+    finger_shift: str = "eq10"  # or "linear": the slope of the last 4 postures
+    root_shift_rotation: bool = True
     max_camera_dt_s: float = 0.05
 
 
@@ -163,6 +166,8 @@ class Tracker:
         if span > 3 * self.config.max_camera_dt_s * 1e9:
             return cameras  # too old to give a velocity
         w = matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])  # body-frame rotation over the span
+        if not self.config.root_shift_rotation:
+            w = np.zeros(3)
         v = T1[:3, 3] - T0[:3, 3]
 
         def root_at(t: int) -> np.ndarray:
@@ -179,8 +184,44 @@ class Tracker:
             if ref_inv is None:
                 ref_inv = invert_transform(root_at(t_ns))
             motion = root_at(int(t_c)) @ ref_inv  # world root at t_ns -> at t_c
-            out[cid] = replace(cam, cam2world=invert_transform(motion) @ cam.cam2world)
+            moved = invert_transform(motion) @ cam.cam2world
+            u, _, vt = np.linalg.svd(moved[:3, :3])  # re-orthonormalised: the product drifts ~1e-6
+            moved[:3, :3] = u @ vt
+            out[cid] = replace(cam, cam2world=moved)
         return out
+
+    def _finger_shifts(self, t_ns: int, predicted: np.ndarray | None,
+                       t_by_cam: dict[str, int] | None) -> dict[str, np.ndarray]:
+        """(5, 4) predicted finger motion (eq 10) from `t_ns` to each camera's exposure."""
+        if predicted is None or not t_by_cam or not len(self.fingers):
+            return {}
+        t_last = self.fingers.last()[0]
+        max_dt = self.config.max_camera_dt_s * 1e9
+        out = {}
+        rate = None
+        for cid, t_c in t_by_cam.items():
+            if t_c == t_ns or t_c < t_last or abs(t_c - t_ns) > max_dt:
+                continue
+            if self.config.finger_shift == "linear":
+                if rate is None:
+                    rate = self._finger_rate()
+                if rate is not None:
+                    out[cid] = rate * ((t_c - t_ns) / 1e9)
+                continue
+            at_cam = self.fingers.forecast(int(t_c))
+            if at_cam is not None:
+                out[cid] = at_cam[0].reshape(5, 4) - predicted
+        return out
+
+    def _finger_rate(self) -> np.ndarray | None:
+        """(5, 4) rad/s: least-squares slope through the last 4 estimated postures."""
+        t_ns, p = self.fingers.samples()
+        if len(t_ns) < 3:
+            return None
+        t_s = (t_ns[-4:] - t_ns[-1]) / 1e9
+        p = p[-4:]
+        tc = t_s - t_s.mean()
+        return ((tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc @ tc)).reshape(5, 4)
 
     def _local(self, cam: CameraModel) -> CameraModel:
         """The camera with cam2world = identity: its own frame as the 'world' of a refinement."""
@@ -336,7 +377,8 @@ class Tracker:
         timings["hypotheses_ms"] = (time.perf_counter() - t1) * 1e3
         # 3. Score every hypothesis on every camera, fingers independently.
         t2 = time.perf_counter()
-        evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
+        shifts = self._finger_shifts(t_ns, predicted, t_capture_ns_by_cam) if cfg.per_camera_fingers else {}
+        evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid], shifts.get(cid))
                     for cid in sorted(root2cam) if cid in observations]
         points = self.model.finger_points(hyps.finger, hyps.angles_rad)
         if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
