@@ -64,9 +64,9 @@ Reference camera (`reference_cam`, optional): free-running cameras are paired wi
 reference camera's frames. When the reference camera's item joins a set, the set's reference
 time becomes that item's `t_capture_ns` (a set opened by another camera's item gets a
 provisional reference time until then: the predicted stamp of the reference frame nearest to
-that item, from the reference camera's last stamp and measured period), so emitted sets carry the reference camera's stamp, and with
-`tolerance_ns` = half a frame period every other camera's frame joins the set of the
-reference frame nearest to it. Each item joins at most one set.
+that item, from the reference camera's last stamp and measured period), so emitted sets
+carry the reference camera's stamp, and with `tolerance_ns` = half a frame period every
+other camera's frame joins the set of the reference frame nearest to it. Each item joins at most one set.
 
 `set_tolerance_ns(ns)` changes the tolerance for later items (the fusion service derives it
 from the measured frame period).

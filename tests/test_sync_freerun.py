@@ -47,7 +47,7 @@ def _check_nearest(sets, stamps, ref="cam0", slack_ns=0):
     ref_ts = stamps[ref]
     paired = 0
     for fs in sets:
-        for c, item in fs.items.items():
+        for item in fs.items.values():
             assert item not in used, f"frame {item} in two sets"
             used.add(item)
         if ref in fs.items:

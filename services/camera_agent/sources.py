@@ -205,6 +205,7 @@ def parse_start_at(text: str, now_ns: int | None = None) -> int:
     """`--start-at` -> wall-clock ns: unix seconds (`1765900000.5`), an ISO time
     (`2026-12-17T03:00:00Z`; no zone = UTC), or `now+5s` / `now+500ms` / `now`."""
     import datetime as dt
+    import decimal
     import re
 
     now_ns = time.time_ns() if now_ns is None else int(now_ns)
@@ -215,13 +216,13 @@ def parse_start_at(text: str, now_ns: int | None = None) -> int:
             return now_ns
         return now_ns + int(round(float(m.group(1)) * (1e6 if m.group(2) == "ms" else 1e9)))
     try:
-        value = float(t)
-    except ValueError:
+        value = decimal.Decimal(t)  # exact: a float loses the ns of a unix time
+    except decimal.InvalidOperation:
         pass
     else:
-        if not np.isfinite(value) or value <= 0:
+        if not value.is_finite() or value <= 0:
             raise ValueError(f"--start-at {text!r}: unix seconds must be > 0")
-        return int(round(value * 1e9))
+        return int(value * 1_000_000_000)
     try:
         when = dt.datetime.fromisoformat(t.replace("Z", "+00:00"))
     except ValueError:

@@ -95,12 +95,24 @@ class TrackerConfig:
     # Free-running cameras (a frame set's cameras exposed at different instants): type2 scores
     # each camera at its own t_capture_ns, the world root moved to it by the root velocity (a
     # camera seeing the root moved by D over its dt is a camera moved by D^-1), and reports
-    # the pose at the set's (reference camera's) stamp. Cameras more than this far from the
-    # stamp are scored as simultaneous. MEASURED below (type2-async).
+    # the pose at the set's (reference camera's) stamp. MEASURED on type2-async (600 rendered
+    # frames, seed 7, cam1 at 29.97 fps from a phase of 11.9 ms / of 27 ms; finger median rad,
+    # worst-DOF RMSE rad, root position median mm):
+    #   treated as simultaneous             0.0406 0.144 0.61 / 0.0429 0.136 0.39
+    #   root moved, 2-sample velocity       0.0460 0.141 0.41 / 0.0436 0.191 0.33 (rotation too)
+    #   root translation, 4-sample slope    0.0408 0.136 0.34 / 0.0423 0.142 0.33  <- kept
+    #   + fingers shifted (linear slope)    0.0420 0.140 0.34 / 0.0424 0.141 0.33
+    #   fingers shifted by eq 10 alone      0.0445 0.163 0.61
+    # (synchronised type2 on the same motion: 0.0419 0.136 0.36). Moving the rotation too, or
+    # a two-sample velocity, feeds the estimates' noise back through the moved cameras (with
+    # 30 ms between cameras the two-sample version diverged on ideal features); the eq-10
+    # finger prediction is too noisy over 1-16 ms. Cameras more than max_camera_dt_s from
+    # the stamp are scored as simultaneous.
     per_camera_time: bool = True
-    per_camera_fingers: bool = True  # the fingers too: shifted by their eq-10 motion over dt
-    finger_shift: str = "eq10"  # or "linear": the slope of the last 4 postures
-    root_shift_rotation: bool = True
+    root_shift_rotation: bool = False
+    root_velocity_samples: int = 4
+    per_camera_fingers: bool = False  # the fingers too: shifted by their motion over dt
+    finger_shift: str = "linear"  # the slope of the last 4 postures, or "eq10" (the damped prediction)
     max_camera_dt_s: float = 0.05
 
 
@@ -146,7 +158,7 @@ class Tracker:
         if hist and hist[-1][0] >= t_ns:
             hist.clear()
         hist.append((t_ns, T))
-        del hist[:-2]
+        del hist[:-4]  # the root prior uses the last two; per-camera time the slope of up to 4
 
     def _prior(self, frame: str, t_ns: int) -> RootPrior | None:
         pred = predict_root(self._root_history.get(frame, []), t_ns)
@@ -169,6 +181,15 @@ class Tracker:
         if not self.config.root_shift_rotation:
             w = np.zeros(3)
         v = T1[:3, 3] - T0[:3, 3]
+        if self.config.root_velocity_samples > 2 and len(hist) >= 3:
+            # Least-squares slope over the last few roots: the two-sample difference feeds the
+            # estimates' noise back through the moved cameras.
+            recent = hist[-self.config.root_velocity_samples:]
+            ts = np.array([t for t, _ in recent], float)
+            if ts[-1] - ts[0] <= 6 * self.config.max_camera_dt_s * 1e9:
+                ps = np.stack([T[:3, 3] for _, T in recent])
+                tc = ts - ts.mean()
+                v = (tc[:, None] * (ps - ps.mean(axis=0))).sum(axis=0) / (tc @ tc) * span
 
         def root_at(t: int) -> np.ndarray:
             r = (t - t1) / span
