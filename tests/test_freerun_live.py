@@ -166,3 +166,41 @@ def test_start_at_parsing():
     for bad in ("soon", "now-5s", "-3", ""):
         with pytest.raises(ValueError):
             parse_start_at(bad)
+
+
+def test_fusion_warns_of_a_constant_seq_offset_between_files(caplog):
+    """Two video files started 26 frames apart (issue 13): frame k of cam0 always pairs with
+    frame k+26 of cam1. The fusion service reports the offset and logs a warning."""
+    from common.messages import CameraInfoMsg
+    from common.obs_model import ObservationModel
+    from common.observation import ideal_observation
+    from services.camera_agent.agent import observation_to_msg
+    from services.fusion.service import FusionService
+    from services.fusion.tracker import Mode, Tracker, TrackerConfig
+    from sim.motion import GloveMotion
+
+    hand, rig = load_hand_model(None), load_rig(default_sim_rig_path())
+    tracker = Tracker(hand, ObservationModel(hand), TrackerConfig(mode=Mode.TYPE2))
+    sync = FrameSetSync(tolerance_ns=5_000_000, deadline_ns=40_000_000)
+    service = FusionService(tracker, Mode.TYPE2, RIG, sync, auto_tolerance=True)
+    for cam_id, cam in rig.cameras.items():
+        service.on_info("", CameraInfoMsg.from_camera_model(cam, time.time_ns(), source="video"))
+    motion = GloveMotion(hand, seed=4)
+    rng = np.random.default_rng(0)
+    t0 = 1_800_000_000_000_000_000
+    period_ns = int(1e9 / 30)
+    poses = 0
+    with caplog.at_level("WARNING", logger="fusion-service"):
+        for k in range(80):
+            t = t0 + k * period_ns
+            for cam_id, seq in (("cam0", k), ("cam1", k + 26)):
+                cam = rig.cameras[cam_id]
+                obs = ideal_observation(motion.pose(t), cam, hand, t, 0.3, rng)
+                service.on_features("", observation_to_msg(obs, seq, cam.width_px, cam.height_px, {}))
+            for fs in sync.poll(time.monotonic_ns()):
+                poses += service.process(fs) is not None
+    assert poses >= 75
+    detail = service.status_msg().detail
+    assert detail["seq_offset.cam1"] == 26 and detail["reference_cam"] == "cam0"
+    assert abs(detail["tolerance_ms"] - 1e3 / 60) < 0.1  # half the measured period, not 5 ms
+    assert any("26 frames apart" in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]

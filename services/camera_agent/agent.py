@@ -162,6 +162,7 @@ class CameraAgent:
                         except Exception:  # a bad frame must not stop the camera
                             self.counters["feature_errors"] += 1
                             log.exception("%s: feature extraction failed on frame %d", cfg.cam_id, seq)
+                            seq += 1  # a gap, as for a skipped frame: seq stays the source's index
                             continue
                         if pub_ref is not None:
                             pub_ref.put(ReferencePoseMsg(capture.t_capture_ns, time.time_ns(), "world",

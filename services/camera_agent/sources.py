@@ -2,9 +2,11 @@
 
 The simulated glove (`--source sim`) is `sim.source.SimSource`, with the same interface.
 
-A source yields `Capture`s paced in real time. Opening problems raise `SourceError` with a
-message for the user; a device that stops delivering raises `SourceLost` so the agent can
-withdraw its liveliness token and retry.
+A source yields `Capture`s paced in real time and never falls behind it: a consumer slower
+than the frame period gets the newest frame, and `Capture.skipped_before` says how many were
+skipped before it (the agent counts them and leaves the gap in `seq`). Opening problems
+raise `SourceError` with a message for the user; a device that stops delivering raises
+`SourceLost` so the agent can withdraw its liveliness token and retry.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class DeviceSource:
                  fps: float | None = None):
         self.device = device
         self.width_px, self.height_px, self.fps = width_px, height_px, fps
+        self.skipped = 0
         self._cap = None
         self.open()
 
@@ -69,6 +72,9 @@ class DeviceSource:
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height_px)
         if self.fps:
             cap.set(cv2.CAP_PROP_FPS, self.fps)
+        # One driver buffer: a consumer slower than the camera gets the newest frame (the
+        # driver drops the rest), not a queue of old ones stamped as new.
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
         self._cap = cap
 
     def close(self) -> None:
@@ -77,6 +83,8 @@ class DeviceSource:
             self._cap = None
 
     def frames(self) -> Iterator[Capture]:
+        period_ns = 1e9 / self.fps if self.fps else None
+        last_ns = None
         while True:
             if self._cap is None:
                 self.open()
@@ -86,7 +94,13 @@ class DeviceSource:
             if image is None:
                 self.close()
                 raise SourceLost(f"video device {self.device} stopped delivering frames")
-            yield Capture(t_ns, image)
+            # Frames the driver dropped while we were busy: the gap in periods.
+            skipped = 0
+            if period_ns and last_ns is not None:
+                skipped = max(0, int(round((t_ns - last_ns) / period_ns)) - 1)
+                self.skipped += skipped
+            last_ns = t_ns
+            yield Capture(t_ns, image, skipped_before=skipped)
 
 
 class VideoFileSource:
