@@ -183,7 +183,7 @@ def test_fusion_warns_of_a_constant_seq_offset_between_files(caplog):
     tracker = Tracker(hand, ObservationModel(hand), TrackerConfig(mode=Mode.TYPE2))
     sync = FrameSetSync(tolerance_ns=5_000_000, deadline_ns=40_000_000)
     service = FusionService(tracker, Mode.TYPE2, RIG, sync, auto_tolerance=True)
-    for cam_id, cam in rig.cameras.items():
+    for cam in rig.cameras.values():
         service.on_info("", CameraInfoMsg.from_camera_model(cam, time.time_ns(), source="video"))
     motion = GloveMotion(hand, seed=4)
     rng = np.random.default_rng(0)
@@ -203,4 +203,5 @@ def test_fusion_warns_of_a_constant_seq_offset_between_files(caplog):
     detail = service.status_msg().detail
     assert detail["seq_offset.cam1"] == 26 and detail["reference_cam"] == "cam0"
     assert abs(detail["tolerance_ms"] - 1e3 / 60) < 0.1  # half the measured period, not 5 ms
-    assert any("26 frames apart" in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("26 frames apart" in m for m in messages), messages

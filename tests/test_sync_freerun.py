@@ -151,3 +151,25 @@ def test_tolerance_can_change():
     assert any(fs.items == {"cam0": "c", "cam1": "d"} for fs in s.poll(2))
     with pytest.raises(ValueError):
         s.set_tolerance_ns(-1)
+
+
+def test_free_run_clock_slots():
+    from sim.motion import frame_time_ns
+
+    now = T0 + 123_456_789
+    for fps in (30.0, 29.97, 20.0):
+        c = FreeRunClock(fps)  # no phase, rate error or jitter: the shared wall-clock slots
+        assert c.slot_time_ns(c.slot(now)) == frame_time_ns(now, fps)
+    c = FreeRunClock(29.97)
+    assert c.slot_time_ns(c.slot(now) + 1) - c.slot_time_ns(c.slot(now)) == round(1e9 / 29.97)
+    shifted = FreeRunClock(30.0, phase_ms=12.5)
+    assert (shifted.slot_time_ns(shifted.slot(now)) - frame_time_ns(now, 30.0)) % int(PERIOD_30) == 12_500_000
+    slow = FreeRunClock(30.0, rate_ppm=-1000)
+    assert slow.rate_fps == pytest.approx(29.97)
+    ts = np.array([slow.slot_time_ns(slow.slot(now) + k) for k in range(301)])
+    assert np.allclose(np.diff(ts), 1e9 / 29.97, atol=1)
+    jit = FreeRunClock(30.0, jitter_ms=2.0, seed=5)
+    k0 = jit.slot(now)
+    dev = np.array([jit.slot_time_ns(k0 + k) - (k0 + k) * int(PERIOD_30) for k in range(500)])
+    assert 1.5e6 < dev.std() < 2.5e6 and np.abs(dev).max() <= PERIOD_30 / 4
+    assert jit.slot_time_ns(k0) == FreeRunClock(30.0, jitter_ms=2.0, seed=5).slot_time_ns(k0)  # seeded
