@@ -100,7 +100,7 @@ def _write_video(path, n_frames: int, fps: float = 30.0) -> None:
 
 def test_start_at_replays_two_copies_in_step(tmp_path):
     files = [tmp_path / "cam0.avi", tmp_path / "cam1.avi"]
-    _write_video(files[0], 90)
+    _write_video(files[0], 150)
     files[1].write_bytes(files[0].read_bytes())
     port = find_free_tcp_port()
     start = parse_start_at("now+5.5s")
@@ -116,13 +116,13 @@ def test_start_at_replays_two_copies_in_step(tmp_path):
                                     "--rig", str(default_sim_rig_path()), "--start-at", f"{start / 1e9:.6f}",
                                     "--no-frames", "--connect", f"tcp/127.0.0.1:{port}"))
             for p in procs:
-                p.wait(timeout=20)
+                p.wait(timeout=25)
         finally:
             stop_processes(procs)
     for p in procs:
         assert p.returncode == 0, p.stderr.read()[-2000:]
     feats = {c: [m for _, m in collector.by_key.get(f"cam/{c}/features", [])] for c in ("cam0", "cam1")}
-    assert min(len(v) for v in feats.values()) >= 85, {c: len(v) for c, v in feats.items()}
+    assert min(len(v) for v in feats.values()) >= 140, {c: len(v) for c, v in feats.items()}
     # Stamps on the shared start instant: frame k of either file at start + k / 30 s.
     for msgs in feats.values():
         offsets = np.array([m.t_capture_ns - start for m in msgs])
@@ -137,7 +137,8 @@ def test_start_at_replays_two_copies_in_step(tmp_path):
         sets += sync.poll(now_ns=t)
     sets += sync.poll(now_ns=events[-1][0] + 10**12)
     correct = sum(len(s.items) == 2 and s.items["cam0"].seq == s.items["cam1"].seq for s in sets)
-    assert correct >= 0.99 * len(sets), (correct, len(sets))
+    wrong = sum(len(s.items) == 2 and s.items["cam0"].seq != s.items["cam1"].seq for s in sets)
+    assert wrong == 0 and correct >= 0.99 * len(sets), (correct, wrong, len(sets))
 
 
 def test_a_slow_consumer_of_a_file_stays_current_and_counts_skips(tmp_path):
@@ -152,10 +153,9 @@ def test_a_slow_consumer_of_a_file_stays_current_and_counts_skips(tmp_path):
         time.sleep(0.05)  # a consumer slower than the 33 ms frame period
     # Every frame was either delivered or counted (the last few skipped ones follow no frame).
     assert skipped <= source.skipped <= skipped + 2 and source.skipped + seen == 90, (skipped, seen)
-    # 50 ms a frame at 30 fps: a frame is skipped once more than half a period late, so at
-    # most every other one.
-    assert 25 <= source.skipped <= 46, source.skipped
-    assert max(lags_ms) < 20.0, max(lags_ms)  # never behind by more than half a frame (+ scheduling)
+    # 50 ms a frame at 30 fps: a frame more than one period late is skipped, about one in three.
+    assert 20 <= source.skipped <= 46, source.skipped
+    assert max(lags_ms) < 40.0, max(lags_ms)  # never behind by more than a frame (+ scheduling)
 
 
 def test_start_at_parsing():

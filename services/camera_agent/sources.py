@@ -111,7 +111,7 @@ class VideoFileSource:
     `start_at_ns` (wall clock) is the shared start instant: several agents given the same one
     (`camera-agent --start-at`) replay their files in step, on one machine or several with
     synchronised clocks. Default: when playback begins. Live playback never falls behind the
-    clock: a frame whose instant passed more than `max_late_s` ago is skipped (grabbed, not
+    clock: a frame whose instant passed more than `max_late_s` (one frame period) ago is skipped (grabbed, not
     decoded), counted in `skipped` and in the next capture's `skipped_before`, so an agent that
     starts late or cannot keep up jumps to the current frame."""
 
@@ -129,8 +129,9 @@ class VideoFileSource:
         self.fps = fps or (file_fps if file_fps and file_fps > 0 else 30.0)
         self.loop = loop
         self.start_at_ns = start_at_ns
-        # Half a frame late is "current" (a frame being processed is at most that old).
-        self.max_late_ns = int((0.5 / self.fps if max_late_s is None else max_late_s) * 1e9)
+        # Up to one frame late is current: a scheduling hiccup under load does not skip a
+        # frame, a consumer slower than the frame period does.
+        self.max_late_ns = int((1.0 / self.fps if max_late_s is None else max_late_s) * 1e9)
         self.skipped = 0
 
     def close(self) -> None:
@@ -201,7 +202,7 @@ class ImageFolderSource:
             for f in self.files:
                 t_ns = start + int(round(n * period_ns))
                 n += 1
-                if time.time_ns() - t_ns > period_ns / 2:
+                if time.time_ns() - t_ns > period_ns:
                     skipped += 1  # its instant has passed: skip it to stay current
                     self.skipped += 1
                     continue
