@@ -20,7 +20,13 @@ from enum import StrEnum
 import numpy as np
 
 from common.camera import CameraModel
-from common.geometry import matrix_to_rotvec, rotation_angle_rad
+from common.geometry import (
+    invert_transform,
+    make_transform,
+    matrix_to_rotvec,
+    rotation_angle_rad,
+    rotvec_to_matrix,
+)
 from common.hand_model import N_DOF, HandModel
 from common.hypotheses import (
     SOURCE_LAST,
@@ -86,6 +92,28 @@ class TrackerConfig:
     # 10 mm gave a 0.24 deg type2 median on rendered images).
     root_prior_sigma_rad: float = 0.1
     root_prior_sigma_m: float = 0.01
+    # Free-running cameras (a frame set's cameras exposed at different instants): type2 scores
+    # each camera at its own t_capture_ns, the world root moved to it by the root velocity (a
+    # camera seeing the root moved by D over its dt is a camera moved by D^-1), and reports
+    # the pose at the set's (reference camera's) stamp. MEASURED on type2-async (600 rendered
+    # frames, seed 7, cam1 at 29.97 fps from a phase of 11.9 ms / of 27 ms; finger median rad,
+    # worst-DOF RMSE rad, root position median mm):
+    #   treated as simultaneous             0.0406 0.144 0.61 / 0.0429 0.136 0.39
+    #   root moved, 2-sample velocity       0.0460 0.141 0.41 / 0.0436 0.191 0.33 (rotation too)
+    #   root translation, 4-sample slope    0.0408 0.136 0.34 / 0.0423 0.142 0.33  <- kept
+    #   + fingers shifted (linear slope)    0.0420 0.140 0.34 / 0.0424 0.141 0.33
+    #   fingers shifted by eq 10 alone      0.0445 0.163 0.61
+    # (synchronised type2 on the same motion: 0.0419 0.136 0.36). Moving the rotation too, or
+    # a two-sample velocity, feeds the estimates' noise back through the moved cameras (with
+    # 30 ms between cameras the two-sample version diverged on ideal features); the eq-10
+    # finger prediction is too noisy over 1-16 ms. Cameras more than max_camera_dt_s from
+    # the stamp are scored as simultaneous.
+    per_camera_time: bool = True
+    root_shift_rotation: bool = False
+    root_velocity_samples: int = 4
+    per_camera_fingers: bool = False  # the fingers too: shifted by their motion over dt
+    finger_shift: str = "linear"  # the slope of the last 4 postures, or "eq10" (the damped prediction)
+    max_camera_dt_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -130,13 +158,91 @@ class Tracker:
         if hist and hist[-1][0] >= t_ns:
             hist.clear()
         hist.append((t_ns, T))
-        del hist[:-2]
+        del hist[:-4]  # the root prior uses the last two; per-camera time the slope of up to 4
 
     def _prior(self, frame: str, t_ns: int) -> RootPrior | None:
         pred = predict_root(self._root_history.get(frame, []), t_ns)
         if pred is None:
             return None
         return RootPrior(pred, self.config.root_prior_sigma_rad, self.config.root_prior_sigma_m)
+
+    def _at_capture_times(self, t_ns: int, cameras: dict[str, CameraModel],
+                          t_by_cam: dict[str, int]) -> dict[str, CameraModel]:
+        """type2: each camera moved so the world root at `t_ns` appears to it as the root at
+        its own capture time (constant velocity from the last two world roots)."""
+        hist = self._root_history.get("world", [])
+        if len(hist) < 2 or hist[-1][0] <= hist[-2][0]:
+            return cameras
+        (t0, T0), (t1, T1) = hist[-2], hist[-1]
+        span = t1 - t0
+        if span > 3 * self.config.max_camera_dt_s * 1e9:
+            return cameras  # too old to give a velocity
+        w = matrix_to_rotvec(T0[:3, :3].T @ T1[:3, :3])  # body-frame rotation over the span
+        if not self.config.root_shift_rotation:
+            w = np.zeros(3)
+        v = T1[:3, 3] - T0[:3, 3]
+        if self.config.root_velocity_samples > 2 and len(hist) >= 3:
+            # Least-squares slope over the last few roots: the two-sample difference feeds the
+            # estimates' noise back through the moved cameras.
+            recent = hist[-self.config.root_velocity_samples:]
+            ts = np.array([t for t, _ in recent], float)
+            if ts[-1] - ts[0] <= 6 * self.config.max_camera_dt_s * 1e9:
+                ps = np.stack([T[:3, 3] for _, T in recent])
+                tc = ts - ts.mean()
+                v = (tc[:, None] * (ps - ps.mean(axis=0))).sum(axis=0) / (tc @ tc) * span
+
+        def root_at(t: int) -> np.ndarray:
+            r = (t - t1) / span
+            return make_transform(T1[:3, :3] @ rotvec_to_matrix(w * r), T1[:3, 3] + v * r)
+
+        max_dt = self.config.max_camera_dt_s * 1e9
+        ref_inv = None
+        out = dict(cameras)
+        for cid, t_c in t_by_cam.items():
+            cam = cameras.get(cid)
+            if cam is None or cam.cam2world is None or t_c == t_ns or abs(t_c - t_ns) > max_dt:
+                continue
+            if ref_inv is None:
+                ref_inv = invert_transform(root_at(t_ns))
+            motion = root_at(int(t_c)) @ ref_inv  # world root at t_ns -> at t_c
+            moved = invert_transform(motion) @ cam.cam2world
+            u, _, vt = np.linalg.svd(moved[:3, :3])  # re-orthonormalised: the product drifts ~1e-6
+            moved[:3, :3] = u @ vt
+            out[cid] = replace(cam, cam2world=moved)
+        return out
+
+    def _finger_shifts(self, t_ns: int, predicted: np.ndarray | None,
+                       t_by_cam: dict[str, int] | None) -> dict[str, np.ndarray]:
+        """(5, 4) predicted finger motion (eq 10) from `t_ns` to each camera's exposure."""
+        if predicted is None or not t_by_cam or not len(self.fingers):
+            return {}
+        t_last = self.fingers.last()[0]
+        max_dt = self.config.max_camera_dt_s * 1e9
+        out = {}
+        rate = None
+        for cid, t_c in t_by_cam.items():
+            if t_c == t_ns or t_c < t_last or abs(t_c - t_ns) > max_dt:
+                continue
+            if self.config.finger_shift == "linear":
+                if rate is None:
+                    rate = self._finger_rate()
+                if rate is not None:
+                    out[cid] = rate * ((t_c - t_ns) / 1e9)
+                continue
+            at_cam = self.fingers.forecast(int(t_c))
+            if at_cam is not None:
+                out[cid] = at_cam[0].reshape(5, 4) - predicted
+        return out
+
+    def _finger_rate(self) -> np.ndarray | None:
+        """(5, 4) rad/s: least-squares slope through the last 4 estimated postures."""
+        t_ns, p = self.fingers.samples()
+        if len(t_ns) < 3:
+            return None
+        t_s = (t_ns[-4:] - t_ns[-1]) / 1e9
+        p = p[-4:]
+        tc = t_s - t_s.mean()
+        return ((tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / (tc @ tc)).reshape(5, 4)
 
     def _local(self, cam: CameraModel) -> CameraModel:
         """The camera with cam2world = identity: its own frame as the 'world' of a refinement."""
@@ -231,12 +337,17 @@ class Tracker:
         return angles, score, scored
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
-             cameras: dict[str, CameraModel]) -> TrackResult:
+             cameras: dict[str, CameraModel], t_capture_ns_by_cam: dict[str, int] | None = None
+             ) -> TrackResult:
+        """One frame set at `t_ns` (the reference camera's stamp; the pose is reported there).
+        `t_capture_ns_by_cam`: each camera's own stamp, when the cameras run free."""
         cfg = self.config
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         observations = {k: v for k, v in observations.items() if k in cameras}
         mode = cfg.mode
+        if mode == Mode.TYPE2 and cfg.per_camera_time and t_capture_ns_by_cam:
+            cameras = self._at_capture_times(t_ns, cameras, t_capture_ns_by_cam)
         ref_cam = cfg.reference_cam or (sorted(cameras)[0] if cameras else "")
         # 1. Root pose per camera (root2cam for every camera that can score).
         root2cam: dict[str, np.ndarray] = {}
@@ -287,7 +398,8 @@ class Tracker:
         timings["hypotheses_ms"] = (time.perf_counter() - t1) * 1e3
         # 3. Score every hypothesis on every camera, fingers independently.
         t2 = time.perf_counter()
-        evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid])
+        shifts = self._finger_shifts(t_ns, predicted, t_capture_ns_by_cam) if cfg.per_camera_fingers else {}
+        evidence = [CameraEvidence.build(cameras[cid], root2cam[cid], observations[cid], shifts.get(cid))
                     for cid in sorted(root2cam) if cid in observations]
         points = self.model.finger_points(hyps.finger, hyps.angles_rad)
         if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
