@@ -49,7 +49,10 @@ class Reason(StrEnum):
     WRONG_TYPE = "wrong_type"  # `type` missing, unknown, or not the expected one
     BAD_FIELD = "bad_field"  # a field missing, of the wrong type or out of range
     BAD_ARRAY = "bad_array"  # an array map with a bad dtype, shape or data length
+    BAD_TIME = "bad_time"  # a stamp too far ahead of the receiver's clock, or t_publish < t_capture
     KEY_MISMATCH = "key_mismatch"  # (transport) a camera's message on another camera's key
+    UNKNOWN_KEY = "unknown_key"  # (transport) a key that is not a handtrack stream key (bad id chunk)
+    TOO_MANY_CAMERAS = "too_many_cameras"  # (consumer) a new camera id while the camera table is full
 
 
 class MsgType(StrEnum):
@@ -130,6 +133,12 @@ QUAT_NORM_TOL = 1e-4
 PROB_SUM_TOL = 1e-3
 # Timings are informational; 1 hour bounds unit mistakes (ns sent as ms).
 MAX_TIMING_MS = 3.6e6
+# Clock skew a receiver accepts: a stamp later than its own clock + this is `bad_time`. NTP
+# keeps LAN clocks within milliseconds, and frames whose clocks differ by more than the 5 ms
+# sync tolerance cannot pair anyway; each second allowed is a second one bad stamp can hold
+# up frame sets (fusion pairs on t_capture_ns), so 1 s. Old stamps are never bad_time.
+DEFAULT_MAX_FUTURE_NS = 1_000_000_000
+ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 JPEG_SIGNATURE = b"\xff\xd8\xff"
@@ -324,6 +333,7 @@ def _check_camera_header(msg: Any, n: str) -> tuple[int, int]:
     _set(msg, "seq", _int(f"{n}.seq", msg.seq))
     _set(msg, "t_capture_ns", _int(f"{n}.t_capture_ns", msg.t_capture_ns))
     _set(msg, "t_publish_ns", _int(f"{n}.t_publish_ns", msg.t_publish_ns))
+    _check_publish_after_capture(n, msg.t_capture_ns, msg.t_publish_ns)
     w, h = _image_size(n, msg.width_px, msg.height_px)
     _set(msg, "width_px", w)
     _set(msg, "height_px", h)
@@ -332,6 +342,45 @@ def _check_camera_header(msg: Any, n: str) -> tuple[int, int]:
 
 def _set(obj: Any, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
+
+
+def _check_publish_after_capture(n: str, t_capture_ns: int, t_publish_ns: int) -> None:
+    if t_publish_ns < t_capture_ns:
+        raise MessageError(Reason.BAD_TIME, f"{n}.t_publish_ns: expected >= t_capture_ns {t_capture_ns}, "
+                                            f"got {t_publish_ns}")
+
+
+def _stamp(value: Any) -> int | None:
+    """An int timestamp in range, else None (left to the field checks: bad_field)."""
+    if type(value) is int and 0 <= value <= INT63_MAX:
+        return value
+    return None
+
+
+def check_header(obj: dict, key_cam_id: str | None = None, now_ns: int | None = None,
+                 max_future_ns: int = DEFAULT_MAX_FUTURE_NS) -> None:
+    """The cheap checks of a decoded top-level map, before its fields are built.
+
+    `key_cam_id`: a str `cam_id` that differs is `key_mismatch`. Stamps (`t_capture_ns`,
+    `t_publish_ns`, when ints in range) later than `now_ns + max_future_ns` (the receiver's
+    wall clock; None: no clock check) or `t_publish_ns < t_capture_ns` are `bad_time`.
+    Anything else wrong is left to the field checks.
+    """
+    if key_cam_id is not None:
+        got = obj.get("cam_id")
+        if isinstance(got, str) and got != key_cam_id:
+            raise MessageError(Reason.KEY_MISMATCH,
+                               f"cam_id {_short(got)} published on camera {key_cam_id!r}")
+    t_cap, t_pub = _stamp(obj.get("t_capture_ns")), _stamp(obj.get("t_publish_ns"))
+    if now_ns is not None:
+        limit = now_ns + max_future_ns
+        for name, t in (("t_capture_ns", t_cap), ("t_publish_ns", t_pub)):
+            if t is not None and t > limit:
+                raise MessageError(Reason.BAD_TIME, f"{name}: {(t - now_ns) / 1e9:.3g} s ahead of this "
+                                                    f"receiver's clock (at most {max_future_ns / 1e9:g} s); "
+                                                    f"synchronise the clocks (NTP/PTP)")
+    if t_cap is not None and t_pub is not None and t_pub < t_cap:
+        raise MessageError(Reason.BAD_TIME, f"t_publish_ns {t_pub} < t_capture_ns {t_cap}")
 
 
 # --- array maps ------------------------------------------------------------------------------
@@ -348,7 +397,10 @@ def array_from_wire(name: str, obj: Any, dtype: ArrayDtype) -> np.ndarray:
     if not isinstance(obj, dict):
         raise MessageError(Reason.BAD_ARRAY, f"{name}: expected an array map {{dtype, shape, data}}, "
                                              f"got {type(obj).__name__}")
-    got_dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
+    if len(obj) != 3 or not ARRAY_KEYS.issuperset(obj):
+        raise MessageError(Reason.BAD_ARRAY, f"{name}: expected exactly the keys dtype, shape, data, "
+                                             f"got {_short(sorted(map(str, obj)))}")
+    got_dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if got_dtype != dtype.value:
         raise MessageError(Reason.BAD_ARRAY, f"{name}: expected dtype {dtype.value!r}, "
                                              f"got {_short(got_dtype)}")
@@ -781,6 +833,7 @@ class ReferencePoseMsg(_Message):
         n = "reference_pose"
         _set(self, "t_capture_ns", _int(f"{n}.t_capture_ns", self.t_capture_ns))
         _set(self, "t_publish_ns", _int(f"{n}.t_publish_ns", self.t_publish_ns))
+        _check_publish_after_capture(n, self.t_capture_ns, self.t_publish_ns)
         _set(self, "frame_id", _id(f"{n}.frame_id", self.frame_id))
         _set(self, "pose", _check_pose_vector(f"{n}.pose", self.pose))
         _set(self, "source", _text(f"{n}.source", self.source))
@@ -826,6 +879,7 @@ class PoseMsg(_Message):
         n = "pose"
         _set(self, "t_capture_ns", _int(f"{n}.t_capture_ns", self.t_capture_ns))
         _set(self, "t_publish_ns", _int(f"{n}.t_publish_ns", self.t_publish_ns))
+        _check_publish_after_capture(n, self.t_capture_ns, self.t_publish_ns)
         _set(self, "mode", _enum(f"{n}.mode", self.mode, FusionMode))
         _set(self, "frame_id", _id(f"{n}.frame_id", self.frame_id))
         _set(self, "seq", _int(f"{n}.seq", self.seq))
@@ -967,11 +1021,22 @@ MESSAGE_CLASSES: dict[MsgType, type[_Message]] = {
 # --- decoding ------------------------------------------------------------------------------------
 
 
-def decode(payload: bytes, expected_type: MsgType | str | None = None) -> Message:
+def _str_keys(pairs: list[tuple[Any, Any]]) -> dict[str, Any]:
+    """msgpack map hook: every key of every map must be a str (a bin key is not_msgpack too)."""
+    for k, _ in pairs:
+        if type(k) is not str:
+            raise ValueError(f"map key {_short(k)}: expected a str")
+    return dict(pairs)
+
+
+def decode(payload: bytes, expected_type: MsgType | str | None = None, *, key_cam_id: str | None = None,
+           now_ns: int | None = None, max_future_ns: int = DEFAULT_MAX_FUTURE_NS) -> Message:
     """Bytes -> validated message. Raises MessageError (never anything else) if invalid.
 
     `expected_type`: reject any other type (reason `wrong_type`) and apply that type's
-    size limit before unpacking.
+    size limit before unpacking. `key_cam_id`, `now_ns`, `max_future_ns`: see
+    `check_header`. Checks run cheapest first and the first failure is the reason: size,
+    msgpack, `v`, `type`, key, stamps, then every field (docs/protocol.md, drop reasons).
     """
     expected = None
     if expected_type is not None:
@@ -984,7 +1049,7 @@ def decode(payload: bytes, expected_type: MsgType | str | None = None) -> Messag
     if len(payload) > limit:
         raise MessageError(Reason.TOO_LARGE, f"{len(payload)} bytes > {limit}")
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, object_pairs_hook=_str_keys)
     except (ValueError, TypeError, OverflowError, msgpack.UnpackException) as exc:
         raise MessageError(Reason.NOT_MSGPACK, f"{type(exc).__name__}: {exc}") from None
     if not isinstance(obj, dict):
@@ -1003,4 +1068,5 @@ def decode(payload: bytes, expected_type: MsgType | str | None = None) -> Messag
     if len(payload) > MAX_PAYLOAD_BYTES[msg_type]:
         raise MessageError(Reason.TOO_LARGE, f"{msg_type.value}: {len(payload)} bytes > "
                                              f"{MAX_PAYLOAD_BYTES[msg_type]}")
+    check_header(obj, key_cam_id, now_ns, max_future_ns)
     return MESSAGE_CLASSES[msg_type]._from_fields(_Wire(obj, msg_type.value))  # type: ignore[return-value]

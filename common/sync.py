@@ -140,6 +140,13 @@ class FrameSetSync:
             self._expected.discard(cam_id)
             self._down.add(cam_id)
 
+    def forget_camera(self, cam_id: str) -> None:
+        """Forget `cam_id` entirely (neither expected nor down): bounds the camera sets when a
+        consumer evicts a camera from its table. A later item makes it expected again."""
+        with self._lock:
+            self._expected.discard(cam_id)
+            self._down.discard(cam_id)
+
     def expected_cameras(self) -> frozenset[str]:
         with self._lock:
             return frozenset(self._expected)

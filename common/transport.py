@@ -48,7 +48,15 @@ import zenoh
 from common import keys
 from common.config import ConfigError
 from common.keys import KeyKind
-from common.messages import Message, MessageError, MsgType, Reason, decode
+from common.messages import (
+    DEFAULT_MAX_FUTURE_NS,
+    MAX_PAYLOAD_BYTES,
+    Message,
+    MessageError,
+    MsgType,
+    Reason,
+    decode,
+)
 
 DEFAULT_RIG_NAME = "default"
 ZENOH_MODES: tuple[str, ...] = ("peer", "client", "router")
@@ -334,11 +342,16 @@ def subscribe_messages(
     counter: DropCounter,
     log: logging.Logger,
     expected_type: MsgType | str | None = None,
+    max_future_ns: int | None = DEFAULT_MAX_FUTURE_NS,
+    admit: Callable[[keys.ParsedKey], str | None] | None = None,
 ) -> zenoh.Subscriber:
-    """Subscriber calling `on_message(key, msg)` for every valid message; bad ones are counted."""
+    """Subscriber calling `on_message(key, msg)` for every valid message; bad ones are counted.
+
+    `admit(parsed_key)`: a drop reason for the sample before its payload is read, or None.
+    """
 
     def _on_sample(sample: zenoh.Sample) -> None:
-        msg = decode_sample(sample, expected_type, counter, log)
+        msg = decode_sample(sample, expected_type, counter, log, max_future_ns=max_future_ns, admit=admit)
         if msg is not None:
             on_message(str(sample.key_expr), msg)
 
@@ -499,37 +512,62 @@ class DropCounter:
             return self._unlogged.pop(key, 0)
 
 
+def parse_stream_key(key: str) -> keys.ParsedKey:
+    """The parsed key of a message-carrying stream; ValueError for any other key (`unknown_key`)."""
+    parsed = keys.parse_key(key)
+    if parsed.kind not in MSG_TYPE_BY_KIND:
+        raise ValueError(f"key {key!r}: a {parsed.kind.value} key carries no messages")
+    return parsed
+
+
 def decode_sample(
     sample: zenoh.Sample,
     expected_type: MsgType | str | None,
     counter: DropCounter,
     log: logging.Logger,
+    *,
+    max_future_ns: int | None = DEFAULT_MAX_FUTURE_NS,
+    now_ns: int | None = None,
+    admit: Callable[[keys.ParsedKey], str | None] | None = None,
 ) -> Message | None:
     """The sample's message, or None (counted in `counter` and logged, rate-limited). Never raises.
 
-    `expected_type` None: taken from the key (`.../frame` -> frame, ...), any type if the
-    key is not a handtrack stream key. A per-camera message whose `cam_id` differs from
-    the key's camera is dropped as `key_mismatch`. Delete samples are ignored.
+    Checks, cheapest first (docs/protocol.md, drop reasons): the key must be a handtrack
+    stream key with valid id chunks (`unknown_key`); `expected_type` None takes the type
+    from the key (`.../frame` -> frame, ...). Then the payload, with a per-camera message's
+    `cam_id` against the key's (`key_mismatch`) and its stamps against this machine's wall
+    clock, `now_ns` (default: now), plus `max_future_ns` (`bad_time`; None: no clock check)
+    before any field is built. `admit(parsed_key)` may refuse the sample first (its reason
+    is counted), e.g. a camera beyond the consumer's camera table. Delete samples are ignored.
     """
     if sample.kind != zenoh.SampleKind.PUT:
         return None
     key = str(sample.key_expr)
     try:
-        parsed: keys.ParsedKey | None = keys.parse_key(key)
-    except ValueError:
-        parsed = None
-    if expected_type is None and parsed is not None:
-        expected_type = MSG_TYPE_BY_KIND.get(parsed.kind)
+        parsed = parse_stream_key(key)
+    except ValueError as exc:
+        _count_drop(counter, log, Reason.UNKNOWN_KEY, key, str(exc))
+        return None
+    refused = None if admit is None else admit(parsed)
+    if refused is not None:
+        _count_drop(counter, log, refused, key, "refused by the consumer before decoding")
+        return None
+    if expected_type is None:
+        expected_type = MSG_TYPE_BY_KIND[parsed.kind]
+    limit = MAX_PAYLOAD_BYTES[MsgType(expected_type)]
+    if len(sample.payload) > limit:  # before copying the payload out of Zenoh
+        _count_drop(counter, log, Reason.TOO_LARGE, key, f"{len(sample.payload)} bytes > {limit}")
+        return None
+    if max_future_ns is None:
+        now_ns = None
+    elif now_ns is None:
+        now_ns = time.time_ns()
     try:
-        msg = decode(sample.payload.to_bytes(), expected_type)
+        return decode(sample.payload.to_bytes(), expected_type, key_cam_id=parsed.cam_id, now_ns=now_ns,
+                      max_future_ns=max_future_ns or 0)
     except MessageError as exc:
         _count_drop(counter, log, exc.reason, key, exc.detail)
         return None
-    cam_id = getattr(msg, "cam_id", None)
-    if parsed is not None and parsed.cam_id is not None and cam_id is not None and cam_id != parsed.cam_id:
-        _count_drop(counter, log, Reason.KEY_MISMATCH, key, f"cam_id {cam_id!r} published on {key}")
-        return None
-    return msg
 
 
 def _count_drop(counter: DropCounter, log: logging.Logger, reason: str, key: str, detail: str) -> None:

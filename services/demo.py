@@ -88,7 +88,7 @@ class Watcher:
             pos.append(float(1000 * np.linalg.norm(A[:3, 3] - B[:3, 3])))
         fusion_drops = 0
         if status is not None:
-            fusion_drops = sum(v for k, v in status.counters.items() if k.startswith("drop_"))
+            fusion_drops = sum(v for k, v in status.counters.items() if k.startswith("drop."))
         nan = float("nan")
         return {
             "frames_per_camera": features,

@@ -82,7 +82,7 @@ def test_garbage_fusion_restart_and_killed_recorder(tmp_path):
                 assert p.poll() is None, f"{p.args} died: {p.stderr.read()[-2000:]}"
             assert len(poses.since(t_junk + 1.0)) > 15, "fusion goes on publishing through the garbage"
             status = poses.status
-            drops = {k: v for k, v in status.counters.items() if k.startswith("drop_")}
+            drops = {k: v for k, v in status.counters.items() if k.startswith("drop.")}
             assert sum(drops.values()) >= 100, drops
             # Fusion restarted: it re-initialises and tracks again.
             fusion.kill()

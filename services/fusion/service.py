@@ -5,9 +5,11 @@
     fusion-service --mode type1                  # extrinsics unknown
     fusion-service --mode single --reference-cam cam0
 
-Zenoh callbacks only decode and enqueue; frame-set sync, hypotheses and the observation
-model run on the fusion thread. Output: handtrack/<rig>/fusion/pose and .../fusion/status
-(docs/protocol.md).
+Zenoh callbacks only check, decode and enqueue (cheapest checks first: key, camera table,
+size, stamps, then the fields); frame-set sync, hypotheses and the observation model run on
+the fusion thread. Fusion knows at most 64 cameras (docs/protocol.md, "Consumers"); a sample
+of a camera beyond that is dropped as too_many_cameras. Output: handtrack/<rig>/fusion/pose
+and .../fusion/status, with drops counted as drop.<stream>.<reason>.
 """
 
 from __future__ import annotations
@@ -26,10 +28,13 @@ from common.camera import CameraModel
 from common.config import ConfigError
 from common.hand_model import load_hand_model
 from common.messages import (
+    DEFAULT_MAX_FUTURE_NS,
+    MAX_CAMERAS,
     CameraInfoMsg,
     FeaturesMsg,
     MsgType,
     PoseMsg,
+    Reason,
     StatusMsg,
 )
 from common.obs_model import ObservationModel, PosturePrior, load_default_prior
@@ -50,6 +55,14 @@ from services.lifecycle import stop_on_signals
 
 log = logging.getLogger("fusion-service")
 
+# A camera without a liveliness token is waited for while it sent features or info within
+# this long: agents send info every second, so 2 s survives one lost info message.
+DATA_TIMEOUT_S = 2.0
+# A full camera table forgets the camera heard least recently, if it has no live token and
+# was silent this long (a restarted agent within 10 s keeps its slot and its state).
+EVICT_AFTER_S = 10.0
+STREAMS = ("features", "info", "alive")  # the drop.<stream>.<reason> counters of status
+
 
 def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
     """Arrays for the math side: the adapter between the wire and the tracker."""
@@ -66,23 +79,88 @@ def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
 
 class FusionService:
     def __init__(self, tracker: Tracker, mode: Mode, rig_name: str, sync: FrameSetSync,
-                 rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0):
+                 rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0,
+                 max_future_ns: int = DEFAULT_MAX_FUTURE_NS, max_cameras: int = MAX_CAMERAS):
         self.tracker, self.mode, self.rig_name, self.sync = tracker, mode, rig_name, sync
         self.rig_cameras = rig_cameras or {}
+        if len(self.rig_cameras) > max_cameras:
+            raise ValueError(f"the rig has {len(self.rig_cameras)} cameras; fusion takes at most "
+                             f"{max_cameras}")
+        self.max_future_ns, self.max_cameras = int(max_future_ns), int(max_cameras)
         self.info_cameras: dict[str, CameraModel] = {}
-        self.drops = DropCounter()
+        self.drops = {stream: DropCounter() for stream in STREAMS}
         self.counters = {"frame_sets": 0, "poses": 0, "skipped_sets": 0, "waiting_for_extrinsics": 0,
-                         "errors": 0}
+                         "errors": 0, "cameras_forgotten": 0, "reference_changes": 0}
         self.status_period_s = status_period_s
         self.stop_event = threading.Event()
         self._wake = threading.Condition()
         self._lock = threading.Lock()
+        # The camera table: every per-camera state hangs off these ids (at most max_cameras).
+        self._heard: dict[str, float] = dict.fromkeys(self.rig_cameras, time.monotonic())
         self._alive: set[str] = set()
         self._liveliness_seen: set[str] = set()
+        self._stale: set[str] = set()  # no token, silent for DATA_TIMEOUT_S: not waited for
+        self._forget: list[str] = []  # evicted ids, forgotten by the fusion thread
         self._warned: dict[str, float] = {}
+
+    # --- the camera table (Zenoh threads) ------------------------------------------------
+    def _room_for(self, cam_id: str) -> bool:
+        """Cheap check before decoding: is `cam_id` known, or is there room for it?"""
+        with self._lock:
+            return cam_id in self._heard or len(self._heard) < self.max_cameras or \
+                self._evictable_locked(time.monotonic()) is not None
+
+    def _evictable_locked(self, now: float) -> str | None:
+        old = [(t, c) for c, t in self._heard.items()
+               if c not in self._alive and c not in self.rig_cameras and now - t > EVICT_AFTER_S]
+        return min(old)[1] if old else None
+
+    def _register(self, cam_id: str, stream: str) -> bool:
+        """Note that `cam_id` was heard; False (counted too_many_cameras) if the table is full."""
+        now = time.monotonic()
+        with self._lock:
+            if cam_id not in self._heard and len(self._heard) >= self.max_cameras:
+                victim = self._evictable_locked(now)
+                if victim is None:
+                    full = True
+                else:
+                    full = False
+                    self._drop_camera_locked(victim)
+            else:
+                full = False
+            if not full:
+                self._heard[cam_id] = now
+                was_stale = cam_id in self._stale
+                self._stale.discard(cam_id)
+        if full:
+            self.drops[stream].add(Reason.TOO_MANY_CAMERAS)
+            self._warn("cap", "camera table full (%d cameras): dropping samples of %s (%s)",
+                       self.max_cameras, cam_id, stream)
+            return False
+        if was_stale:
+            self.sync.camera_up(cam_id)
+        return True
+
+    def _drop_camera_locked(self, cam_id: str) -> None:
+        del self._heard[cam_id]
+        self.info_cameras.pop(cam_id, None)
+        self._liveliness_seen.discard(cam_id)
+        self._stale.discard(cam_id)
+        self._forget.append(cam_id)
+        self.counters["cameras_forgotten"] += 1
+        log.info("camera %s forgotten (silent for over %.0f s; the camera table is full)", cam_id,
+                 EVICT_AFTER_S)
+
+    def admit(self, parsed) -> str | None:
+        """Drop reason for a sample of this key before its payload is read, or None."""
+        if parsed.cam_id is not None and not self._room_for(parsed.cam_id):
+            return Reason.TOO_MANY_CAMERAS
+        return None
 
     # --- callbacks: decode (done by the transport) and enqueue ---------------------------
     def on_features(self, _key: str, msg: FeaturesMsg) -> None:
+        if not self._register(msg.cam_id, "features"):
+            return
         self.sync.add(msg.cam_id, msg.t_capture_ns, msg, time.monotonic_ns())
         with self._wake:
             self._wake.notify()
@@ -91,8 +169,10 @@ class FusionService:
         try:
             cam = msg.to_camera_model()
         except ValueError as exc:
-            self.drops.add("bad_info")
+            self.drops["info"].add(Reason.BAD_FIELD)
             log.warning("camera info from %s rejected: %s", msg.cam_id, exc)
+            return
+        if not self._register(msg.cam_id, "info"):
             return
         with self._lock:
             self.info_cameras[msg.cam_id] = cam
@@ -106,9 +186,19 @@ class FusionService:
         try:
             cam_id = keys.parse_key(key).cam_id
         except ValueError:
-            return
+            cam_id = None
         if cam_id is None:
+            self.drops["alive"].add(Reason.UNKNOWN_KEY)
+            self._warn("alive_key", "ignored a liveliness token on %r: not handtrack/<rig>/alive/cam/<id>",
+                       key)
             return
+        if alive:
+            if not self._register(cam_id, "alive"):
+                return
+        else:
+            with self._lock:
+                if cam_id not in self._heard:
+                    return  # a token of a camera this service never took (the table was full)
         with self._lock:
             self._liveliness_seen.add(cam_id)
             (self._alive.add if alive else self._alive.discard)(cam_id)
@@ -150,6 +240,11 @@ class FusionService:
             return None
         observations = {cid: observation_from_msg(frame_set.items[cid]) for cid in usable}
         result = self.tracker.step(frame_set.t_capture_ns, observations, usable)
+        if result.reference_changed:
+            self.counters["reference_changes"] += 1
+            log.warning("reference camera changed to %s (the previous one has not seen the palm marker "
+                        "for over --max-predict-s): poses are now in %s's frame (frame_id); pass "
+                        "--reference-cam to keep one", result.frame_id, result.frame_id)
         self.counters["poses"] += 1
         timings = dict(result.timings_ms)
         timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
@@ -159,16 +254,41 @@ class FusionService:
             status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
             log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0, timings_ms=timings)
 
+    def housekeeping(self) -> None:
+        """Fusion thread: stop waiting for silent token-less cameras; forget evicted ones."""
+        now = time.monotonic()
+        with self._lock:
+            newly_stale = [c for c, t in self._heard.items() if c not in self._liveliness_seen
+                           and c not in self._stale and now - t > DATA_TIMEOUT_S]
+            self._stale.update(newly_stale)
+            forget, self._forget = self._forget, []
+        for c in newly_stale:
+            self.sync.camera_down(c)
+        for c in forget:
+            self.sync.forget_camera(c)
+            self.tracker.forget_camera(c)
+
     def status_msg(self) -> StatusMsg:
         cams = self.cameras()
         with self._lock:
-            alive = set(self._alive)
-        names = sorted(alive | set(cams))
-        cam_state = {c: ("up" if c in alive else "down") + ("" if c in cams else ",no_info") for c in names}
+            alive, stale, tokens = set(self._alive), set(self._stale), set(self._liveliness_seen)
+            names = sorted(set(self._heard) | set(cams))[: self.max_cameras]  # the table bounds it
+
+        def state(c: str) -> str:  # docs/protocol.md, status
+            word = "up" if c in alive else "down" if c in tokens else "stale" if c in stale else "sending"
+            return word + ("" if c in cams else ",no_info")
+
+        cam_state = {c: state(c) for c in names}
         counters = dict(self.counters)
         counters.update({f"sync_{k}": v for k, v in self.sync.counters().items()})
-        counters.update({f"drop_{k}": v for k, v in self.drops.counts().items()})
-        return StatusMsg(time.time_ns(), "fusion", counters, cam_state, {"mode": self.mode.value})
+        for stream, drops in self.drops.items():
+            counters.update({f"drop.{stream}.{k}": v for k, v in drops.counts().items()})
+        detail = {"mode": self.mode.value, "max_cameras": self.max_cameras,
+                  "max_future_ms": self.max_future_ns / 1e6}
+        ref = self.tracker.reference_cam
+        if ref:
+            detail["reference_cam"] = ref
+        return StatusMsg(time.time_ns(), "fusion", counters, cam_state, detail)
 
     def run_loop(self, pub_pose, pub_status) -> None:
         status_due = 0.0
@@ -187,6 +307,7 @@ class FusionService:
                 if msg is not None:
                     pub_pose.put(msg)
             if time.monotonic() >= status_due:
+                self.housekeeping()
                 pub_status.put(self.status_msg())
                 status_due = time.monotonic() + self.status_period_s
             hint = self.sync.wait_hint_ns(time.monotonic_ns())
@@ -200,10 +321,11 @@ class FusionService:
         pub_pose = declare_publisher(session, keys.fusion_pose(rig))
         pub_status = declare_publisher(session, keys.fusion_status(rig))
         subs = [
-            subscribe_messages(session, keys.cams_all(rig, "features"), self.on_features, self.drops, log,
-                               MsgType.FEATURES),
-            subscribe_messages(session, keys.cams_all(rig, "info"), self.on_info, self.drops, log,
-                               MsgType.CAMERA_INFO),
+            subscribe_messages(session, keys.cams_all(rig, "features"), self.on_features,
+                               self.drops["features"], log, MsgType.FEATURES, self.max_future_ns,
+                               admit=self.admit),
+            subscribe_messages(session, keys.cams_all(rig, "info"), self.on_info, self.drops["info"], log,
+                               MsgType.CAMERA_INFO, self.max_future_ns, admit=self.admit),
         ]
         subs.append(subscribe_alive(session, keys.alive_cams(rig), self.on_alive, history=True))
         log.info("fusion %s on rig %r: waiting for cameras", self.mode.value, rig)
@@ -212,7 +334,8 @@ class FusionService:
         finally:
             for s in subs:
                 s.undeclare()
-            log.info("fusion stopped: %s drops=%s", self.counters, self.drops.counts())
+            log.info("fusion stopped: %s drops=%s", self.counters,
+                     {s: d.counts() for s, d in self.drops.items() if d.total})
         return 0
 
 
@@ -236,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a frame set waits at most this long for late cameras (40 ms)")
     p.add_argument("--max-predict-s", type=float, default=0.5,
                    help="marker lost: predict for this long, then report the hand lost (0.5 s)")
+    p.add_argument("--max-clock-skew-ms", type=float, default=DEFAULT_MAX_FUTURE_NS / 1e6,
+                   help="drop samples stamped more than this far ahead of this machine's clock as "
+                        f"bad_time ({DEFAULT_MAX_FUTURE_NS / 1e6:g} ms); keep clocks in sync with NTP/PTP")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
     return p
@@ -258,7 +384,16 @@ def main(argv: list[str] | None = None) -> int:
                       TrackerConfig(mode=mode, max_predict_s=args.max_predict_s,
                                     reference_cam=args.reference_cam))
     sync = FrameSetSync(tolerance_ns=int(args.tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6))
-    service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras)
+    if not args.max_clock_skew_ms >= 0:
+        print(f"fusion-service: error: --max-clock-skew-ms: expected >= 0, got {args.max_clock_skew_ms:g}",
+              file=sys.stderr)
+        return 2
+    try:
+        service = FusionService(tracker, mode, args.rig_name, sync, rig_cameras,
+                                max_future_ns=int(args.max_clock_skew_ms * 1e6))
+    except ValueError as exc:
+        print(f"fusion-service: error: --rig: {exc}", file=sys.stderr)
+        return 2
 
     stop_on_signals(service.stop_event, log)
     with open_session(zconf) as session:

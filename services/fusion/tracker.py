@@ -99,6 +99,7 @@ class TrackResult:
     log_score: float
     timings_ms: dict[str, float] = field(default_factory=dict)
     root2cam: dict[str, np.ndarray] = field(default_factory=dict)
+    reference_changed: bool = False  # single/type1: frame_id differs from the previous reference
 
 
 class Tracker:
@@ -117,6 +118,56 @@ class Tracker:
         self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._local_cams: dict[str, CameraModel] = {}
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
+        # single/type1 reference camera: sticky (see _reference); cam -> reference transforms
+        # learned from frame sets where both saw the marker, so the root stays in its frame.
+        self._ref_cam: str | None = None
+        self._cam2ref: dict[str, np.ndarray] = {}
+        self.reference_changes = 0
+
+    @property
+    def reference_cam(self) -> str | None:
+        """The camera whose frame single/type1 poses are reported in (None before the first)."""
+        return self.config.reference_cam or self._ref_cam
+
+    def forget_camera(self, cam_id: str) -> None:
+        """Drop every per-camera state of `cam_id` (the service evicted it from its table)."""
+        self._root_history.pop(cam_id, None)
+        self._local_cams.pop(cam_id, None)
+        self._root2cam_prev.pop(cam_id, None)
+        self._cam2ref.pop(cam_id, None)
+
+    def _reference(self, cameras, candidates) -> tuple[str, bool]:
+        """(reference camera, changed). It never changes while the hand is tracked or predicted;
+        with no --reference-cam it may move to another camera once the hand is lost (no state
+        to keep continuous) and the reference cannot give a root, counted and reported."""
+        if self.config.reference_cam:
+            return self.config.reference_cam, False
+        cur = self._ref_cam
+        linked = cur in candidates or any(c in self._cam2ref for c in candidates)
+        if cur is not None and (self._root2frame is not None or linked or not candidates):
+            return cur, False
+        if not candidates:  # nothing measured yet: report in the first camera's frame, choose later
+            return sorted(cameras)[0] if cameras else "", False
+        new = sorted(candidates)[0]
+        changed = cur is not None and new != cur
+        if changed:
+            self.reference_changes += 1
+            self._cam2ref = {}
+        self._ref_cam = new
+        return new, changed
+
+    def _root_in_reference(self, ref: str, root2cam: dict[str, np.ndarray]) -> np.ndarray | None:
+        """root2ref: measured by the reference, or through a learned cam -> reference transform."""
+        if ref in root2cam:
+            T = root2cam[ref]
+            for c, Tc in root2cam.items():
+                if c != ref:
+                    self._cam2ref[c] = T @ np.linalg.inv(Tc)
+            return T
+        for c in sorted(root2cam):
+            if c in self._cam2ref:
+                return self._cam2ref[c] @ root2cam[c]
+        return None
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -237,7 +288,7 @@ class Tracker:
         t0 = time.perf_counter()
         observations = {k: v for k, v in observations.items() if k in cameras}
         mode = cfg.mode
-        ref_cam = cfg.reference_cam or (sorted(cameras)[0] if cameras else "")
+        ref_cam, ref_changed = self._reference(cameras, cameras) if mode == Mode.SINGLE else (None, False)
         # 1. Root pose per camera (root2cam for every camera that can score).
         root2cam: dict[str, np.ndarray] = {}
         frame_id = "world" if mode == Mode.TYPE2 else ref_cam
@@ -251,9 +302,10 @@ class Tracker:
             if mode == Mode.SINGLE:
                 observations = {ref_cam: observations[ref_cam]} if ref_cam in observations else {}
             root2cam = self._roots_per_camera(t_ns, observations, cameras)
-            if root2cam:
-                frame_id = ref_cam if ref_cam in root2cam else sorted(root2cam)[0]
-                root2frame = root2cam[frame_id]
+            if mode == Mode.TYPE1:
+                ref_cam, ref_changed = self._reference(cameras, root2cam)
+            frame_id = ref_cam
+            root2frame = self._root_in_reference(ref_cam, root2cam)
         timings["root_ms"] = (time.perf_counter() - t0) * 1e3
         status = Status.TRACKING
         if root2frame is None:
@@ -263,7 +315,7 @@ class Tracker:
                 pose = np.zeros(N_DOF)
                 timings["total_ms"] = (time.perf_counter() - t0) * 1e3
                 return TrackResult(t_ns, pose, frame_id, Status.LOST, tuple(sorted(observations)), 0,
-                                   float("nan"), timings)
+                                   float("nan"), timings, reference_changed=ref_changed)
             status = Status.PREDICTED
             root2frame, frame_id = self._root2frame, self._frame_id
             if mode == Mode.TYPE2:
@@ -322,7 +374,7 @@ class Tracker:
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         used = tuple(sorted(cid for cid in root2cam if cid in observations))
         return TrackResult(t_ns, pose, frame_id, status, used, len(hyps) + n_refined,
-                           float(np.sum(finger_scores)), timings, root2cam)
+                           float(np.sum(finger_scores)), timings, root2cam, ref_changed)
 
 
 __all__ = ["Mode", "Status", "Tracker", "TrackerConfig", "TrackResult"]

@@ -30,15 +30,20 @@ import zenoh
 
 from common import keys
 from common.hand_model import HandModel, load_hand_model
-from common.keys import KeyKind
-from common.messages import MessageError, Reason, decode
-from common.transport import MSG_TYPE_BY_KIND, DropCounter, subscribe_alive
+from common.messages import MAX_CAMERAS, MessageError, Reason, decode
+from common.transport import MSG_TYPE_BY_KIND, DropCounter, parse_stream_key, subscribe_alive
 from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, McapSink, stats_to_metadata
 from services.recorder.view import FoxgloveView, Output
 
 log = logging.getLogger("recorder")
 
-UNKNOWN_KEY = "unknown_key"  # invalid reason: a key under handtrack/<rig>/ that is not a stream key
+UNKNOWN_KEY = Reason.UNKNOWN_KEY.value  # a key under handtrack/<rig>/ that is not a stream key
+# Per-key counters are bounded: unknown keys count under one topic, and beyond MAX_TOPICS keys
+# (64 cameras x 3 streams + 3 rig streams fit) the rest under another, so a peer inventing
+# keys cannot grow the recorder's tables.
+UNKNOWN_KEYS_TOPIC = "(unknown keys)"
+OTHER_KEYS_TOPIC = "(other keys)"
+MAX_TOPICS = 256
 ALIVE_TOPIC = "/recorder/alive"
 _STOP = object()
 _LOG_INTERVAL_S = 5.0
@@ -82,6 +87,7 @@ class Recorder:
         self._invalid_log = DropCounter(log_interval_s=_LOG_INTERVAL_S)
         self.seq_gaps: Counter[str] = Counter()
         self._last_seq: dict[str, int] = {}
+        self._cameras: set[str] = set()  # at most MAX_CAMERAS: every per-key table is bounded by it
         self.recorded = 0
         self.view_errors = 0
         self.failed: BaseException | None = None
@@ -138,7 +144,13 @@ class Recorder:
             self.queue_max_depth = depth
         return True
 
+    @staticmethod
+    def _label(table: Any, key: str) -> str:
+        """`key`, or OTHER_KEYS_TOPIC once `table` counts MAX_TOPICS other keys."""
+        return key if key in table or len(table) < MAX_TOPICS - 1 else OTHER_KEYS_TOPIC
+
     def _count_drop(self, key: str) -> None:
+        key = self._label(self.dropped.counts(), key)
         total = self.dropped.add(key)
         unlogged = self.dropped.log_due(key)
         if unlogged is not None:
@@ -273,7 +285,7 @@ class Recorder:
                                  {"key": key, "cam_id": cam_id, "alive": alive}, t_ns)
             return
         _, key, payload, t_recv = item
-        msg = self._decode(key, payload)
+        msg = self._decode(key, payload, t_recv)
         if msg is None:
             return
         seq = getattr(msg, "seq", None)
@@ -295,26 +307,29 @@ class Recorder:
                 return
             self._write_outputs(outputs)
 
-    def _decode(self, key: str, payload: bytes):
+    def _decode(self, key: str, payload: bytes, t_recv_ns: int):
+        """The message, or None (counted): the same checks as every consumer (common.transport)."""
         try:
-            parsed = keys.parse_key(key)
-        except ValueError:
-            parsed = None
-        if parsed is None or parsed.kind not in MSG_TYPE_BY_KIND or parsed.kind is KeyKind.ALIVE_CAM:
-            self._count_invalid(key, UNKNOWN_KEY, "not a handtrack stream key")
+            parsed = parse_stream_key(key)
+        except ValueError as exc:
+            self._count_invalid(UNKNOWN_KEYS_TOPIC, UNKNOWN_KEY, str(exc))
+            return None
+        if parsed.cam_id is not None and parsed.cam_id not in self._cameras \
+                and len(self._cameras) >= MAX_CAMERAS:
+            self._count_invalid(key, Reason.TOO_MANY_CAMERAS.value,
+                                f"already recording {MAX_CAMERAS} cameras (the protocol's cap)")
             return None
         try:
-            msg = decode(payload, MSG_TYPE_BY_KIND[parsed.kind])
+            msg = decode(payload, MSG_TYPE_BY_KIND[parsed.kind], key_cam_id=parsed.cam_id, now_ns=t_recv_ns)
         except MessageError as exc:
             self._count_invalid(key, exc.reason.value, exc.detail)
             return None
-        cam_id = getattr(msg, "cam_id", None)
-        if parsed.cam_id is not None and cam_id is not None and cam_id != parsed.cam_id:
-            self._count_invalid(key, Reason.KEY_MISMATCH.value, f"cam_id {cam_id!r} on {key}")
-            return None
+        if parsed.cam_id is not None:
+            self._cameras.add(parsed.cam_id)
         return msg
 
     def _count_invalid(self, key: str, reason: str, detail: str) -> None:
+        key = self._label(self.invalid_by_topic, key)
         self.invalid_by_topic[key] += 1
         self.invalid_by_reason[reason] += 1
         unlogged = self._invalid_log.log_due(f"{key}|{reason}")
