@@ -9,7 +9,7 @@ QoS per stream (docs/protocol.md, "QoS"). Every stream uses congestion control D
   network one slow subscriber (a recorder on Wi-Fi, a laptop in a debugger) would then
   stall the camera's capture loop, and through it fusion and every other consumer.
 - Every handtrack stream is periodic and superseded by its next sample (info is re-sent
-  every few seconds), so losing a sample under congestion costs less than a stall.
+  every second), so losing a sample under congestion costs less than a stall.
   Consumers see the loss as a gap in `seq`.
 
 Priorities order the streams that share a link: features and poses (small, latency
