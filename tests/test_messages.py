@@ -638,3 +638,120 @@ def test_features_decode_is_fast() -> None:
     payload = make_features().encode()
     best_s = min(timeit.repeat(lambda: M.decode(payload, "features"), number=20, repeat=15)) / 20
     assert best_s < 1e-3, f"features decode took {best_s * 1e6:.0f} us"
+
+
+# --- issue 14: stamps, exact array maps, map keys, nil, the order of the checks ---------------------
+
+
+def _reason(call) -> str:
+    with pytest.raises(M.MessageError) as exc:
+        call()
+    return exc.value.reason.value
+
+
+def test_a_fourth_key_or_a_missing_key_in_an_array_map_is_bad_array() -> None:
+    for extra in ({"extra": 1}, {"dtype2": "<f8"}):
+        wire = wire_of(make_reference())
+        wire["pose"] = {**wire["pose"], **extra}
+        assert reason_of(pack(wire)) == "bad_array"
+    wire = wire_of(make_features())
+    wire["markers"][0]["corners_px"] = {**wire["markers"][0]["corners_px"], "order": "C"}
+    assert reason_of(pack(wire)) == "bad_array"
+
+
+def test_nil_is_bad_array_for_an_array_and_bad_field_elsewhere() -> None:
+    for make, name in ((make_reference, "pose"), (make_camera_info, "K"), (make_pose, "root_quat_xyzw")):
+        wire = wire_of(make())
+        wire[name] = None
+        assert reason_of(pack(wire)) == "bad_array", name
+    wire = wire_of(make_camera_info())
+    wire["cam2world"] = None  # the one array that may be nil
+    assert M.decode(pack(wire)).cam2world is None
+    for make, name in ((make_features, "seq"), (make_frame, "data"), (make_status, "counters")):
+        wire = wire_of(make())
+        wire[name] = None
+        assert reason_of(pack(wire)) == "bad_field", name
+
+
+def test_non_string_map_keys_anywhere_are_not_msgpack() -> None:
+    for key in (7, 1.5, None, True, b"bin"):
+        top = {**wire_of(make_status()), key: 1}
+        assert reason_of(pack(top)) == "not_msgpack", key
+        nested = wire_of(make_features())
+        nested["timings_ms"] = {key: 1.0}
+        assert reason_of(pack(nested)) == "not_msgpack", key
+        unknown = {**wire_of(make_pose()), "future_field": {key: 1}}  # even in an ignored field
+        assert reason_of(pack(unknown)) == "not_msgpack", key
+
+
+def test_t_publish_before_t_capture_is_bad_time() -> None:
+    for make in (make_frame, make_features, make_reference, make_pose):
+        wire = wire_of(make())
+        wire["t_publish_ns"] = wire["t_capture_ns"] - 1
+        assert reason_of(pack(wire)) == "bad_time", make.__name__
+        assert _reason(lambda m=make: m(t_publish_ns=T0_NS - 1)) == "bad_time"
+    assert M.decode(pack({**wire_of(make_frame()), "t_publish_ns": T0_NS})).t_publish_ns == T0_NS
+
+
+def test_stamps_ahead_of_the_receiver_clock_are_bad_time_old_ones_are_not() -> None:
+    now = T0_NS + 10**9
+    skew = M.DEFAULT_MAX_FUTURE_NS
+    payloads = {make.__name__: make for make in (make_frame, make_features, make_camera_info, make_reference,
+                                                  make_pose, make_status)}
+    for name, make in payloads.items():
+        wire = wire_of(make())
+        assert M.decode(pack(wire), now_ns=now) is not None  # stamps about 1 s old: fine
+        assert M.decode(pack(wire), now_ns=now + 3600 * 10**9) is not None  # an hour old: fine
+        for t in (now + skew + 1, now + 3600 * 10**9, M.INT63_MAX):
+            w = {**wire, "t_publish_ns": t}
+            assert _reason(lambda w=w: M.decode(pack(w), now_ns=now)) == "bad_time", (name, t)
+            if "t_capture_ns" in wire:
+                w = {**wire, "t_capture_ns": t, "t_publish_ns": t}
+                assert _reason(lambda w=w: M.decode(pack(w), now_ns=now)) == "bad_time", (name, t)
+        edge = {**wire, "t_publish_ns": now + skew}  # exactly at the bound: accepted
+        assert M.decode(pack(edge), now_ns=now).t_publish_ns == now + skew
+        # out of the int range is bad_field (a stamp must be an int in [0, 2^63-1]) before any clock
+        huge = pack({**wire, "t_publish_ns": (1 << 64) - 1})
+        assert _reason(lambda p=huge: M.decode(p, now_ns=now)) == "bad_field"
+    # the bound is the receiver's: a larger one accepts the same stamp
+    w = {**wire_of(make_features()), "t_publish_ns": now + 5 * 10**9}
+    assert M.decode(pack(w), now_ns=now, max_future_ns=10 * 10**9) is not None
+
+
+def test_checks_run_cheapest_first_and_name_the_first_failure() -> None:
+    wire = wire_of(make_features())
+    both = {**wire, "cam_id": "cam9", "t_capture_ns": M.INT63_MAX, "t_publish_ns": M.INT63_MAX, "seq": -1}
+    assert _reason(lambda: M.decode(pack(both), key_cam_id="cam0", now_ns=T0_NS)) == "key_mismatch"
+    assert _reason(lambda: M.decode(pack(both), key_cam_id="cam9", now_ns=T0_NS)) == "bad_time"
+    assert _reason(lambda: M.decode(pack(both), key_cam_id="cam9")) == "bad_field"  # no clock: seq
+    # a non-str cam_id is a field error, not a key mismatch
+    assert _reason(lambda: M.decode(pack({**wire, "cam_id": 3}), key_cam_id="cam0")) == "bad_field"
+
+
+def test_bad_samples_cost_less_to_reject_than_a_good_one_to_decode() -> None:
+    """Issue 14 item 5: under fuzz, rejecting must be cheaper than accepting."""
+    good_msg = make_features()
+    good = good_msg.encode()
+    wire = wire_of(good_msg)
+    now = T0_NS + 10**9
+    bad = {
+        "bad_time": pack({**wire, "t_capture_ns": M.INT63_MAX, "t_publish_ns": M.INT63_MAX}),
+        "key_mismatch": pack({**wire, "cam_id": "cam1"}),
+        "bad_version": pack({**wire, "v": 2}),
+        "not_msgpack": good[:-1],
+    }
+
+    def cost(payload: bytes) -> float:
+        def once() -> None:
+            try:
+                M.decode(payload, "features", key_cam_id="cam0", now_ns=now)
+            except M.MessageError:
+                pass
+        return min(timeit.repeat(once, number=20, repeat=7)) / 20
+
+    good_s = cost(good)
+    for reason, payload in bad.items():
+        assert _reason(lambda p=payload: M.decode(p, "features", key_cam_id="cam0", now_ns=now)) == reason
+        bad_s = cost(payload)
+        # measured: good 390 us; these 30-60 us (one msgpack unpack, no field built)
+        assert bad_s < 0.5 * good_s, (reason, bad_s * 1e6, good_s * 1e6)
