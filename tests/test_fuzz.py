@@ -263,10 +263,12 @@ def test_hostile_peer_cannot_stop_poses_and_every_bad_sample_is_counted(tmp_path
         t_start = time.monotonic()
         hostile.malformed_round(rig, big=True)
         hostile.bad_key_round(rig)
-        # Far-future stamps of a camera fusion never saw: not a camera, not a stall.
+        # Far-future stamps of a camera fusion never saw: not a camera, not a stall. Fusion
+        # refuses features of an uncalibrated camera before reading them; the recorder reads.
         far = _pack({**_valid_wires(rig)["features"], "cam_id": "fz9",
                      "t_capture_ns": M.INT63_MAX, "t_publish_ns": M.INT63_MAX})
-        hostile.put("cam/fz9/features", far, "bad_time", "features")
+        hostile.put("cam/fz9/features", far, "bad_time", None)
+        hostile.fusion["features.no_info"] += 1
         # 70 valid camera_info for new ids: the table (64, with cam0 and cam1) takes 62.
         info_wire = _valid_wires(rig)["camera_info"]
         for i in range(70):

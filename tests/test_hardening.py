@@ -57,7 +57,7 @@ def test_seventy_cameras_fill_the_table_and_the_status_stays_valid():
     assert len(status.cameras) == M.MAX_CAMERAS  # 64, the schema's cap: never 65
     assert M.decode(status.encode()) == status
     assert _drops(service) == {"drop.info.too_many_cameras": 6, "drop.alive.too_many_cameras": 70}
-    assert len(service.sync.expected_cameras()) == 64
+    assert len(service.sync.expected_cameras()) == 64  # the calibrated ones; tokens found no room
     # The cheap check refuses a new id before its payload is decoded; a known id passes.
     assert service.admit(keys.parse_key(keys.cam_features(RIG, "new0"))) == "too_many_cameras"
     assert service.admit(keys.parse_key(keys.cam_features(RIG, "c00"))) is None
@@ -95,8 +95,14 @@ def test_token_less_cameras_are_waited_for_only_while_they_send(monkeypatch):
     service = _service()
     service.on_info("", _info("quiet"))
     service.on_alive(keys.alive_cam(RIG, "tok"), True)
-    assert service.sync.expected_cameras() == {"quiet", "tok"}
+    assert service.sync.expected_cameras() == {"quiet"}  # tok: no calibration yet, not waited for
     assert service.status_msg().cameras == {"quiet": "sending", "tok": "up,no_info"}
+    # tok's features are refused before decoding until its info arrives (fusion cannot use them)
+    tok_features = keys.parse_key(keys.cam_features(RIG, "tok"))
+    assert service.admit(tok_features) == "no_info"
+    service.on_info("", _info("tok"))
+    assert service.admit(tok_features) is None
+    assert service.sync.expected_cameras() == {"quiet", "tok"}
     time.sleep(0.1)
     service.housekeeping()
     assert service.sync.expected_cameras() == {"tok"}  # the token decides for tok
@@ -104,7 +110,8 @@ def test_token_less_cameras_are_waited_for_only_while_they_send(monkeypatch):
     service.on_info("", _info("quiet"))  # it speaks again: waited for again
     assert "quiet" in service.sync.expected_cameras()
     service.on_alive(keys.alive_cam(RIG, "tok"), False)
-    assert service.status_msg().cameras["tok"] == "down,no_info"
+    assert service.status_msg().cameras["tok"] == "down"
+    assert "tok" not in service.sync.expected_cameras()
 
 
 def test_a_rig_file_of_more_than_64_cameras_is_refused():

@@ -153,8 +153,16 @@ class FusionService:
 
     def admit(self, parsed) -> str | None:
         """Drop reason for a sample of this key before its payload is read, or None."""
-        if parsed.cam_id is not None and not self._room_for(parsed.cam_id):
+        cam_id = parsed.cam_id
+        if cam_id is None:
+            return None
+        if not self._room_for(cam_id):
             return Reason.TOO_MANY_CAMERAS
+        if parsed.kind is keys.KeyKind.FEATURES and cam_id not in self.rig_cameras:
+            with self._lock:
+                calibrated = cam_id in self.info_cameras
+            if not calibrated:  # fusion cannot use them: not worth a decode (or a wait in sync)
+                return Reason.NO_INFO
         return None
 
     # --- callbacks: decode (done by the transport) and enqueue ---------------------------
@@ -177,9 +185,10 @@ class FusionService:
         with self._lock:
             self.info_cameras[msg.cam_id] = cam
             heard_alive = msg.cam_id in self._liveliness_seen
-        # A camera known only from its info (a replayed recording carries no liveliness) is
-        # waited for too; liveliness, when present, decides.
-        if not heard_alive and msg.cam_id not in self.sync.expected_cameras():
+            alive = msg.cam_id in self._alive
+        # Waited for once calibrated: while its token is alive, or, known only from its info
+        # (a replayed recording carries no liveliness), while it sends (housekeeping).
+        if (alive or not heard_alive) and msg.cam_id not in self.sync.expected_cameras():
             self.sync.camera_up(msg.cam_id)
 
     def on_alive(self, key: str, alive: bool) -> None:
@@ -202,7 +211,11 @@ class FusionService:
         with self._lock:
             self._liveliness_seen.add(cam_id)
             (self._alive.add if alive else self._alive.discard)(cam_id)
-        (self.sync.camera_up if alive else self.sync.camera_down)(cam_id)
+            calibrated = cam_id in self.info_cameras or cam_id in self.rig_cameras
+        if not alive:
+            self.sync.camera_down(cam_id)
+        elif calibrated:  # else waited for once its info arrives (on_info)
+            self.sync.camera_up(cam_id)
         log.info("camera %s %s", cam_id, "up" if alive else "down")
         with self._wake:
             self._wake.notify()
