@@ -47,6 +47,7 @@ class KeyKind(StrEnum):
 
 
 CAM_KINDS: frozenset[KeyKind] = frozenset({KeyKind.FRAME, KeyKind.FEATURES, KeyKind.INFO, KeyKind.ALIVE_CAM})
+MESSAGE_KINDS: frozenset[KeyKind] = frozenset(KeyKind) - {KeyKind.ALIVE_CAM}  # keys that carry payloads
 
 
 class ParsedKey(NamedTuple):
@@ -167,3 +168,14 @@ def parse_key(key: str) -> ParsedKey:
     if problem is not None:
         raise ValueError(f"key {key!r}: cam_id: {problem}")
     return ParsedKey(rig, kind, cam_id)
+
+
+def parse_stream_key(key: str) -> ParsedKey:
+    """`parse_key` for a sample's key: also a ValueError for keys that carry no messages.
+
+    The one key check of every consumer (fusion, recorder): a failure is `unknown_key`.
+    """
+    parsed = parse_key(key)
+    if parsed.kind not in MESSAGE_KINDS:
+        raise ValueError(f"key {key!r}: a {parsed.kind.value} key carries no messages")
+    return parsed

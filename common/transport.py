@@ -512,14 +512,6 @@ class DropCounter:
             return self._unlogged.pop(key, 0)
 
 
-def parse_stream_key(key: str) -> keys.ParsedKey:
-    """The parsed key of a message-carrying stream; ValueError for any other key (`unknown_key`)."""
-    parsed = keys.parse_key(key)
-    if parsed.kind not in MSG_TYPE_BY_KIND:
-        raise ValueError(f"key {key!r}: a {parsed.kind.value} key carries no messages")
-    return parsed
-
-
 def decode_sample(
     sample: zenoh.Sample,
     expected_type: MsgType | str | None,
@@ -544,7 +536,7 @@ def decode_sample(
         return None
     key = str(sample.key_expr)
     try:
-        parsed = parse_stream_key(key)
+        parsed = keys.parse_stream_key(key)  # the one key check
     except ValueError as exc:
         _count_drop(counter, log, Reason.UNKNOWN_KEY, key, str(exc))
         return None

@@ -352,7 +352,7 @@ def test_hostile_peer_cannot_stop_poses_and_every_bad_sample_is_counted(tmp_path
 
 @pytest.mark.parametrize("chunk", BAD_CHUNKS)
 def test_bad_key_chunks_are_unknown_keys_in_one_place(chunk: str) -> None:
-    from common.transport import parse_stream_key
+    from common.keys import parse_stream_key
 
     with pytest.raises(ValueError):
         parse_stream_key(_k(f"cam/{chunk}/features"))

@@ -30,8 +30,9 @@ import zenoh
 
 from common import keys
 from common.hand_model import HandModel, load_hand_model
+from common.keys import parse_stream_key
 from common.messages import MAX_CAMERAS, MessageError, Reason, decode
-from common.transport import MSG_TYPE_BY_KIND, DropCounter, parse_stream_key, subscribe_alive
+from common.transport import MSG_TYPE_BY_KIND, DropCounter, subscribe_alive
 from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, McapSink, stats_to_metadata
 from services.recorder.view import FoxgloveView, Output
 
