@@ -53,7 +53,6 @@ class Reason(StrEnum):
     KEY_MISMATCH = "key_mismatch"  # (transport) a camera's message on another camera's key
     UNKNOWN_KEY = "unknown_key"  # (transport) a key that is not a handtrack stream key (bad id chunk)
     TOO_MANY_CAMERAS = "too_many_cameras"  # (consumer) a new camera id while the camera table is full
-    NO_INFO = "no_info"  # (fusion) features of a camera whose calibration it does not have: unusable
 
 
 class MsgType(StrEnum):

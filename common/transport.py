@@ -347,7 +347,8 @@ def subscribe_messages(
 ) -> zenoh.Subscriber:
     """Subscriber calling `on_message(key, msg)` for every valid message; bad ones are counted.
 
-    `admit(parsed_key)`: a drop reason for the sample before its payload is read, or None.
+    `admit(parsed_key)`: before the payload is read, a drop reason to count, "" to refuse the
+    sample uncounted here (the consumer counts it), or None to go on.
     """
 
     def _on_sample(sample: zenoh.Sample) -> None:
@@ -541,8 +542,9 @@ def decode_sample(
         _count_drop(counter, log, Reason.UNKNOWN_KEY, key, str(exc))
         return None
     refused = None if admit is None else admit(parsed)
-    if refused is not None:
+    if refused:
         _count_drop(counter, log, refused, key, "refused by the consumer before decoding")
+    if refused is not None:  # "" : refused, and the consumer counted it itself
         return None
     if expected_type is None:
         expected_type = MSG_TYPE_BY_KIND[parsed.kind]

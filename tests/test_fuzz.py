@@ -267,8 +267,8 @@ def test_hostile_peer_cannot_stop_poses_and_every_bad_sample_is_counted(tmp_path
         # refuses features of an uncalibrated camera before reading them; the recorder reads.
         far = _pack({**_valid_wires(rig)["features"], "cam_id": "fz9",
                      "t_capture_ns": M.INT63_MAX, "t_publish_ns": M.INT63_MAX})
+        waiting_before = service.counters["waiting_for_info"]
         hostile.put("cam/fz9/features", far, "bad_time", None)
-        hostile.fusion["features.no_info"] += 1
         # 70 valid camera_info for new ids: the table (64, with cam0 and cam1) takes 62.
         info_wire = _valid_wires(rig)["camera_info"]
         for i in range(70):
@@ -311,6 +311,7 @@ def test_hostile_peer_cannot_stop_poses_and_every_bad_sample_is_counted(tmp_path
         for t in tokens:
             t.undeclare()
         assert fusion_thread.is_alive(), "the fusion loop died"
+        assert service.counters["waiting_for_info"] == waiting_before + 1  # fz9, refused unread
         assert got == hostile.fusion, {"missing": hostile.fusion - got, "extra": got - hostile.fusion}
         rec_stats = recorder.stats()
         assert rec_stats["invalid_by_reason"] == dict(hostile.recorder), rec_stats["received"]

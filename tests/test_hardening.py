@@ -99,7 +99,7 @@ def test_token_less_cameras_are_waited_for_only_while_they_send(monkeypatch):
     assert service.status_msg().cameras == {"quiet": "sending", "tok": "up,no_info"}
     # tok's features are refused before decoding until its info arrives (fusion cannot use them)
     tok_features = keys.parse_key(keys.cam_features(RIG, "tok"))
-    assert service.admit(tok_features) == "no_info"
+    assert service.admit(tok_features) == "" and service.counters["waiting_for_info"] == 1
     service.on_info("", _info("tok"))
     assert service.admit(tok_features) is None
     assert service.sync.expected_cameras() == {"quiet", "tok"}

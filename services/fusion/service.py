@@ -89,8 +89,9 @@ class FusionService:
         self.max_future_ns, self.max_cameras = int(max_future_ns), int(max_cameras)
         self.info_cameras: dict[str, CameraModel] = {}
         self.drops = {stream: DropCounter() for stream in STREAMS}
-        self.counters = {"frame_sets": 0, "poses": 0, "skipped_sets": 0, "waiting_for_extrinsics": 0,
-                         "errors": 0, "cameras_forgotten": 0, "reference_changes": 0}
+        self.counters = {"frame_sets": 0, "poses": 0, "skipped_sets": 0, "waiting_for_info": 0,
+                         "waiting_for_extrinsics": 0, "errors": 0, "cameras_forgotten": 0,
+                         "reference_changes": 0}
         self.status_period_s = status_period_s
         self.stop_event = threading.Event()
         self._wake = threading.Condition()
@@ -152,7 +153,7 @@ class FusionService:
                  EVICT_AFTER_S)
 
     def admit(self, parsed) -> str | None:
-        """Drop reason for a sample of this key before its payload is read, or None."""
+        """Before a sample's payload is read: a drop reason, "" (refused, counted here), or None."""
         cam_id = parsed.cam_id
         if cam_id is None:
             return None
@@ -161,8 +162,11 @@ class FusionService:
         if parsed.kind is keys.KeyKind.FEATURES and cam_id not in self.rig_cameras:
             with self._lock:
                 calibrated = cam_id in self.info_cameras
-            if not calibrated:  # fusion cannot use them: not worth a decode (or a wait in sync)
-                return Reason.NO_INFO
+                if not calibrated:  # fusion cannot use them: not worth a decode (or a wait in sync)
+                    self.counters["waiting_for_info"] += 1
+            if not calibrated:
+                self._warn("info", "no camera info (intrinsics) yet for %s: waiting", cam_id)
+                return ""
         return None
 
     # --- callbacks: decode (done by the transport) and enqueue ---------------------------
