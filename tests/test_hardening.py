@@ -213,3 +213,18 @@ def test_type1_changes_reference_only_after_the_hand_is_lost_and_says_so(sequenc
     assert [r.status for r in res[10:k]][:3] == [Status.PREDICTED] * 3
     assert res[k - 1].status == Status.LOST
     assert res[k].status == Status.TRACKING and _root_error_m(res[k], rig, poses[k]) < 0.01
+
+
+def test_recorder_takes_a_seq_that_goes_back_as_a_restart_not_a_gap(tmp_path):
+    rig = SyntheticRig(1, jpeg_variants=1)
+    cam = rig.cams[0]
+    rec = Recorder(RecorderConfig(out=tmp_path / "s.mcap", rig=RIG, raw_only=True, fsync=False))
+    try:
+        for seq in (5, 6, 9, 0, 1, 2):  # 7 and 8 lost; then the agent restarted from 0
+            now = time.time_ns()
+            msg = rig.features(cam, rig.pose_at(0.1 * seq), seq, now - 5_000_000)
+            rec.enqueue(keys.cam_features(RIG, cam.cam_id), msg.encode(), now)
+    finally:
+        stats = rec.stop(10)
+    assert stats["recorded"] == 6 and stats["invalid"] == 0
+    assert stats["seq_gaps_by_topic"] == {keys.cam_features(RIG, cam.cam_id): 2}
