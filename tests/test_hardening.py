@@ -228,3 +228,11 @@ def test_recorder_takes_a_seq_that_goes_back_as_a_restart_not_a_gap(tmp_path):
         stats = rec.stop(10)
     assert stats["recorded"] == 6 and stats["invalid"] == 0
     assert stats["seq_gaps_by_topic"] == {keys.cam_features(RIG, cam.cam_id): 2}
+
+
+def test_samples_after_stop_are_not_counted_as_drops(tmp_path):
+    rec = Recorder(RecorderConfig(out=tmp_path / "late.mcap", rig=RIG, raw_only=True, fsync=False))
+    assert rec.enqueue(keys.cam_info(RIG, "c00"), _info("c00").encode(), time.time_ns())
+    stats = rec.stop(10)
+    assert not rec.enqueue(keys.cam_info(RIG, "c00"), _info("c00").encode(), time.time_ns())  # in flight
+    assert stats["recorded"] == 1 and rec.stats()["dropped"] == 0 and rec.stats()["received"] == 1

@@ -79,6 +79,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._queued_bytes = 0
         self._accepting = True
+        self._stopped = False  # stop() called: late samples are after the recording, not drops
         self._abort = threading.Event()
         self.received = 0
         self.queue_max_depth = 0
@@ -122,11 +123,15 @@ class Recorder:
     def enqueue(self, key: str, payload: bytes, t_recv_ns: int) -> bool:
         """Queue one sample for the writer; False (and counted as dropped under `key`) if full."""
         with self._lock:
+            if self._stopped:  # after stop(): not part of the recording, not a drop
+                return False
             self.received += 1
         return self._put(("sample", key, payload, t_recv_ns), len(payload), key)
 
     def _put(self, item: tuple, size: int, key: str) -> bool:
         with self._lock:
+            if self._stopped:
+                return False
             ok = self._accepting and self._queued_bytes + size <= self.config.queue_bytes
             if ok:
                 self._queued_bytes += size
@@ -177,6 +182,7 @@ class Recorder:
         self._subs.clear()
         with self._lock:
             self._accepting = False
+            self._stopped = True
         while self._thread.is_alive():  # (the queue may be full: the writer is emptying it)
             try:
                 self._queue.put(_STOP, timeout=0.1)
