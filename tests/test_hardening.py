@@ -236,3 +236,21 @@ def test_samples_after_stop_are_not_counted_as_drops(tmp_path):
     stats = rec.stop(10)
     assert not rec.enqueue(keys.cam_info(RIG, "c00"), _info("c00").encode(), time.time_ns())  # in flight
     assert stats["recorded"] == 1 and rec.stats()["dropped"] == 0 and rec.stats()["received"] == 1
+
+
+def test_a_camera_clock_ahead_within_the_skew_still_gives_valid_poses():
+    """t_publish >= t_capture: fusion publishes at t_capture when a camera's clock is ahead."""
+    rig = SyntheticRig(1, jpeg_variants=1)
+    cam = rig.cams[0]
+    service = _service()
+    service.on_info("", M.CameraInfoMsg.from_camera_model(cam, time.time_ns()))
+    ahead_ns = 500_000_000  # within the 1 s skew bound
+    t_capture = time.time_ns() + ahead_ns
+    feats = rig.features(cam, rig.pose_at(0.0), 0, t_capture)
+    payload = feats.encode()
+    assert M.decode(payload, "features", key_cam_id=cam.cam_id, now_ns=time.time_ns()) == feats  # accepted
+    service.on_features("", feats)
+    ready = service.sync.poll(time.monotonic_ns() + 10**9)
+    pose = service.process(ready[-1])
+    assert pose is not None and pose.t_publish_ns >= pose.t_capture_ns == t_capture
+    assert M.decode(pose.encode()) == pose

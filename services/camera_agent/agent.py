@@ -91,7 +91,8 @@ def observation_to_msg(obs: CameraObservation, seq: int, width_px: int, height_p
         for j in range(obs.n_tips)
     )
     return FeaturesMsg(
-        cam_id=obs.cam_id, seq=seq, t_capture_ns=obs.t_capture_ns, t_publish_ns=time.time_ns(),
+        cam_id=obs.cam_id, seq=seq, t_capture_ns=obs.t_capture_ns,
+        t_publish_ns=max(time.time_ns(), obs.t_capture_ns),  # >= t_capture (offline eval: synthetic t)
         width_px=width_px, height_px=height_px, markers=markers, fingertips=tips,
         roi_xywh_px=obs.roi_xywh_px,
         hand_mask_png=b"" if obs.hand_mask is None else encode_mask_png(obs.hand_mask),
@@ -161,14 +162,16 @@ class CameraAgent:
                             log.exception("%s: feature extraction failed on frame %d", cfg.cam_id, seq)
                             continue
                         if pub_ref is not None:
-                            pub_ref.put(ReferencePoseMsg(capture.t_capture_ns, time.time_ns(), "world",
+                            pub_ref.put(ReferencePoseMsg(capture.t_capture_ns,
+                                                         max(time.time_ns(), capture.t_capture_ns), "world",
                                                          capture.truth["pose_world"], source="sim"))
                         # Features first: they are on fusion's latency path, the JPEG is not.
                         pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
                                                         timings))
                         if capture.image_bgr is not None and cfg.publish_frames:
                             jpeg = _encode_jpeg(capture.image_bgr, cfg.jpeg_quality)
-                            pub_frame.put(FrameMsg(cfg.cam_id, seq, capture.t_capture_ns, time.time_ns(),
+                            pub_frame.put(FrameMsg(cfg.cam_id, seq, capture.t_capture_ns,
+                                                   max(time.time_ns(), capture.t_capture_ns),
                                                    self.cam.width_px, self.cam.height_px,
                                                    ImageEncoding.JPEG, jpeg))
                         self.counters["published"] += 1

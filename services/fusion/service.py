@@ -266,7 +266,9 @@ class FusionService:
         timings = dict(result.timings_ms)
         timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
         return PoseMsg.from_pose_vector(
-            result.pose, t_capture_ns=result.t_capture_ns, t_publish_ns=time.time_ns(),
+            # t_publish >= t_capture even when a camera's clock is ahead of ours (within the skew)
+            result.pose, t_capture_ns=result.t_capture_ns,
+            t_publish_ns=max(time.time_ns(), result.t_capture_ns),
             mode=self.mode.value, frame_id=result.frame_id, seq=self.counters["poses"],
             status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
             log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0, timings_ms=timings)
