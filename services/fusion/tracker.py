@@ -54,6 +54,11 @@ from common.obs_model import (
 from common.observation import CameraObservation
 from common.prediction import PosturePredictor
 
+LINK_FRAMES = 90  # co-visible frame sets (3 s at 30 fps) a learnt camera -> reference link uses
+# A frame's link within this of the medoid is an inlier; the rest are single-view flips
+# (measured on the evaluation sequence: median 0.8 deg off the truth, 7% over 5 deg, up to 154).
+LINK_INLIER_RAD = 0.05
+
 
 class Mode(StrEnum):
     SINGLE = "single"
@@ -127,6 +132,7 @@ class TrackResult:
     log_score: float
     timings_ms: dict[str, float] = field(default_factory=dict)
     root2cam: dict[str, np.ndarray] = field(default_factory=dict)
+    reference_changed: bool = False  # single/type1: frame_id differs from the previous reference
 
 
 class Tracker:
@@ -145,6 +151,78 @@ class Tracker:
         self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._local_cams: dict[str, CameraModel] = {}
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
+        # single/type1 reference camera: sticky (see _reference); cam -> reference transforms
+        # learned from frame sets where both saw the marker, so the root stays in its frame.
+        self._ref_cam: str | None = None
+        self._cam2ref: dict[str, np.ndarray] = {}
+        self._cam2ref_samples: dict[str, list[np.ndarray]] = {}  # the last LINK_FRAMES links
+        self.reference_changes = 0
+
+    @property
+    def reference_cam(self) -> str | None:
+        """The camera whose frame single/type1 poses are reported in (None before the first)."""
+        return self.config.reference_cam or self._ref_cam
+
+    def forget_camera(self, cam_id: str) -> None:
+        """Drop every per-camera state of `cam_id` (the service evicted it from its table)."""
+        self._root_history.pop(cam_id, None)
+        self._local_cams.pop(cam_id, None)
+        self._root2cam_prev.pop(cam_id, None)
+        self._cam2ref.pop(cam_id, None)
+        self._cam2ref_samples.pop(cam_id, None)
+
+    def _reference(self, cameras, candidates) -> tuple[str, bool]:
+        """(reference camera, changed). It never changes while the hand is tracked or predicted;
+        with no --reference-cam it may move to another camera once the hand is lost (no state
+        to keep continuous) and the reference cannot give a root, counted and reported."""
+        if self.config.reference_cam:
+            return self.config.reference_cam, False
+        cur = self._ref_cam
+        linked = cur in candidates or any(c in self._cam2ref for c in candidates)
+        if cur is not None and (self._root2frame is not None or linked or not candidates):
+            return cur, False
+        if not candidates:  # nothing measured yet: report in the first camera's frame, choose later
+            return sorted(cameras)[0] if cameras else "", False
+        new = sorted(candidates)[0]
+        changed = cur is not None and new != cur
+        if changed:
+            self.reference_changes += 1
+            self._cam2ref, self._cam2ref_samples = {}, {}
+        self._ref_cam = new
+        return new, changed
+
+    def _learn_link(self, cam_id: str, cam2ref: np.ndarray) -> None:
+        """Robust mean of a camera's cam -> reference transform over its last co-visible frame
+        sets (the cameras are static): the medoid rotation, then the mean of the inliers. One
+        frame's link carries both single-view marker poses' errors, flips included (measured:
+        the plain mean drifted 2.5 deg off; the type1 root median was 0.7 deg, 0.24 with it)."""
+        samples = self._cam2ref_samples.setdefault(cam_id, [])
+        samples.append(cam2ref)
+        del samples[:-LINK_FRAMES]
+        T = np.stack(samples)  # (n, 4, 4)
+        R = T[:, :3, :3]
+        cos = (np.einsum("aji,bjk->abik", R, R).trace(axis1=2, axis2=3) - 1.0) / 2.0  # (n, n)
+        ang = np.arccos(np.clip(cos, -1.0, 1.0))
+        medoid = int(np.argmin(ang.sum(axis=1)))
+        inl = ang[medoid] <= LINK_INLIER_RAD
+        u, _, vt = np.linalg.svd(R[inl].sum(axis=0))
+        link = np.eye(4)
+        link[:3, :3] = u @ np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)))]) @ vt
+        link[:3, 3] = np.median(T[inl, :3, 3], axis=0)
+        self._cam2ref[cam_id] = link
+
+    def _root_in_reference(self, ref: str, root2cam: dict[str, np.ndarray]) -> np.ndarray | None:
+        """root2ref: measured by the reference, or through a learned cam -> reference transform."""
+        if ref in root2cam:
+            T = root2cam[ref]
+            for c, Tc in root2cam.items():
+                if c != ref:
+                    self._learn_link(c, T @ np.linalg.inv(Tc))
+            return T
+        for c in sorted(root2cam):
+            if c in self._cam2ref:
+                return self._cam2ref[c] @ root2cam[c]
+        return None
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -348,7 +426,7 @@ class Tracker:
         mode = cfg.mode
         if mode == Mode.TYPE2 and cfg.per_camera_time and t_capture_ns_by_cam:
             cameras = self._at_capture_times(t_ns, cameras, t_capture_ns_by_cam)
-        ref_cam = cfg.reference_cam or (sorted(cameras)[0] if cameras else "")
+        ref_cam, ref_changed = self._reference(cameras, cameras) if mode == Mode.SINGLE else (None, False)
         # 1. Root pose per camera (root2cam for every camera that can score).
         root2cam: dict[str, np.ndarray] = {}
         frame_id = "world" if mode == Mode.TYPE2 else ref_cam
@@ -362,9 +440,10 @@ class Tracker:
             if mode == Mode.SINGLE:
                 observations = {ref_cam: observations[ref_cam]} if ref_cam in observations else {}
             root2cam = self._roots_per_camera(t_ns, observations, cameras)
-            if root2cam:
-                frame_id = ref_cam if ref_cam in root2cam else sorted(root2cam)[0]
-                root2frame = root2cam[frame_id]
+            if mode == Mode.TYPE1:
+                ref_cam, ref_changed = self._reference(cameras, root2cam)
+            frame_id = ref_cam
+            root2frame = self._root_in_reference(ref_cam, root2cam)
         timings["root_ms"] = (time.perf_counter() - t0) * 1e3
         status = Status.TRACKING
         if root2frame is None:
@@ -374,7 +453,7 @@ class Tracker:
                 pose = np.zeros(N_DOF)
                 timings["total_ms"] = (time.perf_counter() - t0) * 1e3
                 return TrackResult(t_ns, pose, frame_id, Status.LOST, tuple(sorted(observations)), 0,
-                                   float("nan"), timings)
+                                   float("nan"), timings, reference_changed=ref_changed)
             status = Status.PREDICTED
             root2frame, frame_id = self._root2frame, self._frame_id
             if mode == Mode.TYPE2:
@@ -434,7 +513,7 @@ class Tracker:
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         used = tuple(sorted(cid for cid in root2cam if cid in observations))
         return TrackResult(t_ns, pose, frame_id, status, used, len(hyps) + n_refined,
-                           float(np.sum(finger_scores)), timings, root2cam)
+                           float(np.sum(finger_scores)), timings, root2cam, ref_changed)
 
 
 __all__ = ["Mode", "Status", "Tracker", "TrackerConfig", "TrackResult"]
