@@ -6,10 +6,15 @@ by key, so a slow disk never throttles a camera or fusion. The writer thread val
 each sample with the protocol codec: a valid handtrack message is written raw (exactly
 the bytes received, message encoding `msgpack`) and as its Foxglove view; anything else
 (garbage, a wrong type for its key, a camera message on another camera's key) is NOT
-written and is counted as `invalid` by key and reason. Raw messages are logged at their
-receive time (the recorder's wall clock; MCAP publish time = the message's t_publish_ns),
-which is the timing `recorder replay` reproduces; the Foxglove view is logged at the
-capture time (view.py). Counters (received, recorded,
+written and is counted as `invalid` by key and reason.
+
+One timeline, the capture clock: a message with a t_capture_ns (frame, features, reference
+and fused pose) is logged at it, raw and view alike; everything else (camera info, fusion
+status, the recorder's own stats and liveliness records, the periodic calibration and
+camera /tf) at its receive time mapped onto the capture clock (view.CaptureClock), and
+what arrives before the first timed message waits for it. MCAP publish time is the
+message's t_publish_ns. `recorder replay` reproduces this log-time spacing, and a replayed
+session recorded again lies on its original capture times. Counters (received, recorded,
 dropped, invalid, seq gaps seen in each stream) go to `/recorder/stats` about once a
 second and into a `handtrack.recorder` metadata record when the file is finished, so
 `recorder info` shows them even after a crash.
@@ -34,7 +39,7 @@ from common.keys import KeyKind
 from common.messages import MessageError, Reason, decode
 from common.transport import MSG_TYPE_BY_KIND, DropCounter, subscribe_alive
 from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, McapSink, stats_to_metadata
-from services.recorder.view import FoxgloveView, Output
+from services.recorder.view import CaptureClock, FoxgloveView, Output
 
 log = logging.getLogger("recorder")
 
@@ -42,6 +47,7 @@ UNKNOWN_KEY = "unknown_key"  # invalid reason: a key under handtrack/<rig>/ that
 ALIVE_TOPIC = "/recorder/alive"
 _STOP = object()
 _LOG_INTERVAL_S = 5.0
+_MAX_HELD = 100_000  # untimed records waiting for the capture clock; beyond, logged at receive time
 
 
 @dataclass
@@ -96,9 +102,12 @@ class Recorder:
             "protocol_version": "1", "raw_channels": "message encoding msgpack, topic = the Zenoh key",
             "invalid_policy": "samples that do not decode as a handtrack message are not written; "
                               "they are counted as invalid by key and reason"})
+        self.clock = CaptureClock()
+        # (kind, args, t_recv_ns): records whose log time waits for the capture clock
+        self._held: list[tuple[str, tuple, int]] = []
         self.view = None if config.raw_only else FoxgloveView(
             hand or load_hand_model(), annotation_hold_ns=int(config.annotation_hold_s * 1e9),
-            match_tolerance_ns=int(config.match_tolerance_s * 1e9))
+            match_tolerance_ns=int(config.match_tolerance_s * 1e9), clock=self.clock)
         self._subs: list[Any] = []
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
@@ -208,18 +217,21 @@ class Recorder:
                 if self.view is not None:
                     self._write_outputs(self.view.poll(time.time_ns()))
                 if now >= next_static:
-                    if self.view is not None:
-                        self._write_outputs(self.view.static_outputs(time.time_ns()))
+                    t_static = self.clock.map(time.time_ns())
+                    if self.view is not None and t_static is not None:
+                        self._write_outputs(self.view.static_outputs(t_static))
                     next_static = now + cfg.static_period_s
                 if now >= next_stats:
-                    self.sink.write_json(STATS_TOPIC, "handtrack.RecorderStats", self.stats(), time.time_ns())
+                    self._write_untimed("json", (STATS_TOPIC, "handtrack.RecorderStats", self.stats()),
+                                        time.time_ns())
                     next_stats = now + cfg.stats_period_s
                 if self.sink.sync_error is not None:
                     raise self.sink.sync_error
             if self.view is not None:
                 self._write_outputs(self.view.flush())
             final = self.stats()
-            self.sink.write_json(STATS_TOPIC, "handtrack.RecorderStats", final, time.time_ns())
+            self._write_untimed("json", (STATS_TOPIC, "handtrack.RecorderStats", final), time.time_ns())
+            self._release_held(force=True)
             self.sink.add_metadata(STATS_METADATA, stats_to_metadata(final, {
                 "clean_shutdown": "true", "stopped_ns": str(time.time_ns()), "rig": cfg.rig}))
         except BaseException as exc:  # disk full, I/O error: reported by the CLI, samples counted as dropped
@@ -269,16 +281,23 @@ class Recorder:
                 cam_id = keys.parse_key(key).cam_id
             except ValueError:
                 cam_id = None
-            self.sink.write_json(ALIVE_TOPIC, "handtrack.Liveliness",
-                                 {"key": key, "cam_id": cam_id, "alive": alive}, t_ns)
+            self._write_untimed("json", (ALIVE_TOPIC, "handtrack.Liveliness",
+                                         {"key": key, "cam_id": cam_id, "alive": alive}), t_ns)
             return
         _, key, payload, t_recv = item
         msg = self._decode(key, payload)
         if msg is None:
             return
         seq = getattr(msg, "seq", None)
-        self.sink.write(self.sink.raw_channel(key, msg.TYPE.value), payload, t_recv,
-                        getattr(msg, "t_publish_ns", t_recv), 0 if seq is None else seq)
+        t_capture = getattr(msg, "t_capture_ns", None)
+        if t_capture is not None and (self.view is None or not self.clock.known):
+            self.clock.observe(t_capture, t_recv)  # (else the view observes the camera-side messages)
+        raw = (self.sink.raw_channel(key, msg.TYPE.value), payload, getattr(msg, "t_publish_ns", t_recv),
+               0 if seq is None else seq)
+        if t_capture is not None:
+            self._write_raw(raw, t_capture)
+        else:
+            self._write_untimed("raw", raw, t_recv)
         self.recorded += 1
         if seq is not None:
             last = self._last_seq.get(key)
@@ -294,6 +313,35 @@ class Recorder:
                     log.exception("cannot build the Foxglove view of %s (raw message kept): %s", key, exc)
                 return
             self._write_outputs(outputs)
+        self._release_held()
+
+    def _write_raw(self, raw: tuple, log_time_ns: int) -> None:
+        channel_id, payload, t_publish, seq = raw
+        self.sink.write(channel_id, payload, log_time_ns, t_publish, seq)
+
+    def _write_untimed(self, kind: str, args: tuple, t_recv_ns: int) -> None:
+        """Write a record without a capture time at its receive time on the capture clock, or
+        hold it until that clock is known."""
+        t = self.clock.map(t_recv_ns)
+        if t is None and len(self._held) < _MAX_HELD:
+            self._held.append((kind, args, t_recv_ns))
+            return
+        self._write_record(kind, args, t_recv_ns if t is None else t)
+
+    def _write_record(self, kind: str, args: tuple, log_time_ns: int) -> None:
+        if kind == "raw":
+            self._write_raw(args, log_time_ns)
+        else:
+            topic, schema, doc = args
+            self.sink.write_json(topic, schema, doc, log_time_ns)
+
+    def _release_held(self, force: bool = False) -> None:
+        if not self._held or not (force or self.clock.known):
+            return
+        held, self._held = self._held, []
+        for kind, args, t_recv in held:
+            t = self.clock.map(t_recv)
+            self._write_record(kind, args, t_recv if t is None else t)
 
     def _decode(self, key: str, payload: bytes):
         try:

@@ -9,7 +9,8 @@ Topics (`<cam>` is a camera id):
   /<cam>/annotations   foxglove.ImageAnnotations   log time = the frame's t_capture_ns: palm-marker
                        corners (polygons), fingertip candidates (circles in their class colour), hand
                        ROI, and the fused model (and the reference) projected into this camera
-  /<cam>/calibration   foxglove.CameraCalibration  on every camera_info and repeated ~1/s
+  /<cam>/calibration   foxglove.CameraCalibration  on camera_info, at the latest at the camera's first
+                       frame's t_capture_ns, and repeated ~1/s
   /<cam>/diagnostics   JSON handtrack.CameraDiagnostics
   /tf                  foxglove.FrameTransforms    world -> <cam> (cam2world, repeated ~1/s),
                        <pose frame> -> hand (fused root), <reference frame> -> hand_reference
@@ -19,10 +20,21 @@ Topics (`<cam>` is a camera id):
 The annotations of a frame wait (at most `annotation_hold_ns`) for the fused pose of the
 same capture time, which fusion publishes after the features; they are then written
 with that frame's t_capture_ns, so image and annotations line up in Foxglove.
+
+One timeline: every output is stamped on the capture clock (the cameras' t_capture_ns).
+Messages without a capture time (camera info, fusion status, the periodic calibration and
+camera /tf) are stamped with their receive time mapped onto that clock by `CaptureClock`
+(receive time + the latest capture-minus-receive offset of a camera message), never before
+the first capture time; those that arrive before any timed message wait for it. So a
+replayed session, received minutes after it was captured, lies on one timeline.
+
+`encode` and `schema_of` give an output's bytes and schema, the same for every sink (the
+MCAP writer and the live Foxglove server).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -47,6 +59,7 @@ from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from common.camera import CameraModel
 from common.geometry import matrix_to_quat_xyzw, rotation_angle_rad
@@ -61,6 +74,7 @@ from common.messages import (
     ReferencePoseMsg,
     StatusMsg,
 )
+from services.recorder.jsonschemas import SCHEMAS
 
 WORLD = "world"
 HAND_FRAME = "hand"
@@ -108,6 +122,69 @@ class Output:
     log_time_ns: int
     message: Any
     json_schema: str | None = None
+
+
+@dataclass(frozen=True)
+class SchemaInfo:
+    """How an output is written: MCAP / Foxglove WebSocket message encoding and schema record."""
+
+    message_encoding: str  # "protobuf" or "json"
+    name: str
+    encoding: str  # schema encoding: "protobuf" (a FileDescriptorSet) or "jsonschema"
+    data: bytes
+
+
+_SCHEMA_CACHE: dict[Any, SchemaInfo] = {}
+
+
+def schema_of(out: Output) -> SchemaInfo:
+    """The schema of `out`'s topic (cached: the protobuf FileDescriptorSet is built once per type)."""
+    key = out.json_schema if out.json_schema is not None else type(out.message)
+    info = _SCHEMA_CACHE.get(key)
+    if info is None:
+        if out.json_schema is not None:
+            info = SchemaInfo("json", out.json_schema, "jsonschema",
+                              json.dumps(SCHEMAS[out.json_schema], sort_keys=True).encode())
+        else:
+            cls = type(out.message)
+            info = SchemaInfo("protobuf", cls.DESCRIPTOR.full_name, "protobuf",
+                              build_file_descriptor_set(cls).SerializeToString())
+        _SCHEMA_CACHE[key] = info
+    return info
+
+
+def encode(out: Output) -> bytes:
+    """The message bytes of `out`: serialized protobuf, or compact JSON (no NaN)."""
+    if out.json_schema is None:
+        return out.message.SerializeToString()
+    return json.dumps(out.message, separators=(",", ":"), allow_nan=False).encode()
+
+
+class CaptureClock:
+    """Maps receive times (any local clock) onto the capture clock of the session.
+
+    `observe` a camera-side message's (t_capture_ns, t_recv_ns); `map(t_recv_ns)` is then
+    t_recv_ns + the latest capture-minus-receive offset, never before the first capture
+    time seen, or None while no timed message has been seen.
+    """
+
+    def __init__(self) -> None:
+        self.offset_ns: int | None = None
+        self.first_capture_ns: int | None = None
+
+    @property
+    def known(self) -> bool:
+        return self.offset_ns is not None
+
+    def observe(self, t_capture_ns: int, t_recv_ns: int) -> None:
+        if self.first_capture_ns is None:
+            self.first_capture_ns = int(t_capture_ns)
+        self.offset_ns = int(t_capture_ns) - int(t_recv_ns)
+
+    def map(self, t_recv_ns: int) -> int | None:
+        if self.offset_ns is None or self.first_capture_ns is None:
+            return None
+        return max(int(t_recv_ns) + self.offset_ns, self.first_capture_ns)
 
 
 @dataclass(frozen=True)
@@ -200,8 +277,11 @@ class FoxgloveView:
     """Stateful converter: remembers calibrations, recent poses and frames awaiting their pose."""
 
     def __init__(self, hand: HandModel, *, annotation_hold_ns: int = 500_000_000,
-                 match_tolerance_ns: int = 1_000_000, history: int = 256):
+                 match_tolerance_ns: int = 1_000_000, history: int = 256, clock: CaptureClock | None = None):
         self.hand = hand
+        self.clock = clock or CaptureClock()
+        self._static_ns: dict[str, int] = {}  # cam_id -> log time of its latest calibration output
+        self._untimed: deque[tuple[str, int, dict[str, Any], str]] = deque(maxlen=history)
         self.annotation_hold_ns = int(annotation_hold_ns)
         self.match_tolerance_ns = int(match_tolerance_ns)
         self.infos: dict[str, CameraInfoMsg] = {}
@@ -215,24 +295,45 @@ class FoxgloveView:
 
     # -- entry points -------------------------------------------------------------------------
     def on_message(self, msg: Message, t_recv_ns: int) -> list[Output]:
+        if isinstance(msg, (FrameMsg, FeaturesMsg, ReferencePoseMsg)) or \
+                (isinstance(msg, PoseMsg) and not self.clock.known):
+            self.clock.observe(msg.t_capture_ns, t_recv_ns)
+        t_capture = getattr(msg, "t_capture_ns", None)
+        out = self._catch_up(t_capture if t_capture is not None else self.clock.map(t_recv_ns))
         if isinstance(msg, FrameMsg):
-            return [self._image(msg)]
-        if isinstance(msg, FeaturesMsg):
+            out.append(self._image(msg))
+        elif isinstance(msg, FeaturesMsg):
             self._pending[(msg.cam_id, msg.seq, msg.t_capture_ns)] = (msg, t_recv_ns)
-            return [self._camera_diagnostics(msg)]
-        if isinstance(msg, CameraInfoMsg):
+            out.append(self._camera_diagnostics(msg))
+        elif isinstance(msg, CameraInfoMsg):
             self.infos[msg.cam_id] = msg
             self.cams[msg.cam_id] = msg.to_camera_model()
-            return self.static_outputs(t_recv_ns, only_cam=msg.cam_id)
-        if isinstance(msg, PoseMsg):
-            return self._on_pose(msg)
-        if isinstance(msg, ReferencePoseMsg):
-            return self._on_reference(msg)
-        if isinstance(msg, StatusMsg):
-            return [Output(FUSION_STATUS_TOPIC, t_recv_ns, {
+            t = self.clock.map(t_recv_ns)
+            if t is not None:  # else at the camera's first timed message (_catch_up)
+                out.extend(self.static_outputs(t, only_cam=msg.cam_id))
+        elif isinstance(msg, PoseMsg):
+            out.extend(self._on_pose(msg))
+        elif isinstance(msg, ReferencePoseMsg):
+            out.extend(self._on_reference(msg))
+        elif isinstance(msg, StatusMsg):
+            self._untimed.append((FUSION_STATUS_TOPIC, t_recv_ns, {
                 "t_publish_ns": msg.t_publish_ns, "service": msg.service, "counters": dict(msg.counters),
-                "cameras": dict(msg.cameras), "detail": dict(msg.detail)}, "handtrack.FusionStatus")]
-        return []
+                "cameras": dict(msg.cameras), "detail": dict(msg.detail)}, "handtrack.FusionStatus"))
+            out.extend(self._catch_up(self.clock.map(t_recv_ns)))
+        return out
+
+    def _catch_up(self, t_ns: int | None) -> list[Output]:
+        """Once the clock is known: calibrations not yet written (at `t_ns`, the current message's
+        capture time, so they are valid at it) and the untimed outputs that waited for the clock."""
+        if not self.clock.known or t_ns is None:
+            return []
+        out: list[Output] = []
+        for cid in [c for c in sorted(self.infos) if c not in self._static_ns]:
+            out.extend(self.static_outputs(int(t_ns), only_cam=cid))
+        while self._untimed:
+            topic, t_recv, doc, schema = self._untimed.popleft()
+            out.append(Output(topic, int(self.clock.map(t_recv)), doc, schema))
+        return out
 
     def poll(self, now_ns: int) -> list[Output]:
         """Annotations whose pose did not come within the hold time (drawn without it)."""
@@ -246,15 +347,23 @@ class FoxgloveView:
         return out
 
     def flush(self) -> list[Output]:
-        """Every pending annotation now (end of the recording)."""
+        """Every pending annotation now (end of the recording); untimed outputs that never saw
+        the capture clock at their receive time."""
         out = [self._annotations(feat) for feat, _ in self._pending.values()]
         self._pending.clear()
+        while self._untimed:
+            topic, t_recv, doc, schema = self._untimed.popleft()
+            t = self.clock.map(t_recv)
+            out.append(Output(topic, t_recv if t is None else t, doc, schema))
         return out
 
     def static_outputs(self, t_ns: int, only_cam: str | None = None) -> list[Output]:
         """Calibrations of every known camera (or of `only_cam`) and the world -> camera transforms."""
         out = [Output(cam_topic(cid, "calibration"), t_ns, calibration_message(info, t_ns))
                for cid, info in sorted(self.infos.items()) if only_cam in (None, cid)]
+        for cid in self.infos:
+            if only_cam in (None, cid):
+                self._static_ns[cid] = int(t_ns)
         transforms = [_transform(WORLD, cid, cam.cam2world, t_ns)
                       for cid, cam in sorted(self.cams.items()) if cam.cam2world is not None]
         if transforms:
@@ -501,4 +610,5 @@ class FoxgloveView:
             "root_rotation_error_rad": rot_err, "root_position_error_m": pos_err}, "handtrack.PoseErrors")
 
 
-__all__ = ["FoxgloveView", "HandState", "Output", "calibration_message", "cam_topic", "hand_state"]
+__all__ = ["CaptureClock", "FoxgloveView", "HandState", "Output", "SchemaInfo", "calibration_message",
+           "cam_topic", "encode", "hand_state", "schema_of"]
