@@ -49,8 +49,17 @@ def protobuf_class(schema_name: str, fds_bytes: bytes):
     """A message class for `schema_name` from a serialized FileDescriptorSet (own pool)."""
     fds = descriptor_pb2.FileDescriptorSet.FromString(fds_bytes)
     pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
+    pending = {fd.name: fd for fd in fds.file}
+
+    def add(name: str) -> None:  # dependencies first
+        fd = pending.pop(name, None)
+        if fd is not None:
+            for dep in fd.dependency:
+                add(dep)
+            pool.Add(fd)
+
+    while pending:
+        add(next(iter(pending)))
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
 
 
@@ -64,7 +73,8 @@ class FoxgloveClient:
     received: list[Received] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self._ws = connect(self.url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=5)
+        self._ws = connect(self.url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=5,
+                           legacy=True)
         self._lock = threading.Lock()
         self._subs: dict[int, str] = {}
         self._next_sub = 1
@@ -108,8 +118,8 @@ class FoxgloveClient:
                     enc = ch.get("schemaEncoding", "")
                     schema = ch["schema"]
                     raw = base64.b64decode(schema) if enc == "protobuf" else schema.encode()
-                    self.channels[ch["topic"]] = Channel(ch["id"], ch["topic"], ch["encoding"], ch["schemaName"],
-                                                         enc, raw)
+                    self.channels[ch["topic"]] = Channel(ch["id"], ch["topic"], ch["encoding"],
+                                                         ch["schemaName"], enc, raw)
             elif msg.get("op") == "unadvertise":
                 ids = set(msg["channelIds"])
                 self.channels = {t: c for t, c in self.channels.items() if c.id not in ids}

@@ -161,8 +161,10 @@ def build_replay_parser() -> argparse.ArgumentParser:
                     "Zenoh keys, in recorded order, with the recorded timing divided by --rate, so a fusion "
                     "service can re-process it. Fusion's own outputs (fusion/pose, fusion/status) are not "
                     "replayed unless --include-fusion. Prints progress on stderr."),
-        epilog="--rig-name NAME republishes under handtrack/NAME/... instead of the recorded rig "
-               "(default: the recorded keys).\n\n" + _EPILOG.split("\n\n", 1)[1])
+        epilog="--rig-name NAME republishes under handtrack/NAME/... instead of the recorded rig. "
+               "Default: the recorded keys' rig; if nothing subscribes to it but a subscriber of rig "
+               "'default' exists (a fusion-service started without --rig-name), that rig, said in one "
+               "line.\n\n" + _EPILOG.split("\n\n", 1)[1])
     p.add_argument("file", type=Path, metavar="FILE",
                    help="a finished MCAP recording (see `recorder recover`)")
     p.add_argument("--rate", type=_non_negative_float, default=1.0, metavar="R",

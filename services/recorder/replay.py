@@ -7,6 +7,11 @@ spacing divided by `rate` (0: as fast as possible). Fusion's own outputs
 listening on the same rig re-processes the recording instead of seeing the old poses.
 Publishers keep each stream's priority; congestion control is BLOCK by default (a replay
 is not a live camera: better to slow down than to lose samples), DROP on request.
+
+The rig: the recorded keys' rig unless `as_rig` is given. When nothing subscribes to the
+recorded rig but something subscribes to the default rig (a `fusion-service` started
+without --rig-name), the replay goes there and says so in one line; when neither has a
+subscriber, one line names the rig and the flag to pass.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from tqdm import tqdm
 
 from common import keys
 from common.keys import KeyKind
-from common.transport import QOS_BY_KIND, QoS, declare_publisher
+from common.transport import DEFAULT_RIG_NAME, QOS_BY_KIND, QoS, declare_publisher
 from services.recorder.mcapio import MSGPACK, RecordingFileError, open_summary
 
 log = logging.getLogger("recorder")
@@ -80,6 +85,32 @@ def select_topics(channels: list[tuple[str, str]], opts: ReplayOptions) -> tuple
     return chosen, skipped
 
 
+def recorded_rig(topics: list[str]) -> str:
+    """The rig of the recorded keys (handtrack/<rig>/...); the most common one if they differ."""
+    rigs = [t.split("/")[1] for t in topics]
+    return max(sorted(set(rigs)), key=rigs.count)
+
+
+def _declare(session: zenoh.Session, topics: list[str], rig: str | None, cc) -> dict:
+    pubs = {}
+    for topic in topics:
+        live = QOS_BY_KIND[keys.parse_key(topic).kind]
+        pubs[topic] = declare_publisher(session, _remap(topic, rig), QoS(cc, live.priority, live.express))
+    return pubs
+
+
+def _wait_matching(candidates: list[dict], wait_s: float, stop: threading.Event) -> int | None:
+    """Index of the first publisher set with a matching subscriber, waiting up to `wait_s`."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        for i, pubs in enumerate(candidates):
+            if any(p.matching for p in pubs.values()):
+                return i
+        if time.monotonic() >= deadline or stop.is_set():
+            return None
+        time.sleep(0.01)
+
+
 def _announce_cameras(reader, pubs: dict, topics: list[str]) -> int:
     """Publish the first recorded info message of every replayed camera, before the timed
     replay; returns how many."""
@@ -112,19 +143,26 @@ def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
         counts = summary.statistics.channel_message_counts if summary.statistics else {}
         per_pass = sum(counts.get(cid, 0) for cid, ch in summary.channels.items() if ch.topic in topics)
         cc = zenoh.CongestionControl.BLOCK if opts.congestion == "block" else zenoh.CongestionControl.DROP
-        pubs = {}
-        for topic in topics:
-            kind = keys.parse_key(topic).kind
-            live = QOS_BY_KIND[kind]
-            pubs[topic] = declare_publisher(session, _remap(topic, opts.as_rig),
-                                            QoS(cc, live.priority, live.express))
+        rig = recorded_rig(topics)
+        pubs = _declare(session, topics, opts.as_rig, cc)
+        fallback = {} if opts.as_rig is not None or rig == DEFAULT_RIG_NAME else \
+            _declare(session, topics, DEFAULT_RIG_NAME, cc)
         try:
-            deadline = time.monotonic() + opts.wait_s
-            while not any(p.matching for p in pubs.values()) and time.monotonic() < deadline \
-                    and not stop.is_set():
-                time.sleep(0.01)
-            if not any(p.matching for p in pubs.values()):
-                log.warning("no subscriber matches the replayed keys yet; publishing anyway")
+            found = _wait_matching([pubs, fallback] if fallback else [pubs], opts.wait_s, stop)
+            target = opts.as_rig or rig
+            if found == 1:
+                log.warning("replay: nothing subscribes to rig %r (the recording's rig) but rig %r has a "
+                            "subscriber: publishing under handtrack/%s/... (--rig-name %s keeps the "
+                            "recorded rig)", rig, DEFAULT_RIG_NAME, DEFAULT_RIG_NAME, rig)
+                pubs, fallback = fallback, pubs
+            elif found is None:
+                other = f" nor of rig {DEFAULT_RIG_NAME!r}" if fallback else ""
+                log.warning("replay: no subscriber of rig %r%s after %.1f s: start fusion-service --rig-name "
+                            "%s, or pass --rig-name RIG to replay into rig RIG; publishing anyway",
+                            target, other, opts.wait_s, target)
+            for p in fallback.values():
+                p.close()
+            fallback = {}
             sent = _announce_cameras(reader, pubs, topics)
             if sent:  # a replay carries no liveliness: a fresh fusion learns every camera first
                 time.sleep(PREAMBLE_S)
@@ -153,10 +191,10 @@ def replay(path: str | Path, session: zenoh.Session, opts: ReplayOptions,
             time.sleep(LINGER_S)
             return sent
         finally:
-            for p in pubs.values():
+            for p in (*pubs.values(), *fallback.values()):
                 p.close()
     finally:
         f.close()
 
 
-__all__ = ["ReplayOptions", "replay", "select_topics"]
+__all__ = ["ReplayOptions", "recorded_rig", "replay", "select_topics"]

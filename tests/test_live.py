@@ -1,0 +1,235 @@
+"""handtrack-live in a running session, and the replay of that session's recording.
+
+A demo-like session on loopback Zenoh (two rendered sim cameras at 10 fps, fusion-service
+type2, the recorder and handtrack-live, all separate processes, rig `demo`) is watched by
+Foxglove WebSocket clients (the `websockets` package): every channel of the shipped layout
+arrives, decoded with the advertised schemas, and equals what the recorder wrote for the
+same capture times; a deliberately slow viewer does not slow the pose stream. The
+recording is then replayed into a fresh fusion and recorder started without --rig-name:
+the replay finds them (rig `default`), and the new recording lies on one timeline.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from foxglove_ws import FoxgloveClient
+from google.protobuf.json_format import MessageToDict
+from mcap.reader import make_reader
+from mcap_checks import decode_protobuf, read_messages
+
+from common.messages import decode
+from common.transport import find_free_tcp_port, loopback_config, open_session
+from services.lifecycle import stop_processes
+from services.recorder.mcapio import MSGPACK, read_all_messages
+
+RIG = "demo"
+ROOT = Path(__file__).resolve().parents[1]
+FPS = 10  # rendered frames: both agents, fusion, recorder and live fit on 2 loaded cores
+PHASE_S = 2.5  # each measuring window (without, then with a slow viewer)
+SLOW_DELAY_S = 0.05  # the slow viewer reads one message per 50 ms (~20 msg/s of ~150 offered)
+LAYOUT = ROOT / "deploy" / "foxglove" / "handtrack-layout.json"
+
+
+def _spawn(module: str, port: int, *args: str, rig: str | None = RIG) -> subprocess.Popen:
+    rig_args = ["--rig-name", rig] if rig else []
+    return subprocess.Popen([sys.executable, "-m", module, *args, "--no-multicast-scouting", *rig_args,
+                             "--log-level", "WARNING", "--connect", f"tcp/127.0.0.1:{port}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _connect(url: str, timeout_s: float = 15.0, **kw) -> FoxgloveClient:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return FoxgloveClient(url, **kw)
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def layout_topics() -> set[str]:
+    """Every topic the shipped layout shows (images, annotations, calibration, 3D, plots, raw)."""
+    panels = json.loads(LAYOUT.read_text())["configById"]
+    topics = set()
+    for key, cfg in panels.items():
+        if key.startswith("Image!"):
+            mode = cfg["imageMode"]
+            topics |= {mode["imageTopic"], mode["calibrationTopic"], *mode["annotations"]}
+        elif key.startswith("3D!"):
+            topics |= set(cfg["topics"])
+        elif key.startswith("Plot!"):
+            topics |= {p["value"].split(".")[0] for p in cfg["paths"]}
+        elif key.startswith("RawMessages!"):
+            topics.add(cfg["topicPath"])
+    return topics
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("live")
+    out = tmp / "session.mcap"
+    port, ws_port = find_free_tcp_port(), find_free_tcp_port()
+    poses: list[int] = []  # receive times (ns) of fusion/pose
+    with open_session(loopback_config(listen_port=port)) as zs:
+        zs.declare_subscriber(f"handtrack/{RIG}/fusion/pose", lambda s: poses.append(time.time_ns()))
+        procs = [_spawn("services.fusion.service", port, "--mode", "type2"),
+                 _spawn("services.recorder", port, "--out", str(out)),
+                 _spawn("services.live", port, "--port", str(ws_port))]
+        fast = _connect(f"ws://127.0.0.1:{ws_port}")
+        time.sleep(0.5)
+        cams = [_spawn("services.camera_agent.agent", port, "--id", c, "--source", "sim", "--fps", str(FPS),
+                       "--duration-s", str(2 * PHASE_S + 3.0)) for c in ("cam0", "cam1")]
+        try:
+            wanted = layout_topics() - {"/recorder/stats"}
+            assert fast.wait_topics(wanted, timeout_s=20), sorted(fast.channels)
+            fast.subscribe(sorted(fast.channels))
+            time.sleep(1.0)  # tracking has started
+            t1 = time.time_ns()
+            time.sleep(PHASE_S)
+            slow = _connect(f"ws://127.0.0.1:{ws_port}", delay_s=SLOW_DELAY_S, keep_data=False)
+            assert slow.wait_topics(["/cam0/image", "/cam1/image", "/hand/skeleton"])
+            slow.subscribe(sorted(slow.channels))
+            time.sleep(0.5)
+            t2 = time.time_ns()
+            time.sleep(PHASE_S)
+            t3 = time.time_ns()
+            for c in cams:
+                c.wait(timeout=30)
+            time.sleep(1.0)
+        finally:
+            stop_processes([*procs, *cams])
+            fast.close()
+    for p in procs:
+        assert p.returncode == 0, p.stderr.read()[-2000:]
+    slow.close()
+    pose_t = np.array(poses)
+    return {"path": out, "fast": fast, "slow": slow, "windows": ((t1, t1 + int(PHASE_S * 1e9)), (t2, t3)),
+            "poses": pose_t}
+
+
+def test_the_live_client_gets_every_layout_channel_with_the_recordings_schemas_and_messages(session):
+    fast: FoxgloveClient = session["fast"]
+    assert fast.subprotocol == "foxglove.sdk.v1"  # foxglove.websocket.v1 under the SDK's name
+    got = Counter(r.topic for r in fast.received)
+    missing = {t for t in layout_topics() - {"/recorder/stats"} if got[t] == 0}
+    assert not missing, (missing, got)
+    with open(session["path"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    file_schemas = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+    for topic, ch in fast.channels.items():  # the same encoding and schema as the file
+        if topic == "/live/stats":
+            continue
+        fs = file_schemas[topic]
+        assert (ch.schema_name, ch.schema_encoding, ch.schema) == (fs.name, fs.encoding, fs.data), topic
+    messages = read_messages(session["path"])
+    recorded = decode_protobuf(messages)
+    recorded_json = {(ch.topic, m.log_time): json.loads(m.data) for _s, ch, m in messages
+                     if ch.message_encoding == "json"}
+    compared = Counter()
+    for topic in ("/cam0/image", "/cam1/image", "/hand/skeleton"):
+        by_time: dict[int, list] = {}
+        for t, msg in recorded[topic]:
+            by_time.setdefault(t, []).append(MessageToDict(msg))
+        for r in fast.messages(topic):  # decoded with the advertised schema, equal to the file's
+            assert MessageToDict(fast.decode(r)) in by_time[r.log_time_ns], (topic, r.log_time_ns)
+            compared[topic] += 1
+    for r in fast.messages("/hand/joints"):
+        assert fast.decode(r) == recorded_json[("/hand/joints", r.log_time_ns)]
+        compared["/hand/joints"] += 1
+    least = 2 * PHASE_S * FPS * 0.8  # messages over both windows, allowing for a loaded machine
+    assert all(compared[t] >= least for t in ("/cam0/image", "/hand/skeleton", "/hand/joints")), compared
+    image = fast.decode(fast.messages("/cam0/image")[-1])
+    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+
+
+def test_pose_to_viewer_latency_on_loopback(session):
+    fast: FoxgloveClient = session["fast"]
+    lat_ms = []
+    for r in fast.messages("/fusion/diagnostics"):
+        d = fast.decode(r)
+        t_pose_ns = d["t_capture_ns"] + d["latency_ms"] * 1e6  # fusion's t_publish_ns
+        lat_ms.append((r.t_rx_ns - t_pose_ns) / 1e6)
+    assert len(lat_ms) >= 2 * PHASE_S * FPS
+    # The bar (p99 <= 50 ms) is measured by bench/bench_live.py; here the whole suite shares
+    # two cores, so only a gross stall (a queue backing up) fails.
+    assert np.percentile(lat_ms, 99) <= 150.0, np.percentile(lat_ms, [50, 99])
+
+
+def test_a_slow_viewer_does_not_slow_the_pose_stream(session):
+    poses = session["poses"]
+    (a0, a1), (b0, b1) = session["windows"]
+    rate_alone = np.count_nonzero((poses >= a0) & (poses < a1)) / ((a1 - a0) / 1e9)
+    rate_slow = np.count_nonzero((poses >= b0) & (poses < b1)) / ((b1 - b0) / 1e9)
+    assert rate_alone >= 0.8 * FPS, rate_alone
+    assert abs(rate_slow - rate_alone) <= 0.1 * rate_alone, (rate_alone, rate_slow)
+    # the slow viewer really was slow: it got far fewer messages than the fast one did meanwhile
+    fast, slow = session["fast"], session["slow"]
+    fast_meanwhile = sum(1 for r in fast.received if b0 <= r.t_rx_ns < b1)
+    slow_meanwhile = sum(1 for r in slow.received if b0 <= r.t_rx_ns < b1)
+    assert slow_meanwhile <= 1.2 * PHASE_S / SLOW_DELAY_S < 0.5 * fast_meanwhile, \
+        (slow_meanwhile, fast_meanwhile)
+    # and the live server never dropped a sample on its own conversion queue
+    stats = [fast.decode(r) for r in fast.messages("/live/stats")]
+    assert stats and stats[-1]["dropped"] == 0 and stats[-1]["viewers"] >= 1, stats[-1:]
+
+
+def test_replay_into_a_default_fusion_finds_it_and_the_new_recording_has_one_timeline(session, tmp_path):
+    src = session["path"]
+    images = [m.log_time for _s, ch, m in read_messages(src) if ch.topic.endswith("/image")]
+    span0, span1 = min(images), max(images)
+    out = tmp_path / "replayed.mcap"
+    port = find_free_tcp_port()
+    poses: list[int] = []
+    lock = threading.Lock()
+
+    def on_pose(sample):
+        with lock:
+            poses.append(decode(sample.payload.to_bytes()).t_capture_ns)
+
+    with open_session(loopback_config(listen_port=port)) as zs:
+        zs.declare_subscriber("handtrack/default/fusion/pose", on_pose)
+        procs = [_spawn("services.fusion.service", port, "--mode", "type2", rig=None),
+                 _spawn("services.recorder", port, "--out", str(out), rig=None)]
+        time.sleep(2.0)
+        replay = subprocess.run([sys.executable, "-m", "services.recorder", "replay", str(src), "--rate", "4",
+                                 "--no-progress", "--connect", f"tcp/127.0.0.1:{port}",
+                                 "--no-multicast-scouting"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        time.sleep(0.5)
+        stop_processes(procs)
+    assert replay.returncode == 0, replay.stderr[-2000:]
+    # one line says where the replay went and why
+    notice = [line for line in replay.stderr.splitlines()
+              if "rig 'demo'" in line and "--rig-name demo" in line]
+    assert len(notice) == 1 and "handtrack/default/" in notice[0], replay.stderr[-2000:]
+    recorded = {decode(m.data).t_capture_ns for _s, ch, m in read_all_messages(src)
+                if ch.message_encoding == MSGPACK and ch.topic.endswith("/fusion/pose")}
+    assert len(set(poses) & recorded) >= 0.9 * len(recorded), (len(poses), len(recorded))
+    # one timeline: every channel starts and ends within the original session's span (the
+    # last records, written while the recorder stops, may lie up to 2.5 s after the last image)
+    first, last = {}, {}
+    for _s, ch, m in read_messages(out):
+        first.setdefault(ch.topic, m.log_time)
+        last[ch.topic] = m.log_time
+    assert {"/cam0/calibration", "/tf", "/fusion/status", "/recorder/stats",
+            "handtrack/default/cam/cam0/info"} <= set(first)
+    for topic in first:
+        assert span0 <= first[topic] <= span0 + 2.0e9, (topic, (first[topic] - span0) / 1e9)
+        assert span0 <= last[topic] <= span1 + 2.5e9, (topic, (last[topic] - span1) / 1e9)
+    # the camera calibration and the camera frames on /tf are valid at each camera's first image
+    msgs = decode_protobuf(read_messages(out))
+    for cam in ("cam0", "cam1"):
+        t_image = msgs[f"/{cam}/image"][0][0]
+        assert msgs[f"/{cam}/calibration"][0][0] <= t_image
+        tf_cam = [t for t, m in msgs["/tf"] if any(tr.child_frame_id == cam for tr in m.transforms)]
+        assert tf_cam and tf_cam[0] <= t_image
