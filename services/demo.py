@@ -1,7 +1,8 @@
 """`handtrack-demo` (what `make demo` runs): the whole system on the simulated glove.
 
 Starts, as separate processes talking over real Zenoh on this machine: two sim camera agents
-(rendered images, two viewpoints), `fusion-service --mode type2` and the recorder. This
+(rendered images, two viewpoints), `fusion-service --mode type2`, the recorder and
+`handtrack-live` (Foxglove: Open connection -> ws://localhost:8765; --live-port 0: none). This
 process holds a Zenoh router session they all connect to, watches the streams for about
 20 s with a progress display, stops everything cleanly, and prints (and writes to
 demo-summary.json) frames per camera, poses, tracked share, errors against the reference,
@@ -112,7 +113,7 @@ def _spawn(args: list[str], log_dir: Path, name: str) -> subprocess.Popen:
 
 
 def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_dir: Path,
-             seed: int) -> int:
+             seed: int, live_port: int = 0) -> int:
     from tqdm import tqdm
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -127,6 +128,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                                "recorder"),
             "fusion": _spawn(["services.fusion.service", "--mode", "type2", *zargs], log_dir, "fusion"),
         }
+        if live_port:
+            procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
+            print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
+                  file=sys.stderr)
         time.sleep(1.0)  # let fusion and the recorder subscribe before the cameras start
         for cam in ("cam0", "cam1"):
             procs[cam] = _spawn(["services.camera_agent.agent", "--id", cam, "--source", "sim",
@@ -141,6 +146,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                     bar.set_postfix_str(f"poses {s['poses']}, tracked {s['tracked_share']:.2f}, "
                                         f"frames {sum(s['frames_per_camera'].values())}")
                     bar.update(1)
+                    if "live" in procs and procs["live"].poll() is not None:  # e.g. its port is taken
+                        code = procs.pop("live").returncode
+                        bar.write(f"demo: the live server stopped (exit code {code}, see "
+                                  f"{log_dir}/live.log); the demo goes on", file=sys.stderr)
                     dead = [n for n, p in procs.items() if p.poll() is not None]
                     if dead:
                         failed = dead
@@ -148,8 +157,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         except KeyboardInterrupt:
             print("interrupted: stopping", file=sys.stderr)
         finally:
-            for name in ("cam0", "cam1", "fusion", "recorder"):
-                p = procs[name]
+            for name in ("cam0", "cam1", "fusion", "recorder", "live"):
+                p = procs.get(name)
+                if p is None:
+                    continue
                 if p.poll() is None:
                     p.send_signal(signal.SIGTERM)
             codes = {}
@@ -213,8 +224,14 @@ def main(argv: list[str] | None = None) -> int:
                    "cameras, fusion and the recorder share this machine's cores)")
     p.add_argument("--seed", type=int, default=7, help="glove motion seed (7)")
     p.add_argument("--log-dir", type=Path, default=Path("demo-logs"), help="per-process logs (demo-logs/)")
+    p.add_argument("--live-port", type=int, default=8765, metavar="PORT",
+                   help="also serve the session live to Foxglove on ws://localhost:PORT (8765; 0: no live "
+                        "server)")
     args = p.parse_args(argv)
-    return run_demo(args.duration_s, args.out, args.summary, args.fps, args.log_dir, args.seed)
+    if not 0 <= args.live_port <= 65535:
+        p.error(f"--live-port: expected 0..65535, got {args.live_port}")
+    return run_demo(args.duration_s, args.out, args.summary, args.fps, args.log_dir, args.seed,
+                    live_port=args.live_port)
 
 
 if __name__ == "__main__":

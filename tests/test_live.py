@@ -137,6 +137,15 @@ def test_the_live_client_gets_every_layout_channel_with_the_recordings_schemas_a
             continue
         fs = file_schemas[topic]
         assert (ch.schema_name, ch.schema_encoding, ch.schema) == (fs.name, fs.encoding, fs.data), topic
+    panels = json.loads(LAYOUT.read_text())["configById"]
+    for path in [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]]:
+        topic, *fields = path.split(".")  # every plotted field is in the advertised JSON schema
+        node = json.loads(fast.channels[topic].schema) if topic in fast.channels else None
+        if topic == "/recorder/stats":  # the recorder's own counters: only in the file
+            node = json.loads(file_schemas[topic].data)
+        for name in fields:
+            node = node["properties"][name]
+        assert "number" in node["type"] or node["type"] == "integer", path
     messages = read_messages(session["path"])
     recorded = decode_protobuf(messages)
     recorded_json = {(ch.topic, m.log_time): json.loads(m.data) for _s, ch, m in messages

@@ -522,6 +522,8 @@ def test_the_foxglove_layout_shows_topics_and_fields_the_recorder_writes(recordi
     assert any(".joints_rad." in p for p in plotted) and any(p.startswith("/hand/errors.") for p in plotted)
     for path in plotted:  # every plotted field exists in its topic's JSON schema
         topic, *fields = path.split(".")
+        if topic.startswith("/live/"):  # handtrack-live's own counters: tests/test_live.py
+            continue
         node = json.loads(written[topic].data)
         for name in fields:
             node = node["properties"][name]

@@ -17,7 +17,6 @@ when it falls behind. Any number of viewers connect and disconnect at will. Coun
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import queue
 import sys
@@ -216,7 +215,9 @@ class LiveServer:
                         self._publish(self.view.static_outputs(t))
                     next_static = now + cfg.static_period_s
                 if now >= next_stats:
-                    self._stats_channel.log(self.stats(), log_time=time.time_ns())
+                    t_now = time.time_ns()
+                    t_log = self.view.clock.map(t_now)  # on the capture clock, like every view message
+                    self._stats_channel.log(self.stats(), log_time=t_now if t_log is None else t_log)
                     next_stats = now + cfg.stats_period_s
             except Exception as exc:  # a view bug must not stop the server
                 self.view_errors += 1
@@ -327,7 +328,6 @@ def main(argv: list[str] | None = None) -> int:
             server.start(session)
             log.info("serving %s on ws://%s:%d (Foxglove: Open connection -> Foxglove WebSocket)",
                      server.key_expr, args.host if args.host != "0.0.0.0" else "localhost", server.port)
-            print(json.dumps({"port": server.port}), flush=True)
             while not stop.wait(0.2):
                 pass
             stats = server.stop()

@@ -30,6 +30,14 @@ replayed session, received minutes after it was captured, lies on one timeline.
 
 `encode` and `schema_of` give an output's bytes and schema, the same for every sink (the
 MCAP writer and the live Foxglove server).
+
+Not foxglove-sdk's own message classes and MCAP writer, by measurement (bench/bench_live.py):
+the SDK encodes a skeleton about 4x faster and writes MCAP about 1.6x faster, but its
+foxglove.* descriptors are a newer revision (not the same schema bytes as
+foxglove-schemas-protobuf's), so switching changes every view channel of the recording
+format, and its messages are write-only (no fields to read back), which the tests and the
+offline processor rely on. The view costs the live server about 11 % of a core with no
+viewer; the SDK carries the WebSocket side.
 """
 
 from __future__ import annotations
