@@ -1,7 +1,7 @@
 """`recorder replay`: publish a recording's raw handtrack streams back into Zenoh.
 
 Only the raw channels (message encoding `msgpack`, topic = the Zenoh key) are replayed,
-byte for byte, in log-time order (the recorder's receive time), with their recorded
+byte for byte, in log-time order (the capture clock, see recorder.py), with their recorded
 spacing divided by `rate` (0: as fast as possible). Fusion's own outputs
 (`fusion/pose`, `fusion/status`) are left out unless asked for, so a fusion service
 listening on the same rig re-processes the recording instead of seeing the old poses.
