@@ -263,3 +263,24 @@ def test_replay_into_a_default_fusion_finds_it_and_the_new_recording_has_one_tim
         assert msgs[f"/{cam}/calibration"][0][0] <= t_image
         tf_cam = [t for t, m in msgs["/tf"] if any(tr.child_frame_id == cam for tr in m.transforms)]
         assert tf_cam and tf_cam[0] <= t_image
+
+
+def test_handtrack_live_cli_usage_errors_and_the_non_loopback_warning():
+    from services.live.server import main
+
+    assert main(["--port", "70000"]) == 2
+    assert main(["--backlog", "0"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["--rig-name", "bad/rig"])
+    assert exc.value.code == 2
+    proc = subprocess.Popen([sys.executable, "-m", "services.live", "--host", "0.0.0.0", "--port", "0",
+                             "--no-multicast-scouting", "--listen", f"tcp/127.0.0.1:{find_free_tcp_port()}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not any("serving" in s for s in lines):
+        lines.append(proc.stderr.readline())
+    stop_processes([proc])
+    text = "".join(lines)
+    assert "binding 0.0.0.0" in text and "without authentication" in text, text
+    assert proc.returncode == 0
