@@ -79,9 +79,10 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live")
     out = tmp / "session.mcap"
     port, ws_port = find_free_tcp_port(), find_free_tcp_port()
-    poses: list[int] = []  # receive times (ns) of fusion/pose
+    poses: list[int] = []  # t_capture_ns of fusion/pose
     with open_session(loopback_config(listen_port=port)) as zs:
-        zs.declare_subscriber(f"handtrack/{RIG}/fusion/pose", lambda s: poses.append(time.time_ns()))
+        zs.declare_subscriber(f"handtrack/{RIG}/fusion/pose",
+                              lambda s: poses.append(decode(s.payload.to_bytes()).t_capture_ns))
         procs = [_spawn("services.fusion.service", port, "--mode", "type2"),
                  _spawn("services.recorder", port, "--out", str(out)),
                  _spawn("services.live", port, "--port", str(ws_port))]
@@ -195,7 +196,8 @@ def test_a_slow_viewer_does_not_slow_the_pose_stream(session):
     def rate(t0, t1):
         return np.count_nonzero((poses >= t0) & (poses < t1)) / ((t1 - t0) / 1e9)
 
-    # without the slow viewer before and after (the machine's load drifts), and with it
+    # Poses by capture time (a burst of late poses after a stall of the machine does not count
+    # twice); without the slow viewer before and after (the machine's load drifts), and with it
     rate_alone, rate_slow = (rate(a0, a1) + rate(c0, c1)) / 2, rate(b0, b1)
     assert rate_alone >= 0.7 * FPS, rate_alone
     # within 10 %, plus one pose of counting granularity per window

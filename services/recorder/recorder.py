@@ -8,13 +8,15 @@ the bytes received, message encoding `msgpack`) and as its Foxglove view; anythi
 (garbage, a wrong type for its key, a camera message on another camera's key) is NOT
 written and is counted as `invalid` by key and reason.
 
-One timeline, the capture clock: a message with a t_capture_ns (frame, features, reference
-and fused pose) is logged at it, raw and view alike; everything else (camera info, fusion
-status, the recorder's own stats and liveliness records, the periodic calibration and
-camera /tf) at its receive time mapped onto the capture clock (view.CaptureClock), and
-what arrives before the first timed message waits for it. MCAP publish time is the
-message's t_publish_ns. `recorder replay` reproduces this log-time spacing, and a replayed
-session recorded again lies on its original capture times. Counters (received, recorded,
+One timeline, the capture clock: the Foxglove view of a message with a t_capture_ns (frame,
+features, reference and fused pose) is logged at it; everything else (every raw message,
+the view of camera info and fusion status, the recorder's own stats and liveliness
+records, the periodic calibration and camera /tf) at its receive time mapped onto the
+capture clock (view.CaptureClock: receive time minus the least recent delay), and what
+arrives before the first timed message waits for it. So raw messages keep their receive
+spacing (a frame delivered late stays late), which `recorder replay` reproduces, and a
+replayed session recorded again lies on its original capture times. MCAP publish time is
+the message's t_publish_ns. Counters (received, recorded,
 dropped, invalid, seq gaps seen in each stream) go to `/recorder/stats` about once a
 second and into a `handtrack.recorder` metadata record when the file is finished, so
 `recorder info` shows them even after a crash.
@@ -36,7 +38,7 @@ import zenoh
 from common import keys
 from common.hand_model import HandModel, load_hand_model
 from common.keys import KeyKind
-from common.messages import MessageError, Reason, decode
+from common.messages import FeaturesMsg, FrameMsg, MessageError, Reason, ReferencePoseMsg, decode
 from common.transport import MSG_TYPE_BY_KIND, DropCounter, subscribe_alive
 from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, McapSink, stats_to_metadata
 from services.recorder.view import CaptureClock, FoxgloveView, Output
@@ -290,14 +292,13 @@ class Recorder:
             return
         seq = getattr(msg, "seq", None)
         t_capture = getattr(msg, "t_capture_ns", None)
-        if t_capture is not None and (self.view is None or not self.clock.known):
-            self.clock.observe(t_capture, t_recv)  # (else the view observes the camera-side messages)
+        if t_capture is not None and not self.clock.known:
+            self.clock.observe(t_capture, t_recv)
         raw = (self.sink.raw_channel(key, msg.TYPE.value), payload, getattr(msg, "t_publish_ns", t_recv),
                0 if seq is None else seq)
-        if t_capture is not None:
-            self._write_raw(raw, t_capture)
-        else:
-            self._write_untimed("raw", raw, t_recv)
+        self._write_untimed("raw", raw, t_recv)  # (mapped before this message moves the clock)
+        if self.view is None and isinstance(msg, (FrameMsg, FeaturesMsg, ReferencePoseMsg)):
+            self.clock.observe(msg.t_capture_ns, t_recv)  # (else the view observes them)
         self.recorded += 1
         if seq is not None:
             last = self._last_seq.get(key)

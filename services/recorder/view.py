@@ -24,8 +24,9 @@ with that frame's t_capture_ns, so image and annotations line up in Foxglove.
 One timeline: every output is stamped on the capture clock (the cameras' t_capture_ns).
 Messages without a capture time (camera info, fusion status, the periodic calibration and
 camera /tf) are stamped with their receive time mapped onto that clock by `CaptureClock`
-(receive time + the latest capture-minus-receive offset of a camera message), never before
-the first capture time; those that arrive before any timed message wait for it. So a
+(receive time + the capture-minus-receive offset of the least delayed recent camera
+message), never before the first capture time; those that arrive before any timed message
+wait for it. So a
 replayed session, received minutes after it was captured, lies on one timeline.
 
 `encode` and `schema_of` give an output's bytes and schema, the same for every sink (the
@@ -172,27 +173,39 @@ class CaptureClock:
     """Maps receive times (any local clock) onto the capture clock of the session.
 
     `observe` a camera-side message's (t_capture_ns, t_recv_ns); `map(t_recv_ns)` is then
-    t_recv_ns + the latest capture-minus-receive offset, never before the first capture
-    time seen, or None while no timed message has been seen.
+    t_recv_ns + the largest capture-minus-receive offset seen in the last `window_ns` (the
+    least delayed message: a frame delivered late keeps its lateness), never before the
+    first capture time seen; None while no timed message has been seen.
     """
 
-    def __init__(self) -> None:
-        self.offset_ns: int | None = None
+    def __init__(self, window_ns: int = 2_000_000_000):  # > a frame period, < a typical replay delay
+        self.window_ns = int(window_ns)
         self.first_capture_ns: int | None = None
+        self._recent: deque[tuple[int, int]] = deque()  # (t_recv_ns, offset_ns), offsets decreasing
 
     @property
     def known(self) -> bool:
-        return self.offset_ns is not None
+        return bool(self._recent)
+
+    @property
+    def offset_ns(self) -> int | None:
+        return self._recent[0][1] if self._recent else None
 
     def observe(self, t_capture_ns: int, t_recv_ns: int) -> None:
         if self.first_capture_ns is None:
             self.first_capture_ns = int(t_capture_ns)
-        self.offset_ns = int(t_capture_ns) - int(t_recv_ns)
+        t_recv, offset = int(t_recv_ns), int(t_capture_ns) - int(t_recv_ns)
+        recent = self._recent
+        while recent and recent[-1][1] <= offset:  # a sliding-window maximum
+            recent.pop()
+        recent.append((t_recv, offset))
+        while len(recent) > 1 and recent[0][0] < t_recv - self.window_ns:
+            recent.popleft()
 
     def map(self, t_recv_ns: int) -> int | None:
-        if self.offset_ns is None or self.first_capture_ns is None:
+        if not self._recent or self.first_capture_ns is None:
             return None
-        return max(int(t_recv_ns) + self.offset_ns, self.first_capture_ns)
+        return max(int(t_recv_ns) + self._recent[0][1], self.first_capture_ns)
 
 
 @dataclass(frozen=True)
