@@ -286,3 +286,16 @@ def test_handtrack_live_cli_usage_errors_and_the_non_loopback_warning():
     text = "".join(lines)
     assert "binding 0.0.0.0" in text and "without authentication" in text, text
     assert proc.returncode == 0
+
+
+def test_the_capture_clock_uses_the_least_delayed_recent_message():
+    from services.recorder.view import CaptureClock
+
+    clock = CaptureClock(window_ns=2_000_000_000)
+    assert clock.map(5_000_000_000) is None  # nothing timed seen yet
+    clock.observe(t_capture_ns=1_000_000_000, t_recv_ns=101_005_000_000)  # replayed 100 s later, 5 ms late
+    clock.observe(t_capture_ns=1_000_000_000, t_recv_ns=101_300_000_000)  # a frame 300 ms late
+    assert clock.map(101_300_000_000) == 1_295_000_000  # the late one keeps its lateness
+    assert clock.map(0) == 1_000_000_000  # never before the first capture
+    clock.observe(t_capture_ns=4_000_000_000, t_recv_ns=104_050_000_000)  # 3 s later: only 50 ms late
+    assert clock.offset_ns == 4_000_000_000 - 104_050_000_000  # the 5 ms offset left the 2 s window
