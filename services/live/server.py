@@ -129,7 +129,8 @@ class LiveServer:
             server_listener=self._listener, message_backlog_size=config.backlog)
         self.view = FoxgloveView(hand or load_hand_model(),
                                  annotation_hold_ns=int(config.annotation_hold_s * 1e9),
-                                 match_tolerance_ns=int(config.match_tolerance_s * 1e9))
+                                 match_tolerance_ns=int(config.match_tolerance_s * 1e9),
+                                 defer_annotations=True)
         self._channels: dict[str, foxglove.Channel] = {}
         self._queue: queue.Queue = queue.Queue(maxsize=config.queue_size)
         self._lock = threading.Lock()

@@ -298,8 +298,13 @@ class FoxgloveView:
     """Stateful converter: remembers calibrations, recent poses and frames awaiting their pose."""
 
     def __init__(self, hand: HandModel, *, annotation_hold_ns: int = 500_000_000,
-                 match_tolerance_ns: int = 1_000_000, history: int = 256, clock: CaptureClock | None = None):
+                 match_tolerance_ns: int = 1_000_000, history: int = 256, clock: CaptureClock | None = None,
+                 defer_annotations: bool = False):
         self.hand = hand
+        # True: a pose's outputs come first and the annotations it completes at the next poll()
+        # (the live server: the pose reaches viewers before the model is projected into images)
+        self.defer_annotations = defer_annotations
+        self._ready_up_to_ns: int | None = None
         self.clock = clock or CaptureClock()
         self._static_ns: dict[str, int] = {}  # cam_id -> log time of its latest calibration output
         self._untimed: deque[tuple[str, int, dict[str, Any], str]] = deque(maxlen=history)
@@ -357,8 +362,12 @@ class FoxgloveView:
         return out
 
     def poll(self, now_ns: int) -> list[Output]:
-        """Annotations whose pose did not come within the hold time (drawn without it)."""
+        """Annotations whose pose came (with `defer_annotations`), and those whose pose did not
+        come within the hold time (drawn without it)."""
         out = []
+        if self._ready_up_to_ns is not None:
+            out.extend(self._release_annotations(self._ready_up_to_ns))
+            self._ready_up_to_ns = None
         while self._pending:
             key, (feat, t_recv) = next(iter(self._pending.items()))
             if now_ns - t_recv < self.annotation_hold_ns:
@@ -583,7 +592,10 @@ class FoxgloveView:
             out.append(self._errors(state, reference))
         else:
             self._unmatched_poses.append(state)
-        out.extend(self._release_annotations(t))
+        if self.defer_annotations:
+            self._ready_up_to_ns = max(t, self._ready_up_to_ns or t)
+        else:
+            out.extend(self._release_annotations(t))
         return out
 
     def _on_reference(self, msg: ReferencePoseMsg) -> list[Output]:
