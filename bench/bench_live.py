@@ -1,10 +1,11 @@
 """handtrack-live: CPU per viewer, pose-to-viewer latency, and the SDK's schemas vs view.py's.
 
 A session on loopback Zenoh (two sim cameras at 30 fps replaying pre-rendered frames, type2
-fusion, `handtrack-live` as its own process) is watched by 0, then 1, then 3 Foxglove
+fusion, `handtrack-live` as its own process) is watched by 0, 1, 3, 3, 1, then 0 Foxglove
 WebSocket clients in this process, each subscribed to every channel. The live process's CPU
-time (/proc/<pid>/stat, user + system) over each window gives its share of one core; the
-increment over 0 viewers, per viewer, is the cost of a viewer. Latency: a viewer's receive
+time (/proc/<pid>/stat, user + system) over each window gives its share of one core (mean of
+the two windows of each count); the increment over 0 viewers, per viewer, is the cost of a
+viewer. Latency: a viewer's receive
 time of /fusion/diagnostics minus fusion's t_publish_ns of that pose.
 
 The SDK comparison (item 2 of issue 16): building and encoding one skeleton SceneUpdate
@@ -31,7 +32,8 @@ from foxglove_ws import FoxgloveClient  # noqa: E402
 
 RIG = "benchlive"
 WARMUP_S = 6.0
-MEASURE_S = 8.0
+MEASURE_S = 6.0
+ORDER = (0, 1, 3, 3, 1, 0)  # viewers in each window
 SETTLE_S = 1.0  # after (dis)connecting viewers, before a window
 
 
@@ -173,24 +175,28 @@ def bench_live() -> dict:
     try:
         with open_session(loopback_config(connect_ports=[port])):
             time.sleep(WARMUP_S)
-            cpu = {}
+            cpu: dict[int, list[float]] = {0: [], 1: [], 3: []}
             lat: list[float] = []
             rate, nan = 0.0, float("nan")
-            for n in (0, 1, 3):
+            for n in ORDER:  # a palindrome: a linear drift of the machine's load cancels out
                 while len(clients) < n:
                     clients.append(_connect(url))
+                while len(clients) > n:
+                    clients.pop().close()
                 time.sleep(SETTLE_S)
                 t0 = time.time_ns()
-                cpu[n] = _window(live.pid)
+                cpu[n].append(_window(live.pid))
                 t1 = time.time_ns()
-                if n == 1:
+                if n == 1 and not lat:
                     lat = _latencies_ms(clients[0], t0, t1)
                     rate = sum(1 for r in clients[0].received if t0 <= r.t_rx_ns < t1) / ((t1 - t0) / 1e9)
+            cpu = {n: float(np.mean(v)) for n, v in cpu.items()}
             figures = {
                 "live_cpu_pct_0_viewers": round(cpu[0], 2),
                 "live_cpu_pct_1_viewer": round(cpu[1], 2),
                 "live_cpu_pct_3_viewers": round(cpu[3], 2),
-                "live_cpu_pct_per_viewer": round(max(cpu[1] - cpu[0], (cpu[3] - cpu[0]) / 3), 2),
+                "live_cpu_pct_first_viewer": round(cpu[1] - cpu[0], 2),  # includes the serialization
+                "live_cpu_pct_per_viewer_of_3": round((cpu[3] - cpu[0]) / 3, 2),
                 "live_pose_to_viewer_ms_p50": round(float(np.percentile(lat, 50)), 2) if lat else nan,
                 "live_pose_to_viewer_ms_p99": round(float(np.percentile(lat, 99)), 2) if lat else nan,
                 "live_viewer_msgs_per_s": round(rate, 1),

@@ -251,7 +251,7 @@ class LiveServer:
     def _publish(self, outputs: list[Output]) -> None:
         for out in outputs:
             ch = self._channel(out)  # advertised even without viewers, so a viewer can subscribe
-            if ch.has_sinks():
+            if ch.has_sinks():  # else no viewer subscribes: not even serialized
                 ch.log(encode(out), log_time=int(out.log_time_ns))
                 self.published += 1
 
