@@ -33,12 +33,12 @@ replayed session, received minutes after it was captured, lies on one timeline.
 MCAP writer and the live Foxglove server).
 
 Not foxglove-sdk's own message classes and MCAP writer, by measurement (bench/bench_live.py):
-the SDK encodes a skeleton about 4x faster and writes MCAP about 1.6x faster, but its
+the SDK encodes a skeleton 4-5x faster and writes MCAP about 2x faster, but its
 foxglove.* descriptors are a newer revision (not the same schema bytes as
 foxglove-schemas-protobuf's), so switching changes every view channel of the recording
 format, and its messages are write-only (no fields to read back), which the tests and the
-offline processor rely on. The view costs the live server about 11 % of a core with no
-viewer; the SDK carries the WebSocket side.
+offline processor rely on. Building the view costs the live server about 11 % of a core
+(two cameras at 30 fps, no viewer); the SDK carries the WebSocket side.
 """
 
 from __future__ import annotations
