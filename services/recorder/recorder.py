@@ -12,7 +12,8 @@ One timeline, the capture clock: the Foxglove view of a message with a t_capture
 features, reference and fused pose) is logged at it; everything else (every raw message,
 the view of camera info and fusion status, the recorder's own stats and liveliness
 records, the periodic calibration and camera /tf) at its receive time mapped onto the
-capture clock (view.CaptureClock: receive time minus the least recent delay), and what
+capture clock (view.CaptureClock: receive time minus the delay of the least delayed recent
+camera message), and what
 arrives before the first timed message waits for it. So raw messages keep their receive
 spacing (a frame delivered late stays late), which `recorder replay` reproduces, and a
 replayed session recorded again lies on its original capture times. MCAP publish time is
