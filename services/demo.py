@@ -1,7 +1,8 @@
 """`handtrack-demo` (what `make demo` runs): the whole system on the simulated glove.
 
 Starts, as separate processes talking over real Zenoh on this machine: two sim camera agents
-(rendered images, two viewpoints), `fusion-service --mode type2` and the recorder. This
+(rendered images, two viewpoints), `fusion-service --mode type2`, the recorder and
+`handtrack-live` (Foxglove: Open connection -> ws://localhost:8765; --live-port 0: none). This
 process holds a Zenoh router session they all connect to, watches the streams for about
 20 s with a progress display, stops everything cleanly, and prints (and writes to
 demo-summary.json) frames per camera, poses, tracked share, errors against the reference,
@@ -32,7 +33,15 @@ import numpy as np
 from common.geometry import pose_to_transform, rotation_angle_rad
 from common.messages import MessageError, decode
 from common.transport import find_free_tcp_port, open_session
-from services.cli import ArgumentParser, CliError, UsageError, console_main, non_negative_int, positive_float
+from services.cli import (
+    ArgumentParser,
+    CliError,
+    UsageError,
+    console_main,
+    int_range,
+    non_negative_int,
+    positive_float,
+)
 
 RIG_NAME = "demo"
 DEFAULT_OUT = Path("demo.mcap")
@@ -168,7 +177,7 @@ def _wait_until(what: dict[str, object], procs: dict[str, subprocess.Popen], log
 
 
 def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_dir: Path,
-             seed: int, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S) -> int:
+             seed: int, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S, live_port: int = 0) -> int:
     from tqdm import tqdm
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -183,6 +192,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                                "recorder"),
             "fusion": _spawn(["services.fusion.service", "--mode", "type2", *zargs], log_dir, "fusion"),
         }
+        if live_port:
+            procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
+            print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
+                  file=sys.stderr)
         failed = None
         startup_error = None
         seconds = max(1, math.ceil(duration_s))
@@ -205,6 +218,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                     bar.set_postfix_str(f"poses {s['poses']}, tracked {s['tracked_share']:.2f}, "
                                         f"frames {sum(s['frames_per_camera'].values())}")
                     bar.update(1)
+                    if "live" in procs and procs["live"].poll() is not None:  # e.g. its port is taken
+                        code = procs.pop("live").returncode
+                        bar.write(f"demo: the live server stopped (exit code {code}, see "
+                                  f"{log_dir}/live.log); the demo goes on", file=sys.stderr)
                     dead = [n for n, p in procs.items() if p.poll() is not None]
                     if dead:
                         failed = dead
@@ -214,7 +231,7 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         except DemoError as exc:
             startup_error = exc  # reported once the processes are stopped
         finally:
-            for name in ("cam0", "cam1", "fusion", "recorder"):
+            for name in ("cam0", "cam1", "fusion", "recorder", "live"):
                 p = procs.get(name)
                 if p is not None and p.poll() is None:
                     p.send_signal(signal.SIGTERM)
@@ -295,12 +312,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--startup-timeout-s", type=positive_float, default=DEFAULT_STARTUP_TIMEOUT_S,
                    help=f"give up if a process is not up this long after it started "
                         f"({DEFAULT_STARTUP_TIMEOUT_S:.0f} s)")
+    p.add_argument("--live-port", type=int_range(0, 65535), default=8765, metavar="PORT",
+                   help="also serve the session live to Foxglove on ws://localhost:PORT (8765; 0: no live "
+                        "server)")
     args = p.parse_args(argv)
     for given, flag in ((args.out, "--out"), (args.summary, "--summary")):
         if given is not None and given.exists() and not args.force:
             raise UsageError(f"{flag} {given} already exists (--force replaces it)")
     return run_demo(args.duration_s, args.out or DEFAULT_OUT, args.summary or DEFAULT_SUMMARY, args.fps,
-                    args.log_dir, args.seed, args.startup_timeout_s)
+                    args.log_dir, args.seed, args.startup_timeout_s, live_port=args.live_port)
 
 
 if __name__ == "__main__":
