@@ -1,0 +1,1 @@
+"""`handtrack-process`: recorded videos of several cameras -> MCAP + pose table, offline."""

@@ -1,0 +1,272 @@
+"""The offline pipeline: per-camera feature extraction (the camera agent's code), frame sets by
+nearest capture time, the fusion tracker (fusion-service's core), MCAP + pose table out.
+
+Every frame of every file is processed: frame sets come from `FrameSetSync` driven by a
+virtual clock (the capture times themselves), so no set waits, expires early or is
+superseded the way a live one can; nothing is skipped for being late.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import multiprocessing as mp
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common import keys
+from common.camera import CameraModel
+from common.hand_model import HandModel
+from common.messages import CameraInfoMsg, FeaturesMsg, FrameMsg, ImageEncoding, PoseMsg
+from common.sync import FrameSetSync
+from services.process.inputs import CameraInput, InputError
+from services.process.offsets import Track, marker_centre_cam_m, marker_rays_cam
+
+log = logging.getLogger("handtrack-process")
+
+QUEUE_BATCH = 8  # frames per message from a worker process (fewer pickling round trips)
+QUEUE_DEPTH = 16  # batches in flight per camera: bounds memory, workers wait for the merge
+
+
+@dataclass(frozen=True)
+class ExtractorSpec:
+    """What a worker process needs to build the camera agent's FeatureExtractor itself."""
+
+    hand: HandModel
+    ring_classifier: Path | None = None
+    glove_colour: Path | None = None
+
+    def build(self):
+        from services.camera_agent.features import FeatureConfig, FeatureExtractor
+        from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+        config = None
+        if self.glove_colour is not None:
+            from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+
+            config = feature_config_with(FeatureConfig(), load_glove_colour(self.glove_colour))
+        classifier = RingClassifier.load(self.ring_classifier or default_classifier_path())
+        return FeatureExtractor(self.hand, classifier, config)
+
+
+@dataclass
+class Item:
+    """One frame of one camera after feature extraction (times on the file's own clock)."""
+
+    cam_id: str
+    index: int
+    t_file_ns: int
+    features: FeaturesMsg  # stamped t_file_ns until the offset is applied
+    jpeg: bytes | None
+    rays_cam: np.ndarray  # (M, 3) unit rays to the palm markers' centres (NaN: not seen)
+    marker_cam_m: np.ndarray  # (3,)
+    brightness: float
+    features_ms: float
+
+
+def extract_items(inp: CameraInput, cam: CameraModel, spec: ExtractorSpec, jpeg_quality: int | None
+                  ) -> Iterator[Item]:
+    """The camera agent's per-frame work on every frame of one recording."""
+    from services.camera_agent.agent import observation_to_msg
+
+    extractor = spec.build()
+    for fr in inp.frames():
+        h, w = fr.image_bgr.shape[:2]
+        if (w, h) != (cam.width_px, cam.height_px):
+            raise InputError(f"camera {inp.cam_id}: {inp.path} has {w}x{h} frames but the rig says "
+                             f"{cam.width_px}x{cam.height_px}")
+        t0 = time.perf_counter()
+        obs, _ = extractor.extract(fr.image_bgr, inp.cam_id, fr.t_file_ns)
+        ms = (time.perf_counter() - t0) * 1e3
+        msg = observation_to_msg(obs, fr.index, cam.width_px, cam.height_px, {"features_ms": ms})
+        jpeg = None
+        if jpeg_quality is not None:
+            ok, buf = cv2.imencode(".jpg", fr.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            jpeg = buf.tobytes() if ok else None
+        grey = cv2.cvtColor(fr.image_bgr, cv2.COLOR_BGR2GRAY)
+        yield Item(inp.cam_id, fr.index, fr.t_file_ns, msg, jpeg,
+                   marker_rays_cam(obs.markers, cam, spec.hand),
+                   marker_centre_cam_m(obs.markers, cam, spec.hand), float(grey.mean()), ms)
+
+
+def _worker(inp: CameraInput, cam: CameraModel, spec: ExtractorSpec, jpeg_quality: int | None,
+            queue) -> None:
+    try:
+        batch = []
+        for item in extract_items(inp, cam, spec, jpeg_quality):
+            batch.append(item)
+            if len(batch) >= QUEUE_BATCH:
+                queue.put(("items", batch))
+                batch = []
+        queue.put(("items", batch))
+        queue.put(("end", None))
+    except InputError as exc:
+        queue.put(("error", str(exc)))
+    except Exception as exc:  # reported by the main process, which exits non-zero
+        queue.put(("error", f"camera {inp.cam_id}: feature extraction failed: {type(exc).__name__}: {exc}"))
+
+
+class CameraStream:
+    """Items of one camera in file order, computed here or in a worker process."""
+
+    def __init__(self, inp: CameraInput, cam: CameraModel, spec: ExtractorSpec, jpeg_quality: int | None,
+                 use_process: bool):
+        self.cam_id = inp.cam_id
+        self._proc = None
+        if use_process:
+            ctx = mp.get_context("spawn")  # no fork of a process with threads (tqdm, zstd)
+            self._queue = ctx.Queue(QUEUE_DEPTH)
+            self._proc = ctx.Process(target=_worker, args=(inp, cam, spec, jpeg_quality, self._queue),
+                                     name=f"features-{inp.cam_id}", daemon=True)
+            self._proc.start()
+            self._iter = self._from_queue()
+        else:
+            self._iter = extract_items(inp, cam, spec, jpeg_quality)
+
+    def _from_queue(self) -> Iterator[Item]:
+        while True:
+            kind, payload = self._queue.get()
+            if kind == "items":
+                yield from payload
+            elif kind == "end":
+                return
+            else:
+                raise InputError(payload)
+
+    def __iter__(self) -> Iterator[Item]:
+        return self._iter
+
+    def close(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(5)
+
+
+def track_of(items: list[Item], offset_ns: int, cam: CameraModel, period_ns: float) -> Track | None:
+    """The offset-estimation signals of a camera's items (None when there are fewer than 2)."""
+    if len(items) < 2:
+        return None
+    rays = np.stack([it.rays_cam for it in items])
+    world = None if cam.cam2world is None else rays @ np.asarray(cam.cam2world)[:3, :3].T
+    centre = None if cam.cam2world is None else np.asarray(cam.cam2world)[:3, 3]
+    return Track(np.array([it.t_file_ns + offset_ns for it in items], np.int64),
+                 np.stack([it.marker_cam_m for it in items]), world, centre,
+                 np.array([it.brightness for it in items]), period_ns)
+
+
+def merge_by_time(streams: dict[str, Iterator[Item]], offsets_ns: dict[str, int]
+                  ) -> Iterator[tuple[int, Item]]:
+    """(t on the common timeline, item) of every camera, in time order (ties: camera order)."""
+    order = {cid: k for k, cid in enumerate(streams)}
+
+    def keyed(cid: str, it: Iterator[Item]):
+        off = offsets_ns[cid]
+        for item in it:
+            yield (item.t_file_ns + off, order[cid], item)
+
+    for t, _k, item in heapq.merge(*(keyed(cid, it) for cid, it in streams.items())):
+        yield t, item
+
+
+class FrameSets:
+    """`FrameSetSync` on a virtual clock: each item is added at its own capture time, and a set
+    is emitted once no later item can join it (its deadline is the pairing tolerance + 1 ns)."""
+
+    def __init__(self, cameras: list[str], tolerance_ns: int):
+        self.tolerance_ns = int(tolerance_ns)
+        self.sync = FrameSetSync(tolerance_ns=self.tolerance_ns, deadline_ns=self.tolerance_ns + 1,
+                                 max_pending=64)
+        self.sync.set_cameras(cameras)
+        self._last_t = 0
+
+    def add(self, cam_id: str, t_ns: int, item) -> list:
+        if t_ns < self._last_t:
+            raise InputError(f"camera {cam_id}: timestamps go backwards at {t_ns} ns (the file's time base "
+                             "is not monotonic; try --fps to use frame index / fps)")
+        self._last_t = t_ns
+        ready = self.sync.poll(t_ns)
+        self.sync.add(cam_id, t_ns, item, t_ns)
+        return ready + self.sync.poll(t_ns)
+
+    def finish(self) -> list:
+        return self.sync.poll(self._last_t + self.tolerance_ns + 2)
+
+
+class OfflineRecording:
+    """The recorder's MCAP (McapSink + FoxgloveView, services/recorder), written from here: raw
+    msgpack channels at their (virtual) receive time and the Foxglove view of each message."""
+
+    def __init__(self, path: Path, rig_name: str, hand: HandModel, overwrite: bool, metadata: dict[str, str]):
+        from services.recorder.mcapio import McapSink
+        from services.recorder.view import FoxgloveView
+
+        self.rig = rig_name
+        self.sink = McapSink(path, overwrite=overwrite, fsync=False)
+        self.sink.add_metadata("handtrack.recording", {
+            "rig": rig_name, "key_expr": keys.rig_all(rig_name), "started_ns": str(time.time_ns()),
+            "protocol_version": "1", "raw_channels": "message encoding msgpack, topic = the Zenoh key",
+            "written_by": "handtrack-process (offline, from recorded videos)", **metadata})
+        self.view = FoxgloveView(hand)
+        self.recorded = 0
+        self.by_topic: dict[str, int] = {}
+
+    def write(self, key: str, msg, t_log_ns: int) -> None:
+        seq = getattr(msg, "seq", None)
+        self.sink.write(self.sink.raw_channel(key, msg.TYPE.value), msg.encode(), t_log_ns,
+                        getattr(msg, "t_publish_ns", t_log_ns), 0 if seq is None else seq)
+        self.recorded += 1
+        self.by_topic[key] = self.by_topic.get(key, 0) + 1
+        self._outputs(self.view.on_message(msg, t_log_ns))
+
+    def _outputs(self, outputs) -> None:
+        for out in outputs:
+            if out.json_schema is None:
+                self.sink.write_protobuf(out.topic, out.message, out.log_time_ns)
+            else:
+                self.sink.write_json(out.topic, out.json_schema, out.message, out.log_time_ns)
+
+    def tick(self, now_ns: int, static: bool) -> None:
+        """Annotations whose pose did not come (the view's hold, on the virtual clock)."""
+        self._outputs(self.view.poll(now_ns))
+        if static:
+            self._outputs(self.view.static_outputs(now_ns))
+
+    def close(self, stats_extra: dict[str, str]) -> None:
+        from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, stats_to_metadata
+
+        self._outputs(self.view.flush())
+        stats = {"t_ns": time.time_ns(), "received": self.recorded, "recorded": self.recorded, "dropped": 0,
+                 "invalid": 0, "dropped_by_topic": {}, "invalid_by_topic": {}, "invalid_by_reason": {},
+                 "seq_gaps_by_topic": {}, "recorded_by_topic": dict(sorted(self.by_topic.items()))}
+        self.sink.write_json(STATS_TOPIC, "handtrack.RecorderStats", stats, self.last_log_ns)
+        self.sink.add_metadata(STATS_METADATA,
+                               stats_to_metadata(stats, {"clean_shutdown": "true", **stats_extra}))
+        self.sink.close()
+
+    last_log_ns = 0
+
+
+def info_msg(cam: CameraModel, t_ns: int, source: str) -> CameraInfoMsg:
+    return CameraInfoMsg.from_camera_model(cam, t_ns, source=source)
+
+
+def frame_msg(item: Item, t_ns: int, cam: CameraModel) -> FrameMsg:
+    return FrameMsg(item.cam_id, item.index, t_ns, t_ns + int(item.features_ms * 1e6), cam.width_px,
+                    cam.height_px, ImageEncoding.JPEG, item.jpeg)
+
+
+def stamped_features(item: Item, t_ns: int) -> FeaturesMsg:
+    return replace(item.features, t_capture_ns=t_ns, t_publish_ns=t_ns + int(item.features_ms * 1e6))
+
+
+def restamp_pose(msg: PoseMsg, t_publish_ns: int) -> PoseMsg:
+    return replace(msg, t_publish_ns=int(t_publish_ns))
+
+
+__all__ = ["CameraStream", "ExtractorSpec", "FrameSets", "Item", "OfflineRecording", "extract_items",
+           "merge_by_time", "track_of"]
