@@ -383,6 +383,14 @@ def cmd_recover(args: argparse.Namespace) -> int:
 COMMANDS = {"record": cmd_record, "replay": cmd_replay, "info": cmd_info, "recover": cmd_recover}
 
 
+# `recorder export-video` lives in its own module (services/recorder/export.py).
+from services.recorder import export as _export  # noqa: E402
+
+SUBCOMMANDS += ("export-video",)
+PARSERS["export-video"] = _export.build_parser
+COMMANDS["export-video"] = _export.cmd_export_video
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     cmd = "record"
