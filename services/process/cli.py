@@ -272,8 +272,8 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 w = start_offset_warning(est, periods[ref])
                 if w and est.confidence >= args.min_confidence:
                     text = (f"with the offsets given, {w.replace(' starts ', ' looks ', 1)}; "
-                            f"re-run with --find-offsets or --offset {cid}=..."
-                            f"{(offsets[cid] / periods[cid] + est.whole_frames):+.0f}f")
+                            f"re-run with --find-offsets or --offset "
+                            f"{cid}={(offsets[cid] / periods[cid] + est.whole_frames):+.0f}f")
                     warnings.append({"camera": cid, "reference": ref, "frames": est.whole_frames,
                                      "text": text})
                     _warn(text)

@@ -26,6 +26,7 @@ from services.recorder.mcapio import MSGPACK, RecordingFileError, open_summary
 
 FOURCC = {".avi": "MJPG", ".mkv": "MJPG"}  # MJPG: written and read back by opencv-python-headless
 EXIT_USAGE = 2
+PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # lossless either way; level 1 writes VGA about 3x faster than 3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -100,7 +101,7 @@ def export_video(path: Path, cam_id: str, out: Path, fmt: str | None = None, fps
             if image is None:
                 continue
             if fmt == "png":
-                if not cv2.imwrite(str(out / f"{seq:06d}_{t_ns}.png"), image):
+                if not cv2.imwrite(str(out / f"{seq:06d}_{t_ns}.png"), image, PNG_FAST):
                     raise RecordingFileError(f"{out}: cannot write images there", EXIT_USAGE)
             else:
                 if writer is None:

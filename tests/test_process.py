@@ -1,0 +1,234 @@
+"""`handtrack-process` on two rendered videos of one sim session: pairing, accuracy against the
+tracker run in process on the same frames, offset estimation (a 26-frame start error), the
+MCAP and the pose tables, `recorder export-video`, and bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from common.hand_model import JOINT_DOF_NAMES, load_hand_model
+from common.messages import decode
+from common.obs_model import ObservationModel, load_default_prior
+from common.rig import default_sim_rig_path, load_rig
+from services.process import cli
+from services.process.inputs import CameraInput
+from services.recorder import cli as recorder_cli
+
+FRAMES = 90  # 3 s at 30 fps
+TRIM = 26  # frames cut from the start of cam1: a start-time error
+FPS = 30.0
+START_NS = 1_800_000_000_000_000_000
+
+
+def _render_session(frames: int, fps: float):
+    """Rendered frames of both rig cameras at the same instants, and the reference poses: the
+    one place this test uses the simulator."""
+    from common.motion import GloveMotion, segment_start_ns
+    from services.camera_agent.sources import SimSource
+
+    hand = load_hand_model()
+    rig = load_rig(default_sim_rig_path())
+    motion = GloveMotion(hand, seed=7)
+    t0 = segment_start_ns(motion, "open", START_NS)
+    t_ns = t0 + int(round(1e9 / fps)) * np.arange(frames, dtype=np.int64)
+    images = {cid: [SimSource(cam, hand, seed=7).capture(int(t)).image_bgr for t in t_ns]
+              for cid, cam in rig.cameras.items()}
+    return images, motion.pose(t_ns)
+
+
+def _write_avi(path, images) -> None:
+    h, w = images[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    assert writer.isOpened()
+    for img in images:
+        writer.write(img)
+    writer.release()
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("videos")
+    images, truth = _render_session(FRAMES, FPS)
+    _write_avi(d / "cam0.avi", images["cam0"])
+    _write_avi(d / "cam1.avi", images["cam1"])
+    _write_avi(d / "cam1_trim.avi", images["cam1"][TRIM:])
+    return d, truth
+
+
+def _process(tmp, *args, name="out"):
+    out = tmp / f"{name}.mcap"
+    rc = cli.main(["--rig", str(default_sim_rig_path()), "--out", str(out), "--start-ns", str(START_NS),
+                   "--no-progress", *args])
+    return rc, out, json.loads(out.with_suffix(".poses.json").read_text())
+
+
+def _finger_median(rows, truth, cam="cam0"):
+    names = [f"{n}_rad" for n in JOINT_DOF_NAMES]
+    ok = [r for r in rows if r["status"] != "lost"]
+    est = np.array([[r[n] for n in names] for r in ok])
+    ref = truth[[r[f"frame_{cam}"] for r in ok], 6:]
+    return float(np.median(np.abs(est - ref)))
+
+
+@pytest.fixture(scope="module")
+def processed(session, tmp_path_factory):
+    d, _truth = session
+    tmp = tmp_path_factory.mktemp("out")
+    rc, out, doc = _process(tmp, "--camera", f"cam0={d / 'cam0.avi'}", "--camera", f"cam1={d / 'cam1.avi'}",
+                            "--jobs", "0")
+    assert rc == 0
+    return out, doc
+
+
+def _in_process_tracker(d, truth) -> float:
+    """The same frames decoded from the same files, through the agent's features and the wire
+    codec into the Tracker directly (what fusion-service runs), frame k with frame k."""
+    from services.camera_agent.agent import observation_to_msg
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from services.fusion.service import observation_from_msg
+    from services.fusion.tracker import Mode, Tracker, TrackerConfig
+
+    hand = load_hand_model()
+    rig = load_rig(default_sim_rig_path())
+    ex = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
+    obs = {}
+    for cid, cam in rig.cameras.items():
+        obs[cid] = []
+        for fr in CameraInput(cid, d / f"{cid}.avi").frames():
+            o, _ = ex.extract(fr.image_bgr, cid, fr.t_file_ns)
+            wire = observation_to_msg(o, fr.index, cam.width_px, cam.height_px, {}).encode()
+            obs[cid].append(observation_from_msg(decode(wire)))
+    tracker = Tracker(hand, ObservationModel(hand, prior=load_default_prior()),
+                      TrackerConfig(mode=Mode.TYPE2))
+    rows = []
+    for k in range(FRAMES):
+        res = tracker.step(START_NS + obs["cam0"][k].t_capture_ns, {c: obs[c][k] for c in obs}, rig.cameras)
+        row = {f"{n}_rad": float(v) for n, v in zip(JOINT_DOF_NAMES, res.pose[6:], strict=True)}
+        rows.append(row | {"status": res.status.value, "frame_cam0": k})
+    return _finger_median(rows, truth)
+
+
+def test_offline_pairs_every_frame_and_matches_the_tracker_in_process(session, processed):
+    d, truth = session
+    _out, doc = processed
+    s = doc["summary"]
+    poses = doc["poses"]
+    assert s["frame_sets"] == FRAMES and s["frame_sets_all_cameras"] == FRAMES
+    assert len(poses) == FRAMES
+    # 100 % paired correctly: every set holds frame k of both files, at one instant.
+    assert all(r["frame_cam0"] == r["frame_cam1"] for r in poses)
+    assert all(r["t_cam0_ns"] == r["t_cam1_ns"] for r in poses)
+    assert [r["frame_cam0"] for r in poses] == list(range(FRAMES))
+    assert s["sync"]["late"] == s["sync"]["duplicate"] == s["sync"]["superseded"] == 0
+    assert s["status"]["tracking"] >= 0.9 * FRAMES
+    offline = _finger_median(poses, truth)
+    direct = _in_process_tracker(d, truth)
+    assert offline < 0.08, offline
+    assert abs(offline - direct) <= 0.003, (offline, direct)  # same frames, same code
+    # The offset check found nothing to warn about.
+    assert s["start_offset_warnings"] == []
+    assert s["offset_estimates"][0]["kind"] == "check"
+    assert abs(s["offset_estimates"][0]["offset_frames"]) < 0.5
+
+
+def test_find_offsets_detects_a_26_frame_start_error(session, tmp_path, capsys):
+    d, truth = session
+    rc, _out, doc = _process(tmp_path, "--camera", f"cam0={d / 'cam0.avi'}",
+                             "--camera", f"cam1={d / 'cam1_trim.avi'}", "--find-offsets", "--no-frames")
+    assert rc == 0
+    err = capsys.readouterr().err
+    s = doc["summary"]
+    est = s["offset_estimates"][0]
+    assert est["kind"] == "estimate" and est["used"]
+    assert abs(est["offset_frames"] - TRIM) <= 1, est
+    assert s["start_offset_warnings"] and s["start_offset_warnings"][0]["frames"] == TRIM
+    assert "warning: cam1 starts 26 frames" in err and "cam0" in err
+    both = [r for r in doc["poses"] if r["frame_cam0"] is not None and r["frame_cam1"] is not None]
+    assert len(both) == FRAMES - TRIM
+    assert all(r["frame_cam0"] - r["frame_cam1"] == TRIM for r in both)
+    assert _finger_median(both, truth) < 0.08
+
+
+def test_unnoticed_start_error_is_warned(session, tmp_path, capsys):
+    d, _truth = session
+    rc, _out, doc = _process(tmp_path, "--camera", f"cam0={d / 'cam0.avi'}",
+                             "--camera", f"cam1={d / 'cam1_trim.avi'}", "--no-frames")
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert doc["summary"]["start_offset_warnings"][0]["frames"] == TRIM
+    assert "warning: with the offsets given, cam1 looks 26 frames" in err
+    assert "--offset cam1=+26f" in err
+
+
+def test_mcap_and_tables(processed, capsys):
+    out, doc = processed
+    assert recorder_cli.main(["info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    by_topic = {c["topic"]: c for c in info["channels"]}
+    for cam in ("cam0", "cam1"):
+        for stream in ("features", "frame"):
+            assert by_topic[f"handtrack/default/cam/{cam}/{stream}"]["count"] == FRAMES
+            assert by_topic[f"handtrack/default/cam/{cam}/{stream}"]["message_encoding"] == "msgpack"
+        assert by_topic[f"handtrack/default/cam/{cam}/info"]["count"] >= 1
+        assert by_topic[f"/{cam}/image"]["count"] == FRAMES
+        assert by_topic[f"/{cam}/annotations"]["count"] == FRAMES
+    assert by_topic["handtrack/default/fusion/pose"]["count"] == FRAMES
+    assert by_topic["/hand/skeleton"]["count"] == FRAMES
+    assert info["recorder_stats"]["dropped"] == 0
+    cols = cli.table_columns(["cam0", "cam1"])
+    assert doc["columns"] == cols
+    for name in ("t_capture_ns", "t_s", "status", "cameras_used", "root_tx_m", "root_rz_rad",
+                 "index_pip_rad", "thumb_ip_rad"):
+        assert name in cols
+    assert len([c for c in cols if c.endswith("_rad") and not c.startswith("root_")]) == 20
+    with open(out.with_suffix(".poses.csv")) as f:
+        table = list(csv.reader(f))
+    assert table[0] == cols and len(table) == FRAMES + 1
+    assert {r[cols.index("cameras_used")] for r in table[1:]} <= {"cam0;cam1", "cam0", "cam1", ""}
+    assert table[1][cols.index("status")] in ("tracking", "predicted", "lost")
+
+
+def test_export_video_round_trip(processed, tmp_path, capsys):
+    out, doc = processed
+    avi, png = tmp_path / "cam1.avi", tmp_path / "cam1"
+    assert recorder_cli.main(["export-video", str(out), "--camera", "cam1", "--out", str(avi)]) == 0
+    assert recorder_cli.main(["export-video", str(out), "--camera", "cam1", "--out", str(png),
+                              "--format", "png"]) == 0
+    assert f"wrote {FRAMES} frames of cam1" in capsys.readouterr().out
+    video = CameraInput("cam1", avi)
+    assert video.time_base.startswith("container") and abs(video.fps - FPS) < 1e-6
+    assert len(list(video.frames())) == FRAMES
+    folder = CameraInput("cam1", png)
+    assert folder.time_base == "file names"
+    stamps = [fr.t_file_ns for fr in folder.frames()]
+    assert stamps == [r["t_cam1_ns"] for r in doc["poses"]]  # the recorded capture times, exactly
+    assert recorder_cli.main(["export-video", str(out), "--camera", "cam7", "--out", str(avi)]) == 2
+
+
+@pytest.mark.parametrize("case", ["missing", "not_in_rig", "bad_offset", "unreadable", "bad_spec"])
+def test_bad_inputs_exit_2_with_one_line(session, tmp_path, capsys, case):
+    d, _truth = session
+    garbage = tmp_path / "garbage.avi"
+    garbage.write_bytes(b"not a video" * 100)
+    cams = {"missing": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(tmp_path / "nope.avi")],
+            "not_in_rig": ["cam0=" + str(d / "cam0.avi"), "cam5=" + str(d / "cam1.avi")],
+            "bad_offset": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(d / "cam1.avi")],
+            "unreadable": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(garbage)],
+            "bad_spec": ["cam0" + str(d / "cam0.avi")]}[case]
+    extra = ["--offset", "cam1=12.5 parsecs"] if case == "bad_offset" else []
+    argv = ["--rig", str(default_sim_rig_path()), "--out", str(tmp_path / "x.mcap"), "--no-progress", *extra]
+    for c in cams:
+        argv += ["--camera", c]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("handtrack-process: error: "), err
+    expect = {"missing": "no such file", "not_in_rig": "cam5", "bad_offset": "parsecs",
+              "unreadable": "not a video", "bad_spec": "CAM=VALUE"}[case]
+    assert expect in err[0]
+    assert not (tmp_path / "x.mcap").exists()
