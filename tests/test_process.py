@@ -232,3 +232,97 @@ def test_bad_inputs_exit_2_with_one_line(session, tmp_path, capsys, case):
               "unreadable": "not a video", "bad_spec": "CAM=VALUE"}[case]
     assert expect in err[0]
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_recorder_replay_publishes_the_processed_streams(processed):
+    """The raw channels replay into Zenoh as a live rig's would: every features message, with the
+    capture times of the pose table."""
+    import threading
+    import time
+
+    from common.transport import find_free_tcp_port, loopback_config, open_session
+    from services.recorder.replay import ReplayOptions, replay
+
+    out, doc = processed
+    got: dict[str, list[int]] = {"cam0": [], "cam1": []}
+    lock = threading.Lock()
+
+    def on_features(sample):
+        msg = decode(sample.payload.to_bytes())
+        with lock:
+            got[msg.cam_id].append(msg.t_capture_ns)
+
+    port = find_free_tcp_port()
+    with open_session(loopback_config(listen_port=port)) as sub_session:
+        sub_session.declare_subscriber("handtrack/default/cam/*/features", on_features)
+        with open_session(loopback_config(connect_ports=[port])) as pub_session:
+            sent = replay(out, pub_session, ReplayOptions(rate=0.0, topics=("handtrack/*/cam/*/features",),
+                                                          progress=False, wait_s=5.0))
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and sum(map(len, got.values())) < 2 * FRAMES:
+            time.sleep(0.05)
+    assert sent == 2 * FRAMES
+    for cam in ("cam0", "cam1"):
+        assert sorted(got[cam]) == [r[f"t_{cam}_ns"] for r in doc["poses"]]
+
+
+def _synthetic_tracks(phase_ns: int, frames: int = 150, flash_at: int | None = None):
+    """Rays of two sim-rig cameras to a marker moving like the sim hand (sinusoids, a few cm),
+    cam1 exposing `phase_ns` after cam0; both files start at file time 0."""
+    from services.process.offsets import Track
+
+    rig = load_rig(default_sim_rig_path())
+    rng = np.random.default_rng(3)
+    period = 1e9 / FPS
+
+    def position(t_ns):
+        t = np.asarray(t_ns, float)[:, None] / 1e9
+        return np.array([0.06, 0.04, 0.05]) * np.sin(2 * np.pi * np.array([0.37, 0.51, 0.29]) * t + [0, 1, 2])
+
+    tracks = []
+    for cid, phase in (("cam0", 0), ("cam1", phase_ns)):
+        cam = rig.cameras[cid]
+        t_file = np.round(np.arange(frames) * period).astype(np.int64)
+        centre = np.asarray(cam.cam2world)[:3, 3]
+        d = position(t_file + phase) - centre
+        rays = d / np.linalg.norm(d, axis=1, keepdims=True) + rng.normal(0, 5e-4, (frames, 3))  # ~0.3 px
+        rays[rng.random(frames) < 0.3] = np.nan  # marker not seen
+        bright = 100 + rng.normal(0, 0.5, frames)
+        if flash_at is not None:
+            bright[(t_file + phase) >= flash_at] += 40
+        tracks.append(Track(t_file, np.full((frames, 3), np.nan), rays[:, None, :], centre, bright, period))
+    return tracks
+
+
+@pytest.mark.parametrize("phase_ms", [12.5, -7.0, 26 * 1e3 / FPS])
+def test_offset_estimate_from_marker_rays_is_sub_frame(phase_ms):
+    from services.process.offsets import estimate_offset
+
+    a, b = _synthetic_tracks(int(phase_ms * 1e6))
+    est = estimate_offset("cam0", a, "cam1", b, 3e9)
+    assert est.signal == "world" and est.confidence > 0.5
+    assert abs(est.offset_ns / 1e6 - phase_ms) <= 2.0, est  # the fine search steps a tenth of a frame
+    assert (est.whole_frames == 26) == (abs(phase_ms - 26 * 1e3 / FPS) < 1e-6)
+
+
+def test_offset_estimate_from_a_flash_without_extrinsics():
+    from services.process.offsets import estimate_offset
+
+    a, b = _synthetic_tracks(int(400e6), flash_at=int(2.5e9))
+    a.rays_world = b.rays_world = None
+    est = estimate_offset("cam0", a, "cam1", b, 3e9)
+    assert est.signal == "brightness"
+    assert abs(est.offset_ns / 1e6 - 400.0) <= 1e3 / FPS, est  # a step is located to the frame
+
+
+def test_parse_offset_units():
+    from services.process.inputs import InputError, parse_offset
+
+    period = 1e9 / 30
+    assert parse_offset("+12.5ms", period) == 12_500_000
+    assert parse_offset("-3f", period) == -100_000_000
+    assert parse_offset("0.2s", period) == 200_000_000
+    assert parse_offset("250us", period) == 250_000
+    for bad in ("12", "ms", "+-3f", "3 frames", "nanms"):
+        with pytest.raises(InputError):
+            parse_offset(bad, period)

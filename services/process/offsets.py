@@ -9,10 +9,13 @@ camera's signal linearly interpolated):
 - `world` (every camera has extrinsics): the RMS distance between the two cameras' world
   marker positions after shifting (the largest 20 % left out); lowest wins. The positions themselves, not a
   derivative, so the noise stays low.
-- `speed` (no extrinsics): the Pearson correlation of the distance the marker moves in 3-D
-  over +-5 frames, which no rigid change of frame alters; highest wins.
+- `speed` (no extrinsics, only with signal "marker"): the Pearson correlation of the
+  distance the marker moves in 3-D over +-5 frames, which no rigid change of frame alters;
+  highest wins. Weak: the depth of one 30 mm marker is too noisy (measured on the rendered
+  sequence: wrong by 15-90 frames), so "auto" does not use it.
 - `brightness`: the correlation of the frame-to-frame brightness change (a flash, a light
-  switched on); used when the marker gives nothing, or when it scores better.
+  switched on); "auto" takes it when it scores a higher confidence than the marker, and
+  it is the only automatic signal without extrinsics.
 Confidence in [0, 1]: how clearly the best lag beats the best lag more than 3 frames away
 (1 - best / runner-up for a cost, (r - r_runner-up) / (1 - r_runner-up) for a correlation).
 """
@@ -195,6 +198,22 @@ def _pick(scores: np.ndarray, signal: str) -> tuple[int, float]:
     return j, float(conf)
 
 
+def _vertex_ns(lags: np.ndarray, scores: np.ndarray, k: int) -> int:
+    """The peak of a parabola fitted to the scores within half a frame (FINE_STEPS / 2) of the
+    best fine lag: interpolating the other camera's signal lowers its noise between samples,
+    which biases the raw best lag toward half-frame shifts (measured: 3 ms off at -7 ms)."""
+    lo, hi = max(0, k - FINE_STEPS // 2), min(len(lags), k + FINE_STEPS // 2 + 1)
+    x = (lags[lo:hi] - lags[k]).astype(np.float64)
+    y = scores[lo:hi]
+    ok = np.isfinite(y)
+    if ok.sum() >= 3:
+        c2, c1, _c0 = np.polyfit(x[ok] / 1e6, y[ok], 2)
+        if c2 < 0:
+            shift_ms = float(np.clip(-c1 / (2 * c2), x[ok].min() / 1e6, x[ok].max() / 1e6))
+            return int(round(lags[k] + shift_ms * 1e6))
+    return int(lags[k])
+
+
 def estimate_offset(ref_id: str, ref: Track, cam_id: str, other: Track, max_offset_ns: float,
                     signal: str = "auto") -> OffsetEstimate | None:
     """The offset to add to `other`'s times, or None when no signal overlaps enough."""
@@ -204,10 +223,9 @@ def estimate_offset(ref_id: str, ref: Track, cam_id: str, other: Track, max_offs
     n = int(np.ceil(max_offset_ns / step))
     lags = np.round(np.arange(-n, n + 1) * step).astype(np.int64)
     candidates = []
-    if signal in ("auto", "marker"):
-        marker_signal = "world" if ref.rays_world is not None and other.rays_world is not None \
-            else "speed"
-        candidates.append(marker_signal)
+    world = ref.rays_world is not None and other.rays_world is not None
+    if signal == "marker" or (signal == "auto" and world):  # speed only when asked for (see above)
+        candidates.append("world" if world else "speed")
     if signal in ("auto", "brightness"):
         candidates.append("brightness")
     best: OffsetEstimate | None = None
@@ -220,7 +238,7 @@ def estimate_offset(ref_id: str, ref: Track, cam_id: str, other: Track, max_offs
         fine = lags[j] + np.round(np.linspace(-1, 1, 2 * FINE_STEPS + 1) * step).astype(np.int64)
         fine_scores, fine_counts = _scores(ref, other, fine, sig)
         k = int(np.argmax(fine_scores))
-        offset_ns = int(fine[k])
+        offset_ns = _vertex_ns(fine, fine_scores, k)
         est = OffsetEstimate(cam_id, ref_id, offset_ns, offset_ns / step, conf,
                              float(-fine_scores[k] if sig == "world" else fine_scores[k]), sig,
                              int(fine_counts[k]))
