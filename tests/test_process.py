@@ -211,17 +211,23 @@ def test_export_video_round_trip(processed, tmp_path, capsys):
     assert recorder_cli.main(["export-video", str(out), "--camera", "cam7", "--out", str(avi)]) == 2
 
 
-@pytest.mark.parametrize("case", ["missing", "not_in_rig", "bad_offset", "unreadable", "bad_spec"])
+@pytest.mark.parametrize("case", ["missing", "not_in_rig", "bad_offset", "unreadable", "bad_spec",
+                                  "wrong_size", "bad_classifier"])
 def test_bad_inputs_exit_2_with_one_line(session, tmp_path, capsys, case):
     d, _truth = session
     garbage = tmp_path / "garbage.avi"
     garbage.write_bytes(b"not a video" * 100)
-    cams = {"missing": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(tmp_path / "nope.avi")],
+    small = tmp_path / "small.avi"
+    _write_avi(small, [np.zeros((240, 320, 3), np.uint8)] * 3)
+    cams = {"wrong_size": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(small)],
+            "bad_classifier": ["cam0=" + str(d / "cam0.avi")],
+            "missing": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(tmp_path / "nope.avi")],
             "not_in_rig": ["cam0=" + str(d / "cam0.avi"), "cam5=" + str(d / "cam1.avi")],
             "bad_offset": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(d / "cam1.avi")],
             "unreadable": ["cam0=" + str(d / "cam0.avi"), "cam1=" + str(garbage)],
             "bad_spec": ["cam0" + str(d / "cam0.avi")]}[case]
-    extra = ["--offset", "cam1=12.5 parsecs"] if case == "bad_offset" else []
+    extra = {"bad_offset": ["--offset", "cam1=12.5 parsecs"],
+             "bad_classifier": ["--ring-classifier", str(garbage)]}.get(case, [])
     argv = ["--rig", str(default_sim_rig_path()), "--out", str(tmp_path / "x.mcap"), "--no-progress", *extra]
     for c in cams:
         argv += ["--camera", c]
@@ -229,7 +235,8 @@ def test_bad_inputs_exit_2_with_one_line(session, tmp_path, capsys, case):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("handtrack-process: error: "), err
     expect = {"missing": "no such file", "not_in_rig": "cam5", "bad_offset": "parsecs",
-              "unreadable": "not a video", "bad_spec": "CAM=VALUE"}[case]
+              "unreadable": "not a video", "bad_spec": "CAM=VALUE", "wrong_size": "320x240",
+              "bad_classifier": "garbage.avi"}[case]
     assert expect in err[0]
     assert not (tmp_path / "x.mcap").exists()
 

@@ -166,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except (InputError, ConfigError, FileNotFoundError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted before any frame set was processed", file=sys.stderr)
+        return 130
 
 
 def run(args) -> int:  # noqa: C901 (one straight pipeline)
@@ -191,6 +194,11 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
         raise InputError(f"--reference-cam {args.reference_cam}: not one of the --camera ids")
     fps = {c: parse_fps(v) for c, v in _specs(args.fps, "--fps", cams).items()}
     inputs = {c: CameraInput(c, path, fps.get(c)) for c, path in pairs}
+    for c, inp in inputs.items():
+        cam = rig.cameras[c]
+        if inp.size_px != (cam.width_px, cam.height_px):
+            raise InputError(f"camera {c}: {inp.path} has {inp.size_px[0]}x{inp.size_px[1]} frames but the "
+                             f"rig says {cam.width_px}x{cam.height_px}")
     offsets = {c: 0 for c in cams}
     given = _specs(args.offset, "--offset", cams)
     for c, v in given.items():
@@ -202,10 +210,13 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
     for path in (args.out, csv_path, json_path):
         if path.exists() and not args.overwrite:
             raise InputError(f"{path}: already exists (use --overwrite to replace it)")
-    hand = load_hand_model(args.hand)
-    prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
-    spec = ExtractorSpec(hand, args.ring_classifier, args.glove_colour)
-    spec.build()  # a bad classifier or colour file fails here, once, with its message
+    try:
+        hand = load_hand_model(args.hand)
+        prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
+        spec = ExtractorSpec(hand, args.ring_classifier, args.glove_colour)
+        spec.build()  # a bad classifier or colour file fails here, once, with its message
+    except (ValueError, OSError) as exc:  # model files: their loaders name the file and the problem
+        raise InputError(str(exc)) from None
     start_ns = args.start_ns
     if start_ns is None:
         start_ns = int(min(os.stat(inputs[c].path).st_mtime for c in cams)) * 1_000_000_000
@@ -316,6 +327,7 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 fusion_ns = int((time.perf_counter() - t0) * 1e9)
                 for c in fs.items:
                     paired_frames[c] += 1
+                service.counters["frame_sets"] += 1
                 if pose is None:
                     continue
                 t_pub = max(fs.t_capture_ns_by_cam.values()) + fusion_ns
@@ -323,7 +335,6 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 rec.write(keys.fusion_pose(args.rig_name), pose, t_pub)
                 rec.last_log_ns = max(rec.last_log_ns, t_pub)
                 rows.append(_row(pose, {c: fs.items[c][1] for c in fs.items}, fs.t_capture_ns_by_cam, cams))
-                service.counters["frame_sets"] += 1
                 if status_due is None or t_pub >= status_due:
                     st = service.status_msg()
                     st = replace(st, t_publish_ns=t_pub)
@@ -331,7 +342,7 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                     status_due = t_pub + INFO_PERIOD_NS
             rec.tick(now_ns, static=False)
 
-        for t, item in merge_by_time({c: rest(c) for c in cams}, times):
+        def handle(t: int, item) -> None:
             c = item.cam_id
             frames_read[c] += 1
             if info_due[c] is None or t >= info_due[c]:
@@ -345,6 +356,17 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                           feat.t_publish_ns)
             rec.last_log_ns = max(rec.last_log_ns, feat.t_publish_ns)
             on_sets(sets.add(c, t, (feat, item.index)), t)
+
+        interrupted = False
+        try:
+            for t, item in merge_by_time({c: rest(c) for c in cams}, times):
+                handle(t, item)
+        except KeyboardInterrupt:
+            interrupted = True
+            _warn("interrupted: finishing the outputs with the frames processed so far")
+        except BaseException:
+            rec.abandon()  # an incomplete file is not left behind on an error
+            raise
         on_sets(sets.finish(), rec.last_log_ns + 10**9)
         elapsed = time.perf_counter() - t_start
         sync_counters = sets.sync.counters()
@@ -364,7 +386,7 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
             "duration_s": duration_s, "processing_s": elapsed,
             "frames_per_s": n_frames / elapsed if elapsed > 0 else None,
             "realtime_factor": duration_s / elapsed if elapsed > 0 else None,
-            "jobs": len(cams) if use_process else 0,
+            "jobs": len(cams) if use_process else 0, "interrupted": interrupted,
             "outputs": {"mcap": str(args.out), "csv": str(csv_path), "json": str(json_path)},
         }
         rec.close({"process_summary": json.dumps({k: summary[k]
@@ -378,7 +400,7 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
           f"{len(rows)} poses ({summary['status']['tracking']} tracking) in {elapsed:.1f} s: "
           f"{summary['frames_per_s']:.1f} frames/s, {summary['realtime_factor']:.2f}x real time; wrote "
           f"{args.out}, {csv_path}, {json_path}", file=sys.stderr)
-    return 0
+    return 130 if interrupted else 0
 
 
 class _FrameSet:

@@ -95,11 +95,14 @@ class CameraInput:
             self.fps = fps or self._fps_from_stamps() or DEFAULT_FPS
             self.frame_count = len(self.files)
             self.time_base = "file names" if self.stamped else f"index / {self.fps:g} fps"
-            if cv2.imread(self.files[0], cv2.IMREAD_COLOR) is None:
+            first = cv2.imread(self.files[0], cv2.IMREAD_COLOR)
+            if first is None:
                 raise InputError(f"camera {cam_id}: {self.files[0]}: not an image OpenCV can read")
+            self.size_px = (first.shape[1], first.shape[0])
         else:
             cap = cv2.VideoCapture(str(self.path))
             ok, image = cap.read() if cap.isOpened() else (False, None)
+            self.size_px = (image.shape[1], image.shape[0]) if ok else (0, 0)
             file_fps = cap.get(cv2.CAP_PROP_FPS) if ok else 0.0
             count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if ok else 0
             stamps = []

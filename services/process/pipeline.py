@@ -11,6 +11,7 @@ from __future__ import annotations
 import heapq
 import logging
 import multiprocessing as mp
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
@@ -96,6 +97,7 @@ def extract_items(inp: CameraInput, cam: CameraModel, spec: ExtractorSpec, jpeg_
 
 def _worker(inp: CameraInput, cam: CameraModel, spec: ExtractorSpec, jpeg_quality: int | None,
             queue) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     try:
         batch = []
         for item in extract_items(inp, cam, spec, jpeg_quality):
@@ -247,6 +249,13 @@ class OfflineRecording:
         self.sink.add_metadata(STATS_METADATA,
                                stats_to_metadata(stats, {"clean_shutdown": "true", **stats_extra}))
         self.sink.close()
+
+    def abandon(self) -> None:
+        """Close and delete the file (a run that failed part way)."""
+        try:
+            self.sink.close()
+        finally:
+            self.sink.path.unlink(missing_ok=True)
 
     last_log_ns = 0
 
