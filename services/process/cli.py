@@ -49,6 +49,8 @@ from services.process.pipeline import (
     ExtractorSpec,
     FrameSets,
     OfflineRecording,
+    ProcessingError,
+    RecordingProcess,
     frame_msg,
     info_msg,
     merge_by_time,
@@ -115,8 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--find-offsets: an estimate below this confidence is reported but not used (0.3)")
     r = p.add_argument_group("run")
     r.add_argument("--jobs", type=int, default=None,
-                   help="worker processes for feature extraction: 0 = in this process, N >= 1 = one per "
-                        "camera (default: one per camera if the machine has 2 or more cores)")
+                   help="0: everything in this process; N >= 1: feature extraction in one process per "
+                        "camera and the MCAP writing in another (default: 1 if the machine has 2 or more "
+                        "cores)")
     r.add_argument("--no-frames", action="store_true", help="do not write the images into the MCAP")
     r.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the recorded frames (90)")
     r.add_argument("--rig-name", default="default", help="rig name in the recorded keys (default)")
@@ -166,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except (InputError, ConfigError, FileNotFoundError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except ProcessingError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted before any frame set was processed", file=sys.stderr)
         return 130
@@ -308,7 +314,8 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
         service = FusionService(tracker, mode, args.rig_name, sets.sync, cameras)
         meta = {"process.cameras": json.dumps({c: str(inputs[c].path) for c in cams}),
                 "process.offsets_ns": json.dumps(offsets), "process.mode": mode.value}
-        rec = OfflineRecording(args.out, args.rig_name, hand, args.overwrite, meta)
+        rec = (RecordingProcess if use_process else OfflineRecording)(args.out, args.rig_name, hand,
+                                                                      args.overwrite, meta)
         rows: list[dict] = []
         info_due = {c: None for c in cams}
         status_due = None

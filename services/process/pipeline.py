@@ -260,6 +260,114 @@ class OfflineRecording:
     last_log_ns = 0
 
 
+class ProcessingError(RuntimeError):
+    """The run failed part way (the MCAP could not be written); exit code 1."""
+
+
+WRITER_BATCH = 32  # messages per queue put to the writer process
+WRITER_DEPTH = 64  # batches in flight: bounds memory, the pipeline waits for the disk
+
+
+def _writer_main(rec_args: tuple, inq, outq) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    try:
+        rec = OfflineRecording(*rec_args)
+    except Exception as exc:  # e.g. the output folder does not exist: reported by the main process
+        outq.put(("error", str(exc)))
+        return
+    outq.put(("ready", None))
+    try:
+        while True:
+            for op in inq.get():
+                if op[0] == "write":
+                    rec.write(op[1], op[2], op[3])
+                elif op[0] == "tick":
+                    rec.tick(op[1], op[2])
+                elif op[0] == "close":
+                    rec.last_log_ns = op[2]
+                    rec.close(op[1])
+                    outq.put(("closed", None))
+                    return
+                else:
+                    rec.abandon()
+                    outq.put(("closed", None))
+                    return
+    except Exception as exc:
+        try:
+            rec.abandon()
+        finally:
+            outq.put(("error", f"writing {rec_args[0]} failed: {type(exc).__name__}: {exc}"))
+
+
+class RecordingProcess:
+    """`OfflineRecording` in its own process (the Foxglove view and zstd take about a third of
+    the main process's time), fed in batches; same interface."""
+
+    def __init__(self, path: Path, rig_name: str, hand: HandModel, overwrite: bool, metadata: dict[str, str]):
+        ctx = mp.get_context("spawn")
+        self._in, self._out = ctx.Queue(WRITER_DEPTH), ctx.Queue()
+        self.path = path
+        self._proc = ctx.Process(target=_writer_main, name="mcap-writer", daemon=True,
+                                 args=((path, rig_name, hand, overwrite, metadata), self._in, self._out))
+        self._proc.start()
+        self._batch: list[tuple] = []
+        self.last_log_ns = 0
+        kind, payload = self._reply()
+        if kind == "error":
+            raise InputError(payload)
+
+    def _reply(self, timeout_s: float | None = None):
+        import queue as _queue
+
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            try:
+                return self._out.get(timeout=0.5)
+            except _queue.Empty:
+                if not self._proc.is_alive():
+                    return ("error", f"the MCAP writer process stopped (exit code {self._proc.exitcode})")
+                if deadline is not None and time.monotonic() > deadline:
+                    return ("error", "the MCAP writer process does not answer")
+
+    def _put(self, op: tuple) -> None:
+        self._batch.append(op)
+        if len(self._batch) >= WRITER_BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._out.empty():
+            kind, payload = self._out.get_nowait()
+            if kind == "error":
+                raise ProcessingError(payload)
+        self._in.put(self._batch)
+        self._batch = []
+
+    def write(self, key: str, msg, t_log_ns: int) -> None:
+        self._put(("write", key, msg, t_log_ns))
+
+    def tick(self, now_ns: int, static: bool) -> None:
+        self._put(("tick", now_ns, static))
+
+    def close(self, stats_extra: dict[str, str]) -> None:
+        self._batch.append(("close", stats_extra, self.last_log_ns))
+        self._flush()
+        kind, payload = self._reply()
+        self._proc.join(10)
+        if kind == "error":
+            raise ProcessingError(payload)
+
+    def abandon(self) -> None:
+        try:
+            self._batch.append(("abandon",))
+            self._in.put(self._batch)
+            self._reply(10.0)
+        finally:
+            if self._proc.is_alive():
+                self._proc.terminate()
+            self._proc.join(5)
+            Path(self.path).unlink(missing_ok=True)
+
+
 def info_msg(cam: CameraModel, t_ns: int, source: str) -> CameraInfoMsg:
     return CameraInfoMsg.from_camera_model(cam, t_ns, source=source)
 
@@ -277,5 +385,5 @@ def restamp_pose(msg: PoseMsg, t_publish_ns: int) -> PoseMsg:
     return replace(msg, t_publish_ns=int(t_publish_ns))
 
 
-__all__ = ["CameraStream", "ExtractorSpec", "FrameSets", "Item", "OfflineRecording", "extract_items",
-           "merge_by_time", "track_of"]
+__all__ = ["CameraStream", "ExtractorSpec", "FrameSets", "Item", "OfflineRecording", "ProcessingError",
+           "RecordingProcess", "extract_items", "merge_by_time", "track_of"]
