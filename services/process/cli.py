@@ -273,12 +273,11 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 print(f"{PROG}: offset {cid} = {_fmt_offset(offsets[cid] + est.offset_ns, periods[ref])} "
                       f"against {ref} (signal {est.signal}, confidence {est.confidence:.2f}"
                       f"{'' if used else ', too low: not used'})", file=sys.stderr)
-                rec = est.as_dict() | {"used": used, "kind": "estimate"}
-                estimates.append(rec)
+                estimates.append(est.as_dict() | {"used": used, "kind": "estimate"})
                 w = start_offset_warning(est, periods[ref])
-                if w:
+                if w and used:
                     warnings.append({"camera": cid, "reference": ref, "frames": est.whole_frames, "text": w})
-                    _warn(w + (f"; applied as {cid}={est.whole_frames:+d}f" if used else ""))
+                    _warn(w + "; the estimated offset is applied")
                 if used:
                     offsets[cid] += est.offset_ns
             else:  # a check of the offsets as given: a whole-frame residual is a start-time error
@@ -328,9 +327,8 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
             for fs in ready:
                 n_sets += 1
                 n_complete += len(fs.items) == len(cams)
-                msgs = {c: it[0] for c, it in fs.items.items()}
                 t0 = time.perf_counter()
-                pose = service.process(_FrameSet(fs, msgs))
+                pose = service.process(replace(fs, items={c: it[0] for c, it in fs.items.items()}))
                 fusion_ns = int((time.perf_counter() - t0) * 1e9)
                 for c in fs.items:
                     paired_frames[c] += 1
@@ -408,20 +406,6 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
           f"{summary['frames_per_s']:.1f} frames/s, {summary['realtime_factor']:.2f}x real time; wrote "
           f"{args.out}, {csv_path}, {json_path}", file=sys.stderr)
     return 130 if interrupted else 0
-
-
-class _FrameSet:
-    """A frame set whose items are the features messages (what FusionService.process takes)."""
-
-    def __init__(self, fs, items):
-        self.t_capture_ns, self.items = fs.t_capture_ns, items
-        self.t_capture_ns_by_cam = fs.t_capture_ns_by_cam
-        self.missing, self.complete = fs.missing, fs.complete
-        self.opened_ns, self.emitted_ns = fs.opened_ns, fs.emitted_ns
-
-    @property
-    def cameras(self):
-        return tuple(sorted(self.items))
 
 
 def table_columns(cams: list[str]) -> list[str]:
