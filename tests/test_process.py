@@ -333,3 +333,30 @@ def test_parse_offset_units():
     for bad in ("12", "ms", "+-3f", "3 frames", "nanms"):
         with pytest.raises(InputError):
             parse_offset(bad, period)
+
+
+def test_export_video_fills_empty_frame_slots(tmp_path, capsys):
+    """A camera that skipped a slot: the video repeats the frame before, so its index / fps time
+    base stays the recording's clock; PNGs keep the recorded frames only."""
+    from common.messages import FrameMsg, ImageEncoding
+    from services.process.pipeline import OfflineRecording
+
+    path = tmp_path / "gap.mcap"
+    rec = OfflineRecording(path, "default", load_hand_model(), False, {})
+    period = 50_000_000
+    for k in (0, 1, 3, 4):  # slot 2 missing
+        img = np.full((48, 64, 3), 40 * k, np.uint8)
+        ok, buf = cv2.imencode(".jpg", img)
+        t = START_NS + k * period
+        rec.write("handtrack/default/cam/cam0/frame",
+                  FrameMsg("cam0", k, t, t, 64, 48, ImageEncoding.JPEG, buf.tobytes()), t)
+    rec.close({})
+    avi = tmp_path / "gap.avi"
+    assert recorder_cli.main(["export-video", str(path), "--camera", "cam0", "--out", str(avi)]) == 0
+    assert "1 empty frame slots filled" in capsys.readouterr().out
+    levels = [int(round(fr.image_bgr.mean() / 40)) for fr in CameraInput("cam0", avi).frames()]
+    assert levels == [0, 1, 1, 3, 4]
+    raw = tmp_path / "raw.avi"
+    assert recorder_cli.main(["export-video", str(path), "--camera", "cam0", "--out", str(raw),
+                              "--no-fill-gaps"]) == 0
+    assert len(list(CameraInput("cam0", raw).frames())) == 4

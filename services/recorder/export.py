@@ -4,10 +4,13 @@
     recorder export-video demo.mcap --camera cam0 --out cam0/ --format png
 
 The frames (raw `handtrack/<rig>/cam/<cam>/frame` stream) are written in capture-time order.
-A video runs at --fps (default: the median frame interval of the recording); its time base is
-frame index / fps, so a frame the recording lost shifts every later frame by one frame period
-(the command reports such gaps). PNG folders keep the exact times: each image is named
-`<seq>_<t_capture_ns>.png`, which `handtrack-process` reads as the capture times.
+A video runs at --fps (default: the median frame interval of the recording) and its time base
+is frame index / fps, so a frame slot the recording has no frame for (a camera that skipped
+to stay current, a lost sample) is filled by repeating the frame before it, and the video
+stays on the recording's clock (counted in the report; --no-fill-gaps writes only the
+recorded frames, and every gap then shifts the later frames). PNG folders keep the exact
+times: each image is named `<seq>_<t_capture_ns>.png`, which `handtrack-process` reads as the
+capture times.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="video or png (default: png when --out has no video suffix)")
     p.add_argument("--fps", type=float, default=None,
                    help="video frame rate (default: from the recorded frame intervals)")
+    p.add_argument("--no-fill-gaps", action="store_true",
+                   help="video: do not repeat frames into the slots the recording has no frame for")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.add_argument("--log-level", default="WARNING", help="(accepted for symmetry with the other commands)")
     return p
@@ -78,7 +83,7 @@ def recorded_frames(path: Path, cam_id: str):
 
 
 def export_video(path: Path, cam_id: str, out: Path, fmt: str | None = None, fps: float | None = None,
-                 overwrite: bool = False) -> dict:
+                 overwrite: bool = False, fill_gaps: bool = True) -> dict:
     fmt = fmt or ("video" if out.suffix.lower() in FOURCC else "png")
     if fmt == "video" and out.suffix.lower() not in FOURCC:
         raise RecordingFileError(f"--out {out}: a video needs the suffix {' or '.join(FOURCC)}", EXIT_USAGE)
@@ -94,7 +99,9 @@ def export_video(path: Path, cam_id: str, out: Path, fmt: str | None = None, fps
     writer = None
     if fmt == "png":
         out.mkdir(parents=True, exist_ok=True)
-    written = 0
+    written = filled = 0
+    slot_ns = 1e9 / rate
+    last_slot, last_image = None, None
     try:
         for t_ns, seq, data in frames:
             image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -110,23 +117,33 @@ def export_video(path: Path, cam_id: str, out: Path, fmt: str | None = None, fps
                                              rate, (w, h))
                     if not writer.isOpened():
                         raise RecordingFileError(f"{out}: OpenCV cannot write this video", EXIT_USAGE)
+                slot = int(round((t_ns - int(t[0])) / slot_ns))
+                if fill_gaps and last_slot is not None:
+                    for _ in range(slot - last_slot - 1):  # the recording has no frame for these slots
+                        writer.write(last_image)
+                        filled += 1
+                last_slot, last_image = slot, image
                 writer.write(image)
             written += 1
     finally:
         if writer is not None:
             writer.release()
-    return {"camera": cam_id, "frames": written, "fps": rate, "seq_gaps": gaps, "out": str(out),
+    return {"camera": cam_id, "frames": written, "filled": filled, "fps": rate, "seq_gaps": gaps,
+            "out": str(out),
             "format": fmt, "first_t_capture_ns": int(t[0]) if t.size else None,
             "last_t_capture_ns": int(t[-1]) if t.size else None}
 
 
 def cmd_export_video(args: argparse.Namespace) -> int:
     try:
-        r = export_video(args.file, args.camera, args.out, args.format, args.fps, args.overwrite)
+        r = export_video(args.file, args.camera, args.out, args.format, args.fps, args.overwrite,
+                         not args.no_fill_gaps)
     except RecordingFileError as exc:
         print(f"recorder export-video: error: {exc}", file=sys.stderr)
         return exc.exit_code
     gaps = f"; {r['seq_gaps']} frames were lost in the recording" if r["seq_gaps"] else ""
+    if r["filled"]:
+        gaps += f"; {r['filled']} empty frame slots filled with the frame before"
     print(f"wrote {r['frames']} frames of {r['camera']} to {r['out']} ({r['format']}, {r['fps']:.3f} fps, "
           f"first t_capture_ns {r['first_t_capture_ns']}){gaps}")
     return 0
