@@ -360,3 +360,21 @@ def test_export_video_fills_empty_frame_slots(tmp_path, capsys):
     assert recorder_cli.main(["export-video", str(path), "--camera", "cam0", "--out", str(raw),
                               "--no-fill-gaps"]) == 0
     assert len(list(CameraInput("cam0", raw).frames())) == 4
+
+
+def test_image_folder_time_bases(tmp_path):
+    img = np.zeros((48, 64, 3), np.uint8)
+    plain, stamped = tmp_path / "plain", tmp_path / "stamped"
+    plain.mkdir()
+    stamped.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(plain / f"frame{k:04d}.png"), img)
+        cv2.imwrite(str(stamped / f"{k:06d}_{START_NS + k * 40_000_000}.png"), img)
+    a = CameraInput("cam0", plain)
+    assert a.time_base == "index / 30 fps" and [f.t_file_ns for f in a.frames()] == [0, 33333333, 66666667]
+    b = CameraInput("cam0", plain, fps=25.0)
+    assert [f.t_file_ns for f in b.frames()] == [0, 40_000_000, 80_000_000]
+    c = CameraInput("cam0", stamped)
+    assert c.time_base == "file names" and abs(c.fps - 25.0) < 1e-9
+    assert [f.t_file_ns for f in c.frames()] == [START_NS + k * 40_000_000 for k in range(3)]
+    assert c.size_px == (64, 48)

@@ -92,7 +92,7 @@ class CameraInput:
                 order = sorted(range(len(self.files)), key=lambda i: int(stamps[i].group(1)))
                 self.files = [self.files[i] for i in order]
                 self._stamps_ns = [int(stamps[i].group(2)) for i in order]
-            self.fps = fps or self._fps_from_stamps() or DEFAULT_FPS
+            self.fps = fps or (self._fps_from_stamps() if self.stamped else None) or DEFAULT_FPS
             self.frame_count = len(self.files)
             self.time_base = "file names" if self.stamped else f"index / {self.fps:g} fps"
             first = cv2.imread(self.files[0], cv2.IMREAD_COLOR)
