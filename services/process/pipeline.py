@@ -34,6 +34,14 @@ QUEUE_BATCH = 8  # frames per message from a worker process (fewer pickling roun
 QUEUE_DEPTH = 16  # batches in flight per camera: bounds memory, workers wait for the merge
 
 
+def _mp_context():
+    """fork where there is one: a spawned worker first re-imports numpy, OpenCV and the project
+    (measured: 3.5 s more for a 1 s clip on this loaded 2-core machine). The children never
+    touch the parent's threads' state (tqdm's monitor, queue feeders)."""
+    methods = mp.get_all_start_methods()
+    return mp.get_context("fork" if "fork" in methods else "spawn")
+
+
 @dataclass(frozen=True)
 class ExtractorSpec:
     """What a worker process needs to build the camera agent's FeatureExtractor itself."""
@@ -121,7 +129,7 @@ class CameraStream:
         self.cam_id = inp.cam_id
         self._proc = None
         if use_process:
-            ctx = mp.get_context("spawn")  # no fork of a process with threads (tqdm, zstd)
+            ctx = _mp_context()
             self._queue = ctx.Queue(QUEUE_DEPTH)
             self._proc = ctx.Process(target=_worker, args=(inp, cam, spec, jpeg_quality, self._queue),
                                      name=f"features-{inp.cam_id}", daemon=True)
@@ -304,7 +312,7 @@ class RecordingProcess:
     the main process's time), fed in batches; same interface."""
 
     def __init__(self, path: Path, rig_name: str, hand: HandModel, overwrite: bool, metadata: dict[str, str]):
-        ctx = mp.get_context("spawn")
+        ctx = _mp_context()
         self._in, self._out = ctx.Queue(WRITER_DEPTH), ctx.Queue()
         self.path = path
         self._proc = ctx.Process(target=_writer_main, name="mcap-writer", daemon=True,
