@@ -2,6 +2,8 @@
 
 Conditions (paper Figs 8, 14, 15): `phase1` ideal projected features on one camera; `single`
 rendered images on one camera; `type1` and `type2` two cameras without / with extrinsics.
+`exact`: noise-free projected features on two cameras (type2), with the tracker told so (its
+ring fit assumes 0.01 px rings): what the fusion itself gets wrong when the features are right.
 The rendered images go through the real feature extractor and the real features message
 codec, so this is the pipeline the services run, minus the network.
 """
@@ -20,10 +22,14 @@ from common.metrics import curvature_errors, finger_dof_errors, pose_in_frame, r
 from common.obs_model import ObservationModel, PosturePrior
 from common.observation import CameraObservation, ideal_observation
 from common.rig import Rig
+from common.ring_fit import RingFitConfig
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from sim.motion import GloveMotion, segment_start_ns
 
-CONDITIONS = ("phase1", "single", "type1", "type2")
+CONDITIONS = ("exact", "phase1", "single", "type1", "type2")
+# Exact features: the ring fit trusts the rings almost fully, so the posture prior only settles
+# what they leave free (the fit's default 1 px suits rendered features; see common/ring_fit.py).
+EXACT_RING_FIT = RingFitConfig(sigma_px=0.01, iterations=6)
 SEQUENCE_START_NS = 1_800_000_000_000_000_000  # any instant; the sequence starts at an open hand after it
 
 
@@ -33,6 +39,7 @@ class Sequence:
     poses_world: np.ndarray  # (N, 26) reference
     ideal: dict[str, list[CameraObservation]] = field(default_factory=dict)
     rendered: dict[str, list[CameraObservation]] = field(default_factory=dict)
+    exact: dict[str, list[CameraObservation]] = field(default_factory=dict)  # ideal, no noise
 
 
 def _progress(iterable, enabled: bool, desc: str, total: int | None = None):
@@ -55,6 +62,8 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
     rng = np.random.default_rng([seed, 99])
     for cam_id, cam in rig.cameras.items():
         seq.ideal[cam_id] = [ideal_observation(p, cam, hand, int(t), ideal_noise_px, rng)
+                             for t, p in zip(t_ns, poses, strict=True)]
+        seq.exact[cam_id] = [ideal_observation(p, cam, hand, int(t), 0.0)
                              for t, p in zip(t_ns, poses, strict=True)]
     if rendered:
         from services.camera_agent.agent import observation_to_msg
@@ -80,7 +89,11 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
 def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: PosturePrior | None,
                   progress: bool = True) -> dict:
     ref_cam = rig.reference_camera_id
-    if name == "phase1":
+    config = {}
+    if name == "exact":
+        mode, cams, source = Mode.TYPE2, dict(rig.cameras), seq.exact
+        config["ring_fit"] = EXACT_RING_FIT
+    elif name == "phase1":
         mode, cams, source = Mode.SINGLE, {ref_cam: rig.cameras[ref_cam]}, seq.ideal
     elif name == "single":
         mode, cams, source = Mode.SINGLE, {ref_cam: rig.cameras[ref_cam]}, seq.rendered
@@ -91,10 +104,10 @@ def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: Po
     else:
         raise ValueError(f"unknown condition {name!r}; known: {', '.join(CONDITIONS)}")
     if not source:
-        kind = "rendered" if source is seq.rendered else "ideal"
+        kind = {id(seq.rendered): "rendered", id(seq.exact): "exact"}.get(id(source), "ideal")
         raise ValueError(f"condition {name} needs {kind} features")
     tracker = Tracker(hand, ObservationModel(hand, prior=prior),
-                      TrackerConfig(mode=mode, reference_cam=ref_cam))
+                      TrackerConfig(mode=mode, reference_cam=ref_cam, **config))
     est, ref, fusion_ms, status = [], [], [], []
     for k in _progress(range(len(seq.t_ns)), progress, name):
         obs = {cid: source[cid][k] for cid in cams}
@@ -162,7 +175,7 @@ def draw_figures(results: dict[str, dict], hand: HandModel, out_dir) -> list[str
 
 def evaluate_fusion(hand: HandModel, rig: Rig, prior: PosturePrior | None, frames: int = 600, seed: int = 7,
                     conditions=CONDITIONS, progress: bool = True, figures_dir=None) -> dict:
-    rendered = any(c != "phase1" for c in conditions)
+    rendered = any(c not in ("phase1", "exact") for c in conditions)
     seq = generate_sequence(hand, rig, seed, frames, rendered=rendered, progress=progress)
     gc.freeze()  # the sequence's many objects stay put: the collector need not rescan them per step
     results = {}

@@ -47,6 +47,7 @@ from common.obs_model import (
 )
 from common.observation import CameraObservation
 from common.prediction import PosturePredictor
+from common.ring_fit import RingFit, RingFitConfig, RingRays
 
 
 class Mode(StrEnum):
@@ -86,6 +87,9 @@ class TrackerConfig:
     # 10 mm gave a 0.24 deg type2 median on rendered images).
     root_prior_sigma_rad: float = 0.1
     root_prior_sigma_m: float = 0.01
+    # Continuous fit of each finger to its rings' rays after the search (common/ring_fit.py);
+    # None switches it off.
+    ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,7 @@ class Tracker:
         self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._local_cams: dict[str, CameraModel] = {}
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
+        self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -230,6 +235,19 @@ class Tracker:
             score = total[np.arange(5), pick]
         return angles, score, scored
 
+    def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float]) -> np.ndarray:
+        """The search's fingers (5, 4) fitted to their rings' rays, with the posture prior
+        (conditioned on the other fingers when the prior has a joint part)."""
+        rays = RingRays.build([b.origin_root_m for b in bundles], [b.dirs_root for b in bundles],
+                              [b.probs for b in bundles], focal_px)
+        prior = self.model.prior
+        if prior is None:
+            return self._ring_fit.fit(fingers, rays)[0]
+        if self.config.coupled_prior and prior.has_joint:
+            prior = prior.conditional(fingers)
+        return self._ring_fit.fit(fingers, rays, prior.mean_rad, prior.precision,
+                                  self.model.config.weight_prior)[0]
+
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
              cameras: dict[str, CameraModel]) -> TrackResult:
         cfg = self.config
@@ -308,6 +326,8 @@ class Tracker:
         for cid in seen:
             unseen &= ~np.any(observations[cid].tip_probs >= cfg.min_tip_prob, axis=0)
         fingers, finger_scores, n_refined = self._refine(fingers, finger_scores, evidence, prediction, unseen)
+        if self._ring_fit is not None and bundles:
+            fingers = self._fit_rings(fingers, bundles, [cameras[c].fx for c in seen])
         timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers

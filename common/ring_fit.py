@@ -1,0 +1,207 @@
+"""Continuous fit of every finger's joint angles to its ring-marker rays (after the discrete
+hypothesis search): Levenberg-Marquardt, all five fingers in one batch.
+
+The discrete search samples each feature's ray (2 mm steps), solves IK per sample and scores
+the samples with a fingertip term that is nearly flat within a few pixels; a coordinate search
+then moves in 0.06 rad steps. On exact features that leaves errors of 0.05-0.2 rad, and the
+posture prior then decides between hypotheses the image cannot tell apart at that scale. This
+fit minimises, per finger,
+
+    sum_cameras |ring pixel offset from its feature's ray|^2 / sigma_px^2 + prior Mahalanobis^2
+
+from the search's result, so a ring seen by two cameras is put on both rays (the 3-D point)
+and the prior only settles what the rings leave free. Index..little keep the natural coupling
+DIP = k PIP (the ring marker fixes three DOF; the error-model IK uses the same coupling); the
+thumb moves all four DOF, so with its ring alone one direction is left to the prior.
+
+Features are associated by proximity: per finger and camera the candidate feature (class
+probability >= min_prob) whose ray passes nearest the current ring, within `gate_px`, so the
+fit polishes the search's choice and never jumps to another feature. Pure math on arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.hand_model import HandModel
+from common.kinematics import POINT_RING, chain_points
+
+_FD_EPS_RAD = 1e-6  # forward-difference step: ring moves ~1e-7 m, far above float noise
+
+
+@dataclass(frozen=True)
+class RingRays:
+    """Every seen camera's fingertip features as rays in the root frame, padded to (C, T)."""
+
+    origin_root_m: np.ndarray  # (C, 3) camera centres
+    dirs_root: np.ndarray  # (C, T, 3) unit rays (padding: any unit vector)
+    probs: np.ndarray  # (C, T, 5) class probabilities (padding: 0)
+    focal_px: np.ndarray  # (C,) fx, to express ray offsets in pixels
+
+    @staticmethod
+    def build(origins_root_m: list[np.ndarray], dirs_root: list[np.ndarray], probs: list[np.ndarray],
+              focal_px: list[float]) -> RingRays:
+        C = len(origins_root_m)
+        T = max((len(d) for d in dirs_root), default=0)
+        dirs = np.zeros((C, T, 3))
+        dirs[..., 2] = 1.0
+        pr = np.zeros((C, T, 5))
+        for c in range(C):  # a handful of cameras
+            n = len(dirs_root[c])
+            dirs[c, :n] = dirs_root[c]
+            pr[c, :n] = probs[c]
+        return RingRays(np.asarray(origins_root_m, float).reshape(C, 3), dirs, pr,
+                        np.asarray(focal_px, float).reshape(C))
+
+
+@dataclass(frozen=True)
+class RingFitConfig:
+    # Ring-centre accuracy the fit assumes. Small against the prior's spread, so the rings
+    # fix what they constrain (measured on exact features: 1 px leaves < 0.005 rad of prior
+    # pull; the observation model's 3 px tip sigma leaves 0.04 rad).
+    sigma_px: float = 1.0
+    gate_px: float = 8.0  # a feature farther than this from the searched ring is not its ring
+    iterations: int = 4
+    damping: float = 1e-3
+    min_prob: float = 0.15
+
+
+class RingFit:
+    """The batched Levenberg-Marquardt fit of five fingers' angles to their ring rays."""
+
+    def __init__(self, hand: HandModel, config: RingFitConfig | None = None):
+        self.hand = hand
+        self.config = config or RingFitConfig()
+        k = hand.dip_over_pip
+        # Parameter directions in angle space, (5 fingers, 4 params, 4 angles): the thumb moves
+        # every joint; the others abduction, MCP and PIP with DIP = k PIP (4th direction unused).
+        D = np.zeros((5, 4, 4))
+        D[0] = np.eye(4)
+        D[1:, 0, 0] = D[1:, 1, 1] = D[1:, 2, 2] = 1.0
+        D[1:, 2, 3] = k
+        self._dirs = D
+        self._free = np.ones((5, 4), bool)
+        self._free[1:, 3] = False
+        self._lim = hand.limits_rad  # (5, 4, 2)
+        self._dirs_t = np.ascontiguousarray(np.swapaxes(D, 1, 2))  # (5, 4 angles, 4 params)
+        B = hand.base2root
+        self._B0, self._B1, self._B2, self._origin = B[:, :3, 0], B[:, :3, 1], B[:, :3, 2], B[:, :3, 3]
+        self._levers = np.column_stack([hand.link_lengths_m[:, :2], hand.ring_offsets_m])  # (5, 3)
+        self._eye3 = np.eye(3)
+        self._link_mix = np.array([[1, 0, 0, 0], [0, 1, 1, 1], [0, 0, 1, 1], [0, 0, 0, 1]], float)
+        self._tail_sum = np.tril(np.ones((3, 3)))  # (x @ tail_sum)[j] = sum_{i >= j} x[i]
+
+    def _rings(self, angles: np.ndarray) -> np.ndarray:
+        """(5, V, 4) angles -> (5, V, 3) ring points in the root frame."""
+        h = self.hand
+        pts = chain_points(angles, h.base2root[:, None], h.link_lengths_m[:, None],
+                           h.ring_offsets_m[:, None])
+        return pts[..., POINT_RING, :]
+
+    def _ring_and_jacobian(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ring points (5, 3) of angles (5, 4) and their derivatives (5, 3, 4 params), in closed
+        form (kinematics.chain_points: three parallel flexion axes after the abduction)."""
+        link = angles @ self._link_mix  # (5, 4): abduction, then the link angles in the finger plane
+        c, s = np.cos(link), np.sin(link)
+        ca, sa = c[:, 0:1], s[:, 0:1]
+        # Per link j: sum over links i >= j of lever_i * (cos, sin) of link i, (2, 5, 3).
+        tail = (self._levers * np.stack([c[:, 1:], s[:, 1:]])) @ self._tail_sum
+        u, w = tail[0, :, 0], -tail[1, :, 0]
+        x_axis = self._B0 * ca + self._B1 * sa  # (5, 3)
+        y_axis = self._B1 * ca - self._B0 * sa
+        ring = self._origin + u[:, None] * x_axis + w[:, None] * self._B2
+        du, dw = -tail[1], -tail[0]  # d(u, w)/d flexion j: the links from j on turn
+        dp = np.empty((5, 3, 4))
+        dp[:, :, 0] = u[:, None] * y_axis
+        dp[:, :, 1:] = x_axis[:, :, None] * du[:, None] + self._B2[:, :, None] * dw[:, None]
+        return ring, dp @ self._dirs_t
+
+    def _residuals(self, rays: RingRays, ring: np.ndarray, dp: np.ndarray, d: np.ndarray,
+                   scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel offsets / sigma (5, 3C) of rings (5, 3) from their rays (directions d (5, C, 3),
+        `scale` (5, C) focal / sigma, 0 where unused) and their Jacobian (5, 3C, 4)."""
+        rel = ring[:, None, :] - rays.origin_root_m[None]  # (5, C, 3)
+        along = np.maximum(np.einsum("fci,fci->fc", rel, d), 1e-6)
+        perp = rel - along[..., None] * d
+        k = scale / along  # (5, C)
+        r = perp * k[..., None]
+        # d r / d p = k (I - d d^T) - r d^T / along
+        M = k[..., None, None] * (self._eye3 - d[..., :, None] * d[..., None, :]) \
+            - (r / along[..., None])[..., :, None] * d[..., None, :]  # (5, C, 3, 3)
+        J = M @ dp[:, None]  # (5, C, 3, 4)
+        return r.reshape(5, -1), J.reshape(5, -1, 4)
+
+    def associate(self, rays: RingRays, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per finger and camera the candidate feature nearest the ring of `angles` (5, 4):
+        (index (5, C), used (5, C))."""
+        cfg = self.config
+        ring = self._rings(angles[:, None])[:, 0]  # (5, 3)
+        rel = ring[:, None, None, :] - rays.origin_root_m[None, :, None]  # (5, C, 1, 3)
+        along = np.einsum("fcti,cti->fct", rel, rays.dirs_root)
+        perp = rel - along[..., None] * rays.dirs_root[None]
+        off_px = np.linalg.norm(perp, axis=-1) * rays.focal_px[None, :, None] / np.maximum(along, 1e-6)
+        ok = (np.moveaxis(rays.probs, 2, 0) >= cfg.min_prob) & (along > 0)  # (5, C, T)
+        off_px = np.where(ok, off_px, np.inf)
+        feature = np.argmin(off_px, axis=2) if off_px.shape[2] else np.zeros(off_px.shape[:2], np.int64)
+        best = np.take_along_axis(off_px, feature[..., None], axis=2)[..., 0] if off_px.shape[2] \
+            else np.full(off_px.shape[:2], np.inf)
+        return feature, best <= cfg.gate_px
+
+    def fit(self, angles: np.ndarray, rays: RingRays, prior_mean_rad: np.ndarray | None = None,
+            prior_precision: np.ndarray | None = None, prior_weight: float = 1.0
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """Fitted angles (5, 4) from `angles` (5, 4), and which fingers had a ring to fit (5,).
+        The prior (means (5, 4), precisions (5, 4, 4)) is optional."""
+        cfg = self.config
+        angles = np.asarray(angles, float).copy()
+        if rays.dirs_root.shape[1] == 0:
+            return angles, np.zeros(5, bool)
+        feature, use = self.associate(rays, angles)
+        fitted = use.any(axis=1)
+        if not fitted.any():
+            return angles, fitted
+        # Index..little back on the coupling the fit keeps (the coordinate search moves DIP alone).
+        coupled = fitted.copy()
+        coupled[0] = False
+        angles[coupled, 3] = np.minimum(self.hand.dip_over_pip * angles[coupled, 2], self._lim[coupled, 3, 1])
+        D, free = self._dirs, self._free
+        lo, hi = self._lim[..., 0], self._lim[..., 1]
+        have_prior = prior_mean_rad is not None and prior_precision is not None
+        if have_prior:
+            Pw = prior_weight * prior_precision  # (5, 4, 4) in angles
+            P = np.einsum("fpi,fij,fqj->fpq", D, Pw, D)  # in params
+        d = rays.dirs_root[np.arange(rays.dirs_root.shape[0])[None], feature]  # (5, C, 3)
+        scale = np.where(use, rays.focal_px[None] / cfg.sigma_px, 0.0)
+
+        def evaluate(a):
+            r, J = self._residuals(rays, *self._ring_and_jacobian(a), d, scale)
+            cost = np.einsum("fk,fk->f", r, r)
+            g = np.einsum("fkp,fk->fp", J, r)
+            H = np.einsum("fkp,fkq->fpq", J, J)
+            if have_prior:
+                dev = a - prior_mean_rad
+                pdev = np.einsum("fij,fj->fi", Pw, dev)
+                cost = cost + np.einsum("fi,fi->f", dev, pdev)
+                g, H = g + np.einsum("fpi,fi->fp", D, pdev), H + P
+            return cost, g, H
+
+        lam = np.full(5, cfg.damping)
+        cost, g, H = evaluate(angles)
+        fixed = (~free)[..., None] * np.eye(4)  # keeps the unused parameter's row solvable
+        for _ in range(cfg.iterations):
+            A = H + lam[:, None, None] * (np.einsum("fii->fi", H)[..., None] * np.eye(4)) + fixed
+            step = np.linalg.solve(A, -(g * free)[..., None])[..., 0]  # (5, 4) params
+            trial = np.clip(angles + np.einsum("fp,fpi->fi", step, D), lo, hi)
+            cost_t, g_t, H_t = evaluate(trial)
+            better = (cost_t < cost) & fitted
+            angles = np.where(better[:, None], trial, angles)
+            cost = np.where(better, cost_t, cost)
+            g = np.where(better[:, None], g_t, g)
+            H = np.where(better[:, None, None], H_t, H)
+            lam = np.where(better, np.maximum(lam / 10, 1e-9), lam * 10)
+        return angles, fitted
+
+
+__all__ = ["RingFit", "RingFitConfig", "RingRays"]
