@@ -21,6 +21,7 @@ fit polishes the search's choice and never jumps to another feature. Pure math o
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,10 +62,10 @@ class RingFitConfig:
     # Ring-centre accuracy the fit assumes. Small against the prior's spread, so the rings
     # fix what they constrain (measured on exact features: 1 px leaves < 0.005 rad of prior
     # pull; the observation model's 3 px tip sigma leaves 0.04 rad).
-    sigma_px: float = 1.0
+    sigma_px: float = 2.0
     gate_px: float = 8.0  # a feature farther than this from the searched ring is not its ring
-    iterations: int = 4
-    damping: float = 1e-3
+    iterations: int = 2  # from the search's result (exact features: 6, from further)
+    damping: float = 1e-3  # Marquardt's lambda to start with, relative to the curvature
     min_prob: float = 0.15
 
 
@@ -100,7 +101,8 @@ class RingFit:
                            h.ring_offsets_m[:, None])
         return pts[..., POINT_RING, :]
 
-    def _ring_and_jacobian(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _ring_and_jacobian(self, angles: np.ndarray, jacobian: bool = True
+                           ) -> tuple[np.ndarray, np.ndarray | None]:
         """Ring points (5, 3) of angles (5, 4) and their derivatives (5, 3, 4 params), in closed
         form (kinematics.chain_points: three parallel flexion axes after the abduction)."""
         link = angles @ self._link_mix  # (5, 4): abduction, then the link angles in the finger plane
@@ -110,16 +112,18 @@ class RingFit:
         tail = (self._levers * np.stack([c[:, 1:], s[:, 1:]])) @ self._tail_sum
         u, w = tail[0, :, 0], -tail[1, :, 0]
         x_axis = self._B0 * ca + self._B1 * sa  # (5, 3)
-        y_axis = self._B1 * ca - self._B0 * sa
         ring = self._origin + u[:, None] * x_axis + w[:, None] * self._B2
+        if not jacobian:
+            return ring, None
+        y_axis = self._B1 * ca - self._B0 * sa
         du, dw = -tail[1], -tail[0]  # d(u, w)/d flexion j: the links from j on turn
         dp = np.empty((5, 3, 4))
         dp[:, :, 0] = u[:, None] * y_axis
         dp[:, :, 1:] = x_axis[:, :, None] * du[:, None] + self._B2[:, :, None] * dw[:, None]
         return ring, dp @ self._dirs_t
 
-    def _residuals(self, rays: RingRays, ring: np.ndarray, dp: np.ndarray, d: np.ndarray,
-                   scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _residuals(self, rays: RingRays, ring: np.ndarray, dp: np.ndarray | None, d: np.ndarray,
+                   scale: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Pixel offsets / sigma (5, 3C) of rings (5, 3) from their rays (directions d (5, C, 3),
         `scale` (5, C) focal / sigma, 0 where unused) and their Jacobian (5, 3C, 4)."""
         rel = ring[:, None, :] - rays.origin_root_m[None]  # (5, C, 3)
@@ -127,11 +131,17 @@ class RingFit:
         perp = rel - along[..., None] * d
         k = scale / along  # (5, C)
         r = perp * k[..., None]
+        if dp is None:
+            return r.reshape(5, -1), None
         # d r / d p = k (I - d d^T) - r d^T / along
         M = k[..., None, None] * (self._eye3 - d[..., :, None] * d[..., None, :]) \
             - (r / along[..., None])[..., :, None] * d[..., None, :]  # (5, C, 3, 3)
         J = M @ dp[:, None]  # (5, C, 3, 4)
         return r.reshape(5, -1), J.reshape(5, -1, 4)
+
+    def _available(self, rays: RingRays) -> np.ndarray:
+        """(5, C): the camera has a candidate feature for the finger."""
+        return np.moveaxis(np.any(rays.probs >= self.config.min_prob, axis=1), 0, 1)
 
     def associate(self, rays: RingRays, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per finger and camera the candidate feature nearest the ring of `angles` (5, 4):
@@ -150,51 +160,81 @@ class RingFit:
         return feature, best <= cfg.gate_px
 
     def fit(self, angles: np.ndarray, rays: RingRays, prior_mean_rad: np.ndarray | None = None,
-            prior_precision: np.ndarray | None = None, prior_weight: float = 1.0
+            prior_precision: np.ndarray | None = None, prior_weight: float = 1.0,
+            alternatives: Callable[[np.ndarray], np.ndarray] | None = None
             ) -> tuple[np.ndarray, np.ndarray]:
         """Fitted angles (5, 4) from `angles` (5, 4), and which fingers had a ring to fit (5,).
-        The prior (means (5, 4), precisions (5, 4, 4)) is optional."""
+        The prior (means (5, 4), precisions (5, 4, 4)) is optional. `alternatives(fingers (5,)
+        bool)` gives other starts (5, 4), NaN rows for none, for the fingers whose ring misses
+        a camera's feature; a finger takes its alternative if more cameras' features are near
+        that ring."""
         cfg = self.config
         angles = np.asarray(angles, float).copy()
         if rays.dirs_root.shape[1] == 0:
             return angles, np.zeros(5, bool)
-        feature, use = self.associate(rays, angles)
-        fitted = use.any(axis=1)
-        if not fitted.any():
-            return angles, fitted
-        # Index..little back on the coupling the fit keeps (the coordinate search moves DIP alone).
-        coupled = fitted.copy()
-        coupled[0] = False
-        angles[coupled, 3] = np.minimum(self.hand.dip_over_pip * angles[coupled, 2], self._lim[coupled, 3, 1])
-        D, free = self._dirs, self._free
-        lo, hi = self._lim[..., 0], self._lim[..., 1]
         have_prior = prior_mean_rad is not None and prior_precision is not None
+        D, free = self._dirs, self._free
         if have_prior:
             Pw = prior_weight * prior_precision  # (5, 4, 4) in angles
             P = np.einsum("fpi,fij,fqj->fpq", D, Pw, D)  # in params
-        d = rays.dirs_root[np.arange(rays.dirs_root.shape[0])[None], feature]  # (5, C, 3)
-        scale = np.where(use, rays.focal_px[None] / cfg.sigma_px, 0.0)
+        cams = np.arange(rays.dirs_root.shape[0])[None]
 
-        def evaluate(a):
-            r, J = self._residuals(rays, *self._ring_and_jacobian(a), d, scale)
+        def setup(a):
+            feature, use = self.associate(rays, a)
+            return rays.dirs_root[cams, feature], np.where(use, rays.focal_px[None] / cfg.sigma_px, 0.0), use
+
+        def evaluate(a, d, scale, jacobian=True):
+            """Cost (5,), gradient (5, 4) and Gauss-Newton Hessian (5, 4, 4) in parameters."""
+            r, J = self._residuals(rays, *self._ring_and_jacobian(a, jacobian), d, scale)
             cost = np.einsum("fk,fk->f", r, r)
-            g = np.einsum("fkp,fk->fp", J, r)
-            H = np.einsum("fkp,fkq->fpq", J, J)
             if have_prior:
                 dev = a - prior_mean_rad
                 pdev = np.einsum("fij,fj->fi", Pw, dev)
                 cost = cost + np.einsum("fi,fi->f", dev, pdev)
+            if J is None:
+                return cost, None, None
+            g = np.einsum("fkp,fk->fp", J, r)
+            H = np.einsum("fkp,fkq->fpq", J, J)
+            if have_prior:
                 g, H = g + np.einsum("fpi,fi->fp", D, pdev), H + P
             return cost, g, H
 
+        # Index..little on the coupling the fit keeps (the coordinate search moves DIP alone).
+        k = self.hand.dip_over_pip
+        angles[1:, 3] = np.minimum(k * angles[1:, 2], self._lim[1:, 3, 1])
+        d, scale, use = setup(angles)
+        cost, g, H = evaluate(angles, d, scale)
+        # A finger whose searched ring misses features that some camera has for it may start
+        # from `alternatives` instead (e.g. the exact IK of its triangulated ring).
+        missed = use.sum(axis=1) < self._available(rays).sum(axis=1)
+        if alternatives is not None and missed.any():
+            alt = alternatives(missed)
+            alt = np.where(np.isnan(alt), angles, alt)
+            alt[1:, 3] = np.minimum(k * alt[1:, 2], self._lim[1:, 3, 1])
+            d2, scale2, use2 = setup(alt)
+            take = missed & (use2.sum(axis=1) > use.sum(axis=1))
+            if take.any():
+                cost2, g2, H2 = evaluate(alt, d2, scale2)
+                angles = np.where(take[:, None], alt, angles)
+                d = np.where(take[:, None, None], d2, d)
+                scale = np.where(take[:, None], scale2, scale)
+                use = np.where(take[:, None], use2, use)
+                cost, g = np.where(take, cost2, cost), np.where(take[:, None], g2, g)
+                H = np.where(take[:, None, None], H2, H)
+        fitted = use.any(axis=1)
+        if not fitted.any():
+            return angles, fitted
+        lo, hi = self._lim[..., 0], self._lim[..., 1]
+        # Levenberg-Marquardt (damping scaled by the curvature): the fit moves a finger only as
+        # far as its rings ask; along a direction they leave free (the thumb's) it stays near
+        # the search's choice, which edges, silhouette and the prediction made.
         lam = np.full(5, cfg.damping)
-        cost, g, H = evaluate(angles)
         fixed = (~free)[..., None] * np.eye(4)  # keeps the unused parameter's row solvable
         for _ in range(cfg.iterations):
             A = H + lam[:, None, None] * (np.einsum("fii->fi", H)[..., None] * np.eye(4)) + fixed
             step = np.linalg.solve(A, -(g * free)[..., None])[..., 0]  # (5, 4) params
             trial = np.clip(angles + np.einsum("fp,fpi->fi", step, D), lo, hi)
-            cost_t, g_t, H_t = evaluate(trial)
+            cost_t, g_t, H_t = evaluate(trial, d, scale)
             better = (cost_t < cost) & fitted
             angles = np.where(better[:, None], trial, angles)
             cost = np.where(better, cost_t, cost)

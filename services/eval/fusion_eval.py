@@ -3,7 +3,7 @@
 Conditions (paper Figs 8, 14, 15): `phase1` ideal projected features on one camera; `single`
 rendered images on one camera; `type1` and `type2` two cameras without / with extrinsics.
 `exact`: noise-free projected features on two cameras (type2), with the tracker told so (its
-ring fit assumes 0.01 px rings): what the fusion itself gets wrong when the features are right.
+ring fit assumes 0.001 px rings): what the fusion itself gets wrong when the features are right.
 The rendered images go through the real feature extractor and the real features message
 codec, so this is the pipeline the services run, minus the network.
 """
@@ -29,7 +29,7 @@ from sim.motion import GloveMotion, segment_start_ns
 CONDITIONS = ("exact", "phase1", "single", "type1", "type2")
 # Exact features: the ring fit trusts the rings almost fully, so the posture prior only settles
 # what they leave free (the fit's default 1 px suits rendered features; see common/ring_fit.py).
-EXACT_RING_FIT = RingFitConfig(sigma_px=0.01, iterations=6)
+EXACT_RING_FIT = RingFitConfig(sigma_px=0.001, iterations=6)
 SEQUENCE_START_NS = 1_800_000_000_000_000_000  # any instant; the sequence starts at an open hand after it
 
 

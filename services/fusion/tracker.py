@@ -122,6 +122,7 @@ class Tracker:
         self._local_cams: dict[str, CameraModel] = {}
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
         self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
+        self._ik_exact = HandIK(hand) if self.config.ring_fit else None  # full-precision thumb IK
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -235,18 +236,29 @@ class Tracker:
             score = total[np.arange(5), pick]
         return angles, score, scored
 
-    def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float]) -> np.ndarray:
+    def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float],
+                   triangulated: dict[int, np.ndarray] | None) -> np.ndarray:
         """The search's fingers (5, 4) fitted to their rings' rays, with the posture prior
-        (conditioned on the other fingers when the prior has a joint part)."""
+        (conditioned on the other fingers when the prior has a joint part). The exact IK of a
+        triangulated ring is the fit's other start (the search's hypotheses use a coarser
+        thumb IK, and the prior can outweigh a hypothesis that explains both cameras)."""
+        def alternatives(missed: np.ndarray) -> np.ndarray:
+            alt = np.full((5, 4), np.nan)
+            f = np.array([i for i in sorted(triangulated or {}) if missed[i]], dtype=np.int64)
+            if len(f):
+                res = self._ik_exact.solve_rows(f, np.concatenate([triangulated[i] for i in f]))
+                alt[f[res.feasible]] = res.angles_rad[res.feasible]
+            return alt
+
         rays = RingRays.build([b.origin_root_m for b in bundles], [b.dirs_root for b in bundles],
                               [b.probs for b in bundles], focal_px)
         prior = self.model.prior
         if prior is None:
-            return self._ring_fit.fit(fingers, rays)[0]
+            return self._ring_fit.fit(fingers, rays, alternatives=alternatives)[0]
         if self.config.coupled_prior and prior.has_joint:
             prior = prior.conditional(fingers)
         return self._ring_fit.fit(fingers, rays, prior.mean_rad, prior.precision,
-                                  self.model.config.weight_prior)[0]
+                                  self.model.config.weight_prior, alternatives)[0]
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
              cameras: dict[str, CameraModel]) -> TrackResult:
@@ -326,9 +338,11 @@ class Tracker:
         for cid in seen:
             unseen &= ~np.any(observations[cid].tip_probs >= cfg.min_tip_prob, axis=0)
         fingers, finger_scores, n_refined = self._refine(fingers, finger_scores, evidence, prediction, unseen)
+        t4 = time.perf_counter()
         if self._ring_fit is not None and bundles:
-            fingers = self._fit_rings(fingers, bundles, [cameras[c].fx for c in seen])
-        timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
+            fingers = self._fit_rings(fingers, bundles, [cameras[c].fx for c in seen], extra)
+        timings["refine_ms"] = (t4 - t3) * 1e3
+        timings["ring_fit_ms"] = (time.perf_counter() - t4) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
         self.fingers.push(t_ns, fingers.reshape(20))
