@@ -21,7 +21,6 @@ fit polishes the search's choice and never jumps to another feature. Pure math o
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,41 +132,41 @@ class RingFit:
         r = perp * k[..., None]
         if dp is None:
             return r.reshape(5, -1), None
-        # d r / d p = k (I - d d^T) - r d^T / along
-        M = k[..., None, None] * (self._eye3 - d[..., :, None] * d[..., None, :]) \
-            - (r / along[..., None])[..., :, None] * d[..., None, :]  # (5, C, 3, 3)
-        J = M @ dp[:, None]  # (5, C, 3, 4)
+        # d r / d p = k (I - d d^T) - r d^T / along, applied to dp: with q = d^T dp (5, C, 4),
+        # J = k (dp - d q) - (r / along) q.
+        q = np.einsum("fci,fip->fcp", d, dp)[:, :, None, :]  # (5, C, 1, 4)
+        J = k[..., None, None] * (dp[:, None] - d[..., None] * q) - (r / along[..., None])[..., None] * q
         return r.reshape(5, -1), J.reshape(5, -1, 4)
 
-    def _available(self, rays: RingRays) -> np.ndarray:
-        """(5, C): the camera has a candidate feature for the finger."""
-        return np.moveaxis(np.any(rays.probs >= self.config.min_prob, axis=1), 0, 1)
-
-    def associate(self, rays: RingRays, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def associate(self, rays: RingRays, angles: np.ndarray, candidate: np.ndarray | None = None,
+                  ring: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per finger and camera the candidate feature nearest the ring of `angles` (5, 4):
-        (index (5, C), used (5, C))."""
+        (index (5, C), used (5, C)). `candidate` (5, C, T): the features that may be each
+        finger's (default: class probability >= min_prob)."""
         cfg = self.config
-        ring = self._rings(angles[:, None])[:, 0]  # (5, 3)
-        rel = ring[:, None, None, :] - rays.origin_root_m[None, :, None]  # (5, C, 1, 3)
-        along = np.einsum("fcti,cti->fct", rel, rays.dirs_root)
-        perp = rel - along[..., None] * rays.dirs_root[None]
-        off_px = np.linalg.norm(perp, axis=-1) * rays.focal_px[None, :, None] / np.maximum(along, 1e-6)
-        ok = (np.moveaxis(rays.probs, 2, 0) >= cfg.min_prob) & (along > 0)  # (5, C, T)
-        off_px = np.where(ok, off_px, np.inf)
-        feature = np.argmin(off_px, axis=2) if off_px.shape[2] else np.zeros(off_px.shape[:2], np.int64)
-        best = np.take_along_axis(off_px, feature[..., None], axis=2)[..., 0] if off_px.shape[2] \
-            else np.full(off_px.shape[:2], np.inf)
-        return feature, best <= cfg.gate_px
+        if candidate is None:
+            candidate = np.moveaxis(rays.probs, 2, 0) >= cfg.min_prob
+        C, T = rays.dirs_root.shape[:2]
+        if T == 0:
+            return np.zeros((5, C), np.int64), np.zeros((5, C), bool)
+        if ring is None:
+            ring = self._ring_and_jacobian(angles, jacobian=False)[0]
+        rel = ring[:, None, :] - rays.origin_root_m[None]  # (5, C, 3)
+        along = np.einsum("fci,cti->fct", rel, rays.dirs_root)
+        # Squared pixel offset of the ring from each ray: |perp|^2 f^2 / along^2.
+        off2 = (np.einsum("fci,fci->fc", rel, rel)[..., None] - along * along) / (along * along)
+        off2 = np.where(candidate & (along > 0), off2 * (rays.focal_px**2)[None, :, None], np.inf)
+        feature = np.argmin(off2, axis=2)
+        best = np.take_along_axis(off2, feature[..., None], axis=2)[..., 0]
+        return feature, best <= cfg.gate_px**2
 
     def fit(self, angles: np.ndarray, rays: RingRays, prior_mean_rad: np.ndarray | None = None,
             prior_precision: np.ndarray | None = None, prior_weight: float = 1.0,
-            alternatives: Callable[[np.ndarray], np.ndarray] | None = None
-            ) -> tuple[np.ndarray, np.ndarray]:
+            targets_root_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Fitted angles (5, 4) from `angles` (5, 4), and which fingers had a ring to fit (5,).
-        The prior (means (5, 4), precisions (5, 4, 4)) is optional. `alternatives(fingers (5,)
-        bool)` gives other starts (5, 4), NaN rows for none, for the fingers whose ring misses
-        a camera's feature; a finger takes its alternative if more cameras' features are near
-        that ring."""
+        The prior (means (5, 4), precisions (5, 4, 4)) is optional. `targets_root_m` (5, 3),
+        NaN rows for none: triangulated rings, for a finger whose searched ring misses a
+        camera's feature."""
         cfg = self.config
         angles = np.asarray(angles, float).copy()
         if rays.dirs_root.shape[1] == 0:
@@ -179,48 +178,51 @@ class RingFit:
             P = np.einsum("fpi,fij,fqj->fpq", D, Pw, D)  # in params
         cams = np.arange(rays.dirs_root.shape[0])[None]
 
-        def setup(a):
-            feature, use = self.associate(rays, a)
+        candidate = np.moveaxis(rays.probs, 2, 0) >= cfg.min_prob  # (5, C, T)
+
+        def setup(a, ring_dp):
+            feature, use = self.associate(rays, a, candidate, ring_dp[0])
             return rays.dirs_root[cams, feature], np.where(use, rays.focal_px[None] / cfg.sigma_px, 0.0), use
 
-        def evaluate(a, d, scale, jacobian=True):
-            """Cost (5,), gradient (5, 4) and Gauss-Newton Hessian (5, 4, 4) in parameters."""
-            r, J = self._residuals(rays, *self._ring_and_jacobian(a, jacobian), d, scale)
-            cost = np.einsum("fk,fk->f", r, r)
+        def evaluate(a, d, scale, jacobian=True, ring_dp=None):
+            """Cost (5,), and unless not `jacobian` the gradient (5, 4) and Gauss-Newton
+            Hessian (5, 4, 4) in parameters."""
+            r, J = self._residuals(rays, *(ring_dp or self._ring_and_jacobian(a, jacobian)), d, scale)
+            cost = (r * r).sum(axis=1)
             if have_prior:
                 dev = a - prior_mean_rad
-                pdev = np.einsum("fij,fj->fi", Pw, dev)
-                cost = cost + np.einsum("fi,fi->f", dev, pdev)
+                pdev = (Pw @ dev[..., None])[..., 0]
+                cost = cost + (dev * pdev).sum(axis=1)
             if J is None:
                 return cost, None, None
-            g = np.einsum("fkp,fk->fp", J, r)
-            H = np.einsum("fkp,fkq->fpq", J, J)
+            Jt = np.swapaxes(J, 1, 2)
+            g = (Jt @ r[..., None])[..., 0]
+            H = Jt @ J
             if have_prior:
-                g, H = g + np.einsum("fpi,fi->fp", D, pdev), H + P
+                g, H = g + (D @ pdev[..., None])[..., 0], H + P
             return cost, g, H
 
         # Index..little on the coupling the fit keeps (the coordinate search moves DIP alone).
         k = self.hand.dip_over_pip
         angles[1:, 3] = np.minimum(k * angles[1:, 2], self._lim[1:, 3, 1])
-        d, scale, use = setup(angles)
-        cost, g, H = evaluate(angles, d, scale)
-        # A finger whose searched ring misses features that some camera has for it may start
-        # from `alternatives` instead (e.g. the exact IK of its triangulated ring).
-        missed = use.sum(axis=1) < self._available(rays).sum(axis=1)
-        if alternatives is not None and missed.any():
-            alt = alternatives(missed)
-            alt = np.where(np.isnan(alt), angles, alt)
-            alt[1:, 3] = np.minimum(k * alt[1:, 2], self._lim[1:, 3, 1])
-            d2, scale2, use2 = setup(alt)
-            take = missed & (use2.sum(axis=1) > use.sum(axis=1))
+        ring_dp = self._ring_and_jacobian(angles)
+        d, scale, use = setup(angles, ring_dp)
+        cost, g, H = evaluate(angles, d, scale, ring_dp=ring_dp)
+        # A finger whose searched ring misses features some camera has for it takes the
+        # features near its triangulated ring instead, if that is more cameras' (the search's
+        # hypotheses use a coarse thumb IK, and the prior can outweigh a hypothesis that
+        # explains both cameras). The fit then pulls the ring onto them.
+        missed = use.sum(axis=1) < candidate.any(axis=2).sum(axis=1)
+        if targets_root_m is not None and missed.any():
+            have = missed & ~np.isnan(targets_root_m[:, 0])
+            at = np.where(have[:, None], targets_root_m, 0.0)
+            feature2, use2 = self.associate(rays, angles, candidate, at)
+            take = have & (use2.sum(axis=1) > use.sum(axis=1))
             if take.any():
-                cost2, g2, H2 = evaluate(alt, d2, scale2)
-                angles = np.where(take[:, None], alt, angles)
-                d = np.where(take[:, None, None], d2, d)
-                scale = np.where(take[:, None], scale2, scale)
                 use = np.where(take[:, None], use2, use)
-                cost, g = np.where(take, cost2, cost), np.where(take[:, None], g2, g)
-                H = np.where(take[:, None, None], H2, H)
+                d = np.where(take[:, None, None], rays.dirs_root[cams, feature2], d)
+                scale = np.where(use, rays.focal_px[None] / cfg.sigma_px, 0.0)
+                cost, g, H = evaluate(angles, d, scale, ring_dp=ring_dp)
         fitted = use.any(axis=1)
         if not fitted.any():
             return angles, fitted
@@ -230,13 +232,17 @@ class RingFit:
         # the search's choice, which edges, silhouette and the prediction made.
         lam = np.full(5, cfg.damping)
         fixed = (~free)[..., None] * np.eye(4)  # keeps the unused parameter's row solvable
-        for _ in range(cfg.iterations):
-            A = H + lam[:, None, None] * (np.einsum("fii->fi", H)[..., None] * np.eye(4)) + fixed
-            step = np.linalg.solve(A, -(g * free)[..., None])[..., 0]  # (5, 4) params
-            trial = np.clip(angles + np.einsum("fp,fpi->fi", step, D), lo, hi)
-            cost_t, g_t, H_t = evaluate(trial, d, scale)
+        eye = np.eye(4)
+        for i in range(cfg.iterations):
+            A = H + lam[:, None, None] * (np.diagonal(H, axis1=1, axis2=2)[..., None] * eye) + fixed
+            step = np.linalg.solve(A, -(g * free)[..., None])  # (5, 4, 1) params
+            trial = np.clip(angles + (self._dirs_t @ step)[..., 0], lo, hi)
+            last = i + 1 == cfg.iterations
+            cost_t, g_t, H_t = evaluate(trial, d, scale, jacobian=not last)
             better = (cost_t < cost) & fitted
             angles = np.where(better[:, None], trial, angles)
+            if last:
+                break
             cost = np.where(better, cost_t, cost)
             g = np.where(better[:, None], g_t, g)
             H = np.where(better[:, None, None], H_t, H)

@@ -122,7 +122,6 @@ class Tracker:
         self._local_cams: dict[str, CameraModel] = {}
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
         self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
-        self._ik_exact = HandIK(hand) if self.config.ring_fit else None  # full-precision thumb IK
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -239,26 +238,22 @@ class Tracker:
     def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float],
                    triangulated: dict[int, np.ndarray] | None) -> np.ndarray:
         """The search's fingers (5, 4) fitted to their rings' rays, with the posture prior
-        (conditioned on the other fingers when the prior has a joint part). The exact IK of a
-        triangulated ring is the fit's other start (the search's hypotheses use a coarser
-        thumb IK, and the prior can outweigh a hypothesis that explains both cameras)."""
-        def alternatives(missed: np.ndarray) -> np.ndarray:
-            alt = np.full((5, 4), np.nan)
-            f = np.array([i for i in sorted(triangulated or {}) if missed[i]], dtype=np.int64)
-            if len(f):
-                res = self._ik_exact.solve_rows(f, np.concatenate([triangulated[i] for i in f]))
-                alt[f[res.feasible]] = res.angles_rad[res.feasible]
-            return alt
-
+        (conditioned on the other fingers when the prior has a joint part); the triangulated
+        rings re-associate a finger whose searched ring misses a camera's feature."""
+        targets = None
+        if triangulated:
+            targets = np.full((5, 3), np.nan)
+            for f, pts in triangulated.items():
+                targets[f] = pts[0]
         rays = RingRays.build([b.origin_root_m for b in bundles], [b.dirs_root for b in bundles],
                               [b.probs for b in bundles], focal_px)
         prior = self.model.prior
         if prior is None:
-            return self._ring_fit.fit(fingers, rays, alternatives=alternatives)[0]
+            return self._ring_fit.fit(fingers, rays, targets_root_m=targets)[0]
         if self.config.coupled_prior and prior.has_joint:
             prior = prior.conditional(fingers)
         return self._ring_fit.fit(fingers, rays, prior.mean_rad, prior.precision,
-                                  self.model.config.weight_prior, alternatives)[0]
+                                  self.model.config.weight_prior, targets)[0]
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
              cameras: dict[str, CameraModel]) -> TrackResult:
