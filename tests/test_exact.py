@@ -107,3 +107,17 @@ def test_exact_features_give_every_dof(model, name, n_cams):
     assert np.linalg.norm(res.pose[:3] - pose[:3]) < 2e-4
     rings = forward_kinematics(res.pose, HAND).ring_m - forward_kinematics(pose, HAND).ring_m
     assert np.max(np.linalg.norm(rings, axis=1)) < 2e-4
+
+
+def test_exact_condition_of_the_evaluation():
+    """`handtrack-eval fusion`'s exact condition on a short stretch of its sequence: every DOF
+    within the issue's bar, the root exact."""
+    from services.eval.fusion_eval import generate_sequence, run_condition
+
+    seq = generate_sequence(HAND, RIG, seed=7, frames=45, rendered=False, progress=False)
+    assert set(seq.exact) == set(RIG.cameras) and not seq.rendered
+    r = run_condition("exact", seq, HAND, RIG, load_default_prior(), progress=False)
+    assert r["continuity"] == 1.0 and r["frames"] == 45
+    worst = max(r["per_dof"].items(), key=lambda kv: kv[1]["rmse_rad"])
+    assert r["finger_dof_rmse_rad"] <= TOLERANCE_RAD, worst
+    assert r["root_rot_median_deg"] < 0.1 and r["root_pos_median_mm"] < 0.2

@@ -1,6 +1,6 @@
 """`handtrack-eval`: the paper's evaluations, offline.
 
-    handtrack-eval fusion --json eval.json --figures out/       # phase1, single, type1, type2
+    handtrack-eval fusion --json eval.json --figures out/       # exact, phase1, single, type1, type2
     handtrack-eval fusion --conditions phase1 type2 --frames 300
     handtrack-eval detector --json detector.json                # feature-extraction accuracy
     handtrack-eval fit-prior --out prior.json                   # canonical posture prior
@@ -35,7 +35,8 @@ def _print_table(report: dict) -> None:
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
 
 
-CONDITION_TITLES = {"phase1": "phase1 (ideal features, 1 camera)", "single": "single (rendered, 1 camera)",
+CONDITION_TITLES = {"exact": "exact (noise-free features, 2 cameras, extrinsics)",
+                    "phase1": "phase1 (ideal features, 1 camera)", "single": "single (rendered, 1 camera)",
                     "type1": "type1 (rendered, 2 cameras, no extrinsics)",
                     "type2": "type2 (rendered, 2 cameras, extrinsics)"}
 
@@ -109,8 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fusion", help="the paper's conditions on one generated sequence")
-    f.add_argument("--conditions", nargs="+", default=["phase1", "single", "type1", "type2"],
-                   choices=["phase1", "single", "type1", "type2"])
+    f.add_argument("--conditions", nargs="+", default=["exact", "phase1", "single", "type1", "type2"],
+                   choices=["exact", "phase1", "single", "type1", "type2"],
+                   help="exact: noise-free features, 2 cameras, type2; phase1: ideal features "
+                        "(0.3 px noise), 1 camera; single/type1/type2: rendered (default: all)")
     f.add_argument("--frames", type=int, default=600, help="sequence length at 30 fps (600)")
     f.add_argument("--seed", type=int, default=7, help="motion seed (7; the prior is fitted on 1000)")
     f.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped sim rig)")
