@@ -202,7 +202,9 @@ class RingFit:
                 g, H = g + (D @ pdev[..., None])[..., 0], H + P
             return cost, g, H
 
-        # Index..little on the coupling the fit keeps (the coordinate search moves DIP alone).
+        # Index..little on the coupling the fit keeps (the coordinate search moves DIP alone);
+        # fingers without a ring to fit come back as they were.
+        start = angles.copy()
         k = self.hand.dip_over_pip
         angles[1:, 3] = np.minimum(k * angles[1:, 2], self._lim[1:, 3, 1])
         ring_dp = self._ring_and_jacobian(angles)
@@ -225,7 +227,7 @@ class RingFit:
                 cost, g, H = evaluate(angles, d, scale, ring_dp=ring_dp)
         fitted = use.any(axis=1)
         if not fitted.any():
-            return angles, fitted
+            return start, fitted
         lo, hi = self._lim[..., 0], self._lim[..., 1]
         # Levenberg-Marquardt (damping scaled by the curvature): the fit moves a finger only as
         # far as its rings ask; along a direction they leave free (the thumb's) it stays near
@@ -247,7 +249,7 @@ class RingFit:
             g = np.where(better[:, None], g_t, g)
             H = np.where(better[:, None, None], H_t, H)
             lam = np.where(better, np.maximum(lam / 10, 1e-9), lam * 10)
-        return angles, fitted
+        return np.where(fitted[:, None], angles, start), fitted
 
 
 __all__ = ["RingFit", "RingFitConfig", "RingRays"]
