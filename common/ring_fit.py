@@ -9,14 +9,17 @@ fit minimises, per finger,
 
     sum_cameras |ring pixel offset from its feature's ray|^2 / sigma_px^2 + prior Mahalanobis^2
 
-from the search's result, so a ring seen by two cameras is put on both rays (the 3-D point)
-and the prior only settles what the rings leave free. Index..little keep the natural coupling
-DIP = k PIP (the ring marker fixes three DOF; the error-model IK uses the same coupling); the
-thumb moves all four DOF, so with its ring alone one direction is left to the prior.
+from the search's result, so a ring seen by two cameras is put on both rays (the 3-D point).
+Index..little keep the natural coupling DIP = k PIP (the ring marker fixes three DOF; the
+error-model IK uses the same coupling); the thumb moves all four DOF, and the direction its
+ring leaves free stays near the search's choice (Marquardt's damping scales with the rings'
+curvature).
 
 Features are associated by proximity: per finger and camera the candidate feature (class
 probability >= min_prob) whose ray passes nearest the current ring, within `gate_px`, so the
-fit polishes the search's choice and never jumps to another feature. Pure math on arrays.
+fit polishes the search's choice and does not jump to another feature; a finger whose ring
+misses a camera's candidate may take the features near its triangulated ring instead. Pure
+math on arrays.
 """
 
 from __future__ import annotations
@@ -27,8 +30,6 @@ import numpy as np
 
 from common.hand_model import HandModel
 from common.kinematics import POINT_RING, chain_points
-
-_FD_EPS_RAD = 1e-6  # forward-difference step: ring moves ~1e-7 m, far above float noise
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,10 @@ class RingRays:
 
 @dataclass(frozen=True)
 class RingFitConfig:
-    # Ring-centre accuracy the fit assumes. Small against the prior's spread, so the rings
-    # fix what they constrain (measured on exact features: 1 px leaves < 0.005 rad of prior
-    # pull; the observation model's 3 px tip sigma leaves 0.04 rad).
+    # Ring-centre accuracy the fit assumes. Rendered features (type2 finger median on the
+    # default sequence): 0.045 rad at 0.5 px, 0.039 at 1, 0.034 at 2, 0.035 at 3. Exact features
+    # need ~0.001 px: at 0.01 px the prior still held a nearly straight finger's PIP 0.076 rad
+    # off (its ring moves with PIP squared there).
     sigma_px: float = 2.0
     gate_px: float = 8.0  # a feature farther than this from the searched ring is not its ring
     iterations: int = 2  # from the search's result (exact features: 6, from further)
@@ -89,19 +91,18 @@ class RingFit:
         B = hand.base2root
         self._B0, self._B1, self._B2, self._origin = B[:, :3, 0], B[:, :3, 1], B[:, :3, 2], B[:, :3, 3]
         self._levers = np.column_stack([hand.link_lengths_m[:, :2], hand.ring_offsets_m])  # (5, 3)
-        self._eye3 = np.eye(3)
         self._link_mix = np.array([[1, 0, 0, 0], [0, 1, 1, 1], [0, 0, 1, 1], [0, 0, 0, 1]], float)
         self._tail_sum = np.tril(np.ones((3, 3)))  # (x @ tail_sum)[j] = sum_{i >= j} x[i]
 
-    def _rings(self, angles: np.ndarray) -> np.ndarray:
-        """(5, V, 4) angles -> (5, V, 3) ring points in the root frame."""
+    def rings(self, angles: np.ndarray) -> np.ndarray:
+        """(5, V, 4) angles -> (5, V, 3) ring points in the root frame (by chain_points)."""
         h = self.hand
         pts = chain_points(angles, h.base2root[:, None], h.link_lengths_m[:, None],
                            h.ring_offsets_m[:, None])
         return pts[..., POINT_RING, :]
 
-    def _ring_and_jacobian(self, angles: np.ndarray, jacobian: bool = True
-                           ) -> tuple[np.ndarray, np.ndarray | None]:
+    def ring_and_jacobian(self, angles: np.ndarray, jacobian: bool = True
+                          ) -> tuple[np.ndarray, np.ndarray | None]:
         """Ring points (5, 3) of angles (5, 4) and their derivatives (5, 3, 4 params), in closed
         form (kinematics.chain_points: three parallel flexion axes after the abduction)."""
         link = angles @ self._link_mix  # (5, 4): abduction, then the link angles in the finger plane
@@ -150,7 +151,7 @@ class RingFit:
         if T == 0:
             return np.zeros((5, C), np.int64), np.zeros((5, C), bool)
         if ring is None:
-            ring = self._ring_and_jacobian(angles, jacobian=False)[0]
+            ring = self.ring_and_jacobian(angles, jacobian=False)[0]
         rel = ring[:, None, :] - rays.origin_root_m[None]  # (5, C, 3)
         along = np.einsum("fci,cti->fct", rel, rays.dirs_root)
         # Squared pixel offset of the ring from each ray: |perp|^2 f^2 / along^2.
@@ -187,7 +188,7 @@ class RingFit:
         def evaluate(a, d, scale, jacobian=True, ring_dp=None):
             """Cost (5,), and unless not `jacobian` the gradient (5, 4) and Gauss-Newton
             Hessian (5, 4, 4) in parameters."""
-            r, J = self._residuals(rays, *(ring_dp or self._ring_and_jacobian(a, jacobian)), d, scale)
+            r, J = self._residuals(rays, *(ring_dp or self.ring_and_jacobian(a, jacobian)), d, scale)
             cost = (r * r).sum(axis=1)
             if have_prior:
                 dev = a - prior_mean_rad
@@ -207,7 +208,7 @@ class RingFit:
         start = angles.copy()
         k = self.hand.dip_over_pip
         angles[1:, 3] = np.minimum(k * angles[1:, 2], self._lim[1:, 3, 1])
-        ring_dp = self._ring_and_jacobian(angles)
+        ring_dp = self.ring_and_jacobian(angles)
         d, scale, use = setup(angles, ring_dp)
         cost, g, H = evaluate(angles, d, scale, ring_dp=ring_dp)
         # A finger whose searched ring misses features some camera has for it takes the

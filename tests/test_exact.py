@@ -121,3 +121,26 @@ def test_exact_condition_of_the_evaluation():
     worst = max(r["per_dof"].items(), key=lambda kv: kv[1]["rmse_rad"])
     assert r["finger_dof_rmse_rad"] <= TOLERANCE_RAD, worst
     assert r["root_rot_median_deg"] < 0.1 and r["root_pos_median_mm"] < 0.2
+
+
+def test_ring_fit_jacobian_and_recovery():
+    """The fit's closed-form ring Jacobian matches finite differences of chain_points, and from
+    a perturbed start it puts every ring back on two cameras' exact rays."""
+    from common.ring_fit import RingFit, RingFitConfig, RingRays
+
+    fit = RingFit(HAND, RingFitConfig(sigma_px=0.001, iterations=6, gate_px=60.0))
+    truth = _random_postures(1, seed=3)[0].reshape(5, 4)
+    ring, J = fit.ring_and_jacobian(truth)
+    assert np.allclose(ring, fit.rings(truth[:, None])[:, 0], atol=1e-12)
+    eps = 1e-7
+    numeric = np.stack([(fit.rings((truth + eps * fit._dirs[:, p])[:, None])[:, 0] - ring) / eps
+                        for p in range(4)], axis=-1)
+    assert np.allclose(J, numeric, atol=1e-6)
+    origins = [np.array([0.3, -0.2, 0.5]), np.array([-0.3, -0.2, 0.5])]
+    dirs = [(ring - o) / np.linalg.norm(ring - o, axis=1, keepdims=True) for o in origins]
+    rays = RingRays.build(origins, dirs, [np.eye(5), np.eye(5)], [600.0, 600.0])
+    start = HAND.clip_fingers(truth + np.array([0.0, 0.04, -0.05, 0.0]))
+    out, fitted = fit.fit(start, rays)
+    assert fitted.all()
+    assert np.max(np.linalg.norm(fit.rings(out[:, None])[:, 0] - ring, axis=1)) < 1e-5
+    assert np.max(np.abs(out[1:] - truth[1:])) < 1e-3  # index..little: the ring fixes them
