@@ -234,7 +234,8 @@ class RingFit:
         # far as its rings ask; along a direction they leave free (the thumb's) it stays near
         # the search's choice, which edges, silhouette and the prediction made.
         lam = np.full(5, cfg.damping)
-        fixed = (~free)[..., None] * np.eye(4)  # keeps the unused parameter's row solvable
+        # The unused parameter's row, and a finger with no ring and no prior, stay solvable.
+        fixed = (~free)[..., None] * np.eye(4) + 1e-12 * np.eye(4)
         eye = np.eye(4)
         for i in range(cfg.iterations):
             A = H + lam[:, None, None] * (np.diagonal(H, axis1=1, axis2=2)[..., None] * eye) + fixed
