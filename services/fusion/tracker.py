@@ -53,6 +53,7 @@ from common.obs_model import (
 )
 from common.observation import CameraObservation
 from common.prediction import PosturePredictor
+from common.ring_fit import RingFit, RingFitConfig, RingRays
 
 LINK_FRAMES = 90  # co-visible frame sets (3 s at 30 fps) a learnt camera -> reference link uses
 # A frame's link within this of the medoid is an inlier; the rest are single-view flips
@@ -119,6 +120,9 @@ class TrackerConfig:
     per_camera_fingers: bool = False  # the fingers too: shifted by their motion over dt
     finger_shift: str = "linear"  # the slope of the last 4 postures, or "eq10" (the damped prediction)
     max_camera_dt_s: float = 0.05
+    # Continuous fit of each finger to its rings' rays after the search (common/ring_fit.py);
+    # None switches it off.
+    ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
 
 
 @dataclass(frozen=True)
@@ -223,6 +227,7 @@ class Tracker:
             if c in self._cam2ref:
                 return self._cam2ref[c] @ root2cam[c]
         return None
+        self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
 
     def reset(self) -> None:
         self.fingers.clear()
@@ -414,6 +419,26 @@ class Tracker:
             score = total[np.arange(5), pick]
         return angles, score, scored
 
+    def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float],
+                   triangulated: dict[int, np.ndarray] | None) -> np.ndarray:
+        """The search's fingers (5, 4) fitted to their rings' rays, with the posture prior
+        (conditioned on the other fingers when the prior has a joint part); the triangulated
+        rings re-associate a finger whose searched ring misses a camera's feature."""
+        targets = None
+        if triangulated:
+            targets = np.full((5, 3), np.nan)
+            for f, pts in triangulated.items():
+                targets[f] = pts[0]
+        rays = RingRays.build([b.origin_root_m for b in bundles], [b.dirs_root for b in bundles],
+                              [b.probs for b in bundles], focal_px)
+        prior = self.model.prior
+        if prior is None:
+            return self._ring_fit.fit(fingers, rays, targets_root_m=targets)[0]
+        if self.config.coupled_prior and prior.has_joint:
+            prior = prior.conditional(fingers)
+        return self._ring_fit.fit(fingers, rays, prior.mean_rad, prior.precision,
+                                  self.model.config.weight_prior, targets)[0]
+
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
              cameras: dict[str, CameraModel], t_capture_ns_by_cam: dict[str, int] | None = None
              ) -> TrackResult:
@@ -499,7 +524,11 @@ class Tracker:
         for cid in seen:
             unseen &= ~np.any(observations[cid].tip_probs >= cfg.min_tip_prob, axis=0)
         fingers, finger_scores, n_refined = self._refine(fingers, finger_scores, evidence, prediction, unseen)
-        timings["refine_ms"] = (time.perf_counter() - t3) * 1e3
+        t4 = time.perf_counter()
+        if self._ring_fit is not None and bundles:
+            fingers = self._fit_rings(fingers, bundles, [cameras[c].fx for c in seen], extra)
+        timings["refine_ms"] = (t4 - t3) * 1e3
+        timings["ring_fit_ms"] = (time.perf_counter() - t4) * 1e3
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
         self.fingers.push(t_ns, fingers.reshape(20))
