@@ -161,6 +161,7 @@ class Tracker:
         self._cam2ref: dict[str, np.ndarray] = {}
         self._cam2ref_samples: dict[str, list[np.ndarray]] = {}  # the last LINK_FRAMES links
         self.reference_changes = 0
+        self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
 
     @property
     def reference_cam(self) -> str | None:
@@ -227,7 +228,6 @@ class Tracker:
             if c in self._cam2ref:
                 return self._cam2ref[c] @ root2cam[c]
         return None
-        self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
 
     def reset(self) -> None:
         self.fingers.clear()
