@@ -195,7 +195,7 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         if live_port:
             procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
             print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
-                  file=sys.stderr)
+                  flush=True)
         failed = None
         startup_error = None
         seconds = max(1, math.ceil(duration_s))
