@@ -66,6 +66,7 @@ class MotionConfig:
     tilt_rad: float = 0.35  # forward/back and sideways tilt
     facing_yaw_rad: float = -np.pi / 2  # dorsal side faces -y world, where the sim rig's cameras are
     coupling_noise_rad: float = 0.03  # slow deviation of DIP from the 2/3 PIP coupling
+    speed: float = 1.0  # factor on the root's sway / turn / tilt frequencies (faster turns)
 
 
 class GloveMotion:
@@ -137,7 +138,7 @@ class GloveMotion:
         """(...) ns -> rotation (..., 3, 3) and translation (..., 3) of the hand root in the world."""
         cfg = self.config
         t_s = np.asarray(t_ns, dtype=np.int64) / 1e9
-        w = 2 * np.pi * self._freqs_hz
+        w = 2 * np.pi * self._freqs_hz * cfg.speed
         s = np.sin(w * t_s[..., None] + self._phases)  # (..., 8)
         t_world = np.asarray(cfg.centre_world_m) + np.asarray(cfg.sway_m) * s[..., 0:3]
         yaw = cfg.facing_yaw_rad + cfg.turn_rad * s[..., 3]

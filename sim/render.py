@@ -125,6 +125,7 @@ class RenderResult:
     ring_centers_px: np.ndarray  # (5, 2) projected ring marker centres (NaN behind camera)
     ring_visible_px: np.ndarray  # (5,) int, labelled pixels of each ring after occlusion
     ring_centroid_px: np.ndarray  # (5, 2) centroid of those pixels, NaN if none
+    info: dict = field(default_factory=dict)  # scene extras (sim.scene: blur, exposure, ...)
 
     @property
     def hand_mask(self) -> np.ndarray:

@@ -63,18 +63,34 @@ class EvalFrame:
     cam: CameraModel
     distance_m: float
     render: object  # RenderResult
+    hand: HandModel | None = None  # the hand rendered (a randomised scene's scaled hand)
+    scene_seed: int | None = None  # the randomised scene's seed, None for the default scene
 
 
 def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
-                    distance_range_m=EVAL_DISTANCE_RANGE_M, noise_sigma: float = 2.0,
-                    t0_ns: int = 0, n_backgrounds: int | None = None) -> Iterator[EvalFrame]:
-    """The dollied sequence: for each frame, every rig camera (rig order). Backgrounds: the
-    scene's one per camera (`Scene(seed)`), or with `n_backgrounds` a pool of that many
-    seeded backgrounds used in turn (more clutter variety, for training)."""
+                    distance_range_m=None, noise_sigma: float = 2.0,
+                    t0_ns: int = 0, n_backgrounds: int | None = None,
+                    scene: str = "default") -> Iterator[EvalFrame]:
+    """The dollied sequence: for each frame, every rig camera (rig order).
+
+    `scene="default"`: the glove `hand` with motion seed `seed`; backgrounds: the scene's one
+    per camera (`Scene(seed)`), or with `n_backgrounds` a pool of that many seeded
+    backgrounds used in turn (more clutter variety, for training); dolly range
+    `distance_range_m` (default `EVAL_DISTANCE_RANGE_M`).
+    `scene="randomised"`: the randomised scene `seed` (`sim.scene.draw_scene`): its scaled
+    hand (`EvalFrame.hand`), motion, backgrounds, lighting and camera, dollied over the
+    scene's `dolly_range_m` unless `distance_range_m` is given; `noise_sigma` and
+    `n_backgrounds` do not apply (the scene has its own sensor model)."""
     from sim import render as R
 
+    if scene == "randomised":
+        yield from _render_randomised(hand, seed, n_frames, rig, distance_range_m, t0_ns)
+        return
+    if scene != "default":
+        raise ValueError(f"scene: expected 'default' or 'randomised', got {scene!r}")
+    distance_range_m = EVAL_DISTANCE_RANGE_M if distance_range_m is None else distance_range_m
     motion = GloveMotion(hand, seed=seed)
-    scene = R.Scene(seed=seed)
+    scene_ = R.Scene(seed=seed)
     appearance = R.GloveAppearance.from_hand(hand)
     pool: dict[int, np.ndarray] = {}
     n_cams = len(rig.cameras)
@@ -88,12 +104,37 @@ def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
                     pool[j] = R.make_background(cam.width_px, cam.height_px, [int(seed), 0xBA, j])
                 background = pool[j]
             else:
-                background = scene.background(cam)
+                background = scene_.background(cam)
             d = eval_distance_m(i, k, distance_range_m)
             c = dolly_camera(cam, d)
             rng = np.random.default_rng([seed, i, k])
             res = R.render(pose, c, hand, background, appearance, rng=rng, noise_sigma=noise_sigma)
-            yield EvalFrame(i, t_ns, c, d, res)
+            yield EvalFrame(i, t_ns, c, d, res, hand)
+
+
+def _render_randomised(hand: HandModel, seed: int, n_frames: int, rig: Rig, distance_range_m,
+                       t0_ns: int) -> Iterator[EvalFrame]:
+    from sim.scene import RandomisedScene
+
+    sc = RandomisedScene(int(seed), hand)
+    dr = sc.params.dolly_range_m if distance_range_m is None else distance_range_m
+    centre = sc.params.motion_config().centre_world_m
+    for i in range(n_frames):
+        t_ns = t0_ns + i * FRAME_STEP_NS
+        pose = sc.motion.pose(t_ns)
+        for k, cam in enumerate(rig.cameras.values()):
+            d = eval_distance_m(i, k, dr)
+            c = dolly_camera(cam, d, centre)
+            res = sc.render(pose, c, t_ns, np.random.default_rng([seed, i, k, 0x5C]))
+            yield EvalFrame(i, t_ns, c, d, res, sc.hand, sc.seed)
+
+
+def render_scenes(hand: HandModel, seeds, frames_per_scene: int, rig: Rig,
+                  scene: str = "randomised", **kwargs) -> Iterator[EvalFrame]:
+    """`render_sequence` of each seed in `seeds` in turn (`frames_per_scene` frames each):
+    the evaluation's and the trainers' way through many randomised scenes."""
+    for s in seeds:
+        yield from render_sequence(hand, int(s), frames_per_scene, rig, scene=scene, **kwargs)
 
 
 def blob_truth(dbg, labels: np.ndarray) -> np.ndarray:
