@@ -79,7 +79,7 @@ def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
     `distance_range_m` (default `EVAL_DISTANCE_RANGE_M`).
     `scene="randomised"`: the randomised scene `seed` (`sim.scene.draw_scene`): its scaled
     hand (`EvalFrame.hand`), motion, backgrounds, lighting and camera, dollied over the
-    scene's `dolly_range_m` unless `distance_range_m` is given; `noise_sigma` and
+    scene's `dolly_range_m` (unless `distance_range_m` is given) once over the n_frames; `noise_sigma` and
     `n_backgrounds` do not apply (the scene has its own sensor model)."""
     from sim import render as R
 
@@ -119,11 +119,12 @@ def _render_randomised(hand: HandModel, seed: int, n_frames: int, rig: Rig, dist
     sc = RandomisedScene(int(seed), hand)
     dr = sc.params.dolly_range_m if distance_range_m is None else distance_range_m
     centre = sc.params.motion_config().centre_world_m
+    period = max(n_frames, 2)  # one dolly period over the scene's frames
     for i in range(n_frames):
         t_ns = t0_ns + i * FRAME_STEP_NS
         pose = sc.motion.pose(t_ns)
         for k, cam in enumerate(rig.cameras.values()):
-            d = eval_distance_m(i, k, dr)
+            d = eval_distance_m(i, k, dr, period)
             c = dolly_camera(cam, d, centre)
             res = sc.render(pose, c, t_ns, np.random.default_rng([seed, i, k, 0x5C]))
             yield EvalFrame(i, t_ns, c, d, res, sc.hand, sc.seed)

@@ -3,6 +3,8 @@
     handtrack-eval fusion --json eval.json --figures out/       # phase1, single, type1, type2
     handtrack-eval fusion --conditions phase1 type2 --frames 300
     handtrack-eval detector --json detector.json                # feature-extraction accuracy
+    handtrack-eval detector --scene randomised --rig common/data/sim-3cam.toml
+    handtrack-eval fusion --scene randomised --conditions type2  # on randomised test scenes
     handtrack-eval fit-prior --out prior.json                   # canonical posture prior
 """
 
@@ -20,7 +22,27 @@ from common.hand_model import load_hand_model
 from common.obs_model import PosturePrior, load_default_prior
 from common.rig import default_sim_rig_path, load_rig
 
-PRIOR_TRAINING_SEED = 1000  # never an evaluation seed
+PRIOR_TRAINING_SEED = 1000  # never an evaluation seed (sim.seeds.TRAIN_SEEDS)
+
+
+def _check_eval_seeds(args) -> None:
+    """Warn when an evaluation would score on training or validation seeds."""
+    from sim.seeds import seed_split
+
+    if args.seed is None:
+        return
+    if args.seed == PRIOR_TRAINING_SEED:
+        print(f"handtrack-eval: warning: seed {args.seed} is the prior's training seed", file=sys.stderr)
+    elif args.scene == "randomised":
+        split = {seed_split(s) for s in range(args.seed, args.seed + args.scenes)}
+        if split != {"test"}:
+            print(f"handtrack-eval: warning: seeds {args.seed}..{args.seed + args.scenes - 1} are not all "
+                  f"test seeds (sim/seeds.py); do not report them as test figures", file=sys.stderr)
+
+
+def _check_scenes(args) -> None:
+    if args.frames < 1 or args.scenes < 1:
+        raise ValueError("--frames and --scenes must be >= 1")
 
 
 def _print_table(report: dict) -> None:
@@ -59,12 +81,15 @@ def _cmd_fusion(args) -> int:
     hand = load_hand_model(args.hand)
     rig = load_rig(args.rig or default_sim_rig_path())
     prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
-    if args.seed == PRIOR_TRAINING_SEED:
-        print(f"handtrack-eval: warning: seed {args.seed} is the prior's training seed", file=sys.stderr)
+    _check_scenes(args)
+    _check_eval_seeds(args)
     report = evaluate_fusion(hand, rig, prior, frames=args.frames, seed=args.seed,
                              conditions=tuple(args.conditions), progress=not args.quiet,
-                             figures_dir=args.figures)
+                             figures_dir=args.figures, scene=args.scene, n_scenes=args.scenes,
+                             camera_distances=args.camera_distances)
     _print_table(report)
+    if "per_camera" in report:
+        _print_per_camera(report)
     if args.markdown:
         print(markdown_table(report))
     if args.json:
@@ -73,13 +98,29 @@ def _cmd_fusion(args) -> int:
     return 0
 
 
+def _print_per_camera(report: dict) -> None:
+    for cid, r in report["per_camera"].items():
+        se = r["marker_side_scale_error"]
+        print(f"{cid}: marker found given visible {r['marker_found_given_visible']:.3f} "
+              f"(n={r['n_markers_visible_ge_min_side']}), side scale error median {se['median']:+.4f}, "
+              f"ring recall {r['ring_recall']:.3f}, precision {r['ring_precision']:.3f}, "
+              f"class accuracy {r['ring_class_accuracy']:.3f}")
+
+
 def _cmd_detector(args) -> int:
     from services.eval.detector_eval import evaluate_detector
 
-    report = evaluate_detector(n_frames=args.frames, seed=args.seed, progress=not args.quiet)
+    _check_scenes(args)
+    _check_eval_seeds(args)
+    hand = load_hand_model(args.hand)
+    report = evaluate_detector(n_frames=args.frames, seed=args.seed, rig_path=args.rig, hand=hand,
+                               progress=not args.quiet, scene=args.scene, n_scenes=args.scenes)
     for k, v in report.items():
-        print(f"{k:28s} {v}")
+        if k != "per_camera":
+            print(f"{k:28s} {v}")
+    _print_per_camera(report)
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
@@ -112,9 +153,20 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--conditions", nargs="+", default=["phase1", "single", "type1", "type2"],
                    choices=["phase1", "single", "type1", "type2"])
     f.add_argument("--frames", type=int, default=600, help="sequence length at 30 fps (600)")
-    f.add_argument("--seed", type=int, default=7, help="motion seed (7; the prior is fitted on 1000)")
-    f.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped sim rig)")
-    f.add_argument("--hand", type=Path, default=None, help="hand-model file")
+    f.add_argument("--seed", type=int, default=None,
+                   help="default scene: motion seed (7; the prior is fitted on 1000); randomised: the first "
+                        "scene seed (default: the first test seed, sim/seeds.py)")
+    f.add_argument("--scene", choices=["default", "randomised"], default="default",
+                   help="default: the project's renderer; randomised: randomised scenes (sim.scene)")
+    f.add_argument("--scenes", type=int, default=4,
+                   help="randomised: number of scenes (seeds SEED..SEED+N-1), the frames split evenly (4)")
+    f.add_argument("--camera-distances", choices=["rig", "scene"], default="rig",
+                   help="randomised: cameras where the rig file puts them (rig), or moved along their axes "
+                        "to each scene's distances, 0.4-1.2 m (scene)")
+    f.add_argument("--rig", type=Path, default=None,
+                   help="rig file (default: the shipped 2-camera sim rig; common/data/sim-3cam.toml has 3)")
+    f.add_argument("--hand", type=Path, default=None,
+                   help="hand-model file (randomised: the base hand each scene scales)")
     f.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
     f.add_argument("--no-prior", action="store_true", help="score without the canonical posture prior")
     f.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
@@ -122,11 +174,25 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--markdown", action="store_true", help="also print the table as Markdown (README)")
     f.add_argument("--quiet", action="store_true", help="no progress bars")
     f.set_defaults(func=_cmd_fusion)
-    d = sub.add_parser("detector", help="feature-extraction accuracy on a rendered sequence")
-    d.add_argument("--frames", type=int, default=300)
-    d.add_argument("--seed", type=int, default=7)
-    d.add_argument("--json", type=Path, default=None)
-    d.add_argument("--quiet", action="store_true")
+    d = sub.add_parser("detector", help="feature-extraction accuracy on a rendered sequence",
+                       description="Score the camera agent's feature extraction against the renderer's "
+                                   "ground truth: marker found given visible, corner RMS, marker side scale "
+                                   "error (per blur level), ring recall / precision / class accuracy, hand "
+                                   "mask IoU; pooled and per camera.")
+    d.add_argument("--frames", type=int, default=300,
+                   help="frames per camera (300; randomised: over all scenes)")
+    d.add_argument("--seed", type=int, default=None,
+                   help="default scene: motion seed (7); randomised: the first scene seed (default: the "
+                        "first test seed, sim/seeds.py)")
+    d.add_argument("--scene", choices=["default", "randomised"], default="default",
+                   help="default: the project's renderer; randomised: randomised scenes (sim.scene)")
+    d.add_argument("--scenes", type=int, default=20,
+                   help="randomised: number of scenes (seeds SEED..SEED+N-1), the frames split evenly (20)")
+    d.add_argument("--rig", type=Path, default=None, help="rig file (default: the shipped 2-camera sim rig)")
+    d.add_argument("--hand", type=Path, default=None,
+                   help="hand-model file (randomised: the base hand each scene scales)")
+    d.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=_cmd_detector)
     q = sub.add_parser("fit-prior", help="fit the canonical posture prior (sim motion or a recording)",
                        description="Fit the posture prior: a Gaussian per finger and the joint Gaussian "

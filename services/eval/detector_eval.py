@@ -13,7 +13,13 @@ corner-accuracy bar applies.
 Scores (`evaluate_detector`):
 - `corner_rms_px`: RMS of the corner errors (px) of detected markers whose true side is
   >= `CORNER_BAR_MIN_SIDE_PX`; `corner_rms_px_all` over every detected visible marker.
-- `marker_detection_rate`: detected / visible (renderer's `marker_visible`).
+- `marker_detection_rate`: detected / visible (renderer's `marker_visible`: facing, corners
+  unoccluded, >= 95 % of the face unoccluded); `marker_found_given_visible`: the same over
+  visible markers whose true side is >= `MARKER_MIN_SIDE_PX` (a randomised scene puts small
+  markers up to 1.2 m away, below what any ArUco decoder resolves).
+- `marker_side_scale_error`: detected side length / true side length - 1 (mean of the four
+  sides, px), of detected visible markers: median, median |error| and the median per blur
+  level (`blur_level` of the frame's effective blur sigma; 0 on the default scene).
 - `ring_recall`: visible rings (>= `RING_MIN_VISIBLE_PX` labelled pixels) with a detection
   on them / visible rings. A detection is "on ring f" when most of its blob's pixels carry
   `ring_label(f)` in the renderer's labels buffer (the same rule labels the training data).
@@ -23,6 +29,10 @@ Scores (`evaluate_detector`):
 - `hand_mask_iou_median` (hand mask vs the rendered hand) and
   `silhouette_edge_recall_median` (true silhouette pixels with a Canny edge within 1 px):
   the evidence maps of the observation model.
+- `per_camera`: the main scores per rig camera.
+
+`scene="randomised"` scores randomised scenes (`sim.scene`) instead, by default on the first
+`DEFAULT_N_SCENES` test seeds (`sim.seeds.TEST_SEEDS`).
 """
 
 from __future__ import annotations
@@ -40,11 +50,15 @@ from sim.sequence import (
     EVAL_DISTANCE_RANGE_M,
     blob_truth,
     default_rig_path,
+    render_scenes,
     render_sequence,
 )
 
 CORNER_BAR_MIN_SIDE_PX = 40.0
 RING_MIN_VISIBLE_PX = 8
+MARKER_MIN_SIDE_PX = 15.0  # marker_found_given_visible: a 6-cell ArUco face at >= 2.5 px per cell
+DEFAULT_SEED = 7  # the default scene's evaluation sequence
+DEFAULT_N_SCENES = 20  # randomised: scenes per evaluation (frames split evenly)
 
 
 def _progress(iterable, total: int, enabled: bool, desc: str):
@@ -75,98 +89,216 @@ def _side_px(corners: np.ndarray) -> float:
     return float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
 
 
-def evaluate_detector(n_frames: int = 300, seed: int = 7, rig_path: str | Path | None = None,
-                      hand: HandModel | None = None, progress: bool = True, extractor=None,
-                      distance_range_m=EVAL_DISTANCE_RANGE_M) -> dict:
-    """Render the dollied sequence and score the extractor (default: the shipped classifier
-    and the default FeatureConfig). Returns the scores and counts (module docstring)."""
-    from services.camera_agent.features import FeatureExtractor
-    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+BLUR_LEVELS_PX = (0.5, 1.0, 1.5, 2.0)  # edges of the blur-sigma bins of marker_side_scale_error
 
-    hand = hand or load_hand_model()
-    rig = load_rig(rig_path or default_rig_path())
-    if extractor is None:
-        extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
-    err2_big: list[float] = []
-    err2_all: list[float] = []
-    n_markers_visible = n_markers_detected = n_marker_extra = 0
-    n_rings_visible = n_rings_found = 0
-    n_det = n_det_on_ring = n_correct = n_dup = 0
-    n_small_visible = 0
-    confusion = np.zeros((N_FINGERS, N_FINGERS), np.int64)
-    times_ms: list[float] = []
-    ious: list[float] = []
-    edge_recall: list[float] = []
-    total = n_frames * len(rig.cameras)
-    for ef in _progress(render_sequence(hand, seed, n_frames, rig, distance_range_m), total, progress,
-                        "detector eval"):
-        res = ef.render
-        t0 = time.perf_counter()
-        obs, dbg = extractor.extract(res.image_bgr, ef.cam.cam_id, ef.t_ns)
-        times_ms.append((time.perf_counter() - t0) * 1e3)
+
+def blur_level(sigma_px: float) -> str:
+    """Name of the blur bin of an effective blur sigma (px): '<0.5', '0.5-1', ..., '>=2'."""
+    edges = BLUR_LEVELS_PX
+    if sigma_px < edges[0]:
+        return f"<{edges[0]:g}"
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        if sigma_px < b:
+            return f"{a:g}-{b:g}"
+    return f">={edges[-1]:g}"
+
+
+def _blur_names() -> list[str]:
+    e = BLUR_LEVELS_PX
+    return [f"<{e[0]:g}"] + [f"{a:g}-{b:g}" for a, b in zip(e[:-1], e[1:], strict=True)] + [f">={e[-1]:g}"]
+
+
+class DetectorScores:
+    """Running detector scores of one camera (or all): `add` each frame, `report` at the end."""
+
+    def __init__(self) -> None:
+        self.err2_big: list[float] = []
+        self.err2_all: list[float] = []
+        self.n_images = 0
+        self.n_markers_visible = self.n_markers_detected = self.n_marker_extra = 0
+        self.n_markers_resolvable = self.n_markers_resolvable_detected = 0
+        self.n_rings_visible = self.n_rings_found = 0
+        self.n_det = self.n_det_on_ring = self.n_correct = self.n_dup = 0
+        self.n_small_visible = 0
+        self.confusion = np.zeros((N_FINGERS, N_FINGERS), np.int64)
+        self.times_ms: list[float] = []
+        self.ious: list[float] = []
+        self.edge_recall: list[float] = []
+        self.scale_err: list[float] = []
+        self.scale_blur: list[str] = []
+
+    def merge(self, other: DetectorScores) -> None:
+        """Add another DetectorScores' counts and samples to this one."""
+        for k, v in vars(other).items():
+            mine = getattr(self, k)
+            if isinstance(v, list):
+                mine.extend(v)
+            elif isinstance(v, np.ndarray):
+                mine += v
+            else:
+                setattr(self, k, mine + v)
+
+    def add(self, res, obs, dbg, marker_ids, elapsed_ms: float) -> None:
+        self.n_images += 1
+        self.times_ms.append(elapsed_ms)
+        blur = blur_level(float(res.info.get("blur_sigma_px", 0.0)))
         for mid, vis in res.marker_visible.items():
-            if mid not in extractor.marker_ids:
+            if mid not in marker_ids:
                 continue
             if vis:
-                n_markers_visible += 1
+                self.n_markers_visible += 1
+                true_side = _side_px(res.marker_corners_px[mid])
+                resolvable = true_side >= MARKER_MIN_SIDE_PX
+                self.n_markers_resolvable += int(resolvable)
                 if mid in obs.markers:
-                    n_markers_detected += 1
+                    self.n_markers_detected += 1
+                    self.n_markers_resolvable_detected += int(resolvable)
                     e2 = np.sum((obs.markers[mid] - res.marker_corners_px[mid]) ** 2, axis=1)
-                    err2_all.extend(e2.tolist())
-                    if _side_px(res.marker_corners_px[mid]) >= CORNER_BAR_MIN_SIDE_PX:
-                        err2_big.extend(e2.tolist())
+                    self.err2_all.extend(e2.tolist())
+                    if true_side >= CORNER_BAR_MIN_SIDE_PX:
+                        self.err2_big.extend(e2.tolist())
+                    self.scale_err.append(_side_px(obs.markers[mid]) / true_side - 1.0)
+                    self.scale_blur.append(blur)
             elif mid in obs.markers:
-                n_marker_extra += 1
+                self.n_marker_extra += 1
         visible = res.ring_visible_px >= RING_MIN_VISIBLE_PX
-        n_rings_visible += int(visible.sum())
+        self.n_rings_visible += int(visible.sum())
         truth = blob_truth(dbg, res.labels)[dbg.blob_kept] if len(dbg.blob_kept) else np.zeros(0, int)
         pred = np.argmax(obs.tip_probs, axis=1) if obs.n_tips else np.zeros(0, int)
         found = np.zeros(N_FINGERS, bool)
         for tr, pr in zip(truth.tolist(), pred.tolist(), strict=True):
-            n_det += 1
+            self.n_det += 1
             if tr < N_FINGERS:
-                n_det_on_ring += 1
-                n_dup += int(found[tr])
+                self.n_det_on_ring += 1
+                self.n_dup += int(found[tr])
                 found[tr] = True
-                n_correct += int(pr == tr)
-                confusion[tr, pr] += 1
-        n_rings_found += int((found & visible).sum())
+                self.n_correct += int(pr == tr)
+                self.confusion[tr, pr] += 1
+        self.n_rings_found += int((found & visible).sum())
         if obs.roi_xywh_px is not None and res.hand_mask.any():
             iou, er = _evidence_scores(obs, res.hand_mask)
-            ious.append(iou)
-            edge_recall.append(er)
-        n_small_visible += int((found & ~visible & (res.ring_visible_px > 0)).sum())
+            self.ious.append(iou)
+            self.edge_recall.append(er)
+        self.n_small_visible += int((found & ~visible & (res.ring_visible_px > 0)).sum())
 
-    def rms(e2):
-        return float(math.sqrt(np.mean(e2))) if e2 else float("nan")
+    def scale_error(self) -> dict:
+        """Marker side scale error (detected side / true side - 1) of detected visible markers:
+        median, median |error|, and the median per blur level (effective sigma, px)."""
+        e = np.asarray(self.scale_err, float)
+        nan = float("nan")
+        by = {}
+        blur = np.asarray(self.scale_blur)
+        for name in _blur_names():
+            sel = e[blur == name] if len(e) else e
+            by[name] = {"median": float(np.median(sel)) if len(sel) else nan, "n": int(len(sel))}
+        return {"median": float(np.median(e)) if len(e) else nan,
+                "abs_median": float(np.median(np.abs(e))) if len(e) else nan,
+                "n": int(len(e)), "by_blur_sigma_px": by}
 
-    def ratio(a, b):
-        return float(a / b) if b else float("nan")
+    def report(self) -> dict:
+        def rms(e2):
+            return float(math.sqrt(np.mean(e2))) if e2 else float("nan")
 
-    return {
-        "corner_rms_px": rms(err2_big),
-        "corner_rms_px_all": rms(err2_all),
-        "marker_detection_rate": ratio(n_markers_detected, n_markers_visible),
-        "ring_recall": ratio(n_rings_found, n_rings_visible),
-        "ring_precision": ratio(n_det_on_ring, n_det),
-        "ring_class_accuracy": ratio(n_correct, n_det_on_ring),
-        "n_images": total,
-        "n_markers_visible": n_markers_visible,
-        "n_markers_detected": n_markers_detected,
-        "n_markers_detected_not_visible": n_marker_extra,
-        "n_corner_markers_ge_40px": len(err2_big) // 4,
-        "n_rings_visible": n_rings_visible,
-        "n_rings_found": n_rings_found,
-        "n_detections": n_det,
-        "n_detections_on_ring": n_det_on_ring,
-        "n_duplicate_detections": n_dup,
-        "n_small_rings_found": n_small_visible,
-        "ring_min_visible_px": RING_MIN_VISIBLE_PX,
-        "confusion": confusion.tolist(),
-        "hand_mask_iou_median": float(np.median(ious)) if ious else float("nan"),
-        "silhouette_edge_recall_median": float(np.median(edge_recall)) if edge_recall else float("nan"),
-        "extract_ms_median": float(np.median(times_ms)) if times_ms else float("nan"),
-    }
+        def ratio(a, b):
+            return float(a / b) if b else float("nan")
+
+        return {
+            "corner_rms_px": rms(self.err2_big),
+            "corner_rms_px_all": rms(self.err2_all),
+            "marker_detection_rate": ratio(self.n_markers_detected, self.n_markers_visible),
+            "marker_found_given_visible": ratio(self.n_markers_resolvable_detected,
+                                                self.n_markers_resolvable),
+            "marker_side_scale_error": self.scale_error(),
+            "ring_recall": ratio(self.n_rings_found, self.n_rings_visible),
+            "ring_precision": ratio(self.n_det_on_ring, self.n_det),
+            "ring_class_accuracy": ratio(self.n_correct, self.n_det_on_ring),
+            "n_images": self.n_images,
+            "n_markers_visible": self.n_markers_visible,
+            "n_markers_detected": self.n_markers_detected,
+            "n_markers_detected_not_visible": self.n_marker_extra,
+            "n_markers_visible_ge_min_side": self.n_markers_resolvable,
+            "marker_min_side_px": MARKER_MIN_SIDE_PX,
+            "n_corner_markers_ge_40px": len(self.err2_big) // 4,
+            "n_rings_visible": self.n_rings_visible,
+            "n_rings_found": self.n_rings_found,
+            "n_detections": self.n_det,
+            "n_detections_on_ring": self.n_det_on_ring,
+            "n_duplicate_detections": self.n_dup,
+            "n_small_rings_found": self.n_small_visible,
+            "ring_min_visible_px": RING_MIN_VISIBLE_PX,
+            "confusion": self.confusion.tolist(),
+            "hand_mask_iou_median": float(np.median(self.ious)) if self.ious else float("nan"),
+            "silhouette_edge_recall_median": (float(np.median(self.edge_recall)) if self.edge_recall
+                                              else float("nan")),
+            "extract_ms_median": float(np.median(self.times_ms)) if self.times_ms else float("nan"),
+        }
+
+
+PER_CAMERA_KEYS = ("marker_found_given_visible", "marker_side_scale_error", "corner_rms_px_all",
+                   "marker_detection_rate", "ring_recall", "ring_precision", "ring_class_accuracy",
+                   "n_images", "n_markers_visible", "n_markers_visible_ge_min_side", "n_rings_visible",
+                   "hand_mask_iou_median")
+
+
+def evaluate_detector(n_frames: int = 300, seed: int | None = None, rig_path: str | Path | None = None,
+                      hand: HandModel | None = None, progress: bool = True, extractor=None,
+                      distance_range_m=None, scene: str = "default", n_scenes: int = DEFAULT_N_SCENES,
+                      extractor_factory=None) -> dict:
+    """Render the dollied sequence and score the extractor (default: the shipped classifier
+    and the default FeatureConfig). Returns the scores and counts (module docstring), pooled
+    and per camera (`per_camera`).
+
+    `scene="default"`: one sequence of `n_frames` frames, motion seed `seed` (default 7).
+    `scene="randomised"`: `n_scenes` randomised scenes (seeds `seed`, `seed` + 1, ...; default
+    the first test seeds, `sim.seeds.TEST_SEEDS`) of `n_frames // n_scenes` frames each, each
+    with its own scaled hand; the extractor is `extractor` for all, else
+    `extractor_factory(hand)` per scene (default: `FeatureExtractor(hand, shipped classifier)`)."""
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.seeds import TEST_SEEDS
+
+    hand = hand or load_hand_model()
+    rig = load_rig(rig_path or default_rig_path())
+    if extractor_factory is None:
+        clf = RingClassifier.load(default_classifier_path()) if extractor is None else None
+
+        def extractor_factory(h):
+            return extractor if extractor is not None else FeatureExtractor(h, clf)
+
+    if scene == "default":
+        seed = DEFAULT_SEED if seed is None else int(seed)
+        seeds = [seed]
+        per_scene = n_frames
+        dr = EVAL_DISTANCE_RANGE_M if distance_range_m is None else distance_range_m
+    elif scene == "randomised":
+        seed = TEST_SEEDS.start if seed is None else int(seed)
+        n_scenes = max(1, min(int(n_scenes), n_frames))
+        seeds = list(range(seed, seed + n_scenes))
+        per_scene = max(1, n_frames // n_scenes)
+        dr = distance_range_m
+    else:
+        raise ValueError(f"scene: expected 'default' or 'randomised', got {scene!r}")
+    pooled = DetectorScores()
+    per_cam = {cid: DetectorScores() for cid in rig.cameras}
+    total = per_scene * len(seeds) * len(rig.cameras)
+    current: tuple[int | None, object] = (None, None)
+    frames = render_scenes(hand, seeds, per_scene, rig, scene=scene, distance_range_m=dr)
+    for ef in _progress(frames, total, progress, "detector eval"):
+        if current[0] != ef.scene_seed or current[1] is None:
+            current = (ef.scene_seed, extractor_factory(ef.hand or hand))
+        ex = current[1]
+        t0 = time.perf_counter()
+        obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+        ms = (time.perf_counter() - t0) * 1e3
+        pooled.add(ef.render, obs, dbg, ex.marker_ids, ms)
+        per_cam[ef.cam.cam_id].add(ef.render, obs, dbg, ex.marker_ids, ms)
+    out = pooled.report()
+    out["per_camera"] = {cid: {k: sc.report()[k] for k in PER_CAMERA_KEYS} for cid, sc in per_cam.items()}
+    out["scene"] = scene
+    out["seeds"] = seeds if len(seeds) <= 8 else f"{seeds[0]}..{seeds[-1]}"
+    out["frames_per_scene"] = per_scene
+    out["rig"] = rig.name
+    return out
 
 
 def compare_corner_refinements(n_frames: int = 150, seed: int = 7, rig_path: str | Path | None = None,
@@ -220,14 +352,15 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(description="Score the camera agent's feature extraction on rendered frames")
     p.add_argument("--frames", type=int, default=300)
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--scene", choices=["default", "randomised"], default="default")
     p.add_argument("--rig", type=Path, default=None)
     p.add_argument("--corners", action="store_true", help="compare the corner refinements instead")
     args = p.parse_args(argv)
     if args.corners:
-        out = compare_corner_refinements(args.frames, args.seed, args.rig, progress=True)
+        out = compare_corner_refinements(args.frames, args.seed or DEFAULT_SEED, args.rig, progress=True)
     else:
-        out = evaluate_detector(args.frames, args.seed, args.rig)
+        out = evaluate_detector(args.frames, args.seed, args.rig, scene=args.scene)
     print(json.dumps(out, indent=2))
     return 0
 
