@@ -16,20 +16,28 @@ from common.rig import load_rig
 from services.camera_agent.features import FeatureExtractor
 from services.camera_agent.ring_classifier import CLUTTER, N_CLASSES, RingClassifier, default_classifier_path
 from sim import render as R
-from sim.sequence import blob_truth, default_rig_path, render_sequence
+from sim.seeds import TRAIN_SEEDS, require_split
+from sim.sequence import blob_truth, default_rig_path, render_scenes, render_sequence
+
+DEFAULT_SEED = 101  # the default scene's training sequence (the shipped model)
 
 
-def train_from_renders(hand: HandModel, seed: int = 101, n_frames: int = 600, rig=None,
+def train_from_renders(hand: HandModel, seed: int | None = None, n_frames: int = 600, rig=None,
                        config=None, n_backgrounds: int = 24, n_background_only: int | None = None,
-                       progress: bool = False, **model_kwargs) -> RingClassifier:
+                       progress: bool = False, scene: str = "default", n_scenes: int = 24,
+                       **model_kwargs) -> RingClassifier:
     """Render the simulated glove (`GloveMotion(hand, seed)`, the detector-evaluation
     dolly between 0.3 and 0.7 m on every camera of `rig`, default the sim rig) over
     `n_backgrounds` seeded cluttered backgrounds, run the extractor without a classifier
     and label each candidate blob from the renderer's labels buffer (most pixels
     ring_label(f) -> f, else clutter); add the blobs of `n_background_only` frames with
-    no hand (default n_frames / 10: fallback segments of dark clutter); train."""
+    no hand (default n_frames / 10: fallback segments of dark clutter); train.
+
+    `scene="randomised"`: `n_scenes` randomised scenes instead (seeds `seed`.. , default the
+    first training seeds, `sim.seeds.TRAIN_SEEDS`; other seeds are refused)."""
+    seed = (DEFAULT_SEED if scene == "default" else TRAIN_SEEDS.start) if seed is None else int(seed)
     X, y = training_data_from_renders(hand, seed, n_frames, rig, config, n_backgrounds, n_background_only,
-                                      progress)
+                                      progress, scene=scene, n_scenes=n_scenes)
     clf = RingClassifier(**model_kwargs)
     clf.train(X, y, rng_seed=seed)
     counts = np.bincount(y, minlength=N_CLASSES)
@@ -40,19 +48,29 @@ def train_from_renders(hand: HandModel, seed: int = 101, n_frames: int = 600, ri
 
 def training_data_from_renders(hand: HandModel, seed: int, n_frames: int, rig=None, config=None,
                                n_backgrounds: int = 24, n_background_only: int | None = None,
-                               progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                               progress: bool = False, scene: str = "default",
+                               n_scenes: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """(N, D) blob attributes and (N,) labels for `train_from_renders`."""
     rig = rig or load_rig(default_rig_path())
     ex = FeatureExtractor(hand, None, config)
     xs: list[np.ndarray] = []
     ys: list[np.ndarray] = []
-    seq = render_sequence(hand, seed, n_frames, rig, n_backgrounds=n_backgrounds)
-    total = n_frames * len(rig.cameras)
+    if scene == "randomised":
+        n_scenes = max(1, min(int(n_scenes), n_frames))
+        seeds = range(int(seed), int(seed) + n_scenes)
+        require_split(seeds, "train", "ring-classifier training")
+        seq = render_scenes(hand, seeds, max(1, n_frames // n_scenes), rig)
+        total = max(1, n_frames // n_scenes) * n_scenes * len(rig.cameras)
+    else:
+        seq = render_sequence(hand, seed, n_frames, rig, n_backgrounds=n_backgrounds)
+        total = n_frames * len(rig.cameras)
     if progress:
         from tqdm import tqdm
 
         seq = tqdm(seq, total=total, desc="ring classifier data", unit="img", leave=False)
     for ef in seq:
+        if ef.hand is not None and ef.hand is not ex.hand:  # a randomised scene's own hand
+            ex = FeatureExtractor(ef.hand, None, config)
         _obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
         if len(dbg.blob_areas_px):
             xs.append(dbg.blob_features)
@@ -78,13 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     from common.hand_model import load_hand_model
 
     p = argparse.ArgumentParser(description="Train the fingertip-ring classifier on rendered frames")
-    p.add_argument("--seed", type=int, default=101)
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"default scene: motion seed ({DEFAULT_SEED}); randomised: the first scene seed "
+                        f"(default {TRAIN_SEEDS.start}; training seeds only, sim/seeds.py)")
+    p.add_argument("--scene", choices=["default", "randomised"], default="default")
+    p.add_argument("--scenes", type=int, default=24, help="randomised: number of scenes (24)")
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--out", type=Path, default=None, help="model file (default: the shipped model)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
-    clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames,
-                                            progress=True)
+    clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames, progress=True,
+                             scene=args.scene, n_scenes=args.scenes)
     out = args.out or default_classifier_path()
     clf.save(out)
     print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "
