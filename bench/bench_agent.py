@@ -3,8 +3,10 @@
 Frames are rendered once up front: the simulated glove (`GloveMotion`, seed 11, a frame
 every 0.1 s) seen by both cameras of the sim rig as deployed (0.67 m), plus, for
 information, the detector-evaluation dolly (cameras 0.3..0.7 m from the hand, where the
-hand and its ROI are up to five times larger). Timed on one core (`cv2.setNumThreads(1)`,
-restored afterwards), after a warm-up pass; median and 90th percentile over the frames.
+hand and its ROI are up to five times larger), and randomised test scenes (`sim.scene`:
+clutter, people, lighting, blur, JPEG; `agent_ms_per_frame_vga_randomised`). Timed on one
+core (`cv2.setNumThreads(1)`, restored afterwards), after a warm-up pass; median and 90th
+percentile over the frames.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import cv2
 import numpy as np
 
 N_FRAMES = 20  # per camera: 40 VGA images per sequence
+N_RANDOMISED_SCENES = 10  # randomised test scenes, N_FRAMES / 10 frames each per camera
 SEED = 11
 JPEG_QUALITY = 90
 
@@ -36,15 +39,35 @@ def _rig_frames(hand, rig, n_frames: int, dolly: bool) -> list[np.ndarray]:
     return out
 
 
+def _randomised_frames(hand, rig, classifier) -> tuple[list, list[np.ndarray]]:
+    """(extractors, images): N_RANDOMISED_SCENES randomised test scenes (sim.scene), a few
+    frames each on every rig camera, each with an extractor for the scene's own hand."""
+    from services.camera_agent.features import FeatureExtractor
+    from sim.seeds import TEST_SEEDS
+    from sim.sequence import render_sequence
+
+    extractors, images = [], []
+    per_scene = max(1, N_FRAMES // N_RANDOMISED_SCENES)
+    for s in TEST_SEEDS[:N_RANDOMISED_SCENES]:
+        ex = None
+        for ef in render_sequence(hand, s, per_scene, rig, scene="randomised"):
+            ex = ex or FeatureExtractor(ef.hand, classifier)
+            extractors.append(ex)
+            images.append(ef.render.image_bgr)
+    return extractors, images
+
+
 def _time_frames(extractor, frames: list[np.ndarray]) -> np.ndarray:
+    """Per-frame ms of extraction + JPEG; `extractor` is one extractor or one per frame."""
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-    for img in frames[:5]:  # warm-up
-        extractor.extract(img, "bench", 0)
+    exs = extractor if isinstance(extractor, list) else [extractor] * len(frames)
+    for ex, img in list(zip(exs, frames, strict=True))[:5]:  # warm-up
+        ex.extract(img, "bench", 0)
         cv2.imencode(".jpg", img, params)
     times_ms = []
-    for i, img in enumerate(frames):
+    for i, (ex, img) in enumerate(zip(exs, frames, strict=True)):
         t0 = time.perf_counter()
-        extractor.extract(img, "bench", i)
+        ex.extract(img, "bench", i)
         ok, _buf = cv2.imencode(".jpg", img, params)
         times_ms.append((time.perf_counter() - t0) * 1e3)
         assert ok
@@ -53,7 +76,8 @@ def _time_frames(extractor, frames: list[np.ndarray]) -> np.ndarray:
 
 def bench_agent() -> dict:
     """`agent_ms_per_frame_vga` (median) and its p90 on the deployed sim rig; the same on
-    the close-up dolly sequence; and the extraction alone."""
+    the close-up dolly sequence and on randomised test scenes (`_randomised`, each scene's
+    own dolly, 0.4..1.2 m); and the JPEG alone."""
     from common.hand_model import load_hand_model
     from common.rig import load_rig
     from services.camera_agent.features import FeatureExtractor
@@ -62,14 +86,17 @@ def bench_agent() -> dict:
 
     hand = load_hand_model()
     rig = load_rig(default_rig_path())
-    extractor = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
+    classifier = RingClassifier.load(default_classifier_path())
+    extractor = FeatureExtractor(hand, classifier)
     frames = _rig_frames(hand, rig, N_FRAMES, dolly=False)
     frames_close = _rig_frames(hand, rig, N_FRAMES, dolly=True)
+    rand_extractors, frames_rand = _randomised_frames(hand, rig, classifier)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         t = _time_frames(extractor, frames)
         t_close = _time_frames(extractor, frames_close)
+        t_rand = _time_frames(rand_extractors, frames_rand)
         t_jpeg = []
         for img in frames:
             t0 = time.perf_counter()
@@ -82,6 +109,8 @@ def bench_agent() -> dict:
         "agent_ms_per_frame_vga_p90": float(np.percentile(t, 90)),
         "agent_ms_per_frame_vga_close": float(np.median(t_close)),
         "agent_ms_per_frame_vga_close_p90": float(np.percentile(t_close, 90)),
+        "agent_ms_per_frame_vga_randomised": float(np.median(t_rand)),
+        "agent_ms_per_frame_vga_randomised_p90": float(np.percentile(t_rand, 90)),
         "agent_jpeg_ms_vga": float(np.median(t_jpeg)),
         "agent_frames": len(frames),
     }

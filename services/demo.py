@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -48,6 +49,13 @@ class Watcher:
         self.poses: list[tuple[int, int, object]] = []  # (t_capture_ns, t_receive_ns, msg)
         self.status = None
         self.bad = 0
+
+    def reset(self) -> None:
+        """Forget what was seen so far (the summary covers the timed window only)."""
+        with self.lock:
+            self.features.clear()
+            self.refs.clear()
+            self.poses.clear()
 
     def on_sample(self, sample) -> None:
         t_rx = time.time_ns()
@@ -111,8 +119,11 @@ def _spawn(args: list[str], log_dir: Path, name: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT)
 
 
+READY_TIMEOUT_S = 90.0  # for the agents to render ahead (2 x ~400 VGA frames on 2 cores: ~10 s)
+
+
 def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_dir: Path,
-             seed: int) -> int:
+             seed: int, live_render: bool = False) -> int:
     from tqdm import tqdm
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -128,11 +139,23 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
             "fusion": _spawn(["services.fusion.service", "--mode", "type2", *zargs], log_dir, "fusion"),
         }
         time.sleep(1.0)  # let fusion and the recorder subscribe before the cameras start
+        # Render ahead: every frame of the run (and 2 s of slack) before the cameras start, so
+        # the figures below are the pipeline's, not the renderer's.
+        ahead = [] if live_render else ["--prerender-frames", str(int(math.ceil((duration_s + 2.0) * fps)))]
         for cam in ("cam0", "cam1"):
             procs[cam] = _spawn(["services.camera_agent.agent", "--id", cam, "--source", "sim",
-                                 "--fps", str(fps), "--seed", str(seed), *zargs], log_dir, cam)
+                                 "--fps", str(fps), "--seed", str(seed), *ahead, *zargs], log_dir, cam)
         failed = None
         try:
+            if not live_render:
+                failed = _wait_for_cameras(watcher, procs, ("cam0", "cam1"), READY_TIMEOUT_S)
+                watcher.reset()
+        except KeyboardInterrupt:
+            print("interrupted: stopping", file=sys.stderr)
+            failed = ["interrupted"]
+        try:
+            if failed:
+                raise _Stop
             with tqdm(total=int(duration_s), desc="demo", unit="s",
                       bar_format="{desc}: {n}/{total} s |{bar}| {postfix}") as bar:
                 for _ in range(int(duration_s)):
@@ -147,6 +170,8 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                         break
         except KeyboardInterrupt:
             print("interrupted: stopping", file=sys.stderr)
+        except _Stop:
+            pass
         finally:
             for name in ("cam0", "cam1", "fusion", "recorder"):
                 p = procs[name]
@@ -174,6 +199,26 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         print(f"demo: processes exited with errors {bad}; see {log_dir}/", file=sys.stderr)
         return 1
     return 0
+
+
+class _Stop(Exception):
+    """The run ends before its timed window (a process died while the cameras rendered ahead)."""
+
+
+def _wait_for_cameras(watcher: Watcher, procs: dict, cams, timeout_s: float) -> list[str] | None:
+    """Wait until every camera has published features (they render ahead first); the names
+    of processes that died meanwhile, or None."""
+    print(f"demo: the cameras render {', '.join(cams)} ahead ...", file=sys.stderr, flush=True)
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        dead = [n for n, p in procs.items() if p.poll() is not None]
+        if dead:
+            return dead
+        with watcher.lock:
+            if all(watcher.features.get(c, 0) > 0 for c in cams):
+                return None
+        time.sleep(0.2)
+    return [c for c in cams if watcher.features.get(c, 0) == 0]
 
 
 def _recorder_drops(log_path: Path) -> int:
@@ -209,12 +254,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, default=20.0, help="how long to run (20 s)")
     p.add_argument("--out", type=Path, default=Path("demo.mcap"), help="recording (demo.mcap)")
     p.add_argument("--summary", type=Path, default=Path("demo-summary.json"))
-    p.add_argument("--fps", type=float, default=20.0, help="camera frame rate (20: two rendering "
-                   "cameras, fusion and the recorder share this machine's cores)")
+    p.add_argument("--fps", type=float, default=20.0, help="camera frame rate (20)")
+    p.add_argument("--live-render", action="store_true",
+                   help="render every frame live instead of ahead (the renderer then competes with the "
+                        "pipeline for the CPU, and the latency figures include it)")
     p.add_argument("--seed", type=int, default=7, help="glove motion seed (7)")
     p.add_argument("--log-dir", type=Path, default=Path("demo-logs"), help="per-process logs (demo-logs/)")
     args = p.parse_args(argv)
-    return run_demo(args.duration_s, args.out, args.summary, args.fps, args.log_dir, args.seed)
+    return run_demo(args.duration_s, args.out, args.summary, args.fps, args.log_dir, args.seed,
+                    args.live_render)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,17 @@ from sim.motion import GloveMotion, frame_time_ns, segment_start_ns
 PRERENDER_START_NS = 1_800_000_000_000_000_000  # the evaluation sequence's start instant
 
 
+def prerender_index(slot: int, n_frames: int) -> int:
+    """Which of `n_frames` pre-rendered frames plays in wall-clock slot `slot`: forwards, then
+    backwards, and so on (0 1 .. n-1 n-2 .. 1 0 1 ..), so the motion never jumps; every agent
+    computes the same index for the same slot."""
+    if n_frames <= 1:
+        return 0
+    period = 2 * n_frames - 2
+    k = int(slot) % period
+    return k if k < n_frames else period - k
+
+
 class SimSource:
     """The simulated glove seen by one rig camera: rendered images, or ideal features only.
 
@@ -42,13 +53,16 @@ class SimSource:
             self._background = render.make_background(cam.width_px, cam.height_px,
                                                       seed=zlib.crc32(f"{seed}/{cam.cam_id}".encode()))
             self._appearance = render.GloveAppearance.from_hand(hand)
-        # Pre-rendered images replayed with fresh stamps: measures the agent's processing path
-        # without the renderer's cost (the latency benchmark). Their truth is not the stamp's.
-        self._cache: list[Capture] = []
+        # Render ahead: `prerender_frames` consecutive frames of the motion rendered at start,
+        # then played on real time (the latency benchmark, the demo), so the renderer's cost
+        # stays out of the pipeline's. Each published frame keeps its own truth (its pose).
+        self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # (image, pose_world)
         if prerender_frames > 0 and not ideal:
             period_ns = int(round(1e9 / fps))
             t0 = segment_start_ns(self.motion, "open", PRERENDER_START_NS)  # the same frames every run
-            self._cache = [self.capture(t0 + k * period_ns) for k in range(prerender_frames)]
+            for k in range(prerender_frames):
+                cap = self.capture(t0 + k * period_ns)
+                self._cache.append((cap.image_bgr, cap.truth["pose_world"]))
 
     @property
     def prerendered(self) -> bool:
@@ -78,9 +92,8 @@ class SimSource:
             if now - t_ns > period_ns:  # fell behind: skip to the current slot, never queue
                 t_ns = frame_time_ns(now, self.fps)
             if self._cache:
-                cached = self._cache[(t_ns // period_ns) % len(self._cache)]
-                yield Capture(t_ns, cached.image_bgr, {"pose_world": cached.truth["pose_world"],
-                                                       "prerendered": True})
+                image, pose = self._cache[prerender_index(t_ns // period_ns, len(self._cache))]
+                yield Capture(t_ns, image, {"pose_world": pose, "prerendered": True})
             else:
                 yield self.capture(t_ns)
             t_ns += period_ns

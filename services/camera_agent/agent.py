@@ -240,8 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-reference", dest="reference", action="store_false")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: run)")
     p.add_argument("--prerender-frames", type=int, default=0,
-                   help="sim: render this many frames first, then replay them with fresh stamps "
-                        "(measures the processing path without rendering; no reference pose)")
+                   help="sim: render this many consecutive frames first, then play them on real time, "
+                        "forwards and backwards (keeps the renderer's cost out of the pipeline's; the "
+                        "reference pose is each played frame's truth)")
     p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
@@ -304,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"camera-agent: error: {exc}", file=sys.stderr)
         return 2
     publish_reference = args.reference if args.reference is not None else (
-        args.source == "sim" and rig.reference_camera_id == args.cam_id and not args.prerender_frames)
+        args.source == "sim" and rig.reference_camera_id == args.cam_id)
     config = AgentConfig(cam_id=args.cam_id, source=args.source or "device", rig_name=args.rig_name,
                          rig=rig, hand=hand, fps=args.fps, seed=args.seed, ideal=args.ideal,
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
