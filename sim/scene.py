@@ -57,11 +57,11 @@ SCENES = ("default", "randomised")
 MAX_CAMERAS = 4  # camera_distance_m holds one distance per rig camera, in rig order
 
 GLOVE_HUES = ("black", "navy", "dark_grey", "dark_green")
-_GLOVE_RGB_RANGES = {  # (lo, hi) per RGB channel
-    "black": ((16, 16, 18), (34, 34, 44)),
-    "navy": ((16, 22, 45), (32, 38, 78)),
-    "dark_grey": ((46, 46, 46), (72, 72, 76)),
-    "dark_green": ((16, 38, 22), (32, 62, 40)),
+_GLOVE_RGB = {  # fabric colour under full light; a scene scales it by 0.75..1.25, tints it +-6 %
+    "black": (24, 24, 30),
+    "navy": (24, 30, 64),
+    "dark_grey": (58, 58, 62),
+    "dark_green": (24, 50, 32),
 }
 _SKIN_RGB = ((255, 219, 190), (234, 192, 160), (198, 145, 110), (160, 110, 80), (110, 72, 50), (80, 52, 38))
 LIGHTING_MODES = ("normal", "overexposed", "dim")
@@ -230,14 +230,16 @@ def draw_scene(seed: int) -> SceneParams:
         exposure=float(exposure),
         wb_correction=float(u(0.5, 1.0)),
         gamma=0.0 if rng.random() < 0.6 else float(u(1.8, 2.4)),
-        read_noise=float(u(0.002, 0.008) * (2.0 if lighting == "dim" else 1.0)),
+        # ~1.5-6 grey levels on the glove (sRGB amplifies linear noise near black)
+        read_noise=float(u(0.001, 0.004) * (2.0 if lighting == "dim" else 1.0)),
         shot_noise=float(u(0.0, 0.0006)),
         defocus_sigma_px=float(u(0.0, 1.6)),
         motion_blur_px=(float(blur_lo), float(blur_lo + u(0.0, 5.0))),
         motion_blur_angle_rad=float(u(0, np.pi)),
         jpeg_quality=int(rng.integers(60, 96)),
         glove_hue=hue,
-        glove_rgb=rgb(*_GLOVE_RGB_RANGES[hue]),
+        glove_rgb=tuple(int(c) for c in np.clip(np.round(np.array(_GLOVE_RGB[hue]) * u(0.75, 1.25)
+                                                          * (1 + u(-0.06, 0.06, 3))), 0, 255)),
         fabric_strength=float(u(0.03, 0.15)),
         wrinkle_strength=float(u(0.05, 0.35)),
         wrinkle_period_px=float(u(6.0, 25.0)),

@@ -87,6 +87,15 @@ def test_every_family_varies(draws):
     assert lo < 0.1 and hi > 1.4
     assert max(p.motion_blur_px[1] for p in draws) > 5.0
     assert {p.glove_hue for p in draws} == set(S.GLOVE_HUES)
+    for p in draws:  # dark, and of the named hue
+        r, g, b = p.glove_rgb
+        assert max(p.glove_rgb) <= 90
+        if p.glove_hue == "navy":
+            assert b > 1.6 * max(r, g)
+        elif p.glove_hue == "dark_green":
+            assert g > 1.3 * max(r, b)
+        elif p.glove_hue == "dark_grey":
+            assert max(p.glove_rgb) - min(p.glove_rgb) < 0.2 * max(p.glove_rgb) and min(p.glove_rgb) > 35
     lo, hi = rng_of("hand_length_m")
     assert 0.160 <= lo < 0.165 and 0.205 < hi <= 0.210
     lo, hi = rng_of("marker_side_m")
