@@ -57,8 +57,9 @@ def _randomised_frames(hand, rig, classifier) -> tuple[list, list[np.ndarray]]:
     return extractors, images
 
 
-def _time_frames(extractor, frames: list[np.ndarray]) -> np.ndarray:
-    """Per-frame ms of extraction + JPEG; `extractor` is one extractor or one per frame."""
+def _time_frames(extractor, frames: list[np.ndarray], cpu_ms: list[float] | None = None) -> np.ndarray:
+    """Per-frame wall ms of extraction + JPEG (and this thread's CPU ms appended to `cpu_ms`);
+    `extractor` is one extractor or one per frame."""
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
     exs = extractor if isinstance(extractor, list) else [extractor] * len(frames)
     for ex, img in list(zip(exs, frames, strict=True))[:5]:  # warm-up
@@ -66,10 +67,12 @@ def _time_frames(extractor, frames: list[np.ndarray]) -> np.ndarray:
         cv2.imencode(".jpg", img, params)
     times_ms = []
     for i, (ex, img) in enumerate(zip(exs, frames, strict=True)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         ex.extract(img, "bench", i)
         ok, _buf = cv2.imencode(".jpg", img, params)
         times_ms.append((time.perf_counter() - t0) * 1e3)
+        if cpu_ms is not None:
+            cpu_ms.append((time.thread_time() - c0) * 1e3)
         assert ok
     return np.asarray(times_ms)
 
@@ -94,9 +97,11 @@ def bench_agent() -> dict:
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        t = _time_frames(extractor, frames)
+        cpu: list[float] = []
+        cpu_rand: list[float] = []
+        t = _time_frames(extractor, frames, cpu)
         t_close = _time_frames(extractor, frames_close)
-        t_rand = _time_frames(rand_extractors, frames_rand)
+        t_rand = _time_frames(rand_extractors, frames_rand, cpu_rand)
         t_jpeg = []
         for img in frames:
             t0 = time.perf_counter()
@@ -110,6 +115,8 @@ def bench_agent() -> dict:
         "agent_ms_per_frame_vga_close": float(np.median(t_close)),
         "agent_ms_per_frame_vga_close_p90": float(np.percentile(t_close, 90)),
         "agent_ms_per_frame_vga_randomised": float(np.median(t_rand)),
+        "agent_cpu_ms_per_frame_vga": float(np.median(cpu)),  # CPU time: robust to a busy machine
+        "agent_cpu_ms_per_frame_vga_randomised": float(np.median(cpu_rand)),
         "agent_ms_per_frame_vga_randomised_p90": float(np.percentile(t_rand, 90)),
         "agent_jpeg_ms_vga": float(np.median(t_jpeg)),
         "agent_frames": len(frames),
