@@ -36,19 +36,18 @@ is the renderer as before, untouched by this module.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
-import tomllib
 import zlib
 from dataclasses import asdict, dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from common.camera import CameraModel
-from common.hand_model import N_FINGERS, HandModel, hand_from_dict, load_hand_model
+from common.hand_model import N_FINGERS, HandModel, load_hand_model
 from common.rig import Rig
 from sim import render as R
 from sim.motion import GloveMotion, MotionConfig
@@ -143,46 +142,72 @@ class SceneParams:
         return MotionConfig(hold_s=self.hold_s, transition_s=self.transition_s, turn_rad=self.turn_rad,
                             speed=self.motion_speed)
 
-    def hand_dict(self, base: HandModel | None = None) -> dict:
-        """The base hand's TOML data scaled to `hand_length_m`, markers resized (see `hand`)."""
+    def hand(self, base: HandModel | None = None) -> HandModel:
+        """The scene's hand: `base` (default the shipped hand) with every length scaled to
+        `hand_length_m`, its palm markers `marker_side_m` (or the largest that fits the palm
+        face with its white margin; one size for all markers)."""
         base = base or load_hand_model()
-        d = _hand_dict(base)
-        from services.calibrate.hand import scale_hand_dict
-
-        d = scale_hand_dict(d, self.hand_length_m / base.hand_length_m)
-        d["name"] = f"{d.get('name', 'hand')}-scene{self.seed}"
-        side = self.marker_side_m
-        scaled = hand_from_dict(d, f"<scene {self.seed}>")
+        k = self.hand_length_m / base.hand_length_m
+        b2r = np.array(base.base2root, float)
+        b2r[:, :3, 3] *= k
+        scaled = dataclasses.replace(
+            base, name=f"{base.name}-scene{self.seed}", hand_length_m=self.hand_length_m,
+            palm_width_m=base.palm_width_m * k, palm_thickness_m=base.palm_thickness_m * k,
+            palm_length_m=base.palm_length_m * k, base2root=b2r, link_lengths_m=base.link_lengths_m * k,
+            link_radii_m=base.link_radii_m * k, source_path=f"<scene {self.seed}>")
         lo, hi = scaled.palm_box_root
-        for pm in scaled.palm_markers.values():
-            c = pm.marker2root[:3, 3]
+        side = self.marker_side_m
+        for pm in base.palm_markers.values():
+            c = pm.marker2root[:3, 3] * k
             room = min(c[0] - lo[0], hi[0] - c[0], c[1] - lo[1], hi[1] - c[1]) - MARKER_MARGIN_M - 0.0005
             side = min(side, 2.0 * room)
-        for m in d["palm_marker"]:
-            m["side_m"] = round(float(side), 5)
-        return d
-
-    def hand(self, base: HandModel | None = None) -> HandModel:
-        """The scene's hand: `base` (default the shipped hand) scaled to `hand_length_m`, its
-        palm markers `marker_side_m` (or the largest that fits the palm face with its margin)."""
-        return hand_from_dict(self.hand_dict(base), f"<scene {self.seed}>")
+        side = round(float(side), 5)
+        markers = {}
+        for mid, pm in base.palm_markers.items():
+            T = np.array(pm.marker2root, float)
+            T[:3, 3] *= k
+            markers[mid] = dataclasses.replace(pm, side_m=side, marker2root=T)
+        return dataclasses.replace(scaled, palm_markers=markers)
 
     def hand_toml(self, base: HandModel | None = None) -> str:
         """The scene's hand as a hand-model file (`--hand`), for the services to track with."""
         from services.calibrate.hand import to_toml
 
-        return to_toml(self.hand_dict(base), f"# hand of randomised scene {self.seed} (sim.scene)\n")
+        return to_toml(hand_to_dict(self.hand(base)), f"# hand of randomised scene {self.seed} (sim.scene)\n")
 
     def as_dict(self) -> dict:
         return json.loads(json.dumps(asdict(self)))
 
 
-def _hand_dict(hand: HandModel) -> dict:
-    src = hand.source_path
-    if not src or not Path(src).is_file():
-        src = load_hand_model().source_path
-    with open(src, "rb") as fh:
-        return tomllib.load(fh)
+def hand_to_dict(hand: HandModel) -> dict:
+    """A HandModel as hand-model TOML data (`common.hand_model.hand_from_dict` reads it back)."""
+    from common.geometry import matrix_to_rotvec
+    from common.hand_model import FINGERS, joint_names
+
+    fingers = {}
+    for f, name in enumerate(FINGERS):
+        R = hand.base2root[f, :3, :3]
+        rpy = [math.atan2(R[2, 1], R[2, 2]), math.asin(max(-1.0, min(1.0, -R[2, 0]))),
+               math.atan2(R[1, 0], R[0, 0])]  # R = Rz(yaw) Ry(pitch) Rx(roll)
+        fingers[name] = {
+            "base_position_m": [float(x) for x in hand.base2root[f, :3, 3]],
+            "base_rpy_rad": [float(x) for x in rpy],
+            "link_lengths_m": [float(x) for x in hand.link_lengths_m[f]],
+            "link_radii_m": [float(x) for x in hand.link_radii_m[f]],
+            "ring_color_rgb": [int(x) for x in hand.ring_colors_rgb[f]],
+            "limits_rad": {j: [float(v) for v in hand.limits_rad[f, i]]
+                           for i, j in enumerate(joint_names(name))},
+        }
+    markers = [{"id": int(m.marker_id), "face": m.face, "side_m": float(m.side_m),
+                "marker2root_translation_m": [float(x) for x in m.marker2root[:3, 3]],
+                "marker2root_rotvec_rad": [float(x) for x in matrix_to_rotvec(m.marker2root[:3, :3])]}
+               for m in hand.palm_markers.values()]
+    return {"name": hand.name, "side": hand.side, "hand_length_m": float(hand.hand_length_m),
+            "coupling": {"dip_over_pip": float(hand.dip_over_pip)},
+            "ring_marker": {"fraction_of_distal": float(hand.ring_fraction)},
+            "palm": {"width_m": float(hand.palm_width_m), "thickness_m": float(hand.palm_thickness_m),
+                     "length_m": float(hand.palm_length_m)},
+            "finger": fingers, "palm_marker": markers}
 
 
 def draw_scene(seed: int) -> SceneParams:
@@ -669,5 +694,5 @@ def make_scene(scene: str, seed: int, hand: HandModel | None = None):
 
 
 __all__ = ["GLOVE_HUES", "LIGHTING_MODES", "MAX_CAMERAS", "OCCLUDERS", "SCENES", "RandomisedScene",
-           "SceneParams", "colour_temperature_rgb", "draw_scene", "linear_to_encoded", "make_scene",
-           "scene_background", "srgb_to_linear"]
+           "SceneParams", "colour_temperature_rgb", "draw_scene", "hand_to_dict", "linear_to_encoded",
+           "make_scene", "scene_background", "srgb_to_linear"]

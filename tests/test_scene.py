@@ -130,8 +130,14 @@ def test_scene_hand_is_scaled_and_markers_fit(draws):
 
     from common.hand_model import hand_from_dict
 
+    h1 = draws[0].hand(base)
     h2 = hand_from_dict(tomllib.loads(draws[0].hand_toml(base)))
-    np.testing.assert_allclose(h2.link_lengths_m, draws[0].hand(base).link_lengths_m)
+    for field in ("link_lengths_m", "link_radii_m", "base2root", "limits_rad", "ring_colors_rgb"):
+        np.testing.assert_allclose(getattr(h2, field), getattr(h1, field), atol=1e-9)
+    for mid, m in h1.palm_markers.items():
+        np.testing.assert_allclose(h2.marker(mid).marker2root, m.marker2root, atol=1e-9)
+        assert h2.marker(mid).side_m == m.side_m
+    assert h2.palm_length_m == pytest.approx(h1.palm_length_m)
 
 
 def test_randomised_render_is_deterministic_with_truth(hand, rig):
