@@ -125,7 +125,7 @@ class RenderResult:
     ring_centers_px: np.ndarray  # (5, 2) projected ring marker centres (NaN behind camera)
     ring_visible_px: np.ndarray  # (5,) int, labelled pixels of each ring after occlusion
     ring_centroid_px: np.ndarray  # (5, 2) centroid of those pixels, NaN if none
-    info: dict = field(default_factory=dict)  # scene extras (sim.scene: blur, exposure, ...)
+    info: dict = field(default_factory=dict)  # marker_range_m {id: m}; sim.scene adds blur, exposure, ...
 
     @property
     def hand_mask(self) -> np.ndarray:
@@ -629,6 +629,7 @@ def render(
     marker_corners: dict[int, np.ndarray] = {}
     marker_facing: dict[int, bool] = {}
     marker_angle: dict[int, float] = {}
+    marker_range: dict[int, float] = {}  # camera centre to marker centre (m)
     marker_face_px: dict[int, np.ndarray] = {}
     marker_draws: dict[int, _MarkerDraw] = {}
     for mid in marker_ids:
@@ -641,6 +642,7 @@ def render(
         normal = m2c[:3, 2]
         cos_view = float(np.dot(normal, -m2c[:3, 3]) / np.linalg.norm(m2c[:3, 3]))
         marker_angle[mid] = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
+        marker_range[mid] = float(np.linalg.norm(m2c[:3, 3]))
         facing = bool(cos_view > 0 and np.all(corners_cam[:, 2] > _NEAR_M))
         marker_facing[mid] = facing
         if not facing:
@@ -778,6 +780,7 @@ def render(
         ring_centers_px=ring_centers,
         ring_visible_px=ring_px,
         ring_centroid_px=ring_centroid,
+        info={"marker_range_m": marker_range},
     )
 
 

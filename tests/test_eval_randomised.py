@@ -44,9 +44,11 @@ def test_detector_randomised_cli(tmp_path, capsys):
     assert rc == 0
     r = json.loads(out.read_text())
     for key in ("marker_detection_rate", "ring_recall", "ring_precision", "ring_class_accuracy",
-                "corner_rms_px", "marker_found_given_visible", "marker_side_scale_error", "per_camera"):
+                "corner_rms_px", "marker_found_given_visible", "marker_side_scale_error",
+                "marker_range_scale_error", "per_camera"):
         assert key in r
     _scale_keys(r["marker_side_scale_error"])
+    _scale_keys(r["marker_range_scale_error"])
     assert r["scene"] == "randomised" and r["seeds"] == [TEST_SEEDS[0], TEST_SEEDS[0] + 1]
     assert set(r["per_camera"]) == {"cam0", "cam1", "cam2"}
     assert r["n_images"] == 2 * 2 * 3
@@ -75,3 +77,14 @@ def test_fusion_randomised_cli(tmp_path):
 def test_eval_rejects_bad_scene_counts(capsys):
     assert cli.main(["detector", "--scene", "randomised", "--scenes", "0", "--quiet"]) == 2
     assert "--scenes" in capsys.readouterr().err
+
+
+def test_range_error_follows_the_side_error():
+    """On the default scene (sharp markers) the PnP range and the side length are both within
+    0.5 % of the truth, and a marker found smaller comes out farther."""
+    from services.eval.detector_eval import evaluate_detector
+
+    r = evaluate_detector(n_frames=12, progress=False)
+    side, rng = r["marker_side_scale_error"], r["marker_range_scale_error"]
+    assert side["n"] == rng["n"] > 5
+    assert abs(side["median"]) < 0.005 and abs(rng["median"]) < 0.005

@@ -20,6 +20,9 @@ Scores (`evaluate_detector`):
 - `marker_side_scale_error`: detected side length / true side length - 1 (mean of the four
   sides, px), of detected visible markers: median, median |error| and the median per blur
   level (`blur_level` of the frame's effective blur sigma; 0 on the default scene).
+- `marker_range_scale_error`: the same for the camera-to-marker distance, from the detected
+  corners by square-marker PnP against the renderer's true distance (a marker found too
+  small comes out too far).
 - `ring_recall`: visible rings (>= `RING_MIN_VISIBLE_PX` labelled pixels) with a detection
   on them / visible rings. A detection is "on ring f" when most of its blob's pixels carry
   `ring_label(f)` in the renderer's labels buffer (the same rule labels the training data).
@@ -85,6 +88,18 @@ def _evidence_scores(obs, truth_mask: np.ndarray) -> tuple[float, float]:
     return iou, float(np.count_nonzero(outline & near) / n) if n else float("nan")
 
 
+def _pnp_range_m(corners_px: np.ndarray, side_m: float, cam) -> float | None:
+    """Camera-to-marker-centre distance (m) from four detected corners (ArUco order), by
+    OpenCV's square-marker PnP (IPPE) with the camera's intrinsics and distortion."""
+    import cv2
+
+    h = side_m / 2
+    obj = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
+    ok, _rvec, tvec = cv2.solvePnP(obj, np.asarray(corners_px, np.float64).reshape(4, 1, 2), cam.K,
+                                   np.asarray(cam.dist, np.float64), flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    return float(np.linalg.norm(tvec)) if ok else None
+
+
 def _side_px(corners: np.ndarray) -> float:
     return float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
 
@@ -126,6 +141,8 @@ class DetectorScores:
         self.edge_recall: list[float] = []
         self.scale_err: list[float] = []
         self.scale_blur: list[str] = []
+        self.range_err: list[float] = []
+        self.range_blur: list[str] = []
 
     def merge(self, other: DetectorScores) -> None:
         """Add another DetectorScores' counts and samples to this one."""
@@ -138,7 +155,9 @@ class DetectorScores:
             else:
                 setattr(self, k, mine + v)
 
-    def add(self, res, obs, dbg, marker_ids, elapsed_ms: float) -> None:
+    def add(self, res, obs, dbg, marker_ids, elapsed_ms: float, cam=None, hand=None) -> None:
+        """Score one frame; with `cam` and `hand` also the marker range error (PnP on the
+        detected corners vs the true camera-to-marker distance)."""
         self.n_images += 1
         self.times_ms.append(elapsed_ms)
         blur = blur_level(float(res.info.get("blur_sigma_px", 0.0)))
@@ -159,6 +178,12 @@ class DetectorScores:
                         self.err2_big.extend(e2.tolist())
                     self.scale_err.append(_side_px(obs.markers[mid]) / true_side - 1.0)
                     self.scale_blur.append(blur)
+                    true_range = res.info.get("marker_range_m", {}).get(mid)
+                    if cam is not None and hand is not None and true_range:
+                        est = _pnp_range_m(obs.markers[mid], hand.marker(mid).side_m, cam)
+                        if est is not None:
+                            self.range_err.append(est / true_range - 1.0)
+                            self.range_blur.append(blur)
             elif mid in obs.markers:
                 self.n_marker_extra += 1
         visible = res.ring_visible_px >= RING_MIN_VISIBLE_PX
@@ -181,13 +206,13 @@ class DetectorScores:
             self.edge_recall.append(er)
         self.n_small_visible += int((found & ~visible & (res.ring_visible_px > 0)).sum())
 
-    def scale_error(self) -> dict:
+    def scale_error(self, errors: list[float] | None = None, blurs: list[str] | None = None) -> dict:
         """Marker side scale error (detected side / true side - 1) of detected visible markers:
         median, median |error|, and the median per blur level (effective sigma, px)."""
-        e = np.asarray(self.scale_err, float)
+        e = np.asarray(self.scale_err if errors is None else errors, float)
         nan = float("nan")
         by = {}
-        blur = np.asarray(self.scale_blur)
+        blur = np.asarray(self.scale_blur if blurs is None else blurs)
         for name in _blur_names():
             sel = e[blur == name] if len(e) else e
             by[name] = {"median": float(np.median(sel)) if len(sel) else nan, "n": int(len(sel))}
@@ -209,6 +234,7 @@ class DetectorScores:
             "marker_found_given_visible": ratio(self.n_markers_resolvable_detected,
                                                 self.n_markers_resolvable),
             "marker_side_scale_error": self.scale_error(),
+            "marker_range_scale_error": self.scale_error(self.range_err, self.range_blur),
             "ring_recall": ratio(self.n_rings_found, self.n_rings_visible),
             "ring_precision": ratio(self.n_det_on_ring, self.n_det),
             "ring_class_accuracy": ratio(self.n_correct, self.n_det_on_ring),
@@ -234,7 +260,8 @@ class DetectorScores:
         }
 
 
-PER_CAMERA_KEYS = ("marker_found_given_visible", "marker_side_scale_error", "corner_rms_px_all",
+PER_CAMERA_KEYS = ("marker_found_given_visible", "marker_side_scale_error", "marker_range_scale_error",
+                   "corner_rms_px_all",
                    "marker_detection_rate", "ring_recall", "ring_precision", "ring_class_accuracy",
                    "n_images", "n_markers_visible", "n_markers_visible_ge_min_side", "n_rings_visible",
                    "hand_mask_iou_median")
@@ -290,8 +317,8 @@ def evaluate_detector(n_frames: int = 300, seed: int | None = None, rig_path: st
         t0 = time.perf_counter()
         obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
         ms = (time.perf_counter() - t0) * 1e3
-        pooled.add(ef.render, obs, dbg, ex.marker_ids, ms)
-        per_cam[ef.cam.cam_id].add(ef.render, obs, dbg, ex.marker_ids, ms)
+        pooled.add(ef.render, obs, dbg, ex.marker_ids, ms, ef.cam, ef.hand or hand)
+        per_cam[ef.cam.cam_id].add(ef.render, obs, dbg, ex.marker_ids, ms, ef.cam, ef.hand or hand)
     out = pooled.report()
     out["per_camera"] = {cid: {k: sc.report()[k] for k in PER_CAMERA_KEYS} for cid, sc in per_cam.items()}
     out["scene"] = scene

@@ -84,7 +84,7 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
                     res = scene.render(poses[k], cam, int(t_ns[k]), rng)
                 t_x = time.perf_counter()
                 obs, dbg = extractor.extract(res.image_bgr, cam_id, int(t_ns[k]))
-                scores.add(res, obs, dbg, extractor.marker_ids, (time.perf_counter() - t_x) * 1e3)
+                scores.add(res, obs, dbg, extractor.marker_ids, (time.perf_counter() - t_x) * 1e3, cam, hand)
                 # Through the wire format, as the services see it.
                 msg = decode(observation_to_msg(obs, k, cam.width_px, cam.height_px, {}).encode())
                 out.append(observation_from_msg(msg))
@@ -275,5 +275,6 @@ def evaluate_fusion(hand: HandModel, rig: Rig, prior: PosturePrior | None, frame
         report["detector"] = pooled
         report["marker_found_given_visible"] = pooled["marker_found_given_visible"]
         report["marker_side_scale_error"] = pooled["marker_side_scale_error"]
+        report["marker_range_scale_error"] = pooled["marker_range_scale_error"]
         report["per_camera"] = per_cam
     return report
