@@ -253,6 +253,7 @@ def evaluate_fusion(hand: HandModel, rig: Rig, prior: PosturePrior | None, frame
             srig = sc.place_rig(rig) if camera_distances == "scene" else rig
             seq = generate_sequence(sc.hand, srig, s, per_scene, rendered=rendered, progress=progress,
                                     scene=sc, classifier=clf)
+            gc.freeze()
             for name in conditions:
                 parts[name].append(run_condition(name, seq, sc.hand, srig, prior, progress))
             for cid, ds in seq.detector.items():
