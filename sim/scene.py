@@ -321,8 +321,10 @@ def srgb_to_linear(image: np.ndarray) -> np.ndarray:
 
 def linear_to_encoded(lin: np.ndarray, gamma: float = 0.0) -> np.ndarray:
     """float32 linear light -> uint8, sRGB curve (gamma 0) or a pure power law."""
-    idx = np.clip(lin * (_ENC_LEVELS - 1) + 0.5, 0, _ENC_LEVELS - 1).astype(np.uint16)
-    return _encode_lut(float(gamma))[idx]
+    x = lin * np.float32(_ENC_LEVELS - 1)
+    x += np.float32(0.5)
+    np.clip(x, 0, _ENC_LEVELS - 1, out=x)
+    return _encode_lut(float(gamma))[x.astype(np.uint16)]
 
 
 def colour_temperature_rgb(kelvin: float) -> np.ndarray:
@@ -614,7 +616,10 @@ class RandomisedScene:
             root_px = cam.project(cam.world_to_cam(np.asarray(pose_world[:3], float)[None]))[0]
             oy = int(np.clip(H - (np.nan_to_num(root_px[1]) % H), 0, H))
             ox = int(np.clip(W - (np.nan_to_num(root_px[0]) % W), 0, W))
-            lin[glove] *= tex[oy:oy + H, ox:ox + W][glove][:, None]
+            x, y, bw, bh = cv2.boundingRect(glove.view(np.uint8))  # only the hand's box
+            g = glove[y:y + bh, x:x + bw]
+            box = lin[y:y + bh, x:x + bw]
+            box[g] *= tex[oy + y:oy + y + bh, ox + x:ox + x + bw][g][:, None]
         light = gain
         if p.hand_shadow_strength > 0 and hand.any():
             small = cv2.resize(hand.astype(np.float32), (W // 4, H // 4), interpolation=cv2.INTER_AREA)
