@@ -26,6 +26,7 @@ Scores (`evaluate_detector`):
 - `ring_recall`: visible rings (>= `RING_MIN_VISIBLE_PX` labelled pixels) with a detection
   on them / visible rings. A detection is "on ring f" when most of its blob's pixels carry
   `ring_label(f)` in the renderer's labels buffer (the same rule labels the training data).
+  `ring_recall_by_visible_px`: the same per size of the ring's visible part (pixels).
 - `ring_precision`: detections on a ring / detections.
 - `ring_class_accuracy`: detections on ring f whose most probable class is f / detections
   on a ring.
@@ -59,6 +60,7 @@ from sim.sequence import (
 
 CORNER_BAR_MIN_SIDE_PX = 40.0
 RING_MIN_VISIBLE_PX = 8
+RING_SIZE_BINS_PX = (RING_MIN_VISIBLE_PX, 20, 50, 150)  # ring_recall_by_visible_px: labelled pixels
 MARKER_MIN_SIDE_PX = 15.0  # marker_found_given_visible: a 6-cell ArUco face at >= 2.5 px per cell
 DEFAULT_SEED = 7  # the default scene's evaluation sequence
 DEFAULT_N_SCENES = 20  # randomised: scenes per evaluation (frames split evenly)
@@ -133,6 +135,8 @@ class DetectorScores:
         self.n_markers_visible = self.n_markers_detected = self.n_marker_extra = 0
         self.n_markers_resolvable = self.n_markers_resolvable_detected = 0
         self.n_rings_visible = self.n_rings_found = 0
+        self.ring_bin_visible = np.zeros(len(RING_SIZE_BINS_PX), np.int64)
+        self.ring_bin_found = np.zeros(len(RING_SIZE_BINS_PX), np.int64)
         self.n_det = self.n_det_on_ring = self.n_correct = self.n_dup = 0
         self.n_small_visible = 0
         self.confusion = np.zeros((N_FINGERS, N_FINGERS), np.int64)
@@ -200,6 +204,10 @@ class DetectorScores:
                 self.n_correct += int(pr == tr)
                 self.confusion[tr, pr] += 1
         self.n_rings_found += int((found & visible).sum())
+        bins = np.searchsorted(RING_SIZE_BINS_PX, res.ring_visible_px, side="right") - 1
+        ok = visible & (bins >= 0)
+        np.add.at(self.ring_bin_visible, bins[ok], 1)
+        np.add.at(self.ring_bin_found, bins[ok & found], 1)
         if obs.roi_xywh_px is not None and res.hand_mask.any():
             iou, er = _evidence_scores(obs, res.hand_mask)
             self.ious.append(iou)
@@ -236,6 +244,11 @@ class DetectorScores:
             "marker_side_scale_error": self.scale_error(),
             "marker_range_scale_error": self.scale_error(self.range_err, self.range_blur),
             "ring_recall": ratio(self.n_rings_found, self.n_rings_visible),
+            "ring_recall_by_visible_px": {
+                f">={lo}" if k == len(RING_SIZE_BINS_PX) - 1 else f"{lo}-{RING_SIZE_BINS_PX[k + 1]}":
+                    {"recall": ratio(int(self.ring_bin_found[k]), int(self.ring_bin_visible[k])),
+                     "n": int(self.ring_bin_visible[k])}
+                for k, lo in enumerate(RING_SIZE_BINS_PX)},
             "ring_precision": ratio(self.n_det_on_ring, self.n_det),
             "ring_class_accuracy": ratio(self.n_correct, self.n_det_on_ring),
             "n_images": self.n_images,
