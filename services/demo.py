@@ -80,6 +80,13 @@ class Watcher:
         self.bad = 0
         self.status_seen = 0
 
+    def reset(self) -> None:
+        """Forget what was seen so far (the summary covers the timed window only)."""
+        with self.lock:
+            self.features.clear()
+            self.refs.clear()
+            self.poses.clear()
+
     def on_sample(self, sample) -> None:
         t_rx = time.time_ns()
         key = str(sample.key_expr)
@@ -177,7 +184,8 @@ def _wait_until(what: dict[str, object], procs: dict[str, subprocess.Popen], log
 
 
 def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_dir: Path,
-             seed: int, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S, live_port: int = 0) -> int:
+             seed: int, startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S, live_port: int = 0,
+             live_render: bool = False) -> int:
     from tqdm import tqdm
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -196,6 +204,9 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
             procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
             print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
                   flush=True)
+        # Render ahead: every frame of the run (and 2 s of slack) before the cameras publish, so
+        # the figures below are the pipeline's, not the renderer's.
+        ahead = [] if live_render else ["--prerender-frames", str(int(math.ceil((duration_s + 2.0) * fps)))]
         failed = None
         startup_error = None
         seconds = max(1, math.ceil(duration_s))
@@ -207,9 +218,10 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                         procs, log_dir, startup_timeout_s)
             for cam in ("cam0", "cam1"):
                 procs[cam] = _spawn(["services.camera_agent.agent", "--id", cam, "--source", "sim",
-                                     "--fps", str(fps), "--seed", str(seed), *zargs], log_dir, cam)
+                                     "--fps", str(fps), "--seed", str(seed), *ahead, *zargs], log_dir, cam)
             _wait_until({cam: (lambda c=cam: watcher.summary(0)["frames_per_camera"].get(c, 0) > 0)
                          for cam in ("cam0", "cam1")}, procs, log_dir, startup_timeout_s)
+            watcher.reset()  # the summary covers the timed window only
             with tqdm(total=seconds, desc="demo", unit="s",
                       bar_format="{desc}: {n}/{total} s |{bar}| {postfix}") as bar:
                 for _ in range(seconds):
@@ -308,6 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps", type=positive_float, default=20.0, help="camera frame rate (20: two rendering "
                    "cameras, fusion and the recorder share this machine's cores)")
     p.add_argument("--seed", type=non_negative_int, default=7, help="glove motion seed (7)")
+    p.add_argument("--live-render", action="store_true",
+                   help="render every frame live instead of ahead (the renderer then competes with the "
+                        "pipeline for the CPU, and the latency figures include it)")
     p.add_argument("--log-dir", type=Path, default=Path("demo-logs"), help="per-process logs (demo-logs/)")
     p.add_argument("--startup-timeout-s", type=positive_float, default=DEFAULT_STARTUP_TIMEOUT_S,
                    help=f"give up if a process is not up this long after it started "
@@ -320,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         if given is not None and given.exists() and not args.force:
             raise UsageError(f"{flag} {given} already exists (--force replaces it)")
     return run_demo(args.duration_s, args.out or DEFAULT_OUT, args.summary or DEFAULT_SUMMARY, args.fps,
-                    args.log_dir, args.seed, args.startup_timeout_s, live_port=args.live_port)
+                    args.log_dir, args.seed, args.startup_timeout_s, live_port=args.live_port,
+                    live_render=args.live_render)
 
 
 if __name__ == "__main__":
