@@ -75,7 +75,9 @@ def test_fusion_randomised_cli(tmp_path):
 
 
 def test_eval_rejects_bad_scene_counts(capsys):
-    assert cli.main(["detector", "--scene", "randomised", "--scenes", "0", "--quiet"]) == 2
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["detector", "--scene", "randomised", "--scenes", "0", "--quiet"])
+    assert exc.value.code == 2
     assert "--scenes" in capsys.readouterr().err
 
 

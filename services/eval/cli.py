@@ -63,6 +63,11 @@ def _too_few_frames(frames: int, nan: list[str], default: int) -> UsageError:
                       f"(default {default})")
 
 
+def _warn_nan(nan: list[str]) -> None:
+    shown = ", ".join(nan[:4]) + (f" and {len(nan) - 4} more" if len(nan) > 4 else "")
+    print(f"handtrack-eval: warning: nothing to measure for {shown} (NaN in the report)", file=sys.stderr)
+
+
 def _check_json_out(path: Path | None) -> None:
     """Before a long run: the --json file's folder must exist."""
     if path is not None and not path.parent.is_dir():
@@ -115,7 +120,9 @@ def _cmd_fusion(args) -> int:
                              figures_dir=args.figures, scene=args.scene, n_scenes=args.scenes,
                              camera_distances=args.camera_distances)
     nan = _nan_figures(report["conditions"])
-    if nan:  # per condition: a condition with no scored frame has every figure NaN
+    if nan and args.scene == "randomised":  # a hard scene may leave a figure empty: a result
+        _warn_nan(nan)
+    elif nan:  # per condition: a condition with no scored frame has every figure NaN
         conditions = sorted({n.split(".")[0] + " (no tracked frame)" for n in nan})
         raise _too_few_frames(args.frames, conditions, 600)
     _print_table(report)
@@ -148,7 +155,9 @@ def _cmd_detector(args) -> int:
     report = evaluate_detector(n_frames=args.frames, seed=args.seed, rig_path=args.rig, hand=hand,
                                progress=not args.quiet, scene=args.scene, n_scenes=args.scenes)
     nan = _nan_figures({k: v for k, v in report.items() if k != "per_camera"})
-    if nan:
+    if nan and args.scene == "randomised":
+        _warn_nan(nan)
+    elif nan:
         raise _too_few_frames(args.frames, nan, 300)
     for k, v in report.items():
         if k != "per_camera":
