@@ -61,6 +61,15 @@ _ARUCO_REFINE = {
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
 }
 _K3 = np.ones((3, 3), np.uint8)
+MARKER_SEARCHES = ("frame", "candidates")
+
+
+def _srgb_to_linear_255() -> np.ndarray:
+    c = np.arange(256) / 255.0
+    return (255.0 * np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)).astype(np.float32)
+
+
+_SRGB_TO_LINEAR_255 = _srgb_to_linear_255()  # uint8 sRGB -> linear light, 0..255 float32
 
 
 @dataclass(frozen=True)
@@ -91,6 +100,14 @@ class FeatureConfig:
     # -- markers
     aruco_dictionary: int = cv2.aruco.DICT_4X4_50
     corner_refinement: str = "paper_ls"  # one of CORNER_REFINEMENTS
+    # "frame": ArUco on the whole grey frame (1.8 ms VGA, one core), so a glove segmentation
+    # that fails (other glove colour, light) cannot hide a marker; "candidates": only inside
+    # glove-coloured candidate boxes (the old way)
+    marker_search: str = "frame"
+    # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
+    # is the true edge only in linear light (gamma-encoded values put it inside the black
+    # border: the marker came out 0.2-7.5 % small)
+    ls_linear_light: bool = True
     # DICT_4X4_50 corrects 1 bit; OpenCV's default rate 0.6 corrects none, which loses ~1 in 8
     # small or oblique markers. Only the hand's ids inside glove candidates are accepted.
     aruco_error_correction_rate: float = 1.0
@@ -108,6 +125,16 @@ class FeatureConfig:
     ls_robust_c_px: float = 1.0  # Tukey biweight width: edge points this far from the line get weight 0
     ls_robust_iterations: int = 2
     ls_max_shift_px: float = 2.5  # refined corner further than this from ArUco's: keep ArUco's
+    # -- colour reference from the decoded markers (white balance, this frame's glove colour)
+    marker_colour_reference: bool = True
+    # a frame without a marker uses the camera's last marker-confirmed colour model (the
+    # extractor then keeps that much state per camera id)
+    colour_memory: bool = True
+    glove_band_rel: tuple[float, float] = (1.4, 1.9)  # palm band around the marker (x the black border)
+    glove_max_v_per_white: float = 0.6  # band pixels darker than this x the quiet zone's V are glove
+    glove_band_min_px: int = 40
+    glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
+    glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
     # -- glove segment and ROI
     tip_margin_rel: float = 0.9  # candidate box growth for fingertips cut off by their rings
     # search box at most this many (longest) marker sides from the marker centre: on renders
@@ -144,6 +171,8 @@ class FeatureConfig:
         if self.corner_refinement not in CORNER_REFINEMENTS:
             raise ValueError(f"corner_refinement: expected one of {CORNER_REFINEMENTS}, "
                              f"got {self.corner_refinement!r}")
+        if self.marker_search not in MARKER_SEARCHES:
+            raise ValueError(f"marker_search: expected one of {MARKER_SEARCHES}, got {self.marker_search!r}")
         if self.coarse_scale < 1:
             raise ValueError(f"coarse_scale: expected >= 1, got {self.coarse_scale}")
 
@@ -182,6 +211,7 @@ class FeatureDebug:
     blob_proba: np.ndarray = field(default_factory=lambda: np.zeros((0, N_FINGER_CLASSES + 1)))
     blob_kept: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     aruco_corners_px: dict[int, np.ndarray] = field(default_factory=dict)  # before refinement
+    marker_colour: bool = False  # white balance and glove ranges from the marker this frame
 
 
 # ----------------------------------------------------------------------------- corners
@@ -300,6 +330,17 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
 # ----------------------------------------------------------------------------- helpers
 
 
+def _fx(quad: np.ndarray) -> np.ndarray:
+    """Quad corners for cv2 fills with 4 fractional bits."""
+    return np.round(quad * 16).astype(np.int32)
+
+
+def _linear_to_srgb_u8(lin255: np.ndarray) -> np.ndarray:
+    x = np.clip(lin255 / 255.0, 0.0, 1.0)
+    c = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.clip(c * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
 def _max_side_px(corners: np.ndarray) -> float:
     """Longest side of a quad: the marker's scale, least affected by foreshortening."""
     d = corners[_NEXT] - corners
@@ -362,6 +403,7 @@ class FeatureExtractor:
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
         self._coarse_hi = np.array(cfg.glove_coarse_hsv_hi, np.uint8)
+        self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
@@ -372,12 +414,15 @@ class FeatureExtractor:
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
 
     # -- stage 1 and 2
-    def _candidates(self, image: np.ndarray):
+    def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
         cfg = self.config
         s = cfg.coarse_scale
         H, W = image.shape[:2]
         small = image if s == 1 else cv2.resize(image, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
-        glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), self._coarse_lo, self._coarse_hi)
+        if lut is not None:
+            small = cv2.LUT(small, lut)
+        glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV),
+                              self._coarse_lo if lo is None else lo, self._coarse_hi if hi is None else hi)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(glove_s, connectivity=8)
         areas = stats[1:, cv2.CC_STAT_AREA] * (s * s)
         order = np.argsort(-areas, kind="stable")
@@ -388,6 +433,9 @@ class FeatureExtractor:
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
+        if cfg.marker_search == "frame":  # a failed glove segmentation cannot hide a marker
+            H, W = image.shape[:2]
+            boxes = [[0, 0, W, H]]
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
             corners, ids, _ = self._detector.detectMarkers(grey)
@@ -399,12 +447,20 @@ class FeatureExtractor:
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
                 rough[mid] = c
                 if cfg.corner_refinement == "paper_ls":
-                    refined = refine_corners_ls(grey, c, cfg, (x0, y0))
+                    refined = refine_corners_ls(self._refine_image(grey, c, (x0, y0)), c, cfg, (x0, y0))
                     shift = np.inf if refined is None else float(np.max(np.linalg.norm(refined - c, axis=1)))
                     if shift <= cfg.ls_max_shift_px:
                         c = refined
                 found[mid] = c
         return found, rough
+
+    def _refine_image(self, grey: np.ndarray, corners: np.ndarray, offset_xy) -> np.ndarray:
+        """The grey image the corner fit samples: linearised (sRGB decoding) if
+        `ls_linear_light`, so the edge is where half the light of the quiet zone falls, as
+        lens blur spreads it; only the marker's neighbourhood is converted."""
+        if not self.config.ls_linear_light:
+            return grey
+        return _SRGB_TO_LINEAR_255[grey]
 
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
@@ -445,15 +501,42 @@ class FeatureExtractor:
         tm["markers"] = (t2 - t1) * 1e3
 
         empty = CameraObservation(cam_id, int(t_capture_ns), markers)
+        # -- this frame's colour model: from the markers, else the camera's last one
+        colour = None
+        if cfg.marker_colour_reference:
+            colour = self._marker_colour_model(image_bgr, markers) if markers else None
+            if colour is not None:
+                self._colour_memory[cam_id] = colour
+                dbg.marker_colour = True
+            elif cfg.colour_memory:
+                colour = self._colour_memory.get(cam_id)
+        lut = None
+        lo, hi, clo, chi = self._lo, self._hi, self._coarse_lo, self._coarse_hi
+        if colour is not None:
+            lut, (lo, hi, clo, chi) = colour
+            if not markers:  # the candidates again, in this camera's glove colour
+                lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
         if markers:
             side_px = max(_max_side_px(c) for c in markers.values())  # least foreshortened
             marker_area = float(np.mean([abs(cv2.contourArea(c.astype(np.float32)))
                                          for c in markers.values()]))
+            reach = cfg.hand_reach_rel * side_px
+            mc = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0)
+            if colour is not None:  # glove components near the marker, in this frame's colours
+                rx0, ry0 = max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0)
+                rx1, ry1 = min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H)
+                lab_s, stats_s, _ = self._candidates(image_bgr[ry0:ry1, rx0:rx1], lut, clo, chi)
+                stats_s = stats_s.copy()
+                stats_s[:, 0] += rx0 // s
+                stats_s[:, 1] += ry0 // s
+                off_s = np.array([rx0, ry0], np.float64)
+            else:
+                off_s = np.zeros(2)
             poly = np.zeros(lab_s.shape, np.uint8)
             for f in faces.values():
-                cv2.fillConvexPoly(poly, np.round(f / s).astype(np.int32), 1)
+                cv2.fillConvexPoly(poly, np.round((f - off_s) / s).astype(np.int32), 1)
             poly = cv2.dilate(poly, _K3)
             seeds = np.unique(lab_s[poly > 0])
             seeds = seeds[seeds > 0]
@@ -483,8 +566,6 @@ class FeatureExtractor:
         x1 = int(min(math.ceil(bx1 + grow), W))
         y1 = int(min(math.ceil(by1 + grow), H))
         if markers:  # no part of the hand is further from its palm marker than the hand's reach
-            reach = cfg.hand_reach_rel * side_px
-            mc = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0)
             x0, y0 = max(x0, int(mc[0] - reach)), max(y0, int(mc[1] - reach))
             x1, y1 = min(x1, int(mc[0] + reach) + 1), min(y1, int(mc[1] + reach) + 1)
         dbg.roi0_xywh_px = (x0, y0, x1 - x0, y1 - y0)
@@ -492,13 +573,15 @@ class FeatureExtractor:
 
         # -- glove segment at full resolution
         roi_img = image_bgr[y0:y1, x0:x1]
+        if lut is not None:  # white-balanced
+            roi_img = cv2.LUT(roi_img, lut)
         b = cfg.glove_blur_px
         smooth = cv2.blur(roi_img, (b, b)) if b > 1 else roi_img
-        glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), self._lo, self._hi)
+        glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), lo, hi)
         hsv = cv2.cvtColor(roi_img, cv2.COLOR_BGR2HSV)  # unblurred: ring colours, thin glove parts
         if cfg.glove_grow_px > 0:  # hysteresis: wide-range pixels next to the tight-range glove
             near = cv2.dilate(glove, _K3, iterations=cfg.glove_grow_px)
-            glove |= cv2.inRange(hsv, self._coarse_lo, self._coarse_hi) & near
+            glove |= cv2.inRange(hsv, clo, chi) & near
         glove //= 255
         face_mask = np.zeros_like(glove)
         for f in faces.values():
@@ -604,6 +687,70 @@ class FeatureExtractor:
             edges=edges,
         )
         return obs, dbg
+
+    def _marker_colour_model(self, image_bgr: np.ndarray, markers: dict[int, np.ndarray]):
+        """White balance and glove colour of this frame from the decoded palm markers.
+
+        The quiet zone is white paper in every frame: its median colour gives per-channel
+        gains (in linear light, mean kept) that make it grey, as a lookup table (256, 1, 3).
+        Around the marker face is the palm, i.e. glove: the dark pixels of a band there
+        (`glove_band_rel`; white-balanced, blurred like the segmentation) give this frame's
+        tight and wide glove HSV ranges (3..97 % percentiles, widened; the hue is left open
+        for a near-neutral glove). Returns (lut, (lo, hi, coarse lo, coarse hi)) or None
+        (too few reference pixels)."""
+        cfg = self.config
+        H, W = image_bgr.shape[:2]
+        pts = np.concatenate([_expand_quad(c, cfg.glove_band_rel[1]) for c in markers.values()])
+        x0, y0 = (max(int(v) - 2, 0) for v in pts.min(axis=0))
+        x1, y1 = min(int(pts[:, 0].max()) + 3, W), min(int(pts[:, 1].max()) + 3, H)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None
+        box = image_bgr[y0:y1, x0:x1]
+        h, w = box.shape[:2]
+        off = np.array([x0, y0], np.float64)
+        q = cfg.marker_quiet_zone_rel
+        white = np.zeros((h, w), np.uint8)
+        band = np.zeros((h, w), np.uint8)
+        for c in markers.values():
+            c = c - off
+            cv2.fillConvexPoly(band, _fx(_expand_quad(c, cfg.glove_band_rel[1])), 1, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(band, _fx(_expand_quad(c, cfg.glove_band_rel[0])), 0, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(white, _fx(_expand_quad(c, 1.0 + 2 * q * 0.8)), 1, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(white, _fx(_expand_quad(c, 1.0 + 2 * q * 0.25)), 0, cv2.LINE_8, 4)
+        wpx = box[white > 0]
+        if len(wpx) < 12:
+            return None
+        white_lin = _SRGB_TO_LINEAR_255[np.median(wpx, axis=0).astype(np.uint8)].astype(np.float64)
+        if white_lin.min() < 4.0:  # a dark "quiet zone": not a usable reference
+            return None
+        gains = np.clip(white_lin.mean() / white_lin, 0.5, 2.0)
+        lut = _linear_to_srgb_u8(_SRGB_TO_LINEAR_255[:, None] * gains[None, :].astype(np.float32))
+        lut = np.ascontiguousarray(lut.reshape(256, 1, 3))
+        balanced = cv2.LUT(box, lut)
+        b = cfg.glove_blur_px
+        smooth = cv2.blur(balanced, (b, b)) if b > 1 else balanced
+        hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
+        px = hsv[band > 0]
+        v_white = float(_linear_to_srgb_u8(np.array([white_lin.mean()], np.float32))[0])
+        px = px[px[:, 2] <= cfg.glove_max_v_per_white * v_white]  # dark: glove, not paper or rings
+        if len(px) < cfg.glove_band_min_px:
+            return None
+        p_lo, p_hi = np.percentile(px, (3.0, 97.0), axis=0)
+        v_lo, v_hi = p_lo[2] * 0.7, p_hi[2] * 1.3
+        s_lo, s_hi = p_lo[1] - 12, p_hi[1] + 12
+        if np.median(px[:, 1]) < cfg.glove_neutral_max_s:  # near-neutral: hue is noise
+            h_lo, h_hi = 0.0, 179.0
+        else:
+            h_lo, h_hi = p_lo[0] - 6, p_hi[0] + 6
+            if h_hi - h_lo > 60:  # hue wraps or is spread: leave it open
+                h_lo, h_hi = 0.0, 179.0
+        tight_lo = np.clip(np.array([h_lo, s_lo, v_lo]), 0, 255)
+        tight_hi = np.clip(np.array([h_hi, s_hi, v_hi]), 0, (179, 255, 255))
+        dlo, dhi = (np.array(m) for m in cfg.glove_coarse_margin_hsv)
+        coarse_lo = np.clip(tight_lo - dlo, 0, 255)
+        coarse_hi = np.clip(tight_hi + dhi, 0, (179, 255, 255))
+        ranges = tuple(np.round(r).astype(np.uint8) for r in (tight_lo, tight_hi, coarse_lo, coarse_hi))
+        return lut, ranges
 
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
