@@ -44,7 +44,8 @@ def corner_scale_table(seed: int = 300, n_frames: int = 40, sigmas=(0.0, 0.5, 1.
                 out[f"{space}/sigma{sigma}/{name}"] = {
                     "n": len(e), "scale_err_median": float(np.median(e)) if len(e) else None,
                     "abs_scale_err_median": float(np.median(np.abs(e))) if len(e) else None,
-                    "range_err_mm_at_0.5m": float(-np.median(e) / (1 + np.median(e)) * 500) if len(e) else None}
+                    "range_err_mm_at_0.5m": (float(-np.median(e) / (1 + np.median(e)) * 500)
+                                             if len(e) else None)}
     return out
 
 

@@ -3,7 +3,7 @@ perturbations the renderer does not make (until the randomised scene of sim/ cov
 
 Each rendered frame of the dollied sequence (`sim.sequence.render_sequence`) is perturbed,
 seeded per frame, with:
-Per camera (as a scene would be): 
+Per camera (as a scene would be):
 - a glove recolour (black as rendered, navy, dark grey, dark green): glove pixels (labels
   buffer) scaled per channel by target / rendered glove colour, so shading and noise stay;
 - exposure x0.6..1.4 and white-balance gains 0.8..1.2 per channel, in linear light;
@@ -66,7 +66,8 @@ class Perturbation:
         )
 
 
-def perturb(image_bgr: np.ndarray, labels: np.ndarray, p: Perturbation, rng: np.random.Generator) -> np.ndarray:
+def perturb(image_bgr: np.ndarray, labels: np.ndarray, p: Perturbation,
+            rng: np.random.Generator) -> np.ndarray:
     """The perturbed copy of a rendered frame (uint8 BGR)."""
     from sim.render import LABEL_BACKGROUND, LABEL_RING_BASE
 
@@ -122,7 +123,8 @@ class DetectorScore:
                 b[0] += 1
                 b[1] += int(hit)
                 if hit:
-                    self.scale_err.append(_side_px(obs.markers[mid]) / _side_px(res.marker_corners_px[mid]) - 1)
+                    side = _side_px(obs.markers[mid]) / _side_px(res.marker_corners_px[mid])
+                    self.scale_err.append(side - 1)
         visible = res.ring_visible_px >= 8
         self.n_rings_visible += int(visible.sum())
         truth = blob_truth(dbg, res.labels)[dbg.blob_kept] if len(dbg.blob_kept) else np.zeros(0, int)
@@ -186,12 +188,36 @@ def evaluate_perturbed(extractor, seed: int = 300, n_frames: int = 60, fixed: Pe
     return sc.result()
 
 
+def evaluate_randomised(extractor, seeds, frames_per_scene: int = 15, rig=None) -> dict:
+    """The extractor on the randomised scenes `seeds` (sim.scene), each a fresh session
+    (the extractor's per-camera colour memory is reset), scored overall and per camera."""
+    from common.rig import load_rig
+    from sim.sequence import default_rig_path, render_sequence
+
+    rig = rig or load_rig(default_rig_path())
+    overall = DetectorScore(extractor.marker_ids)
+    per_cam = {c: DetectorScore(extractor.marker_ids) for c in rig.cameras}
+    for seed in seeds:
+        if hasattr(extractor, "reset"):
+            extractor.reset()
+        for ef in render_sequence(extractor.hand, int(seed), frames_per_scene, rig, scene="randomised"):
+            t0 = time.perf_counter()
+            obs, dbg = extractor.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+            dt = (time.perf_counter() - t0) * 1e3
+            for sc in (overall, per_cam[ef.cam.cam_id]):
+                sc.add(ef.render, obs, dbg, dt, ef.render.info.get("glove", ""))
+    out = overall.result()
+    out["per_camera"] = {c: {k: v for k, v in sc.result().items() if k != "marker_found_by_tag"}
+                         for c, sc in per_cam.items()}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
     import json
 
     from common.hand_model import load_hand_model
-    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.features import FeatureConfig, FeatureExtractor
     from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -199,11 +225,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--gamma-blur", action="store_true", help="blur gamma-encoded values instead")
     ap.add_argument("--tag", default="glove", help="split marker_found by this perturbation field")
+    ap.add_argument("--scene", choices=("perturbed", "randomised"), default="perturbed")
+    ap.add_argument("--split", choices=("validation", "test"), default="validation",
+                    help="randomised: which seed range (sim/seeds.py); tune on validation only")
+    ap.add_argument("--scenes", type=int, default=8, help="randomised: scenes (first seeds of the range)")
+    ap.add_argument("--rig", type=str, default=None)
+    ap.add_argument("--old", action="store_true", help="the extractor as before issue 12 (for comparison)")
+    ap.add_argument("--classifier", type=str, default=None)
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     hand = load_hand_model()
-    ex = FeatureExtractor(hand, RingClassifier.load(default_classifier_path()))
-    out = evaluate_perturbed(ex, args.seed, args.frames, blur_linear=not args.gamma_blur, tag_by=args.tag)
+    cfg = FeatureConfig()
+    if args.old:
+        cfg = replace(cfg, marker_search="candidates", ls_linear_light=False, marker_colour_reference=False)
+    ex = FeatureExtractor(hand, RingClassifier.load(args.classifier or default_classifier_path()), cfg)
+    rig = None
+    if args.rig:
+        from common.rig import load_rig
+
+        rig = load_rig(args.rig)
+    if args.scene == "randomised":
+        from sim.seeds import SEED_RANGES
+
+        seeds = list(SEED_RANGES[args.split])[: args.scenes]
+        out = evaluate_randomised(ex, seeds, args.frames, rig)
+    else:
+        out = evaluate_perturbed(ex, args.seed, args.frames, blur_linear=not args.gamma_blur, tag_by=args.tag,
+                                 rig=rig)
     print(json.dumps(out, indent=1))
     return 0
 

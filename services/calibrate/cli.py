@@ -234,19 +234,31 @@ def cmd_glove(args) -> int:
     t0 = time.perf_counter()
     hand = load_hand_model(args.hand)
     if args.images is not None or args.labels is not None:
-        from services.calibrate.glove import read_ring_labels, training_data_from_labels
+        from services.calibrate.glove import describe_misses, read_ring_labels, training_data_from_labels
 
         if args.images is None or args.labels is None:
             raise CalibrationError("give both --images DIR and --labels FILE "
                                    "(or neither, to train on renders)")
         if args.out is None:
             raise CalibrationError("--out FILE is required when training on your own frames")
+        config = None
+        if args.glove_colour is not None:
+            from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+            from services.camera_agent.features import FeatureConfig
+
+            try:
+                config = feature_config_with(FeatureConfig(), load_glove_colour(args.glove_colour))
+            except ValueError as exc:
+                raise CalibrationError(str(exc)) from None
         X, y, stats = training_data_from_labels(hand, args.images, read_ring_labels(args.labels),
-                                                match_px=args.match_px)
+                                                match_px=args.match_px, config=config)
         print(f"glove frames: {stats}")
         if stats["rings_matched"] < 0.8 * stats["rings_labelled"]:
             raise CalibrationError(f"only {stats['rings_matched']} of {stats['rings_labelled']} labelled "
-                                   f"rings were found as blobs within {args.match_px} px: check the labels")
+                                   f"rings were found as blobs within {args.match_px} px: "
+                                   f"{describe_misses(stats)}")
+        if stats["rings_matched"] < stats["rings_labelled"]:
+            print(f"note: {describe_misses(stats)}")
         clf = RingClassifier().train(X, y)
         counts = np.bincount(y, minlength=6)
         clf.info = {"source": f"{args.images} with {args.labels}",
@@ -347,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='JSON {"frame.png": [[x_px, y_px, finger 0..4], ...]}: the rings visible in '
                          'each frame')
     pg.add_argument("--match-px", type=float, default=4.0, help="blob-to-label distance (4 px)")
+    pg.add_argument("--glove-colour", type=Path, default=None,
+                    help="the glove's colour model (from `handtrack-calibrate glove-colour`): candidate "
+                         "rings are found with it, as `camera-agent --glove-colour` does")
     pg.add_argument("--seed", type=int, default=101)
     pg.add_argument("--frames", type=int, default=600)
     pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")

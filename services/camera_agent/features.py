@@ -108,12 +108,20 @@ class FeatureConfig:
     # is the true edge only in linear light (gamma-encoded values put it inside the black
     # border: the marker came out 0.2-7.5 % small)
     ls_linear_light: bool = True
+    # ... for sides whose edge is wider than this (contrast / steepest slope, px; a step
+    # blurred by sigma: 2.5 sigma). Sharper edges are fitted on the encoded values: the
+    # renderer anti-aliases in gamma space (default scene: linear fit 0.77 % too big)
+    ls_linear_min_edge_width_px: float = 1.6
     # DICT_4X4_50 corrects 1 bit; OpenCV's default rate 0.6 corrects none, which loses ~1 in 8
     # small or oblique markers. Only the hand's ids inside glove candidates are accepted.
     aruco_error_correction_rate: float = 1.0
     # Adaptive-threshold windows (min, max, step px). OpenCV's default 3..23 step 10 runs three
     # thresholds; one 13 px window finds as many markers of 20..130 px side at 0.45 x the cost.
     aruco_threshold_windows_px: tuple[int, int, int] = (13, 13, 10)
+    # share of each bit cell ignored at its edges when reading the bits (OpenCV 0.13): blurred
+    # small markers (16-20 px, sigma ~0.9 px) read with 0.3: found 0.17 -> 0.35 on
+    # randomised validation scenes 2000-2009
+    aruco_cell_margin: float = 0.3
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -133,6 +141,9 @@ class FeatureConfig:
     glove_band_rel: tuple[float, float] = (1.4, 1.9)  # palm band around the marker (x the black border)
     glove_max_v_per_white: float = 0.6  # band pixels darker than this x the quiet zone's V are glove
     glove_band_min_px: int = 40
+    # the configured ranges are kept while this share of the palm band is in them (default
+    # scene seed 7: 5th percentile 0.91; randomised validation scenes 2000-2005: 95th 0.08)
+    glove_band_fit_frac: float = 0.6
     glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
     glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
     # -- glove segment and ROI
@@ -288,6 +299,17 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
         prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
+        if cfg.ls_linear_light:
+            # edge width (contrast / steepest slope of the side's mean profile): sharp edges are
+            # the renderer's gamma-space anti-aliasing, fitted as encoded; blurred ones in light
+            mp = prof.mean(axis=1)
+            slope = np.abs(np.diff(mp, axis=1)).max(axis=1) / np.maximum(step, 1e-9)
+            width = np.abs(mp[:, -n_end:].mean(axis=1) - mp[:, :n_end].mean(axis=1)) / np.maximum(slope, 1e-9)
+            lin = width > cfg.ls_linear_min_edge_width_px
+            if lin.any():
+                x = np.clip(prof[lin] / 255.0, 0.0, 1.0)
+                prof = prof.copy()
+                prof[lin] = 255.0 * np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
         dark = _robust_level(prof[:, :, :n_end].mean(axis=2))  # (4,)
         bright = _robust_level(prof[:, :, -n_end:].mean(axis=2))
         contrast = bright - dark
@@ -397,6 +419,7 @@ class FeatureExtractor:
         params.errorCorrectionRate = cfg.aruco_error_correction_rate
         (params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax,
          params.adaptiveThreshWinSizeStep) = cfg.aruco_threshold_windows_px
+        params.perspectiveRemoveIgnoredMarginPerCell = cfg.aruco_cell_margin
         self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary),
                                                  params)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
@@ -412,6 +435,10 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+
+    def reset(self) -> None:
+        """Forget the per-camera colour models (a new session, another glove or room)."""
+        self._colour_memory.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -447,20 +474,12 @@ class FeatureExtractor:
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
                 rough[mid] = c
                 if cfg.corner_refinement == "paper_ls":
-                    refined = refine_corners_ls(self._refine_image(grey, c, (x0, y0)), c, cfg, (x0, y0))
+                    refined = refine_corners_ls(grey, c, cfg, (x0, y0))
                     shift = np.inf if refined is None else float(np.max(np.linalg.norm(refined - c, axis=1)))
                     if shift <= cfg.ls_max_shift_px:
                         c = refined
                 found[mid] = c
         return found, rough
-
-    def _refine_image(self, grey: np.ndarray, corners: np.ndarray, offset_xy) -> np.ndarray:
-        """The grey image the corner fit samples: linearised (sRGB decoding) if
-        `ls_linear_light`, so the edge is where half the light of the quiet zone falls, as
-        lens blur spreads it; only the marker's neighbourhood is converted."""
-        if not self.config.ls_linear_light:
-            return grey
-        return _SRGB_TO_LINEAR_255[grey]
 
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
@@ -720,6 +739,13 @@ class FeatureExtractor:
         wpx = box[white > 0]
         if len(wpx) < 12:
             return None
+        # the configured glove colour (shipped or calibrated) still fits the palm band: keep it
+        # (and no white balance), as tuned; adapt only where it fails
+        b = cfg.glove_blur_px
+        raw = cv2.blur(box, (b, b)) if b > 1 else box
+        raw_band = cv2.inRange(cv2.cvtColor(raw, cv2.COLOR_BGR2HSV), self._lo, self._hi)[band > 0]
+        if len(raw_band) and np.count_nonzero(raw_band) >= cfg.glove_band_fit_frac * len(raw_band):
+            return None
         white_lin = _SRGB_TO_LINEAR_255[np.median(wpx, axis=0).astype(np.uint8)].astype(np.float64)
         if white_lin.min() < 4.0:  # a dark "quiet zone": not a usable reference
             return None
@@ -727,7 +753,6 @@ class FeatureExtractor:
         lut = _linear_to_srgb_u8(_SRGB_TO_LINEAR_255[:, None] * gains[None, :].astype(np.float32))
         lut = np.ascontiguousarray(lut.reshape(256, 1, 3))
         balanced = cv2.LUT(box, lut)
-        b = cfg.glove_blur_px
         smooth = cv2.blur(balanced, (b, b)) if b > 1 else balanced
         hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
         px = hsv[band > 0]
