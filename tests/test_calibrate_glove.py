@@ -64,3 +64,27 @@ def test_glove_labels_errors(tmp_path, capsys):
     assert rc == 2 and "finger 0..4" in capsys.readouterr().err
     rc = cli.main(["glove", "--images", str(tmp_path), "--out", str(tmp_path / "m")])
     assert rc == 2 and "--labels" in capsys.readouterr().err
+
+
+def test_glove_labels_that_match_nothing_say_why(tmp_path, capsys):
+    """Labels 25 px off the rings: the command refuses and names the likely cause; with the
+    glove colour model given (--glove-colour) it reads that file."""
+    hand = load_hand_model()
+    rig = load_rig(default_sim_rig_path())
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    labels = {}
+    for k, ef in enumerate(render_sequence(hand, 31, 4, rig)):
+        name = f"f{k:04d}.png"
+        cv2.imwrite(str(frames / name), ef.render.image_bgr)
+        seen = ef.render.ring_visible_px >= MIN_VISIBLE_PX
+        labels[name] = [[float(x) + 25.0, float(y), int(f)]
+                        for f, (x, y) in enumerate(ef.render.ring_centroid_px) if seen[f]]
+    (tmp_path / "labels.json").write_text(json.dumps(labels))
+    args = ["glove", "--images", str(frames), "--labels", str(tmp_path / "labels.json"),
+            "--out", str(tmp_path / "m.yml.gz")]
+    rc = cli.main(args)
+    err = capsys.readouterr().err
+    assert rc == 2 and "had no candidate blob" in err and "most likely" in err, err
+    rc = cli.main([*args, "--glove-colour", str(tmp_path / "missing.json")])
+    assert rc == 2 and "glove colour" in capsys.readouterr().err

@@ -62,6 +62,7 @@ _ARUCO_REFINE = {
 }
 _K3 = np.ones((3, 3), np.uint8)
 MARKER_SEARCHES = ("frame", "candidates")
+_CONFIGURED = object()  # the configured glove colours fit the marker's palm band
 
 
 def _srgb_to_linear_255() -> np.ndarray:
@@ -109,9 +110,10 @@ class FeatureConfig:
     # border: the marker came out 0.2-7.5 % small)
     ls_linear_light: bool = True
     # ... for sides whose edge is wider than this (contrast / steepest slope, px; a step
-    # blurred by sigma: 2.5 sigma). Sharper edges are fitted on the encoded values: the
-    # renderer anti-aliases in gamma space (default scene: linear fit 0.77 % too big)
-    ls_linear_min_edge_width_px: float = 1.6
+    # blurred by sigma: 2.5 sigma, so sigma >= 1 px). Sharper edges are fitted on the encoded
+    # values: the renderer anti-aliases in gamma space (default scene, all sides linear:
+    # 0.77 % too big; threshold 1.6 px: corner RMS 0.025 -> 0.082 px)
+    ls_linear_min_edge_width_px: float = 2.5
     # DICT_4X4_50 corrects 1 bit; OpenCV's default rate 0.6 corrects none, which loses ~1 in 8
     # small or oblique markers. Only the hand's ids inside glove candidates are accepted.
     aruco_error_correction_rate: float = 1.0
@@ -524,7 +526,10 @@ class FeatureExtractor:
         colour = None
         if cfg.marker_colour_reference:
             colour = self._marker_colour_model(image_bgr, markers) if markers else None
-            if colour is not None:
+            if colour is _CONFIGURED:  # the configured colours fit this camera's glove again
+                self._colour_memory.pop(cam_id, None)
+                colour = None
+            elif colour is not None:
                 self._colour_memory[cam_id] = colour
                 dbg.marker_colour = True
             elif cfg.colour_memory:
@@ -715,8 +720,8 @@ class FeatureExtractor:
         Around the marker face is the palm, i.e. glove: the dark pixels of a band there
         (`glove_band_rel`; white-balanced, blurred like the segmentation) give this frame's
         tight and wide glove HSV ranges (3..97 % percentiles, widened; the hue is left open
-        for a near-neutral glove). Returns (lut, (lo, hi, coarse lo, coarse hi)) or None
-        (too few reference pixels)."""
+        for a near-neutral glove). Returns (lut, (lo, hi, coarse lo, coarse hi)), None (too
+        few reference pixels) or _CONFIGURED (the configured ranges fit the band)."""
         cfg = self.config
         H, W = image_bgr.shape[:2]
         pts = np.concatenate([_expand_quad(c, cfg.glove_band_rel[1]) for c in markers.values()])
@@ -745,7 +750,7 @@ class FeatureExtractor:
         raw = cv2.blur(box, (b, b)) if b > 1 else box
         raw_band = cv2.inRange(cv2.cvtColor(raw, cv2.COLOR_BGR2HSV), self._lo, self._hi)[band > 0]
         if len(raw_band) and np.count_nonzero(raw_band) >= cfg.glove_band_fit_frac * len(raw_band):
-            return None
+            return _CONFIGURED
         white_lin = _SRGB_TO_LINEAR_255[np.median(wpx, axis=0).astype(np.uint8)].astype(np.float64)
         if white_lin.min() < 4.0:  # a dark "quiet zone": not a usable reference
             return None

@@ -1,0 +1,116 @@
+"""The feature extractor on rendered frames perturbed the way cameras and other gloves do
+(sim.perturb: linear-light blur, exposure, white balance, glove hue): full-frame marker
+search, linear-light corner fit and the colour reference from the decoded marker."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from sim_poses import facing_pose
+
+from common.hand_model import load_hand_model
+from common.rig import load_rig
+from services.camera_agent.features import FeatureConfig, FeatureExtractor
+from sim import render as R
+from sim.motion import POSTURES
+from sim.perturb import Perturbation, perturb
+from sim.sequence import blob_truth, default_rig_path, dolly_camera
+
+OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return load_hand_model()
+
+
+@pytest.fixture(scope="module")
+def frame(hand):
+    rig = load_rig(default_rig_path())
+    cam = dolly_camera(rig.cameras["cam0"], 0.45)
+    pose = facing_pose(cam.cam2world[:3, 3], POSTURES["spread"])
+    return cam, R.Scene(seed=5).render(pose, cam, hand, rng=3)
+
+
+def side_px(c: np.ndarray) -> float:
+    return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+@pytest.mark.parametrize("gain", [0.6, 1.4])
+def test_marker_found_on_a_dark_green_glove_under_blur_and_light(hand, frame, gain):
+    cam, res = frame
+    assert res.marker_visible[0]
+    p = Perturbation(glove="dark_green", gain=gain, wb_bgr=(1.15, 1.0, 0.85), blur_sigma_px=1.0)
+    img = perturb(res.image_bgr, res.labels, p, np.random.default_rng(0))
+    new = FeatureExtractor(hand, None).detect_markers(img)[0]
+    old = FeatureExtractor(hand, None, replace(FeatureConfig(), **OLD)).detect_markers(img)[0]
+    assert 0 in new
+    if gain > 1:
+        assert 0 not in old  # the glove-colour candidates hid it
+    err = np.linalg.norm(new[0] - res.marker_corners_px[0], axis=1)
+    assert np.all(err < 0.6), err
+
+
+def test_side_scale_error_under_linear_light_blur(hand, frame):
+    cam, res = frame
+    truth = side_px(res.marker_corners_px[0])
+    img = perturb(res.image_bgr, res.labels, Perturbation(blur_sigma_px=1.2), np.random.default_rng(0))
+    new = FeatureExtractor(hand, None).detect_markers(img)[0]
+    old = FeatureExtractor(hand, None, replace(FeatureConfig(), ls_linear_light=False)).detect_markers(img)[0]
+    e_new = side_px(new[0]) / truth - 1
+    e_old = side_px(old[0]) / truth - 1
+    assert abs(e_new) < 0.005, e_new
+    assert e_old < -0.01, e_old  # the encoded-value fit puts blurred edges inside the border
+    # sharp edges (the renderer's gamma-space anti-aliasing) keep the encoded-value fit
+    sharp = FeatureExtractor(hand, None).detect_markers(res.image_bgr)[0]
+    assert abs(side_px(sharp[0]) / truth - 1) < 0.003
+
+
+def test_ring_candidates_on_a_navy_glove_with_a_white_balance_shift(hand, frame):
+    cam, res = frame
+    visible = int(np.sum(res.ring_visible_px >= 8))
+    assert visible == 5
+    p = Perturbation(glove="navy", gain=0.8, wb_bgr=(0.85, 1.0, 1.2))
+    img = perturb(res.image_bgr, res.labels, p, np.random.default_rng(1))
+
+    def rings_found(cfg):
+        _obs, dbg = FeatureExtractor(hand, None, cfg).extract(img, cam.cam_id, 0)
+        truth = blob_truth(dbg, res.labels) if len(dbg.blob_areas_px) else np.zeros(0, int)
+        return len(set(truth[truth < 5].tolist())), dbg
+
+    n_new, dbg = rings_found(FeatureConfig())
+    n_old, _ = rings_found(replace(FeatureConfig(), **OLD))
+    assert dbg.marker_colour  # white balance and glove ranges from the marker
+    assert n_new >= 4 and n_new > n_old, (n_new, n_old)
+    # the default scene keeps the configured colours (no colour reference there)
+    _obs, dbg0 = FeatureExtractor(hand, None).extract(res.image_bgr, cam.cam_id, 0)
+    assert not dbg0.marker_colour
+
+
+def test_colour_memory_serves_a_frame_without_marker(hand, frame):
+    cam, res = frame
+    p = Perturbation(glove="dark_green", gain=1.2)
+    img = perturb(res.image_bgr, res.labels, p, np.random.default_rng(2))
+    hidden = img.copy()
+    x0, y0 = np.floor(res.marker_corners_px[0].min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(res.marker_corners_px[0].max(axis=0)).astype(int) + 6
+    hidden[y0:y1, x0:x1] = 30  # the marker covered
+
+    def glove_iou(dbg):
+        if dbg.roi0_xywh_px is None:
+            return 0.0
+        x, y, w, h = dbg.roi0_xywh_px
+        t = res.glove_mask[y:y + h, x:x + w]
+        m = dbg.glove_roi0 > 0
+        return float((t & m).sum() / max((t | m).sum(), 1))
+
+    ex = FeatureExtractor(hand, None)
+    _obs, dbg = ex.extract(img, cam.cam_id, 0)  # marker in view: the colour model is learned
+    assert dbg.marker_colour
+    _obs, remembered = ex.extract(hidden, cam.cam_id, 1)
+    ex.reset()
+    _obs, forgotten = ex.extract(hidden, cam.cam_id, 2)
+    assert remembered.marker_source == "glove_estimate"
+    assert glove_iou(remembered) > 0.6 > glove_iou(forgotten), (glove_iou(remembered), glove_iou(forgotten))
