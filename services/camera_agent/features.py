@@ -124,6 +124,17 @@ class FeatureConfig:
     # small markers (16-20 px, sigma ~0.9 px) read with 0.3: found 0.17 -> 0.35 on
     # randomised validation scenes 2000-2009
     aruco_cell_margin: float = 0.3
+    # ArUco's rejected quads read again (`FeatureExtractor._reread`): blurred, low-contrast
+    # markers whose contour ArUco found but whose bits it could not read
+    reread_rejected: bool = True
+    reread_min_side_px: float = 8.0
+    reread_quiet_offset_cells: float = 0.4  # quiet zone samples outside the border (zone: 0.78 cell)
+    reread_min_contrast: float = 10.0  # grey levels between quiet zone and border
+    reread_max_border_errors: int = 2  # of the 20 border cells
+    reread_max_bit_errors: int = 1  # of 16 (DICT_4X4_50 corrects 1)
+    # quad scales tried (the white margin's outline -> the border: 1 / (1 + 2 margin / side)
+    # for margins of 0.1..0.2 side)
+    reread_shrink: tuple[float, ...] = (0.83, 0.79, 0.75, 0.71)
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -422,8 +433,25 @@ class FeatureExtractor:
         (params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax,
          params.adaptiveThreshWinSizeStep) = cfg.aruco_threshold_windows_px
         params.perspectiveRemoveIgnoredMarginPerCell = cfg.aruco_cell_margin
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary),
-                                                 params)
+        dictionary = cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary)
+        self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        # re-reading rejected quads: the hand's codes in 4 rotations, the sample points
+        self._reread_ids = sorted(self.marker_ids)
+        codes = []
+        for mid in self._reread_ids:
+            b0 = cv2.aruco.Dictionary.getBitsFromByteList(dictionary.bytesList[mid:mid + 1],
+                                                          dictionary.markerSize)
+            codes += [np.rot90(b0, k).ravel() for k in range(4)]
+        self._reread_codes = np.array(codes, bool).reshape(-1, 16)
+        o = np.array([-0.22, 0.0, 0.22])
+        cy, cx, oy, ox = np.meshgrid(np.arange(6), np.arange(6), o, o, indexing="ij")
+        cells = np.stack([(cx + 0.5 + ox).ravel(), (cy + 0.5 + oy).ravel(), np.ones(cx.size)], axis=1)
+        self._reread_cells = cells  # (36 x 9, 3): cell-major, 9 samples each, in grid units
+        t = np.linspace(0.5, 5.5, 6)
+        a, b = -cfg.reread_quiet_offset_cells, 6 + cfg.reread_quiet_offset_cells
+        quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
+                                np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
+        self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -467,10 +495,13 @@ class FeatureExtractor:
             boxes = [[0, 0, W, H]]
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
-            corners, ids, _ = self._detector.detectMarkers(grey)
-            if ids is None:
-                continue
-            for cs, mid in zip(corners, ids.ravel().tolist(), strict=True):
+            corners, ids, rejected = self._detector.detectMarkers(grey)
+            corners, ids = list(corners), ([] if ids is None else ids.ravel().tolist())
+            if cfg.reread_rejected and len(rejected):
+                for mid, cs in self._reread(grey, rejected, set(ids)).items():
+                    corners.append(cs)
+                    ids.append(mid)
+            for cs, mid in zip(corners, ids, strict=True):
                 if mid not in self.marker_ids or mid in found:
                     continue
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
@@ -482,6 +513,56 @@ class FeatureExtractor:
                         c = refined
                 found[mid] = c
         return found, rough
+
+    def _reread(self, grey: np.ndarray, rejected, have: set[int]) -> dict[int, np.ndarray]:
+        """The hand's markers among ArUco's rejected quads, read again for blur and low
+        contrast: each of the 6 x 6 cells is the mean of 3 x 3 samples in its middle (bilinear
+        through the quad's homography), thresholded half-way between the black border's
+        median and the white quiet zone's (samples `reread_quiet_offset_cells` outside the
+        border); a quad with more than `reread_max_border_errors` light border cells is
+        not a marker; the 4 x 4 bits must be within `reread_max_bit_errors` of one of the
+        hand's ids in some rotation, and of only one. Returns {id: (1, 4, 2) corners} in
+        ArUco's order."""
+        cfg = self.config
+        quads = np.asarray([r.reshape(4, 2) for r in rejected], np.float64)
+        d = quads[:, _NEXT] - quads
+        side = np.sqrt((d * d).sum(axis=2))
+        ok = (side.min(axis=1) >= cfg.reread_min_side_px) & (side.max(axis=1) <= 4.0 * side.min(axis=1))
+        quads = quads[ok]
+        if not len(quads):
+            return {}
+        # a blurred quiet zone makes ArUco outline the white margin instead of the black
+        # border: read each quad also shrunk to where the border would be
+        shrink = np.asarray(cfg.reread_shrink, np.float64)
+        cen = quads.mean(axis=1, keepdims=True)
+        quads = np.concatenate([quads] + [cen + (quads - cen) * f for f in shrink])
+        src = np.array([[0, 0], [6, 0], [6, 6], [0, 6]], np.float32)
+        Hs = np.stack([cv2.getPerspectiveTransform(src, q.astype(np.float32)) for q in quads])  # (m, 3, 3)
+        pts = np.concatenate([self._reread_cells, self._reread_quiet])  # (P, 3) homogeneous
+        img = Hs @ pts.T  # (m, 3, P)
+        xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
+        v = cv2.remap(grey.astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        nc = self._reread_cells.shape[0]
+        cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
+        quiet = np.median(v[:, nc:], axis=1)
+        border = np.concatenate([cells[:, 0], cells[:, 5], cells[:, 1:5, 0], cells[:, 1:5, 5]], axis=1)
+        dark = np.median(border, axis=1)
+        thr = 0.5 * (dark + quiet)
+        good = (quiet - dark) >= cfg.reread_min_contrast
+        good &= (border > thr[:, None]).sum(axis=1) <= cfg.reread_max_border_errors
+        bits = (cells[:, 1:5, 1:5] > thr[:, None, None]).reshape(len(quads), 1, 16)
+        dist = (bits != self._reread_codes[None]).sum(axis=2)  # (m, ids x 4 rotations)
+        best = dist.argmin(axis=1)
+        n_close = (dist <= cfg.reread_max_bit_errors).sum(axis=1)
+        out: dict[int, np.ndarray] = {}
+        order = np.argsort(dist[np.arange(len(best)), best], kind="stable")  # best readings first
+        for i in order[(good & (n_close == 1))[order]]:
+            mid, k = self._reread_ids[best[i] // 4], int(best[i] % 4)
+            if mid in have or mid in out:
+                continue
+            out[mid] = np.roll(quads[i], k, axis=0).reshape(1, 4, 2).astype(np.float32)
+        return out
 
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
