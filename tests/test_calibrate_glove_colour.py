@@ -61,3 +61,20 @@ def test_glove_colour_errors(tmp_path, capsys):
         assert "bad.json" in str(exc)
     else:
         raise AssertionError("a foreign file must be rejected")
+
+
+def test_a_neutral_glove_is_flagged_and_its_background_share_measured():
+    """A dark grey (near-neutral) glove: the learned range has no usable hue and takes in more
+    of the background than the shipped bluish glove's; the model says both."""
+    from services.calibrate.glove_colour import learn_glove_colour
+    from sim.perturb import Perturbation, perturb
+
+    images, masks = sim_glove_frames(31, 6)
+    rng = np.random.default_rng(0)
+    labels = [np.where(m, 1, 0).astype(np.int16) for m in masks]  # glove pixels get a glove label
+    grey = [perturb(im, lab, Perturbation(glove="dark_grey"), rng)
+            for im, lab in zip(images, labels, strict=True)]
+    blue = learn_glove_colour(images, masks)
+    neutral = learn_glove_colour(grey, masks)
+    assert neutral["neutral"] and not blue["neutral"]
+    assert neutral["background_in_tight_range"] > blue["background_in_tight_range"]

@@ -296,6 +296,14 @@ def cmd_glove_colour(args) -> int:
     print(f"glove colour from {model['pixels']} glove pixels in {len(images)} frames:")
     print(f"  tight HSV range  {model['tight_hsv'][0]} .. {model['tight_hsv'][1]}")
     print(f"  coarse HSV range {model['coarse_hsv'][0]} .. {model['coarse_hsv'][1]}")
+    from services.calibrate.glove_colour import BACKGROUND_WARN_FRAC
+
+    bg = model["background_in_tight_range"]
+    print(f"  background in the tight range: {100 * bg:.1f} % of the other pixels"
+          + (" (near-neutral glove: hue not used)" if model["neutral"] else ""))
+    if bg > BACKGROUND_WARN_FRAC:
+        print("  warning: the colour alone does not separate this glove from the background; the agent "
+              "keeps only the segment joined to a decoded palm marker, so keep one in view")
     print(f"wrote {args.out} (camera-agent --glove-colour {args.out})")
     return 0
 

@@ -5,7 +5,15 @@ ranges the feature extractor segments the glove with, derived from it.
 File (JSON): {"kind": "handtrack.glove_colour", "version": 1, "bins": [h, s, v],
 "histogram": [...] (glove pixel counts, h x s x v), "tight_hsv": [[lo], [hi]] (96% of the
 glove pixels),
-"coarse_hsv": [[lo], [hi]], "source": "..."}. `camera-agent --glove-colour FILE` loads it.
+"coarse_hsv": [[lo], [hi]], "background_in_tight_range": share of the frames' other pixels
+inside the tight range, "neutral": hue range too wide to mean anything, "source": "..."}.
+`camera-agent --glove-colour FILE` and `handtrack-calibrate glove --glove-colour FILE` load it.
+
+A near-neutral dark glove (black) has no hue: its range takes in hair, sleeves, monitors and
+shelves. The camera agent does not trust the segment alone: the hand is the component of the
+closed segment that holds a decoded palm marker, no further from it than the hand's reach,
+and where the configured range no longer fits the palm band around the marker, that frame's
+white balance and glove range come from the marker (`FeatureExtractor._marker_colour_model`).
 """
 
 from __future__ import annotations
@@ -24,6 +32,10 @@ TIGHT_MASS = 0.96  # share of glove pixels inside the tight range
 # The coarse range (grown into from the tight one) widens it as the shipped defaults do; the
 # extreme percentiles would admit the glove's blend with the background (measured: IoU 0.22).
 COARSE_MARGIN_HSV = (14, 22, 4), (14, 36, 5)
+BACKGROUND_GAP_PX = 6  # background pixels for `background_in_tight_range`: this far from the glove
+NEUTRAL_HUE_SPAN = 60  # tight hue range wider than this (of 180): a near-neutral glove
+# `background_in_tight_range` above this: the colour alone does not separate the glove
+BACKGROUND_WARN_FRAC = 0.02
 
 
 def _hsv_pixels(image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -49,9 +61,21 @@ def learn_glove_colour(images: list[np.ndarray], masks: list[np.ndarray], source
     (dlo, dhi), top = COARSE_MARGIN_HSV, (179, 255, 255)
     coarse = ([max(v - d, 0) for v, d in zip(tight[0], dlo, strict=True)],
               [min(v + d, t) for v, d, t in zip(tight[1], dhi, top, strict=True)])
+    # how much of the rest of the frames the tight range takes in (a near-neutral dark glove:
+    # hair, sleeves, monitors, shelves): pixels further than BACKGROUND_GAP_PX from the glove
+    lo, hi = np.array(tight[0], np.uint8), np.array(tight[1], np.uint8)
+    n_bg = n_bg_in = 0
+    for im, m in zip(images, masks, strict=True):
+        near = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=BACKGROUND_GAP_PX)
+        inr = cv2.inRange(cv2.cvtColor(cv2.blur(im, (3, 3)), cv2.COLOR_BGR2HSV), lo, hi) > 0
+        bg = near == 0
+        n_bg += int(bg.sum())
+        n_bg_in += int((inr & bg).sum())
     return {"kind": "handtrack.glove_colour", "version": 1, "bins": list(BINS),
             "histogram": hist.astype(int).ravel().tolist(), "tight_hsv": list(tight),
-            "coarse_hsv": list(coarse), "pixels": int(len(pixels)), "source": source}
+            "coarse_hsv": list(coarse), "pixels": int(len(pixels)),
+            "background_in_tight_range": float(n_bg_in / n_bg) if n_bg else 0.0,
+            "neutral": bool(tight[1][0] - tight[0][0] > NEUTRAL_HUE_SPAN), "source": source}
 
 
 def save_glove_colour(model: dict, path: str | Path) -> None:
