@@ -159,6 +159,17 @@ class FeatureConfig:
     glove_band_fit_frac: float = 0.6
     glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
     glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
+    # -- corners from the quiet zone's centre line (`refine_corners_band`)
+    band_refine: bool = True
+    band_inner_cells: float = 0.6  # profile start inside the black border (cells of side / 6)
+    band_outer_rel: float = 2.0  # profile end beyond the border, x the quiet zone width
+    band_iterations: int = 2
+    band_max_shift_px: float = 4.0  # from ArUco's corners; further: not used
+    # used instead of the edge fit when their side lengths differ by more than this (randomised
+    # validation 2000-2011: |scale error| median 4.2 % -> 0.47 %; default scene: 2 of 49
+    # markers switch, median unchanged); inner 0.6 cell / outer 2 quiet zones chosen there
+    band_switch_rel: float = 0.015
+    marker_margin_m: float = 0.004  # printed white quiet zone around the black border
     # -- glove segment and ROI
     tip_margin_rel: float = 0.9  # candidate box growth for fingertips cut off by their rings
     # search box at most this many (longest) marker sides from the marker centre: on renders
@@ -362,6 +373,98 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
     return c + off
 
 
+def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig, quiet_rel: float,
+                        offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray | None:
+    """Corners of a blurred marker from the centre line of its white quiet zone.
+
+    In linear light (sRGB decoded) the quiet zone is a bright band between the black
+    border and the dark glove, both near zero; any symmetric blur (defocus, motion) keeps
+    the centroid of the band's light where it was, however much it lowers and widens the
+    band, while edge points at a half level or by the moment estimator move into the
+    border once the band is about as narrow as the blur. Each profile along a side's
+    normal (from `band_inner_cells` cells inside the border to `band_outer_rel` quiet-zone
+    widths beyond it) gives the centroid of its light above the side's dark level; the
+    border's edge is that minus half the quiet zone (`quiet_rel` x the side). Lines through
+    the edge points (least squares, Tukey reweighting, as `refine_corners_ls`) are
+    intersected; `band_iterations` times, resampling along the refined sides."""
+    img = grey if grey.dtype == np.float32 else grey.astype(np.float32)
+    off = np.asarray(offset_xy, dtype=np.float64)
+    c = np.asarray(corners, dtype=np.float64) - off
+    dc = c[_NEXT] - c
+    side_px = float(np.sqrt((dc * dc).sum(axis=1)).mean())
+    if not np.isfinite(side_px) or side_px < 6:
+        return None
+    k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.ls_profile_spacing_px))
+    t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
+    step = cfg.ls_profile_step_px
+    for _ in range(max(1, cfg.band_iterations)):
+        a, d, n = _side_normals(c)
+        height = np.abs(((c[_NEXT2] + c[_PREV]) * 0.5 - a) * n).sum(axis=1)  # (4,) foreshortened
+        q = quiet_rel * height
+        s_in = cfg.band_inner_cells * height / 6.0
+        s_out = cfg.band_outer_rel * q
+        n_s = max(8, int(np.ceil((s_in + s_out).max() / step)) + 1)
+        u = np.linspace(0.0, 1.0, n_s)
+        s = -s_in[:, None] + (s_in + s_out)[:, None] * u[None, :]  # (4, S)
+        ds = (s_in + s_out) / (n_s - 1)
+        base = a[:, None, :] + t[None, :, None] * d[:, None, :]
+        pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+        prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
+        x = np.clip(prof / 255.0, 0.0, 1.0)
+        lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        dark = np.minimum(_robust_level(lin[:, :, :3].mean(axis=2)),
+                          _robust_level(lin[:, :, -3:].mean(axis=2)))
+        wgt = np.clip(lin - dark[:, None, None], 0.0, None)
+        mass = wgt.sum(axis=2) * ds[:, None]  # (4, k) light of the band x px
+        peak = lin.max(axis=2) - dark[:, None]
+        if np.any(np.median(peak, axis=1) * 255.0 < cfg.ls_min_contrast / 4):
+            return None
+        centre = (wgt * s[:, None, :]).sum(axis=2) * ds[:, None] / np.maximum(mass, 1e-9)
+        e = centre - 0.5 * q[:, None]
+        w = ((mass > 0.25 * np.median(mass, axis=1, keepdims=True))
+             & (e > -s_in[:, None] + 0.3) & (e < s_out[:, None])).astype(np.float64)
+        if np.any(w.sum(axis=1) < 4):
+            return None
+        fit = _lines_from_edges(e, w, t, cfg)
+        if fit is None:
+            return None
+        alpha, beta = fit
+        P = a + alpha[:, None] * n
+        D = d + beta[:, None] * n
+        Pa, Da = P[_PREV], D[_PREV]
+        den = _cross2(D, Da)
+        if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+            return None
+        v = _cross2(Pa - P, Da) / den
+        c = P + v[:, None] * D
+    return c + off
+
+
+def _lines_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, cfg: FeatureConfig):
+    """Per side: the line e = alpha + beta t through the edge offsets e (4, k) with weights
+    w (4, k), reweighted by Tukey's biweight. (alpha, beta) or None."""
+    T2 = np.stack([np.ones(len(t)), t, t * t], axis=1)
+    wk = w
+    alpha = beta = None
+    for it in range(cfg.ls_robust_iterations + 1):
+        S = wk @ T2
+        Se = (wk * e) @ T2[:, :2]
+        det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+        if np.any(det < 1e-9):
+            return None
+        alpha = (S[:, 2] * Se[:, 0] - S[:, 1] * Se[:, 1]) / det
+        beta = (S[:, 0] * Se[:, 1] - S[:, 1] * Se[:, 0]) / det
+        if it == cfg.ls_robust_iterations:
+            break
+        r = (e - alpha[:, None] - beta[:, None] * t[None, :]) / cfg.ls_robust_c_px
+        w2 = w * np.square(np.clip(1.0 - r * r, 0.0, None))
+        if np.any(w2.sum(axis=1) < 2.0):
+            break
+        wk = w2
+    return alpha, beta
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -374,6 +477,11 @@ def _linear_to_srgb_u8(lin255: np.ndarray) -> np.ndarray:
     x = np.clip(lin255 / 255.0, 0.0, 1.0)
     c = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     return np.clip(c * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _mean_side_px(corners: np.ndarray) -> float:
+    d = corners[_NEXT] - corners
+    return float(np.sqrt((d * d).sum(axis=1)).mean())
 
 
 def _max_side_px(corners: np.ndarray) -> float:
@@ -507,12 +615,26 @@ class FeatureExtractor:
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
                 rough[mid] = c
                 if cfg.corner_refinement == "paper_ls":
-                    refined = refine_corners_ls(grey, c, cfg, (x0, y0))
-                    shift = np.inf if refined is None else float(np.max(np.linalg.norm(refined - c, axis=1)))
-                    if shift <= cfg.ls_max_shift_px:
-                        c = refined
+                    c = self._refine(grey, c, mid, (x0, y0))
                 found[mid] = c
         return found, rough
+
+    def _refine(self, grey: np.ndarray, c: np.ndarray, mid: int, offset_xy) -> np.ndarray:
+        """Sub-pixel corners of marker `mid` from ArUco's `c`: the edge fit
+        (`refine_corners_ls`); where the quiet zone's centre line (`refine_corners_band`)
+        gives a side more than `band_switch_rel` apart, the edge is blurred and the latter
+        holds. ArUco's corners if neither fits within its shift limit."""
+        cfg = self.config
+        ls = refine_corners_ls(grey, c, cfg, offset_xy)
+        if ls is not None and np.max(np.linalg.norm(ls - c, axis=1)) > cfg.ls_max_shift_px:
+            ls = None
+        if cfg.band_refine:
+            quiet_rel = cfg.marker_margin_m / self.hand.marker(mid).side_m
+            band = refine_corners_band(grey, c, cfg, quiet_rel, offset_xy)
+            if band is not None and np.max(np.linalg.norm(band - c, axis=1)) <= cfg.band_max_shift_px:
+                if ls is None or abs(_mean_side_px(ls) / _mean_side_px(band) - 1) > cfg.band_switch_rel:
+                    return band
+        return c if ls is None else ls
 
     def _reread(self, grey: np.ndarray, rejected, have: set[int]) -> dict[int, np.ndarray]:
         """The hand's markers among ArUco's rejected quads, read again for blur and low
