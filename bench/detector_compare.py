@@ -16,6 +16,7 @@ from dataclasses import replace
 KEYS = ("marker_found_given_visible", "marker_detection_rate", "corner_rms_px", "ring_recall",
         "ring_precision", "ring_class_accuracy", "hand_mask_iou_median", "extract_ms_median")
 OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False,
+           band_refine=False,
            aruco_cell_margin=0.13, reread_rejected=False)
 
 

@@ -18,7 +18,9 @@ from sim.motion import POSTURES
 from sim.perturb import Perturbation, perturb
 from sim.sequence import blob_truth, default_rig_path, dolly_camera
 
-OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False)
+OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False,
+           band_refine=False,
+           reread_rejected=False, aruco_cell_margin=0.13)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +60,8 @@ def test_side_scale_error_under_linear_light_blur(hand, frame):
     truth = side_px(res.marker_corners_px[0])
     img = perturb(res.image_bgr, res.labels, Perturbation(blur_sigma_px=1.2), np.random.default_rng(0))
     new = FeatureExtractor(hand, None).detect_markers(img)[0]
-    old = FeatureExtractor(hand, None, replace(FeatureConfig(), ls_linear_light=False)).detect_markers(img)[0]
+    old_cfg = replace(FeatureConfig(), ls_linear_light=False, band_refine=False)
+    old = FeatureExtractor(hand, None, old_cfg).detect_markers(img)[0]
     e_new = side_px(new[0]) / truth - 1
     e_old = side_px(old[0]) / truth - 1
     assert abs(e_new) < 0.005, e_new
