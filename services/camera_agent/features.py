@@ -154,6 +154,9 @@ class FeatureConfig:
     glove_band_rel: tuple[float, float] = (1.4, 1.9)  # palm band around the marker (x the black border)
     glove_max_v_per_white: float = 0.6  # band pixels darker than this x the quiet zone's V are glove
     glove_band_min_px: int = 40
+    glove_band_percentiles: tuple[float, float] = (3.0, 97.0)  # of the band's dark pixels
+    glove_band_v_scale: float = 1.3  # V range widened by this factor down and up
+    glove_band_s_margin: float = 12.0  # S range widened by this
     # the configured ranges are kept while this share of the palm band is in them (default
     # scene seed 7: 5th percentile 0.91; randomised validation scenes 2000-2005: 95th 0.08)
     glove_band_fit_frac: float = 0.6
@@ -170,6 +173,13 @@ class FeatureConfig:
     # markers switch, median unchanged); inner 0.6 cell / outer 2 quiet zones chosen there
     band_switch_rel: float = 0.015
     marker_margin_m: float = 0.004  # printed white quiet zone around the black border
+    # ring-coloured pixels within this many px of the hand's glove are ring candidates when
+    # the colour reference is in use (randomised validation 2000-2009, frames with a marker:
+    # rings with a candidate blob 0.59 -> 0.61; with the rim dropped below: 0.72)
+    ring_touch_px: int = 3
+    # ... and their pixels darker than this x the brightest within 2 px are left out (the
+    # blur's blend of ring and glove, which made blobs mostly not ring)
+    ring_core_v_rel: float = 0.7
     # -- glove segment and ROI
     tip_margin_rel: float = 0.9  # candidate box growth for fingertips cut off by their rings
     # search box at most this many (longest) marker sides from the marker centre: on renders
@@ -838,6 +848,11 @@ class FeatureExtractor:
         cv2.floodFill(closed, ff, seed, 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
         region = ff[1:-1, 1:-1]
         glove_hand = glove & region
+        if colour is not None and cfg.ring_touch_px > 0:
+            # another glove or light: the segment may not close around a ring, so ring-coloured
+            # pixels next to the hand's glove are candidates too (the classifier sorts them)
+            touch = cv2.dilate(glove, _K3, iterations=cfg.ring_touch_px)
+            region = region | (self._ring_like(hsv) & touch & (1 - solid))
         gx, gy, gw, gh = cv2.boundingRect(region)
         sub = (slice(gy, gy + gh), slice(gx, gx + gw))
         holes = region[sub] & (1 - solid[sub])
@@ -850,7 +865,8 @@ class FeatureExtractor:
             dbg.marker_area_px = marker_area
 
         # -- fingertip blobs: the holes, split into parts of one ring colour each
-        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub])
+        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub],
+                                   cfg.ring_core_v_rel if colour is not None else 0.0)
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
         idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
@@ -968,9 +984,9 @@ class FeatureExtractor:
         px = px[px[:, 2] <= cfg.glove_max_v_per_white * v_white]  # dark: glove, not paper or rings
         if len(px) < cfg.glove_band_min_px:
             return None
-        p_lo, p_hi = np.percentile(px, (3.0, 97.0), axis=0)
-        v_lo, v_hi = p_lo[2] * 0.7, p_hi[2] * 1.3
-        s_lo, s_hi = p_lo[1] - 12, p_hi[1] + 12
+        p_lo, p_hi = np.percentile(px, cfg.glove_band_percentiles, axis=0)
+        v_lo, v_hi = p_lo[2] / cfg.glove_band_v_scale, p_hi[2] * cfg.glove_band_v_scale
+        s_lo, s_hi = p_lo[1] - cfg.glove_band_s_margin, p_hi[1] + cfg.glove_band_s_margin
         if np.median(px[:, 1]) < cfg.glove_neutral_max_s:  # near-neutral: hue is noise
             h_lo, h_hi = 0.0, 179.0
         else:
@@ -1017,7 +1033,8 @@ class FeatureExtractor:
         return ok.reshape(hsv.shape[:2]).view(np.uint8)
 
     # -- blobs
-    def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray) -> _Blobs:
+    def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray,
+                      core_v_rel: float = 0.0) -> _Blobs:
         """Connected components of the hole pixels of one ring colour each (hue nearest that
         ring colour, |S - S_ring| and V within its widest range), in the window's frame.
 
@@ -1028,6 +1045,9 @@ class FeatureExtractor:
         s_floor = max(int(self._ring_hsv[:, 1].min()) - ds_max, 0)
         cand = cv2.inRange(hsv, (0, s_floor, v_min), (179, 255, 255))
         cand &= holes * np.uint8(255)
+        if core_v_rel > 0:  # a blurred ring's rim (its blend with the glove) is darker: drop it
+            v = hsv[..., 2] & cand
+            cand[v < core_v_rel * cv2.dilate(v, np.ones((5, 5), np.uint8)).astype(np.float32)] = 0
         pts = cv2.findNonZero(cand)
         if pts is None:
             return _Blobs.empty()
