@@ -124,6 +124,9 @@ class FeatureConfig:
     # small markers (16-20 px, sigma ~0.9 px) read with 0.3: found 0.17 -> 0.35 on
     # randomised validation scenes 2000-2009
     aruco_cell_margin: float = 0.3
+    # a second adaptive-threshold window, run only when the first finds none of the hand's
+    # markers (randomised validation 2000-2011: 7 of 29 missed markers found; 5..33 tried)
+    aruco_second_window_px: int = 23
     # ArUco's rejected quads read again (`FeatureExtractor._reread`): blurred, low-contrast
     # markers whose contour ArUco found but whose bits it could not read
     reread_rejected: bool = True
@@ -553,6 +556,14 @@ class FeatureExtractor:
         params.perspectiveRemoveIgnoredMarginPerCell = cfg.aruco_cell_margin
         dictionary = cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary)
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        self._detectors = [self._detector]
+        if cfg.aruco_second_window_px:
+            p2 = cv2.aruco.DetectorParameters()
+            for name in ("cornerRefinementMethod", "errorCorrectionRate",
+                         "perspectiveRemoveIgnoredMarginPerCell"):
+                setattr(p2, name, getattr(params, name))
+            p2.adaptiveThreshWinSizeMin = p2.adaptiveThreshWinSizeMax = cfg.aruco_second_window_px
+            self._detectors.append(cv2.aruco.ArucoDetector(dictionary, p2))
         # re-reading rejected quads: the hand's codes in 4 rotations, the sample points
         self._reread_ids = sorted(self.marker_ids)
         codes = []
@@ -613,12 +624,17 @@ class FeatureExtractor:
             boxes = [[0, 0, W, H]]
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
-            corners, ids, rejected = self._detector.detectMarkers(grey)
-            corners, ids = list(corners), ([] if ids is None else ids.ravel().tolist())
-            if cfg.reread_rejected and len(rejected):
-                for mid, cs in self._reread(grey, rejected, set(ids)).items():
-                    corners.append(cs)
-                    ids.append(mid)
+            corners, ids = [], []
+            for det in self._detectors:  # the second window only if the first found none of the hand's
+                cs_, ids_, rejected = det.detectMarkers(grey)
+                corners += list(cs_)
+                ids += [] if ids_ is None else ids_.ravel().tolist()
+                if cfg.reread_rejected and len(rejected):
+                    for mid, cs in self._reread(grey, rejected, set(ids)).items():
+                        corners.append(cs)
+                        ids.append(mid)
+                if self.marker_ids & set(ids):
+                    break
             for cs, mid in zip(corners, ids, strict=True):
                 if mid not in self.marker_ids or mid in found:
                     continue
