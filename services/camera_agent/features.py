@@ -61,7 +61,7 @@ _ARUCO_REFINE = {
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
 }
 _K3 = np.ones((3, 3), np.uint8)
-MARKER_SEARCHES = ("frame", "candidates")
+MARKER_SEARCHES = ("candidates_then_frame", "frame", "candidates")
 _CONFIGURED = object()  # the configured glove colours fit the marker's palm band
 
 
@@ -103,8 +103,9 @@ class FeatureConfig:
     corner_refinement: str = "paper_ls"  # one of CORNER_REFINEMENTS
     # "frame": ArUco on the whole grey frame (1.8 ms VGA, one core), so a glove segmentation
     # that fails (other glove colour, light) cannot hide a marker; "candidates": only inside
-    # glove-coloured candidate boxes (the old way)
-    marker_search: str = "frame"
+    # glove-coloured candidate boxes (the old way); "candidates_then_frame": the boxes first,
+    # the whole frame (and the second window) only if they hold none of the hand's markers
+    marker_search: str = "candidates_then_frame"
     # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
     # is the true edge only in linear light (gamma-encoded values put it inside the black
     # border: the marker came out 0.2-7.5 % small)
@@ -617,15 +618,21 @@ class FeatureExtractor:
 
     def _detect_markers(self, image: np.ndarray, boxes: list[list[int]]):
         cfg = self.config
+        if cfg.marker_search != "frame":
+            found, rough = self._search(image, boxes, self._detectors[:1])
+            if found or cfg.marker_search == "candidates":
+                return found, rough
+        H, W = image.shape[:2]  # a failed glove segmentation cannot hide a marker
+        return self._search(image, [[0, 0, W, H]], self._detectors)
+
+    def _search(self, image: np.ndarray, boxes: list[list[int]], detectors):
+        cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
-        if cfg.marker_search == "frame":  # a failed glove segmentation cannot hide a marker
-            H, W = image.shape[:2]
-            boxes = [[0, 0, W, H]]
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
             corners, ids = [], []
-            for det in self._detectors:  # the second window only if the first found none of the hand's
+            for det in detectors:  # a further window only if the first found none of the hand's
                 cs_, ids_, rejected = det.detectMarkers(grey)
                 corners += list(cs_)
                 ids += [] if ids_ is None else ids_.ravel().tolist()
