@@ -482,6 +482,27 @@ def _lines_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, cfg: FeatureC
 # ----------------------------------------------------------------------------- helpers
 
 
+def _square_to_quads(q: np.ndarray) -> np.ndarray:
+    """Homographies (m, 3, 3) taking the unit square's corners (0, 0), (1, 0), (1, 1), (0, 1)
+    to the quads q (m, 4, 2) (Heckbert's closed form, all quads at once)."""
+    x, y = q[..., 0], q[..., 1]
+    dx1, dx2, dx3 = x[:, 1] - x[:, 2], x[:, 3] - x[:, 2], x[:, 0] - x[:, 1] + x[:, 2] - x[:, 3]
+    dy1, dy2, dy3 = y[:, 1] - y[:, 2], y[:, 3] - y[:, 2], y[:, 0] - y[:, 1] + y[:, 2] - y[:, 3]
+    den = dx1 * dy2 - dy1 * dx2
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    g = (dx3 * dy2 - dy3 * dx2) / den
+    h = (dx1 * dy3 - dy1 * dx3) / den
+    H = np.empty((len(q), 3, 3))
+    H[:, 0, 0] = x[:, 1] - x[:, 0] + g * x[:, 1]
+    H[:, 0, 1] = x[:, 3] - x[:, 0] + h * x[:, 3]
+    H[:, 0, 2] = x[:, 0]
+    H[:, 1, 0] = y[:, 1] - y[:, 0] + g * y[:, 1]
+    H[:, 1, 1] = y[:, 3] - y[:, 0] + h * y[:, 3]
+    H[:, 1, 2] = y[:, 0]
+    H[:, 2, 0], H[:, 2, 1], H[:, 2, 2] = g, h, 1.0
+    return H
+
+
 def _fx(quad: np.ndarray) -> np.ndarray:
     """Quad corners for cv2 fills with 4 fractional bits."""
     return np.round(quad * 16).astype(np.int32)
@@ -691,9 +712,8 @@ class FeatureExtractor:
         shrink = np.asarray(cfg.reread_shrink, np.float64)
         cen = quads.mean(axis=1, keepdims=True)
         quads = np.concatenate([quads] + [cen + (quads - cen) * f for f in shrink])
-        src = np.array([[0, 0], [6, 0], [6, 6], [0, 6]], np.float32)
-        Hs = np.stack([cv2.getPerspectiveTransform(src, q.astype(np.float32)) for q in quads])  # (m, 3, 3)
-        pts = np.concatenate([self._reread_cells, self._reread_quiet])  # (P, 3) homogeneous
+        Hs = _square_to_quads(quads)  # (m, 3, 3): unit square -> quad
+        pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
         img = Hs @ pts.T  # (m, 3, P)
         xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
         v = cv2.remap(grey.astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
