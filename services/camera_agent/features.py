@@ -71,6 +71,7 @@ def _srgb_to_linear_255() -> np.ndarray:
 
 
 _SRGB_TO_LINEAR_255 = _srgb_to_linear_255()  # uint8 sRGB -> linear light, 0..255 float32
+_SRGB_TO_LINEAR_01 = (_SRGB_TO_LINEAR_255 / 255.0).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,9 @@ class FeatureConfig:
     # glove-coloured candidate boxes (the old way); "candidates_then_frame": the boxes first,
     # the whole frame (and the second window) only if they hold none of the hand's markers
     marker_search: str = "candidates_then_frame"
+    # a camera that saw no marker in its last frame searches the whole frame only every this
+    # many frames (the cost of a palm turned away; 1: every frame)
+    frame_search_every: int = 2
     # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
     # is the true edge only in linear light (gamma-encoded values put it inside the black
     # border: the marker came out 0.2-7.5 % small)
@@ -401,13 +405,25 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
     border's edge is that minus half the quiet zone (`quiet_rel` x the side). Lines through
     the edge points (least squares, Tukey reweighting, as `refine_corners_ls`) are
     intersected; `band_iterations` times, resampling along the refined sides."""
-    img = grey if grey.dtype == np.float32 else grey.astype(np.float32)
     off = np.asarray(offset_xy, dtype=np.float64)
     c = np.asarray(corners, dtype=np.float64) - off
     dc = c[_NEXT] - c
     side_px = float(np.sqrt((dc * dc).sum(axis=1)).mean())
     if not np.isfinite(side_px) or side_px < 6:
         return None
+    # the marker's neighbourhood only, linearised by a lookup table (values 0..1)
+    reach = side_px * (cfg.band_inner_cells / 6 + cfg.band_outer_rel * quiet_rel) + 4
+    x0, y0 = (max(int(v - reach), 0) for v in c.min(axis=0))
+    x1 = min(int(c[:, 0].max() + reach) + 2, grey.shape[1])
+    y1 = min(int(c[:, 1].max() + reach) + 2, grey.shape[0])
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    crop = grey[y0:y1, x0:x1]
+    if crop.dtype != np.uint8:
+        crop = np.clip(crop + 0.5, 0, 255).astype(np.uint8)
+    img = _SRGB_TO_LINEAR_01[crop]
+    c = c - (x0, y0)
+    off = off + (x0, y0)
     k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.ls_profile_spacing_px))
     t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
     step = cfg.ls_profile_step_px
@@ -423,10 +439,8 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
         ds = (s_in + s_out) / (n_s - 1)
         base = a[:, None, :] + t[None, :, None] * d[:, None, :]
         pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
-        prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
-        x = np.clip(prof / 255.0, 0.0, 1.0)
-        lin = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+        lin = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
         dark = np.minimum(_robust_level(lin[:, :, :3].mean(axis=2)),
                           _robust_level(lin[:, :, -3:].mean(axis=2)))
         wgt = np.clip(lin - dark[:, None, None], 0.0, None)
@@ -608,6 +622,8 @@ class FeatureExtractor:
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
         self._coarse_hi = np.array(cfg.glove_coarse_hsv_hi, np.uint8)
         self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
+        # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
+        self._track: dict[str, tuple[list[int] | None, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
@@ -620,6 +636,7 @@ class FeatureExtractor:
     def reset(self) -> None:
         """Forget the per-camera colour models (a new session, another glove or room)."""
         self._colour_memory.clear()
+        self._track.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -637,14 +654,44 @@ class FeatureExtractor:
         order = order[areas[order] >= cfg.candidate_min_area_px][: cfg.max_candidates] + 1
         return lab, stats, order
 
-    def _detect_markers(self, image: np.ndarray, boxes: list[list[int]]):
+    def _detect_markers(self, image: np.ndarray, boxes: list[list[int]], cam_id: str | None = None):
+        """The hand's markers: in the candidate boxes, else (`candidates_then_frame`) around
+        where this camera last saw one (its reach box), else on the whole frame, at most
+        every `frame_search_every` frames of the camera (`cam_id` None: every time)."""
         cfg = self.config
+        H, W = image.shape[:2]
         if cfg.marker_search != "frame":
             found, rough = self._search(image, boxes, self._detectors[:1])
             if found or cfg.marker_search == "candidates":
+                self._note_markers(cam_id, found, W, H)
                 return found, rough
-        H, W = image.shape[:2]  # a failed glove segmentation cannot hide a marker
-        return self._search(image, [[0, 0, W, H]], self._detectors)
+        track = self._track.get(cam_id) if cam_id is not None else None
+        if track is not None and track[0] is not None:
+            found, rough = self._search(image, [track[0]], self._detectors)
+            if found:
+                self._note_markers(cam_id, found, W, H)
+                return found, rough
+        if (cfg.marker_search == "frame" or cam_id is None or track is None
+                or track[1] + 1 >= cfg.frame_search_every):
+            found, rough = self._search(image, [[0, 0, W, H]], self._detectors)
+            self._note_markers(cam_id, found, W, H)
+            return found, rough
+        self._track[cam_id] = (None, track[1] + 1)
+        return {}, {}
+
+    def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
+        """Remember the reach box of the markers found (the next frame's first place to look)."""
+        if cam_id is None:
+            return
+        if not found:
+            self._track[cam_id] = (None, 0)
+            return
+        side = max(_max_side_px(c) for c in found.values())
+        reach = self.config.hand_reach_rel * side
+        mc = np.mean([c.mean(axis=0) for c in found.values()], axis=0)
+        box = [max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0),
+               min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H)]
+        self._track[cam_id] = (box, 0)
 
     def _search(self, image: np.ndarray, boxes: list[list[int]], detectors):
         cfg = self.config
@@ -772,7 +819,7 @@ class FeatureExtractor:
         t1 = time.perf_counter()
         tm["candidates"] = (t1 - t0) * 1e3
 
-        markers, rough = self._detect_markers(image_bgr, boxes)
+        markers, rough = self._detect_markers(image_bgr, boxes, cam_id)
         dbg.aruco_corners_px = rough
         t2 = time.perf_counter()
         tm["markers"] = (t2 - t1) * 1e3
