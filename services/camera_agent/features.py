@@ -7,11 +7,26 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    connected components of plausible size are the places a hand can be. Everything after
    this works inside boxes, so the cost hardly grows with the resolution.
 2. Palm markers: ArUco (DICT_4X4_50, only the hand's ids) on the grey crop of each
-   candidate box. Corners to sub-pixel accuracy as the paper does (`refine_corners_ls`):
-   the outer contour of the black border is cut at its four corners, each side is fitted
-   by least squares to many sub-pixel grey-level edge points along it, and adjacent sides
-   are intersected. OpenCV's refinements are selectable (`corner_refinement`) and compared
-   in `detector_eval.compare_corner_refinements`.
+   candidate box; if none of the hand's markers is there (another glove colour, other
+   light: the glove candidates fail), around where this camera last saw one (its reach
+   box), else on the whole frame at most every `frame_search_every` frames, with a second
+   threshold window. ArUco's rejected quads are read again (`_reread`: cell means
+   thresholded between the border and the quiet zone, also shrunk to where the border is
+   when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
+   (`refine_corners_ls`): the outer contour of the black border is cut at its four
+   corners, each side is fitted by least squares to many sub-pixel grey-level edge points
+   along it, and adjacent sides are intersected; where the quiet zone's centre line
+   (`refine_corners_band`: the light centroid in linear light, minus half the printed
+   margin) gives a side more than 1.5 % apart, the edge is blurred and that holds (a
+   blurred narrow quiet zone pulls edge points into the border: markers 2-7 % small).
+   OpenCV's refinements are selectable (`corner_refinement`) and compared in
+   `detector_eval.compare_corner_refinements`.
+   Colour reference: the quiet zone is white paper, the band around the marker face is
+   palm (glove). Where the configured glove colour no longer fits that band, the frame is
+   white-balanced on the quiet zone and segmented with glove ranges taken from the band
+   (`_marker_colour_model`); the camera keeps that model for frames without a marker
+   (`colour_memory`), and ring candidates also come from ring-coloured pixels next to
+   glove-coloured ones, without their blurred rim.
 3. Glove segment: inside the marker candidate's box (grown for fingertips, bounded by the
    hand's reach from the marker) the glove mask at full resolution -- a tight HSV range on
    the 3x3-blurred image (sensor noise spreads the dark glove's hue), grown by hysteresis
@@ -33,8 +48,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
 5. Evidence maps inside the hand ROI (bounding box of the hand segment + margin): the hand
    mask (glove + accepted rings + marker face) and a Canny edge map, both uint8 0/1.
 
-Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor is
-stateless between frames (same frame -> same features).
+Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor keeps
+per camera id only where it last saw a marker and the last marker-confirmed colour model
+(`reset()` forgets both); `detect_markers` alone is stateless.
 """
 
 from __future__ import annotations
@@ -574,7 +590,7 @@ def _hsv_of_rgb(rgb) -> tuple[float, float, float]:
 
 
 class FeatureExtractor:
-    """Per-camera 2-D feature extraction; stateless between frames (deterministic).
+    """Per-camera 2-D feature extraction (per-camera state: the marker track and colour model).
 
     `classifier`: a `RingClassifier` (or anything with `predict_proba((n, D)) -> (n, 6)`);
     None keeps every candidate blob with uniform finger probabilities (training data)."""
