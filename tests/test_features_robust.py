@@ -117,3 +117,23 @@ def test_colour_memory_serves_a_frame_without_marker(hand, frame):
     _obs, forgotten = ex.extract(hidden, cam.cam_id, 2)
     assert remembered.marker_source == "glove_estimate"
     assert glove_iou(remembered) > 0.6 > glove_iou(forgotten), (glove_iou(remembered), glove_iou(forgotten))
+
+
+def test_small_blurred_marker_is_read_again_and_sized_by_its_quiet_zone(hand):
+    """A 20 px marker blurred by sigma 1.2 px in linear light: ArUco alone cannot read its
+    bits (the re-read of its rejected quads can), and the edge fit makes it > 4 % small
+    where the quiet zone's centre line gives its side within 0.5 %."""
+    rig = load_rig(default_rig_path())
+    cam = dolly_camera(rig.cameras["cam0"], 0.9)
+    pose = facing_pose(cam.cam2world[:3, 3], POSTURES["spread"])
+    res = R.Scene(seed=5).render(pose, cam, hand, rng=3)
+    truth = side_px(res.marker_corners_px[0])
+    assert 18 < truth < 23
+    img = perturb(res.image_bgr, res.labels, Perturbation(blur_sigma_px=1.2), np.random.default_rng(0))
+    no_reread = replace(FeatureConfig(), reread_rejected=False, aruco_second_window_px=0)
+    assert 0 not in FeatureExtractor(hand, None, no_reread).detect_markers(img)[0]
+    new = FeatureExtractor(hand, None).detect_markers(img)[0]
+    edge_cfg = replace(FeatureConfig(), band_refine=False)
+    edge_only = FeatureExtractor(hand, None, edge_cfg).detect_markers(img)[0]
+    assert abs(side_px(new[0]) / truth - 1) < 0.005
+    assert side_px(edge_only[0]) / truth - 1 < -0.04
