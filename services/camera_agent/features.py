@@ -197,6 +197,10 @@ class FeatureConfig:
     # markers switch, median unchanged); inner 0.6 cell / outer 2 quiet zones chosen there
     band_switch_rel: float = 0.015
     marker_margin_m: float = 0.004  # printed white quiet zone around the black border
+    # larger markers keep the edge fit: their quiet zone is wide against any blur here, and the
+    # centroid is disturbed by fingers over the zone (default scene, >= 40 px: corner RMS
+    # 0.03 -> 0.15 px with the band on every marker)
+    band_max_side_px: float = 36.0
     # ring-coloured pixels within this many px of the hand's glove are ring candidates when
     # the colour reference is in use (randomised validation 2000-2009, frames with a marker:
     # rings with a candidate blob 0.59 -> 0.61; with the rim dropped below: 0.72)
@@ -745,11 +749,12 @@ class FeatureExtractor:
         ls = refine_corners_ls(grey, c, cfg, offset_xy)
         if ls is not None and np.max(np.linalg.norm(ls - c, axis=1)) > cfg.ls_max_shift_px:
             ls = None
-        if cfg.band_refine:
+        if cfg.band_refine and _mean_side_px(c) <= cfg.band_max_side_px:
             quiet_rel = cfg.marker_margin_m / self.hand.marker(mid).side_m
             band = refine_corners_band(grey, c, cfg, quiet_rel, offset_xy)
             if band is not None and np.max(np.linalg.norm(band - c, axis=1)) <= cfg.band_max_shift_px:
-                if ls is None or abs(_mean_side_px(ls) / _mean_side_px(band) - 1) > cfg.band_switch_rel:
+                # blur shrinks the edge fit's marker: switch only when the band's is larger
+                if ls is None or _mean_side_px(band) / _mean_side_px(ls) - 1 > cfg.band_switch_rel:
                     return band
         return c if ls is None else ls
 
