@@ -34,17 +34,20 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--rig", default=None)
     ap.add_argument("--classifier", default=None, help="ring classifier file (default: the shipped one)")
+    ap.add_argument("--adapted", default=None,
+                    help="ring classifier for frames with the marker's colour model (default: shipped)")
     ap.add_argument("--only", choices=("old", "new"), default=None)
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     clf = RingClassifier.load(a.classifier or default_classifier_path())
+    adapted = RingClassifier.load(a.adapted) if a.adapted else "default"
     out = {}
     for name, over in (("old", OLD), ("new", {})):
         if a.only and name != a.only:
             continue
         cfg = replace(FeatureConfig(), **over)
         r = evaluate_detector(a.frames, a.seed, a.rig, progress=False, scene=a.scene, n_scenes=a.scenes,
-                              extractor_factory=lambda h, cfg=cfg: FeatureExtractor(h, clf, cfg))
+                              extractor_factory=lambda h, cfg=cfg: FeatureExtractor(h, clf, cfg, adapted))
         out[name] = {k: r.get(k) for k in KEYS}
         se = r.get("marker_side_scale_error", {})
         out[name]["marker_side_scale_error_abs_median"] = se.get("abs_median")

@@ -137,3 +137,20 @@ def test_small_blurred_marker_is_read_again_and_sized_by_its_quiet_zone(hand):
     edge_only = FeatureExtractor(hand, None, edge_cfg).detect_markers(img)[0]
     assert abs(side_px(new[0]) / truth - 1) < 0.005
     assert side_px(edge_only[0]) / truth - 1 < -0.04
+
+
+def test_frames_on_the_marker_colour_model_use_the_adapted_classifier(hand, frame):
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    cam, res = frame
+    p = Perturbation(glove="navy", gain=0.8, wb_bgr=(0.85, 1.0, 1.2))
+    img = perturb(res.image_bgr, res.labels, p, np.random.default_rng(1))
+    clf = RingClassifier.load(default_classifier_path())
+    obs, dbg = FeatureExtractor(hand, clf).extract(img, cam.cam_id, 0)
+    obs0, dbg0 = FeatureExtractor(hand, clf, adapted_classifier=None).extract(img, cam.cam_id, 0)
+    assert dbg.marker_colour and len(dbg.blob_proba) == len(dbg0.blob_proba) > 0
+    assert not np.allclose(dbg.blob_proba, dbg0.blob_proba)
+    truth = blob_truth(dbg, res.labels)[dbg.blob_kept]
+    pred = np.argmax(obs.tip_probs, axis=1)
+    assert len(set(truth[truth < 5].tolist())) >= 3  # rings kept
+    assert np.all(pred[truth < 5] == truth[truth < 5])  # and classified right

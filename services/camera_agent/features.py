@@ -597,11 +597,17 @@ class FeatureExtractor:
     """Per-camera 2-D feature extraction (per-camera state: the marker track and colour model).
 
     `classifier`: a `RingClassifier` (or anything with `predict_proba((n, D)) -> (n, 6)`);
-    None keeps every candidate blob with uniform finger probabilities (training data)."""
+    None keeps every candidate blob with uniform finger probabilities (training data).
+    `adapted_classifier`: the one for frames segmented with a colour model from the marker
+    (another glove or light; trained on randomised scenes); "default": the shipped one
+    (`ring_classifier.default_adapted_classifier_path`) when `classifier` is given, loaded on
+    first use; None: `classifier` for every frame."""
 
-    def __init__(self, hand: HandModel, classifier=None, config: FeatureConfig | None = None):
+    def __init__(self, hand: HandModel, classifier=None, config: FeatureConfig | None = None,
+                 adapted_classifier="default"):
         self.hand = hand
         self.classifier = classifier
+        self._adapted = adapted_classifier if classifier is not None else None
         self.config = cfg = config or FeatureConfig()
         self.marker_ids = frozenset(int(m) for m in hand.palm_markers)
         params = cv2.aruco.DetectorParameters()
@@ -997,8 +1003,15 @@ class FeatureExtractor:
         t4 = time.perf_counter()
         tm["blobs"] = (t4 - t3) * 1e3
 
-        if len(idx) and self.classifier is not None:
-            proba = self.classifier.predict_proba(feats)
+        clf = self.classifier
+        if colour is not None and self._adapted is not None:
+            if isinstance(self._adapted, str):
+                from services.camera_agent.ring_classifier import load_default_adapted
+
+                self._adapted = load_default_adapted()
+            clf = self._adapted
+        if len(idx) and clf is not None:
+            proba = clf.predict_proba(feats)
         else:
             proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
             proba[:, CLUTTER_CLASS] = 0.0

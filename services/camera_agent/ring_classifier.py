@@ -28,6 +28,29 @@ backgrounds at 0.3..0.7 m, plus 60 background-only frames)::
 
 i.e. `python -m sim.training --seed 101 --frames 600 --out <path>` (seed 101 is not an
 evaluation seed; the detector evaluation uses seed 7).
+
+The feature extractor uses a second shipped model (`default_adapted_classifier_path()`,
+`data/ring_classifier_randomised.yml.gz`) for frames it segments with the colour model from
+the decoded marker (another glove hue, light or camera: the configured glove colours no
+longer fit), whose blobs look different. It is trained on the default renders above plus
+randomised scenes, training seeds only (1000..1023, sim/seeds.py; ~6 min)::
+
+    import numpy as np
+    from common.hand_model import load_hand_model
+    from services.camera_agent.ring_classifier import RingClassifier, default_adapted_classifier_path
+    from sim.training import training_data_from_renders
+    hand = load_hand_model()
+    Xd, yd = training_data_from_renders(hand, 101, 600)
+    Xr, yr = training_data_from_renders(hand, 1000, 480, scene="randomised", n_scenes=24)
+    clf = RingClassifier(n_trees=60).train(np.concatenate([Xd, Xr]), np.concatenate([yd, yr]),
+                                                rng_seed=101)
+    clf.save(default_adapted_classifier_path())
+
+On randomised validation scenes 2000..2009 (60 frames) it gave ring recall 0.23, precision
+0.74, against 0.22 / 0.59 for one trained on the randomised scenes alone
+(`python -m sim.training --scene randomised --seed 1000 --scenes 24 --frames 480`); the
+default scene keeps the first model (with this one there, its ring precision fell from
+0.98 to 0.92).
 """
 
 from __future__ import annotations
@@ -44,6 +67,25 @@ CLUTTER = 5
 FORMAT = "handtrack-ring-classifier"
 FORMAT_VERSION = 1
 DEFAULT_MODEL_NAME = "ring_classifier.yml.gz"
+ADAPTED_MODEL_NAME = "ring_classifier_randomised.yml.gz"
+
+
+def default_adapted_classifier_path() -> Path:
+    """The shipped model for frames segmented with the marker's colour model (randomised
+    scenes: another glove, light or camera), `data/ring_classifier_randomised.yml.gz`."""
+    return Path(str(resources.files("services.camera_agent") / "data" / ADAPTED_MODEL_NAME))
+
+
+_ADAPTED_CACHE: dict[str, RingClassifier] = {}
+
+
+def load_default_adapted() -> RingClassifier:
+    """The shipped adapted model, read once per process."""
+    if "model" not in _ADAPTED_CACHE:
+        ref = resources.files("services.camera_agent") / "data" / ADAPTED_MODEL_NAME
+        with resources.as_file(ref) as p:
+            _ADAPTED_CACHE["model"] = RingClassifier.load(p)
+    return _ADAPTED_CACHE["model"]
 
 
 class ModelFileError(ValueError):
