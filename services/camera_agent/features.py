@@ -725,24 +725,29 @@ class FeatureExtractor:
         rough: dict[int, np.ndarray] = {}
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
-            corners, ids = [], []
+            corners, ids, reread = [], [], []
             for det in detectors:  # a further window only if the first found none of the hand's
                 cs_, ids_, rejected = det.detectMarkers(grey)
                 corners += list(cs_)
                 ids += [] if ids_ is None else ids_.ravel().tolist()
+                reread += [False] * len(cs_)
                 if cfg.reread_rejected and len(rejected):
                     for mid, cs in self._reread(grey, rejected, set(ids)).items():
                         corners.append(cs)
                         ids.append(mid)
+                        reread.append(True)
                 if self.marker_ids & set(ids):
                     break
-            for cs, mid in zip(corners, ids, strict=True):
+            for cs, mid, again in zip(corners, ids, reread, strict=True):
                 if mid not in self.marker_ids or mid in found:
                     continue
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
-                rough[mid] = c
+                refined = True
                 if cfg.corner_refinement == "paper_ls":
-                    c = self._refine(grey, c, mid, (x0, y0))
+                    c, refined = self._refine(grey, c, mid, (x0, y0))
+                if again and not refined:  # a re-read quad whose sides no fit confirms: not trusted
+                    continue
+                rough[mid] = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
                 found[mid] = c
         return found, rough
 
@@ -750,7 +755,8 @@ class FeatureExtractor:
         """Sub-pixel corners of marker `mid` from ArUco's `c`: the edge fit
         (`refine_corners_ls`); where the quiet zone's centre line (`refine_corners_band`)
         gives a side more than `band_switch_rel` apart, the edge is blurred and the latter
-        holds. ArUco's corners if neither fits within its shift limit."""
+        holds. (corners, refined): ArUco's corners and False if neither fits within its
+        shift limit."""
         cfg = self.config
         ls = refine_corners_ls(grey, c, cfg, offset_xy)
         if ls is not None and np.max(np.linalg.norm(ls - c, axis=1)) > cfg.ls_max_shift_px:
@@ -761,8 +767,8 @@ class FeatureExtractor:
             if band is not None and np.max(np.linalg.norm(band - c, axis=1)) <= cfg.band_max_shift_px:
                 # blur shrinks the edge fit's marker: switch only when the band's is larger
                 if ls is None or _mean_side_px(band) / _mean_side_px(ls) - 1 > cfg.band_switch_rel:
-                    return band
-        return c if ls is None else ls
+                    return band, True
+        return (c, False) if ls is None else (ls, True)
 
     def _reread(self, grey: np.ndarray, rejected, have: set[int]) -> dict[int, np.ndarray]:
         """The hand's markers among ArUco's rejected quads, read again for blur and low
