@@ -182,8 +182,9 @@ class FeatureConfig:
     glove_band_v_scale: float = 1.3  # V range widened by this factor down and up
     glove_band_s_margin: float = 12.0  # S range widened by this
     # the configured ranges are kept while this share of the palm band is in them (default
-    # scene seed 7: 5th percentile 0.91; randomised validation scenes 2000-2005: 95th 0.08)
-    glove_band_fit_frac: float = 0.6
+    # scene seed 7: 5th percentile 0.91, 3 of 600 frames below 0.6, none below 0.3;
+    # randomised validation scenes 2000-2005: 95th percentile 0.08)
+    glove_band_fit_frac: float = 0.3
     glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
     glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
     # -- corners from the quiet zone's centre line (`refine_corners_band`)
