@@ -126,6 +126,8 @@ class FeatureConfig:
     # a camera that saw no marker in its last frame searches the whole frame only every this
     # many frames (the cost of a palm turned away; 1: every frame)
     frame_search_every: int = 2
+    # threshold windows tried in the tracked box (randomised validation: 1 finds as many as 2)
+    track_windows: int = 1
     # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
     # is the true edge only in linear light (gamma-encoded values put it inside the black
     # border: the marker came out 0.2-7.5 % small)
@@ -192,6 +194,8 @@ class FeatureConfig:
     band_inner_cells: float = 0.6  # profile start inside the black border (cells of side / 6)
     band_outer_rel: float = 2.0  # profile end beyond the border, x the quiet zone width
     band_iterations: int = 2
+    band_profile_spacing_px: float = 1.5  # between profiles along a side
+    band_profile_step_px: float = 0.3  # sampling step along a profile
     band_max_shift_px: float = 4.0  # from ArUco's corners; further: not used
     # used instead of the edge fit when their side lengths differ by more than this (randomised
     # validation 2000-2011: |scale error| median 4.2 % -> 0.47 %; default scene: 2 of 49
@@ -445,9 +449,9 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
     img = _SRGB_TO_LINEAR_01[crop]
     c = c - (x0, y0)
     off = off + (x0, y0)
-    k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.ls_profile_spacing_px))
+    k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.band_profile_spacing_px))
     t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
-    step = cfg.ls_profile_step_px
+    step = cfg.band_profile_step_px
     for _ in range(max(1, cfg.band_iterations)):
         a, d, n = _side_normals(c)
         height = np.abs(((c[_NEXT2] + c[_PREV]) * 0.5 - a) * n).sum(axis=1)  # (4,) foreshortened
@@ -694,7 +698,7 @@ class FeatureExtractor:
                 return found, rough
         track = self._track.get(cam_id) if cam_id is not None else None
         if track is not None and track[0] is not None:
-            found, rough = self._search(image, [track[0]], self._detectors)
+            found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows])
             if found:
                 self._note_markers(cam_id, found, W, H)
                 return found, rough
