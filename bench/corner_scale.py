@@ -1,5 +1,6 @@
 """Marker side-length scale error against the truth per blur level (linear-light and gamma-space
-Gaussian blur), for the corner fit on gamma-encoded vs linearised grey.
+Gaussian blur of default-scene renders), for the old edge fit on encoded values and the
+current corners (edge fit, linear light on wide edges, the quiet zone's centre line).
 
 `python -m bench.corner_scale --seed 300 --frames 40` prints JSON: per (blur space, sigma,
 fit) the median signed and absolute side scale error and the median range error (mm) that
@@ -22,8 +23,9 @@ def corner_scale_table(seed: int = 300, n_frames: int = 40, sigmas=(0.0, 0.5, 1.
 
     hand = load_hand_model()
     rig = load_rig(default_rig_path())
-    fits = {"gamma_fit": FeatureExtractor(hand, None, replace(FeatureConfig(), ls_linear_light=False)),
-            "linear_fit": FeatureExtractor(hand, None, FeatureConfig())}
+    fits = {"old_edge_fit": FeatureExtractor(hand, None, replace(FeatureConfig(), ls_linear_light=False,
+                                                                 band_refine=False)),
+            "new": FeatureExtractor(hand, None, FeatureConfig())}
     frames = [ef.render for ef in render_sequence(hand, seed, n_frames, rig)]
     out: dict = {}
     for space in ("linear_blur", "gamma_blur"):
