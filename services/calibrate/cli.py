@@ -289,17 +289,29 @@ def cmd_glove(args) -> int:
     t0 = time.perf_counter()
     hand = load_hand_model(args.hand)
     if args.images is not None or args.labels is not None:
-        from services.calibrate.glove import read_ring_labels, training_data_from_labels
+        from services.calibrate.glove import describe_misses, read_ring_labels, training_data_from_labels
 
         if args.images is None or args.labels is None:
             raise CalibrationError("give both --images DIR and --labels FILE "
                                    "(or neither, to train on renders)")
+        config = None
+        if args.glove_colour is not None:
+            from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+            from services.camera_agent.features import FeatureConfig
+
+            try:
+                config = feature_config_with(FeatureConfig(), load_glove_colour(args.glove_colour))
+            except ValueError as exc:
+                raise CalibrationError(str(exc)) from None
         X, y, stats = training_data_from_labels(hand, args.images, read_ring_labels(args.labels),
-                                                match_px=args.match_px)
+                                                match_px=args.match_px, config=config)
         print(f"glove frames: {stats}")
         if stats["rings_matched"] < 0.8 * stats["rings_labelled"]:
             raise CalibrationError(f"only {stats['rings_matched']} of {stats['rings_labelled']} labelled "
-                                   f"rings were found as blobs within {args.match_px} px: check the labels")
+                                   f"rings were found as blobs within {args.match_px} px: "
+                                   f"{describe_misses(stats)}")
+        if stats["rings_matched"] < stats["rings_labelled"]:
+            print(f"note: {describe_misses(stats)}")
         counts = np.bincount(y, minlength=6)
         check_class_counts(counts, args.min_samples_per_class)
         clf = RingClassifier().train(X, y)
@@ -339,6 +351,14 @@ def cmd_glove_colour(args) -> int:
     print(f"glove colour from {model['pixels']} glove pixels in {len(images)} frames:")
     print(f"  tight HSV range  {model['tight_hsv'][0]} .. {model['tight_hsv'][1]}")
     print(f"  coarse HSV range {model['coarse_hsv'][0]} .. {model['coarse_hsv'][1]}")
+    from services.calibrate.glove_colour import BACKGROUND_WARN_FRAC
+
+    bg = model["background_in_tight_range"]
+    print(f"  background in the tight range: {100 * bg:.1f} % of the other pixels"
+          + (" (near-neutral glove: hue not used)" if model["neutral"] else ""))
+    if bg > BACKGROUND_WARN_FRAC:
+        print("  warning: the colour alone does not separate this glove from the background; the agent "
+              "keeps only the segment joined to a decoded palm marker, so keep one in view")
     print(f"wrote {args.out} (camera-agent --glove-colour {args.out})")
     return 0
 
@@ -404,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='JSON {"frame.png": [[x_px, y_px, finger 0..4], ...]}: the rings visible in '
                          'each frame')
     pg.add_argument("--match-px", type=positive_float, default=4.0, help="blob-to-label distance (4 px)")
+    pg.add_argument("--glove-colour", type=Path, default=None,
+                    help="the glove's colour model (from `handtrack-calibrate glove-colour`): candidate "
+                         "rings are found with it, as `camera-agent --glove-colour` does")
     pg.add_argument("--seed", type=non_negative_int, default=101, help="render seed (101)")
     pg.add_argument("--frames", type=positive_int, default=600, help="rendered frames per camera (600)")
     pg.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")

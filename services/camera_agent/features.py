@@ -7,11 +7,26 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    connected components of plausible size are the places a hand can be. Everything after
    this works inside boxes, so the cost hardly grows with the resolution.
 2. Palm markers: ArUco (DICT_4X4_50, only the hand's ids) on the grey crop of each
-   candidate box. Corners to sub-pixel accuracy as the paper does (`refine_corners_ls`):
-   the outer contour of the black border is cut at its four corners, each side is fitted
-   by least squares to many sub-pixel grey-level edge points along it, and adjacent sides
-   are intersected. OpenCV's refinements are selectable (`corner_refinement`) and compared
-   in `detector_eval.compare_corner_refinements`.
+   candidate box; if none of the hand's markers is there (another glove colour, other
+   light: the glove candidates fail), around where this camera last saw one (its reach
+   box), else on the whole frame at most every `frame_search_every` frames, with a second
+   threshold window. ArUco's rejected quads are read again (`_reread`: cell means
+   thresholded between the border and the quiet zone, also shrunk to where the border is
+   when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
+   (`refine_corners_ls`): the outer contour of the black border is cut at its four
+   corners, each side is fitted by least squares to many sub-pixel grey-level edge points
+   along it, and adjacent sides are intersected; where the quiet zone's centre line
+   (`refine_corners_band`: the light centroid in linear light, minus half the printed
+   margin) gives a side more than 1.5 % apart, the edge is blurred and that holds (a
+   blurred narrow quiet zone pulls edge points into the border: markers 2-7 % small).
+   OpenCV's refinements are selectable (`corner_refinement`) and compared in
+   `detector_eval.compare_corner_refinements`.
+   Colour reference: the quiet zone is white paper, the band around the marker face is
+   palm (glove). Where the configured glove colour no longer fits that band, the frame is
+   white-balanced on the quiet zone and segmented with glove ranges taken from the band
+   (`_marker_colour_model`); the camera keeps that model for frames without a marker
+   (`colour_memory`), and ring candidates also come from ring-coloured pixels next to
+   glove-coloured ones, without their blurred rim.
 3. Glove segment: inside the marker candidate's box (grown for fingertips, bounded by the
    hand's reach from the marker) the glove mask at full resolution -- a tight HSV range on
    the 3x3-blurred image (sensor noise spreads the dark glove's hue), grown by hysteresis
@@ -33,8 +48,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
 5. Evidence maps inside the hand ROI (bounding box of the hand segment + margin): the hand
    mask (glove + accepted rings + marker face) and a Canny edge map, both uint8 0/1.
 
-Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor is
-stateless between frames (same frame -> same features).
+Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor keeps
+per camera id only where it last saw a marker and the last marker-confirmed colour model
+(`reset()` forgets both); `detect_markers` alone is stateless.
 """
 
 from __future__ import annotations
@@ -61,6 +77,17 @@ _ARUCO_REFINE = {
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
 }
 _K3 = np.ones((3, 3), np.uint8)
+MARKER_SEARCHES = ("candidates_then_frame", "frame", "candidates")
+_CONFIGURED = object()  # the configured glove colours fit the marker's palm band
+
+
+def _srgb_to_linear_255() -> np.ndarray:
+    c = np.arange(256) / 255.0
+    return (255.0 * np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)).astype(np.float32)
+
+
+_SRGB_TO_LINEAR_255 = _srgb_to_linear_255()  # uint8 sRGB -> linear light, 0..255 float32
+_SRGB_TO_LINEAR_01 = (_SRGB_TO_LINEAR_255 / 255.0).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -91,12 +118,49 @@ class FeatureConfig:
     # -- markers
     aruco_dictionary: int = cv2.aruco.DICT_4X4_50
     corner_refinement: str = "paper_ls"  # one of CORNER_REFINEMENTS
+    # "frame": ArUco on the whole grey frame (1.8 ms VGA, one core), so a glove segmentation
+    # that fails (other glove colour, light) cannot hide a marker; "candidates": only inside
+    # glove-coloured candidate boxes (the old way); "candidates_then_frame": the boxes first,
+    # the whole frame (and the second window) only if they hold none of the hand's markers
+    marker_search: str = "candidates_then_frame"
+    # a camera that saw no marker in its last frame searches the whole frame only every this
+    # many frames (the cost of a palm turned away; 1: every frame)
+    frame_search_every: int = 2
+    # threshold windows tried in the tracked box (randomised validation: 1 finds as many as 2)
+    track_windows: int = 1
+    # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
+    # is the true edge only in linear light (gamma-encoded values put it inside the black
+    # border: the marker came out 0.2-7.5 % small)
+    ls_linear_light: bool = True
+    # ... for sides whose edge is wider than this (contrast / steepest slope, px; a step
+    # blurred by sigma: 2.5 sigma, so sigma >= 1 px). Sharper edges are fitted on the encoded
+    # values: the renderer anti-aliases in gamma space (default scene, all sides linear:
+    # 0.77 % too big; threshold 1.6 px: corner RMS 0.025 -> 0.082 px)
+    ls_linear_min_edge_width_px: float = 2.5
     # DICT_4X4_50 corrects 1 bit; OpenCV's default rate 0.6 corrects none, which loses ~1 in 8
     # small or oblique markers. Only the hand's ids inside glove candidates are accepted.
     aruco_error_correction_rate: float = 1.0
     # Adaptive-threshold windows (min, max, step px). OpenCV's default 3..23 step 10 runs three
     # thresholds; one 13 px window finds as many markers of 20..130 px side at 0.45 x the cost.
     aruco_threshold_windows_px: tuple[int, int, int] = (13, 13, 10)
+    # share of each bit cell ignored at its edges when reading the bits (OpenCV 0.13): blurred
+    # small markers (16-20 px, sigma ~0.9 px) read with 0.3: found 0.17 -> 0.35 on
+    # randomised validation scenes 2000-2009
+    aruco_cell_margin: float = 0.3
+    # a second adaptive-threshold window, run only when the first finds none of the hand's
+    # markers (randomised validation 2000-2011: 7 of 29 missed markers found; 5..33 tried)
+    aruco_second_window_px: int = 23
+    # ArUco's rejected quads read again (`FeatureExtractor._reread`): blurred, low-contrast
+    # markers whose contour ArUco found but whose bits it could not read
+    reread_rejected: bool = True
+    reread_min_side_px: float = 8.0
+    reread_quiet_offset_cells: float = 0.4  # quiet zone samples outside the border (zone: 0.78 cell)
+    reread_min_contrast: float = 10.0  # grey levels between quiet zone and border
+    reread_max_border_errors: int = 2  # of the 20 border cells
+    reread_max_bit_errors: int = 1  # of 16 (DICT_4X4_50 corrects 1)
+    # quad scales tried (the white margin's outline -> the border: 1 / (1 + 2 margin / side)
+    # for margins of 0.1..0.2 side)
+    reread_shrink: tuple[float, ...] = (0.83, 0.79, 0.75, 0.71)
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -108,6 +172,47 @@ class FeatureConfig:
     ls_robust_c_px: float = 1.0  # Tukey biweight width: edge points this far from the line get weight 0
     ls_robust_iterations: int = 2
     ls_max_shift_px: float = 2.5  # refined corner further than this from ArUco's: keep ArUco's
+    # -- colour reference from the decoded markers (white balance, this frame's glove colour)
+    marker_colour_reference: bool = True
+    # a frame without a marker uses the camera's last marker-confirmed colour model (the
+    # extractor then keeps that much state per camera id)
+    colour_memory: bool = True
+    glove_band_rel: tuple[float, float] = (1.4, 1.9)  # palm band around the marker (x the black border)
+    glove_max_v_per_white: float = 0.6  # band pixels darker than this x the quiet zone's V are glove
+    glove_band_min_px: int = 40
+    glove_band_percentiles: tuple[float, float] = (3.0, 97.0)  # of the band's dark pixels
+    glove_band_v_scale: float = 1.3  # V range widened by this factor down and up
+    glove_band_s_margin: float = 12.0  # S range widened by this
+    # the configured ranges are kept while this share of the palm band is in them (default
+    # scene seed 7: 5th percentile 0.91, 3 of 600 frames below 0.6, none below 0.3;
+    # randomised validation scenes 2000-2005: 95th percentile 0.08)
+    glove_band_fit_frac: float = 0.3
+    glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
+    glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
+    # -- corners from the quiet zone's centre line (`refine_corners_band`)
+    band_refine: bool = True
+    band_inner_cells: float = 0.6  # profile start inside the black border (cells of side / 6)
+    band_outer_rel: float = 2.0  # profile end beyond the border, x the quiet zone width
+    band_iterations: int = 2
+    band_profile_spacing_px: float = 1.5  # between profiles along a side
+    band_profile_step_px: float = 0.3  # sampling step along a profile
+    band_max_shift_px: float = 4.0  # from ArUco's corners; further: not used
+    # used instead of the edge fit when their side lengths differ by more than this (randomised
+    # validation 2000-2011: |scale error| median 4.2 % -> 0.47 %; default scene: 2 of 49
+    # markers switch, median unchanged); inner 0.6 cell / outer 2 quiet zones chosen there
+    band_switch_rel: float = 0.015
+    marker_margin_m: float = 0.004  # printed white quiet zone around the black border
+    # larger markers keep the edge fit: their quiet zone is wide against any blur here, and the
+    # centroid is disturbed by fingers over the zone (default scene, >= 40 px: corner RMS
+    # 0.03 -> 0.15 px with the band on every marker)
+    band_max_side_px: float = 36.0
+    # ring-coloured pixels within this many px of the hand's glove are ring candidates when
+    # the colour reference is in use (randomised validation 2000-2009, frames with a marker:
+    # rings with a candidate blob 0.59 -> 0.61; with the rim dropped below: 0.72)
+    ring_touch_px: int = 3
+    # ... and their pixels darker than this x the brightest within 2 px are left out (the
+    # blur's blend of ring and glove, which made blobs mostly not ring)
+    ring_core_v_rel: float = 0.7
     # -- glove segment and ROI
     tip_margin_rel: float = 0.9  # candidate box growth for fingertips cut off by their rings
     # search box at most this many (longest) marker sides from the marker centre: on renders
@@ -144,6 +249,8 @@ class FeatureConfig:
         if self.corner_refinement not in CORNER_REFINEMENTS:
             raise ValueError(f"corner_refinement: expected one of {CORNER_REFINEMENTS}, "
                              f"got {self.corner_refinement!r}")
+        if self.marker_search not in MARKER_SEARCHES:
+            raise ValueError(f"marker_search: expected one of {MARKER_SEARCHES}, got {self.marker_search!r}")
         if self.coarse_scale < 1:
             raise ValueError(f"coarse_scale: expected >= 1, got {self.coarse_scale}")
 
@@ -182,6 +289,7 @@ class FeatureDebug:
     blob_proba: np.ndarray = field(default_factory=lambda: np.zeros((0, N_FINGER_CLASSES + 1)))
     blob_kept: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     aruco_corners_px: dict[int, np.ndarray] = field(default_factory=dict)  # before refinement
+    marker_colour: bool = False  # white balance and glove ranges from the marker this frame
 
 
 # ----------------------------------------------------------------------------- corners
@@ -258,6 +366,17 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
         prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
+        if cfg.ls_linear_light:
+            # edge width (contrast / steepest slope of the side's mean profile): sharp edges are
+            # the renderer's gamma-space anti-aliasing, fitted as encoded; blurred ones in light
+            mp = prof.mean(axis=1)
+            slope = np.abs(np.diff(mp, axis=1)).max(axis=1) / np.maximum(step, 1e-9)
+            width = np.abs(mp[:, -n_end:].mean(axis=1) - mp[:, :n_end].mean(axis=1)) / np.maximum(slope, 1e-9)
+            lin = width > cfg.ls_linear_min_edge_width_px
+            if lin.any():
+                x = np.clip(prof[lin] / 255.0, 0.0, 1.0)
+                prof = prof.copy()
+                prof[lin] = 255.0 * np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
         dark = _robust_level(prof[:, :, :n_end].mean(axis=2))  # (4,)
         bright = _robust_level(prof[:, :, -n_end:].mean(axis=2))
         contrast = bright - dark
@@ -297,7 +416,146 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
     return c + off
 
 
+def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig, quiet_rel: float,
+                        offset_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray | None:
+    """Corners of a blurred marker from the centre line of its white quiet zone.
+
+    In linear light (sRGB decoded) the quiet zone is a bright band between the black
+    border and the dark glove, both near zero; any symmetric blur (defocus, motion) keeps
+    the centroid of the band's light where it was, however much it lowers and widens the
+    band, while edge points at a half level or by the moment estimator move into the
+    border once the band is about as narrow as the blur. Each profile along a side's
+    normal (from `band_inner_cells` cells inside the border to `band_outer_rel` quiet-zone
+    widths beyond it) gives the centroid of its light above the side's dark level; the
+    border's edge is that minus half the quiet zone (`quiet_rel` x the side). Lines through
+    the edge points (least squares, Tukey reweighting, as `refine_corners_ls`) are
+    intersected; `band_iterations` times, resampling along the refined sides."""
+    off = np.asarray(offset_xy, dtype=np.float64)
+    c = np.asarray(corners, dtype=np.float64) - off
+    dc = c[_NEXT] - c
+    side_px = float(np.sqrt((dc * dc).sum(axis=1)).mean())
+    if not np.isfinite(side_px) or side_px < 6:
+        return None
+    # the marker's neighbourhood only, linearised by a lookup table (values 0..1)
+    reach = side_px * (cfg.band_inner_cells / 6 + cfg.band_outer_rel * quiet_rel) + 4
+    x0, y0 = (max(int(v - reach), 0) for v in c.min(axis=0))
+    x1 = min(int(c[:, 0].max() + reach) + 2, grey.shape[1])
+    y1 = min(int(c[:, 1].max() + reach) + 2, grey.shape[0])
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    crop = grey[y0:y1, x0:x1]
+    if crop.dtype != np.uint8:
+        crop = np.clip(crop + 0.5, 0, 255).astype(np.uint8)
+    img = _SRGB_TO_LINEAR_01[crop]
+    c = c - (x0, y0)
+    off = off + (x0, y0)
+    k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.band_profile_spacing_px))
+    t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
+    step = cfg.band_profile_step_px
+    for _ in range(max(1, cfg.band_iterations)):
+        a, d, n = _side_normals(c)
+        height = np.abs(((c[_NEXT2] + c[_PREV]) * 0.5 - a) * n).sum(axis=1)  # (4,) foreshortened
+        q = quiet_rel * height
+        s_in = cfg.band_inner_cells * height / 6.0
+        s_out = cfg.band_outer_rel * q
+        n_s = max(8, int(np.ceil((s_in + s_out).max() / step)) + 1)
+        u = np.linspace(0.0, 1.0, n_s)
+        s = -s_in[:, None] + (s_in + s_out)[:, None] * u[None, :]  # (4, S)
+        ds = (s_in + s_out) / (n_s - 1)
+        base = a[:, None, :] + t[None, :, None] * d[:, None, :]
+        pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+        lin = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
+        dark = np.minimum(_robust_level(lin[:, :, :3].mean(axis=2)),
+                          _robust_level(lin[:, :, -3:].mean(axis=2)))
+        wgt = np.clip(lin - dark[:, None, None], 0.0, None)
+        mass = wgt.sum(axis=2) * ds[:, None]  # (4, k) light of the band x px
+        peak = lin.max(axis=2) - dark[:, None]
+        if np.any(np.median(peak, axis=1) * 255.0 < cfg.ls_min_contrast / 4):
+            return None
+        centre = (wgt * s[:, None, :]).sum(axis=2) * ds[:, None] / np.maximum(mass, 1e-9)
+        e = centre - 0.5 * q[:, None]
+        w = ((mass > 0.25 * np.median(mass, axis=1, keepdims=True))
+             & (e > -s_in[:, None] + 0.3) & (e < s_out[:, None])).astype(np.float64)
+        if np.any(w.sum(axis=1) < 4):
+            return None
+        fit = _lines_from_edges(e, w, t, cfg)
+        if fit is None:
+            return None
+        alpha, beta = fit
+        P = a + alpha[:, None] * n
+        D = d + beta[:, None] * n
+        Pa, Da = P[_PREV], D[_PREV]
+        den = _cross2(D, Da)
+        if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+            return None
+        v = _cross2(Pa - P, Da) / den
+        c = P + v[:, None] * D
+    return c + off
+
+
+def _lines_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, cfg: FeatureConfig):
+    """Per side: the line e = alpha + beta t through the edge offsets e (4, k) with weights
+    w (4, k), reweighted by Tukey's biweight. (alpha, beta) or None."""
+    T2 = np.stack([np.ones(len(t)), t, t * t], axis=1)
+    wk = w
+    alpha = beta = None
+    for it in range(cfg.ls_robust_iterations + 1):
+        S = wk @ T2
+        Se = (wk * e) @ T2[:, :2]
+        det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
+        if np.any(det < 1e-9):
+            return None
+        alpha = (S[:, 2] * Se[:, 0] - S[:, 1] * Se[:, 1]) / det
+        beta = (S[:, 0] * Se[:, 1] - S[:, 1] * Se[:, 0]) / det
+        if it == cfg.ls_robust_iterations:
+            break
+        r = (e - alpha[:, None] - beta[:, None] * t[None, :]) / cfg.ls_robust_c_px
+        w2 = w * np.square(np.clip(1.0 - r * r, 0.0, None))
+        if np.any(w2.sum(axis=1) < 2.0):
+            break
+        wk = w2
+    return alpha, beta
+
+
 # ----------------------------------------------------------------------------- helpers
+
+
+def _square_to_quads(q: np.ndarray) -> np.ndarray:
+    """Homographies (m, 3, 3) taking the unit square's corners (0, 0), (1, 0), (1, 1), (0, 1)
+    to the quads q (m, 4, 2) (Heckbert's closed form, all quads at once)."""
+    x, y = q[..., 0], q[..., 1]
+    dx1, dx2, dx3 = x[:, 1] - x[:, 2], x[:, 3] - x[:, 2], x[:, 0] - x[:, 1] + x[:, 2] - x[:, 3]
+    dy1, dy2, dy3 = y[:, 1] - y[:, 2], y[:, 3] - y[:, 2], y[:, 0] - y[:, 1] + y[:, 2] - y[:, 3]
+    den = dx1 * dy2 - dy1 * dx2
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    g = (dx3 * dy2 - dy3 * dx2) / den
+    h = (dx1 * dy3 - dy1 * dx3) / den
+    H = np.empty((len(q), 3, 3))
+    H[:, 0, 0] = x[:, 1] - x[:, 0] + g * x[:, 1]
+    H[:, 0, 1] = x[:, 3] - x[:, 0] + h * x[:, 3]
+    H[:, 0, 2] = x[:, 0]
+    H[:, 1, 0] = y[:, 1] - y[:, 0] + g * y[:, 1]
+    H[:, 1, 1] = y[:, 3] - y[:, 0] + h * y[:, 3]
+    H[:, 1, 2] = y[:, 0]
+    H[:, 2, 0], H[:, 2, 1], H[:, 2, 2] = g, h, 1.0
+    return H
+
+
+def _fx(quad: np.ndarray) -> np.ndarray:
+    """Quad corners for cv2 fills with 4 fractional bits."""
+    return np.round(quad * 16).astype(np.int32)
+
+
+def _linear_to_srgb_u8(lin255: np.ndarray) -> np.ndarray:
+    x = np.clip(lin255 / 255.0, 0.0, 1.0)
+    c = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.clip(c * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _mean_side_px(corners: np.ndarray) -> float:
+    d = corners[_NEXT] - corners
+    return float(np.sqrt((d * d).sum(axis=1)).mean())
 
 
 def _max_side_px(corners: np.ndarray) -> float:
@@ -341,14 +599,20 @@ def _hsv_of_rgb(rgb) -> tuple[float, float, float]:
 
 
 class FeatureExtractor:
-    """Per-camera 2-D feature extraction; stateless between frames (deterministic).
+    """Per-camera 2-D feature extraction (per-camera state: the marker track and colour model).
 
     `classifier`: a `RingClassifier` (or anything with `predict_proba((n, D)) -> (n, 6)`);
-    None keeps every candidate blob with uniform finger probabilities (training data)."""
+    None keeps every candidate blob with uniform finger probabilities (training data).
+    `adapted_classifier`: the one for frames segmented with a colour model from the marker
+    (another glove or light; trained on randomised scenes); "default": the shipped one
+    (`ring_classifier.default_adapted_classifier_path`) when `classifier` is given, loaded on
+    first use; None: `classifier` for every frame."""
 
-    def __init__(self, hand: HandModel, classifier=None, config: FeatureConfig | None = None):
+    def __init__(self, hand: HandModel, classifier=None, config: FeatureConfig | None = None,
+                 adapted_classifier="default"):
         self.hand = hand
         self.classifier = classifier
+        self._adapted = adapted_classifier if classifier is not None else None
         self.config = cfg = config or FeatureConfig()
         self.marker_ids = frozenset(int(m) for m in hand.palm_markers)
         params = cv2.aruco.DetectorParameters()
@@ -356,12 +620,41 @@ class FeatureExtractor:
         params.errorCorrectionRate = cfg.aruco_error_correction_rate
         (params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax,
          params.adaptiveThreshWinSizeStep) = cfg.aruco_threshold_windows_px
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary),
-                                                 params)
+        params.perspectiveRemoveIgnoredMarginPerCell = cfg.aruco_cell_margin
+        dictionary = cv2.aruco.getPredefinedDictionary(cfg.aruco_dictionary)
+        self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        self._detectors = [self._detector]
+        if cfg.aruco_second_window_px:
+            p2 = cv2.aruco.DetectorParameters()
+            for name in ("cornerRefinementMethod", "errorCorrectionRate",
+                         "perspectiveRemoveIgnoredMarginPerCell"):
+                setattr(p2, name, getattr(params, name))
+            p2.adaptiveThreshWinSizeMin = p2.adaptiveThreshWinSizeMax = cfg.aruco_second_window_px
+            self._detectors.append(cv2.aruco.ArucoDetector(dictionary, p2))
+        # re-reading rejected quads: the hand's codes in 4 rotations, the sample points
+        self._reread_ids = sorted(self.marker_ids)
+        codes = []
+        for mid in self._reread_ids:
+            b0 = cv2.aruco.Dictionary.getBitsFromByteList(dictionary.bytesList[mid:mid + 1],
+                                                          dictionary.markerSize)
+            codes += [np.rot90(b0, k).ravel() for k in range(4)]
+        self._reread_codes = np.array(codes, bool).reshape(-1, 16)
+        o = np.array([-0.22, 0.0, 0.22])
+        cy, cx, oy, ox = np.meshgrid(np.arange(6), np.arange(6), o, o, indexing="ij")
+        cells = np.stack([(cx + 0.5 + ox).ravel(), (cy + 0.5 + oy).ravel(), np.ones(cx.size)], axis=1)
+        self._reread_cells = cells  # (36 x 9, 3): cell-major, 9 samples each, in grid units
+        t = np.linspace(0.5, 5.5, 6)
+        a, b = -cfg.reread_quiet_offset_cells, 6 + cfg.reread_quiet_offset_cells
+        quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
+                                np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
+        self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
         self._coarse_hi = np.array(cfg.glove_coarse_hsv_hi, np.uint8)
+        self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
+        # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
+        self._track: dict[str, tuple[list[int] | None, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
@@ -371,40 +664,165 @@ class FeatureExtractor:
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
 
+    def reset(self) -> None:
+        """Forget the per-camera colour models (a new session, another glove or room)."""
+        self._colour_memory.clear()
+        self._track.clear()
+
     # -- stage 1 and 2
-    def _candidates(self, image: np.ndarray):
+    def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
         cfg = self.config
         s = cfg.coarse_scale
         H, W = image.shape[:2]
         small = image if s == 1 else cv2.resize(image, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
-        glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), self._coarse_lo, self._coarse_hi)
+        if lut is not None:
+            small = cv2.LUT(small, lut)
+        glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV),
+                              self._coarse_lo if lo is None else lo, self._coarse_hi if hi is None else hi)
         n, lab, stats, _ = cv2.connectedComponentsWithStats(glove_s, connectivity=8)
         areas = stats[1:, cv2.CC_STAT_AREA] * (s * s)
         order = np.argsort(-areas, kind="stable")
         order = order[areas[order] >= cfg.candidate_min_area_px][: cfg.max_candidates] + 1
         return lab, stats, order
 
-    def _detect_markers(self, image: np.ndarray, boxes: list[list[int]]):
+    def _detect_markers(self, image: np.ndarray, boxes: list[list[int]], cam_id: str | None = None):
+        """The hand's markers: in the candidate boxes, else (`candidates_then_frame`) around
+        where this camera last saw one (its reach box), else on the whole frame, at most
+        every `frame_search_every` frames of the camera (`cam_id` None: every time)."""
+        cfg = self.config
+        H, W = image.shape[:2]
+        if cfg.marker_search != "frame":
+            found, rough = self._search(image, boxes, self._detectors[:1])
+            if found or cfg.marker_search == "candidates":
+                self._note_markers(cam_id, found, W, H)
+                return found, rough
+        track = self._track.get(cam_id) if cam_id is not None else None
+        if track is not None and track[0] is not None:
+            found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows])
+            if found:
+                self._note_markers(cam_id, found, W, H)
+                return found, rough
+        if (cfg.marker_search == "frame" or cam_id is None or track is None
+                or track[1] + 1 >= cfg.frame_search_every):
+            found, rough = self._search(image, [[0, 0, W, H]], self._detectors)
+            self._note_markers(cam_id, found, W, H)
+            return found, rough
+        self._track[cam_id] = (None, track[1] + 1)
+        return {}, {}
+
+    def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
+        """Remember the reach box of the markers found (the next frame's first place to look)."""
+        if cam_id is None:
+            return
+        if not found:
+            self._track[cam_id] = (None, 0)
+            return
+        side = max(_max_side_px(c) for c in found.values())
+        reach = self.config.hand_reach_rel * side
+        mc = np.mean([c.mean(axis=0) for c in found.values()], axis=0)
+        box = [max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0),
+               min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H)]
+        self._track[cam_id] = (box, 0)
+
+    def _search(self, image: np.ndarray, boxes: list[list[int]], detectors):
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
         for x0, y0, x1, y1 in boxes:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
-            corners, ids, _ = self._detector.detectMarkers(grey)
-            if ids is None:
-                continue
-            for cs, mid in zip(corners, ids.ravel().tolist(), strict=True):
+            corners, ids, reread = [], [], []
+            for det in detectors:  # a further window only if the first found none of the hand's
+                cs_, ids_, rejected = det.detectMarkers(grey)
+                corners += list(cs_)
+                ids += [] if ids_ is None else ids_.ravel().tolist()
+                reread += [False] * len(cs_)
+                if cfg.reread_rejected and len(rejected):
+                    for mid, cs in self._reread(grey, rejected, set(ids)).items():
+                        corners.append(cs)
+                        ids.append(mid)
+                        reread.append(True)
+                if self.marker_ids & set(ids):
+                    break
+            for cs, mid, again in zip(corners, ids, reread, strict=True):
                 if mid not in self.marker_ids or mid in found:
                     continue
                 c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
-                rough[mid] = c
+                refined = True
                 if cfg.corner_refinement == "paper_ls":
-                    refined = refine_corners_ls(grey, c, cfg, (x0, y0))
-                    shift = np.inf if refined is None else float(np.max(np.linalg.norm(refined - c, axis=1)))
-                    if shift <= cfg.ls_max_shift_px:
-                        c = refined
+                    c, refined = self._refine(grey, c, mid, (x0, y0))
+                if again and not refined:  # a re-read quad whose sides no fit confirms: not trusted
+                    continue
+                rough[mid] = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
                 found[mid] = c
         return found, rough
+
+    def _refine(self, grey: np.ndarray, c: np.ndarray, mid: int, offset_xy) -> np.ndarray:
+        """Sub-pixel corners of marker `mid` from ArUco's `c`: the edge fit
+        (`refine_corners_ls`); where the quiet zone's centre line (`refine_corners_band`)
+        gives a side more than `band_switch_rel` apart, the edge is blurred and the latter
+        holds. (corners, refined): ArUco's corners and False if neither fits within its
+        shift limit."""
+        cfg = self.config
+        ls = refine_corners_ls(grey, c, cfg, offset_xy)
+        if ls is not None and np.max(np.linalg.norm(ls - c, axis=1)) > cfg.ls_max_shift_px:
+            ls = None
+        if cfg.band_refine and _mean_side_px(c) <= cfg.band_max_side_px:
+            quiet_rel = cfg.marker_margin_m / self.hand.marker(mid).side_m
+            band = refine_corners_band(grey, c, cfg, quiet_rel, offset_xy)
+            if band is not None and np.max(np.linalg.norm(band - c, axis=1)) <= cfg.band_max_shift_px:
+                # blur shrinks the edge fit's marker: switch only when the band's is larger
+                if ls is None or _mean_side_px(band) / _mean_side_px(ls) - 1 > cfg.band_switch_rel:
+                    return band, True
+        return (c, False) if ls is None else (ls, True)
+
+    def _reread(self, grey: np.ndarray, rejected, have: set[int]) -> dict[int, np.ndarray]:
+        """The hand's markers among ArUco's rejected quads, read again for blur and low
+        contrast: each of the 6 x 6 cells is the mean of 3 x 3 samples in its middle (bilinear
+        through the quad's homography), thresholded half-way between the black border's
+        median and the white quiet zone's (samples `reread_quiet_offset_cells` outside the
+        border); a quad with more than `reread_max_border_errors` light border cells is
+        not a marker; the 4 x 4 bits must be within `reread_max_bit_errors` of one of the
+        hand's ids in some rotation, and of only one. Returns {id: (1, 4, 2) corners} in
+        ArUco's order."""
+        cfg = self.config
+        quads = np.asarray([r.reshape(4, 2) for r in rejected], np.float64)
+        d = quads[:, _NEXT] - quads
+        side = np.sqrt((d * d).sum(axis=2))
+        ok = (side.min(axis=1) >= cfg.reread_min_side_px) & (side.max(axis=1) <= 4.0 * side.min(axis=1))
+        quads = quads[ok]
+        if not len(quads):
+            return {}
+        # a blurred quiet zone makes ArUco outline the white margin instead of the black
+        # border: read each quad also shrunk to where the border would be
+        shrink = np.asarray(cfg.reread_shrink, np.float64)
+        cen = quads.mean(axis=1, keepdims=True)
+        quads = np.concatenate([quads] + [cen + (quads - cen) * f for f in shrink])
+        Hs = _square_to_quads(quads)  # (m, 3, 3): unit square -> quad
+        pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
+        img = Hs @ pts.T  # (m, 3, P)
+        xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
+        v = cv2.remap(grey.astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+        nc = self._reread_cells.shape[0]
+        cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
+        quiet = np.median(v[:, nc:], axis=1)
+        border = np.concatenate([cells[:, 0], cells[:, 5], cells[:, 1:5, 0], cells[:, 1:5, 5]], axis=1)
+        dark = np.median(border, axis=1)
+        thr = 0.5 * (dark + quiet)
+        good = (quiet - dark) >= cfg.reread_min_contrast
+        good &= (border > thr[:, None]).sum(axis=1) <= cfg.reread_max_border_errors
+        bits = (cells[:, 1:5, 1:5] > thr[:, None, None]).reshape(len(quads), 1, 16)
+        dist = (bits != self._reread_codes[None]).sum(axis=2)  # (m, ids x 4 rotations)
+        best = dist.argmin(axis=1)
+        n_close = (dist <= cfg.reread_max_bit_errors).sum(axis=1)
+        out: dict[int, np.ndarray] = {}
+        order = np.argsort(dist[np.arange(len(best)), best], kind="stable")  # best readings first
+        for i in order[(good & (n_close == 1))[order]]:
+            mid, k = self._reread_ids[best[i] // 4], int(best[i] % 4)
+            if mid in have or mid in out:
+                continue
+            out[mid] = np.roll(quads[i], k, axis=0).reshape(1, 4, 2).astype(np.float32)
+        return out
 
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
@@ -439,21 +857,51 @@ class FeatureExtractor:
         t1 = time.perf_counter()
         tm["candidates"] = (t1 - t0) * 1e3
 
-        markers, rough = self._detect_markers(image_bgr, boxes)
+        markers, rough = self._detect_markers(image_bgr, boxes, cam_id)
         dbg.aruco_corners_px = rough
         t2 = time.perf_counter()
         tm["markers"] = (t2 - t1) * 1e3
 
         empty = CameraObservation(cam_id, int(t_capture_ns), markers)
+        # -- this frame's colour model: from the markers, else the camera's last one
+        colour = None
+        if cfg.marker_colour_reference:
+            colour = self._marker_colour_model(image_bgr, markers) if markers else None
+            if colour is _CONFIGURED:  # the configured colours fit this camera's glove again
+                self._colour_memory.pop(cam_id, None)
+                colour = None
+            elif colour is not None:
+                self._colour_memory[cam_id] = colour
+                dbg.marker_colour = True
+            elif cfg.colour_memory:
+                colour = self._colour_memory.get(cam_id)
+        lut = None
+        lo, hi, clo, chi = self._lo, self._hi, self._coarse_lo, self._coarse_hi
+        if colour is not None:
+            lut, (lo, hi, clo, chi) = colour
+            if not markers:  # the candidates again, in this camera's glove colour
+                lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
         if markers:
             side_px = max(_max_side_px(c) for c in markers.values())  # least foreshortened
             marker_area = float(np.mean([abs(cv2.contourArea(c.astype(np.float32)))
                                          for c in markers.values()]))
+            reach = cfg.hand_reach_rel * side_px
+            mc = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0)
+            if colour is not None:  # glove components near the marker, in this frame's colours
+                rx0, ry0 = max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0)
+                rx1, ry1 = min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H)
+                lab_s, stats_s, _ = self._candidates(image_bgr[ry0:ry1, rx0:rx1], lut, clo, chi)
+                stats_s = stats_s.copy()
+                stats_s[:, 0] += rx0 // s
+                stats_s[:, 1] += ry0 // s
+                off_s = np.array([rx0, ry0], np.float64)
+            else:
+                off_s = np.zeros(2)
             poly = np.zeros(lab_s.shape, np.uint8)
             for f in faces.values():
-                cv2.fillConvexPoly(poly, np.round(f / s).astype(np.int32), 1)
+                cv2.fillConvexPoly(poly, np.round((f - off_s) / s).astype(np.int32), 1)
             poly = cv2.dilate(poly, _K3)
             seeds = np.unique(lab_s[poly > 0])
             seeds = seeds[seeds > 0]
@@ -483,8 +931,6 @@ class FeatureExtractor:
         x1 = int(min(math.ceil(bx1 + grow), W))
         y1 = int(min(math.ceil(by1 + grow), H))
         if markers:  # no part of the hand is further from its palm marker than the hand's reach
-            reach = cfg.hand_reach_rel * side_px
-            mc = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0)
             x0, y0 = max(x0, int(mc[0] - reach)), max(y0, int(mc[1] - reach))
             x1, y1 = min(x1, int(mc[0] + reach) + 1), min(y1, int(mc[1] + reach) + 1)
         dbg.roi0_xywh_px = (x0, y0, x1 - x0, y1 - y0)
@@ -492,13 +938,15 @@ class FeatureExtractor:
 
         # -- glove segment at full resolution
         roi_img = image_bgr[y0:y1, x0:x1]
+        if lut is not None:  # white-balanced
+            roi_img = cv2.LUT(roi_img, lut)
         b = cfg.glove_blur_px
         smooth = cv2.blur(roi_img, (b, b)) if b > 1 else roi_img
-        glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), self._lo, self._hi)
+        glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), lo, hi)
         hsv = cv2.cvtColor(roi_img, cv2.COLOR_BGR2HSV)  # unblurred: ring colours, thin glove parts
         if cfg.glove_grow_px > 0:  # hysteresis: wide-range pixels next to the tight-range glove
             near = cv2.dilate(glove, _K3, iterations=cfg.glove_grow_px)
-            glove |= cv2.inRange(hsv, self._coarse_lo, self._coarse_hi) & near
+            glove |= cv2.inRange(hsv, clo, chi) & near
         glove //= 255
         face_mask = np.zeros_like(glove)
         for f in faces.values():
@@ -528,6 +976,11 @@ class FeatureExtractor:
         cv2.floodFill(closed, ff, seed, 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
         region = ff[1:-1, 1:-1]
         glove_hand = glove & region
+        if colour is not None and cfg.ring_touch_px > 0:
+            # another glove or light: the segment may not close around a ring, so ring-coloured
+            # pixels next to the hand's glove are candidates too (the classifier sorts them)
+            touch = cv2.dilate(glove, _K3, iterations=cfg.ring_touch_px)
+            region = region | (self._ring_like(hsv) & touch & (1 - solid))
         gx, gy, gw, gh = cv2.boundingRect(region)
         sub = (slice(gy, gy + gh), slice(gx, gx + gw))
         holes = region[sub] & (1 - solid[sub])
@@ -540,7 +993,8 @@ class FeatureExtractor:
             dbg.marker_area_px = marker_area
 
         # -- fingertip blobs: the holes, split into parts of one ring colour each
-        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub])
+        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub],
+                                   cfg.ring_core_v_rel if colour is not None else 0.0)
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
         idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
@@ -560,8 +1014,15 @@ class FeatureExtractor:
         t4 = time.perf_counter()
         tm["blobs"] = (t4 - t3) * 1e3
 
-        if len(idx) and self.classifier is not None:
-            proba = self.classifier.predict_proba(feats)
+        clf = self.classifier
+        if colour is not None and self._adapted is not None:
+            if isinstance(self._adapted, str):
+                from services.camera_agent.ring_classifier import load_default_adapted
+
+                self._adapted = load_default_adapted()
+            clf = self._adapted
+        if len(idx) and clf is not None:
+            proba = clf.predict_proba(feats)
         else:
             proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
             proba[:, CLUTTER_CLASS] = 0.0
@@ -605,6 +1066,76 @@ class FeatureExtractor:
         )
         return obs, dbg
 
+    def _marker_colour_model(self, image_bgr: np.ndarray, markers: dict[int, np.ndarray]):
+        """White balance and glove colour of this frame from the decoded palm markers.
+
+        The quiet zone is white paper in every frame: its median colour gives per-channel
+        gains (in linear light, mean kept) that make it grey, as a lookup table (256, 1, 3).
+        Around the marker face is the palm, i.e. glove: the dark pixels of a band there
+        (`glove_band_rel`; white-balanced, blurred like the segmentation) give this frame's
+        tight and wide glove HSV ranges (3..97 % percentiles, widened; the hue is left open
+        for a near-neutral glove). Returns (lut, (lo, hi, coarse lo, coarse hi)), None (too
+        few reference pixels) or _CONFIGURED (the configured ranges fit the band)."""
+        cfg = self.config
+        H, W = image_bgr.shape[:2]
+        pts = np.concatenate([_expand_quad(c, cfg.glove_band_rel[1]) for c in markers.values()])
+        x0, y0 = (max(int(v) - 2, 0) for v in pts.min(axis=0))
+        x1, y1 = min(int(pts[:, 0].max()) + 3, W), min(int(pts[:, 1].max()) + 3, H)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None
+        box = image_bgr[y0:y1, x0:x1]
+        h, w = box.shape[:2]
+        off = np.array([x0, y0], np.float64)
+        q = cfg.marker_quiet_zone_rel
+        white = np.zeros((h, w), np.uint8)
+        band = np.zeros((h, w), np.uint8)
+        for c in markers.values():
+            c = c - off
+            cv2.fillConvexPoly(band, _fx(_expand_quad(c, cfg.glove_band_rel[1])), 1, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(band, _fx(_expand_quad(c, cfg.glove_band_rel[0])), 0, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(white, _fx(_expand_quad(c, 1.0 + 2 * q * 0.8)), 1, cv2.LINE_8, 4)
+            cv2.fillConvexPoly(white, _fx(_expand_quad(c, 1.0 + 2 * q * 0.25)), 0, cv2.LINE_8, 4)
+        wpx = box[white > 0]
+        if len(wpx) < 12:
+            return None
+        # the configured glove colour (shipped or calibrated) still fits the palm band: keep it
+        # (and no white balance), as tuned; adapt only where it fails
+        b = cfg.glove_blur_px
+        raw = cv2.blur(box, (b, b)) if b > 1 else box
+        raw_band = cv2.inRange(cv2.cvtColor(raw, cv2.COLOR_BGR2HSV), self._lo, self._hi)[band > 0]
+        if len(raw_band) and np.count_nonzero(raw_band) >= cfg.glove_band_fit_frac * len(raw_band):
+            return _CONFIGURED
+        white_lin = _SRGB_TO_LINEAR_255[np.median(wpx, axis=0).astype(np.uint8)].astype(np.float64)
+        if white_lin.min() < 4.0:  # a dark "quiet zone": not a usable reference
+            return None
+        gains = np.clip(white_lin.mean() / white_lin, 0.5, 2.0)
+        lut = _linear_to_srgb_u8(_SRGB_TO_LINEAR_255[:, None] * gains[None, :].astype(np.float32))
+        lut = np.ascontiguousarray(lut.reshape(256, 1, 3))
+        balanced = cv2.LUT(box, lut)
+        smooth = cv2.blur(balanced, (b, b)) if b > 1 else balanced
+        hsv = cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV)
+        px = hsv[band > 0]
+        v_white = float(_linear_to_srgb_u8(np.array([white_lin.mean()], np.float32))[0])
+        px = px[px[:, 2] <= cfg.glove_max_v_per_white * v_white]  # dark: glove, not paper or rings
+        if len(px) < cfg.glove_band_min_px:
+            return None
+        p_lo, p_hi = np.percentile(px, cfg.glove_band_percentiles, axis=0)
+        v_lo, v_hi = p_lo[2] / cfg.glove_band_v_scale, p_hi[2] * cfg.glove_band_v_scale
+        s_lo, s_hi = p_lo[1] - cfg.glove_band_s_margin, p_hi[1] + cfg.glove_band_s_margin
+        if np.median(px[:, 1]) < cfg.glove_neutral_max_s:  # near-neutral: hue is noise
+            h_lo, h_hi = 0.0, 179.0
+        else:
+            h_lo, h_hi = p_lo[0] - 6, p_hi[0] + 6
+            if h_hi - h_lo > 60:  # hue wraps or is spread: leave it open
+                h_lo, h_hi = 0.0, 179.0
+        tight_lo = np.clip(np.array([h_lo, s_lo, v_lo]), 0, 255)
+        tight_hi = np.clip(np.array([h_hi, s_hi, v_hi]), 0, (179, 255, 255))
+        dlo, dhi = (np.array(m) for m in cfg.glove_coarse_margin_hsv)
+        coarse_lo = np.clip(tight_lo - dlo, 0, 255)
+        coarse_hi = np.clip(tight_hi + dhi, 0, (179, 255, 255))
+        ranges = tuple(np.round(r).astype(np.uint8) for r in (tight_lo, tight_hi, coarse_lo, coarse_hi))
+        return lut, ranges
+
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
         """The paper's closing: 3x3 dilate n_it times, then erode n_it times. Where the search
@@ -637,7 +1168,8 @@ class FeatureExtractor:
         return ok.reshape(hsv.shape[:2]).view(np.uint8)
 
     # -- blobs
-    def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray) -> _Blobs:
+    def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray,
+                      core_v_rel: float = 0.0) -> _Blobs:
         """Connected components of the hole pixels of one ring colour each (hue nearest that
         ring colour, |S - S_ring| and V within its widest range), in the window's frame.
 
@@ -648,6 +1180,9 @@ class FeatureExtractor:
         s_floor = max(int(self._ring_hsv[:, 1].min()) - ds_max, 0)
         cand = cv2.inRange(hsv, (0, s_floor, v_min), (179, 255, 255))
         cand &= holes * np.uint8(255)
+        if core_v_rel > 0:  # a blurred ring's rim (its blend with the glove) is darker: drop it
+            v = hsv[..., 2] & cand
+            cand[v < core_v_rel * cv2.dilate(v, np.ones((5, 5), np.uint8)).astype(np.float32)] = 0
         pts = cv2.findNonZero(cand)
         if pts is None:
             return _Blobs.empty()
