@@ -30,6 +30,7 @@ from services.calibrate.board import (
 )
 from services.calibrate.extrinsics import calibrate_extrinsics
 from services.calibrate.intrinsics import calibrate_intrinsics, detect_all, list_images, read_image
+from services.calibrate.printables import PAPERS_MM as P_PAPERS
 from services.cli import (
     ArgumentParser,
     console_main,
@@ -68,11 +69,14 @@ def _squares(text: str) -> tuple[int, int]:
 
 
 def _add_board_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("board")
-    g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default 9x6)")
-    g.add_argument("--square-mm", type=positive_float, default=30.0, help="square side (30 mm)")
-    g.add_argument("--marker-mm", type=positive_float, default=22.0, help="ArUco marker side (22 mm)")
-    g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES))
+    g = p.add_argument_group("board (as printed by `handtrack-calibrate print board`)")
+    g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default: 9x6)")
+    g.add_argument("--square-mm", type=positive_float, default=30.0,
+                   help="chessboard square side, measured on the print (default: 30)")
+    g.add_argument("--marker-mm", type=positive_float, default=22.0,
+                   help="ArUco marker side inside a white square (default: 22)")
+    g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES),
+                   help="ArUco dictionary of the board's markers (default: DICT_5X5_100)")
 
 
 def _spec(args) -> BoardSpec:
@@ -233,6 +237,31 @@ def _load_synchronized(folder: Path, rig: Rig) -> dict[str, list[np.ndarray | No
             for cid, files in per_cam.items()}
 
 
+# ----------------------------------------------------------------------------- print
+
+
+def cmd_print(args) -> int:
+    from services.calibrate import printables as P
+
+    if args.target == "board":
+        fig, layout = P.board_page(_spec(args), args.paper)
+        x0, y0, bw, bh = layout["board_mm"]
+        what = f"ChArUco board {bw:.0f} x {bh:.0f} mm"
+    else:
+        from common.hand_model import load_hand_model
+        from services.camera_agent.features import FeatureConfig
+
+        hand = load_hand_model(args.hand)
+        markers = P.palm_marker_list(hand, None if args.no_root_marker else args.root_marker_id,
+                                     args.root_marker_mm)
+        fig, _ = P.markers_page(markers, FeatureConfig().aruco_dictionary, args.paper)
+        what = "markers " + ", ".join(f"id {m.marker_id} ({m.side_mm:g} mm)" for m in markers)
+    P.save_page(fig, args.out, args.dpi)
+    print(f"wrote {args.out}: {what} on {args.paper.upper()}; print at 100 % (actual size) and check the "
+          "100 mm scale bar with a ruler")
+    return 0
+
+
 # ----------------------------------------------------------------------------- hand, glove
 
 
@@ -390,6 +419,24 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--save-images", type=Path)
     _add_board_args(pe)
     pe.set_defaults(func=cmd_extrinsics)
+
+    pp = sub.add_parser("print", help="printable ChArUco board or glove markers at true size (PDF or PNG)",
+                        description="Draws the ChArUco board (landscape) or the glove's palm markers and the "
+                        "root marker (portrait) at true size, from the definitions the detectors use, with "
+                        "the ids and a 100 mm scale bar. Print at 100 %% (actual size).")
+    pp.add_argument("target", choices=("board", "markers"))
+    pp.add_argument("--out", type=Path, required=True, help="FILE.pdf or FILE.png")
+    pp.add_argument("--paper", choices=sorted(P_PAPERS), default="a4", help="paper size (default: a4)")
+    pp.add_argument("--dpi", type=positive_int, default=300, help="PNG resolution, stored in the file (300)")
+    pp.add_argument("--hand", type=Path, help="markers: hand model with the palm markers (default: the "
+                                              "shipped hand)")
+    pp.add_argument("--root-marker-id", type=non_negative_int, default=10,
+                    help="markers: id of the root marker of `calibrate hand` (default: 10)")
+    pp.add_argument("--root-marker-mm", type=positive_float, default=30.0,
+                    help="markers: root marker side (default: 30)")
+    pp.add_argument("--no-root-marker", action="store_true", help="markers: palm markers only")
+    _add_board_args(pp)
+    pp.set_defaults(func=cmd_print)
 
     ph = sub.add_parser("hand", help="palm-marker-to-root transform (T2) and link-length scaling")
     from services.calibrate.hand import add_arguments
