@@ -55,4 +55,4 @@ def test_live_intrinsics_gives_up_with_a_clear_error(tmp_path, capsys):
                    f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"])
     assert rc != 0
     err = capsys.readouterr().err
-    assert "only 0 of 5" in err and "nobody" in err
+    assert "no frames on" in err and "nobody" in err and "--calibration" in err

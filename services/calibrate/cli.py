@@ -143,7 +143,8 @@ def cmd_intrinsics(args) -> int:
         from services.calibrate.live import collect_live_views
 
         images = collect_live_views(zenoh_config_from_args(args), args.rig_name, args.id, spec, args.views,
-                                    min_corners=args.min_corners, timeout_s=args.timeout_s)
+                                    min_corners=args.min_corners, timeout_s=args.timeout_s,
+                                    no_frames_s=args.no_frames_s)
         _save_images(args.save_images, images)
         names, dets, size = detect_all(images, spec)
     else:
@@ -158,11 +159,17 @@ def cmd_intrinsics(args) -> int:
                                reject_k=args.reject_k, n_dist=args.dist_coeffs,
                                cam2world=prev.cam2world if prev is not None else None)
     print(res.report())
+    from services.calibrate.quality import intrinsics_quality
+
+    quality = intrinsics_quality(res, dets, size, spec)
+    print(quality.report())
     if truth is not None:
         c = res.camera
         print(f"  vs rendering camera: fx {100 * (c.fx / truth.fx - 1):+.3f} %"
               f"  fy {100 * (c.fy / truth.fy - 1):+.3f} %"
               f"  cx {c.cx - truth.cx:+.3f} px  cy {c.cy - truth.cy:+.3f} px")
+    if not quality.ok and not args.accept_poor:
+        raise CalibrationError(f"camera {args.id}: calibration refused: {quality.refusal()}")
     cams = dict(base.cameras) if base is not None else {}
     cams[args.id] = res.camera
     rig = Rig(name=base.name if base is not None else args.rig_name, cameras=cams)
@@ -199,10 +206,21 @@ def cmd_extrinsics(args) -> int:
         poses = extrinsic_board_poses(truth, spec, args.views, seed=args.seed)
         images = render_extrinsic_views(truth, spec, poses, seed=args.seed)
         _save_images(args.save_images, images)
+    elif args.live:
+        if args.rig is None:
+            raise CalibrationError("--live needs --rig FILE with every camera's intrinsics")
+        from common.transport import zenoh_config_from_args
+        from services.calibrate.live import collect_live_sets
+
+        rig = load_rig(args.rig)
+        images = collect_live_sets(zenoh_config_from_args(args), args.rig_name, rig, spec, args.views,
+                                   min_corners=args.min_corners, timeout_s=args.timeout_s,
+                                   tolerance_ms=args.tolerance_ms, no_frames_s=args.no_frames_s)
+        _save_images(args.save_images, images)
     else:
         if args.images is None or args.rig is None:
             raise CalibrationError("give --rig FILE (intrinsics) and --images DIR (DIR/<cam_id>/<view>.png), "
-                                   "or --sim")
+                                   "--live, or --sim")
         rig = load_rig(args.rig)
         images = _load_synchronized(args.images, rig)
     from tqdm import tqdm
@@ -211,6 +229,10 @@ def cmd_extrinsics(args) -> int:
             for c, ims in tqdm(images.items(), desc="detect board", unit="cam")}
     res = calibrate_extrinsics(rig, dets, spec, reference_id=args.reference, min_corners=args.min_corners)
     print(res.report())
+    from services.calibrate.quality import extrinsics_quality
+
+    quality = extrinsics_quality(res)
+    print(quality.report())
     if truth is not None:
         print("  vs rendering rig:")
         for cid, cam in res.rig.cameras.items():
@@ -218,6 +240,8 @@ def cmd_extrinsics(args) -> int:
             ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
             dt = np.linalg.norm(cam.cam2world[:3, 3] - truth.cameras[cid].cam2world[:3, 3]) * 1000
             print(f"    {cid:<8} rotation {ang:.3f} deg  translation {dt:.2f} mm")
+    if not quality.ok and not args.accept_poor:
+        raise CalibrationError(f"extrinsics refused: {quality.refusal()}")
     _write_rig(res.rig, args.out)
     return 0
 
@@ -396,9 +420,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="collect board views from camera --id's frame stream (a running camera-agent)")
     pi.add_argument("--timeout-s", type=positive_float, default=120.0,
                     help="--live: give up after this long (120)")
+    pi.add_argument("--no-frames-s", type=positive_float, default=10.0,
+                    help="--live: give up after this long if no frame arrives at all (10)")
     pi.add_argument("--views", type=positive_int, default=40, help="--sim / --live: number of views")
     pi.add_argument("--seed", type=non_negative_int, default=0)
     pi.add_argument("--save-images", type=Path, help="--sim / --live: also write the views here")
+    pi.add_argument("--accept-poor", action="store_true",
+                    help="write the file even when the quality gates refuse it (coverage, tilt, error, "
+                         "distortion)")
     _add_board_args(pi)
     from common.transport import add_zenoh_args
 
@@ -414,10 +443,21 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--min-corners", type=positive_int, default=6)
     pe.add_argument("--sim", action="store_true")
     pe.add_argument("--sim-rig", help="rig FILE or ring:N to render from (default: the shipped sim rig)")
-    pe.add_argument("--views", type=positive_int, default=32)
+    pe.add_argument("--live", action="store_true",
+                    help="capture synchronised board views from every rig camera's running agent "
+                         "(camera-agent --calibration), paired on t_capture_ns as fusion pairs them")
+    pe.add_argument("--tolerance-ms", type=positive_float, default=16.0,
+                    help="--live: largest stamp difference of a synchronised set (16: half a 30 fps period)")
+    pe.add_argument("--timeout-s", type=positive_float, default=180.0, help="--live: give up after (180)")
+    pe.add_argument("--no-frames-s", type=positive_float, default=10.0,
+                    help="--live: give up after this long if a camera sends no frame at all (10)")
+    pe.add_argument("--views", type=positive_int, default=32, help="--sim / --live: number of views (32)")
     pe.add_argument("--seed", type=non_negative_int, default=0)
     pe.add_argument("--save-images", type=Path)
+    pe.add_argument("--accept-poor", action="store_true",
+                    help="write the rig even when the quality gates refuse it (per-camera error, views)")
     _add_board_args(pe)
+    add_zenoh_args(pe)  # --live
     pe.set_defaults(func=cmd_extrinsics)
 
     pp = sub.add_parser("print", help="printable ChArUco board or glove markers at true size (PDF or PNG)",

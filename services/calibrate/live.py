@@ -22,17 +22,26 @@ class LiveCollectionError(CalibrationError):
     """Not enough distinct board views arrived in time."""
 
 
+def no_frames_message(key: str, waited_s: float, rig_name: str, cam_ids: list[str]) -> str:
+    first = cam_ids[0] if cam_ids else "cam0"
+    return (f"no frames on {key} in {waited_s:.0f} s: start the camera first, e.g. "
+            f"`camera-agent --id {first} --source /dev/video0 --calibration --rig-name {rig_name}` "
+            "(--calibration needs no intrinsics), with the same --rig-name and Zenoh flags as this command")
+
+
 def collect_live_views(zenoh_config, rig_name: str, cam_id: str, spec: BoardSpec, n_views: int,
                        min_corners: int = 8, min_shift_px: float = 15.0, timeout_s: float = 120.0,
-                       progress: bool = True) -> list[np.ndarray]:
-    """Distinct board views (BGR images) from the agent's stream."""
+                       progress: bool = True, no_frames_s: float = 10.0) -> list[np.ndarray]:
+    """Distinct board views (BGR images) from the agent's stream. Gives up after `no_frames_s`
+    if no frame at all arrived (no agent), after `timeout_s` if too few views did."""
     from tqdm import tqdm
 
     key = keys.cam_frame(rig_name, cam_id)
     views: list[np.ndarray] = []
     kept_corners: list[tuple[np.ndarray, np.ndarray]] = []  # (ids, corners) of each kept view
     frames = 0
-    deadline = time.monotonic() + timeout_s
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
     with open_session(zenoh_config) as session:  # (the bar after it: a failed open is one line)
         bar = tqdm(total=n_views, desc=f"board views from {cam_id}", unit="view", disable=not progress)
         sub = subscribe_ring(session, key, capacity=2)
@@ -40,6 +49,9 @@ def collect_live_views(zenoh_config, rig_name: str, cam_id: str, spec: BoardSpec
             while len(views) < n_views and time.monotonic() < deadline:
                 sample = recv_timeout(sub, 0.5)
                 if sample is None:
+                    if frames == 0 and time.monotonic() - t0 > min(no_frames_s, timeout_s):
+                        raise LiveCollectionError(no_frames_message(key, time.monotonic() - t0, rig_name,
+                                                                    [cam_id]))
                     continue
                 try:
                     msg = decode(sample_payload(sample), "frame")
@@ -74,3 +86,99 @@ def _shift_px(det, ids: np.ndarray, corners: np.ndarray) -> float:
     if len(common) == 0:
         return float("inf")
     return float(np.median(np.linalg.norm(det.corners_px[a] - corners[b], axis=1)))
+
+
+def collect_live_sets(zenoh_config, rig_name: str, rig, spec: BoardSpec, n_views: int,
+                      min_corners: int = 6, min_shift_px: float = 15.0, timeout_s: float = 180.0,
+                      tolerance_ms: float = 16.0, no_frames_s: float = 10.0, progress: bool = True
+                      ) -> dict[str, list[np.ndarray | None]]:
+    """Synchronised board views of every rig camera (`extrinsics --live`): frames paired on
+    `t_capture_ns` within `tolerance_ms` as fusion pairs them (`FrameSetSync`, nearest stamp);
+    a set is kept when at least two cameras see the board with `min_corners` and it moved since
+    the last kept set. Returns images per camera per view (None where a camera had no frame),
+    the layout `extrinsics --images` reads."""
+    import threading
+
+    from tqdm import tqdm
+
+    from common.sync import FrameSetSync
+    from common.transport import subscribe_callback
+    from services.calibrate.extrinsics import board_pose
+
+    cam_ids = list(rig.camera_ids)
+    sync = FrameSetSync(int(tolerance_ms * 1e6), deadline_ns=200_000_000, max_pending=8)
+    sync.set_cameras(cam_ids)
+    received = dict.fromkeys(cam_ids, 0)
+    lock = threading.Lock()
+
+    def on_frame(cam_id: str):
+        def cb(sample) -> None:
+            try:
+                msg = decode(sample_payload(sample), "frame", key_cam_id=cam_id)
+            except MessageError:
+                return
+            with lock:
+                received[cam_id] += 1
+            sync.add(cam_id, msg.t_capture_ns, msg, time.monotonic_ns())
+        return cb
+
+    views: dict[str, list[np.ndarray | None]] = {c: [] for c in cam_ids}
+    last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    pairs: dict[tuple[str, str], int] = {}
+    pnp_px: list[float] = []
+    t0 = time.monotonic()
+    with open_session(zenoh_config) as session:
+        subs = [subscribe_callback(session, keys.cam_frame(rig_name, c), on_frame(c)) for c in cam_ids]
+        bar = tqdm(total=n_views, desc="synchronised board views", unit="view", disable=not progress)
+        try:
+            while len(views[cam_ids[0]]) < n_views:
+                now = time.monotonic()
+                if now - t0 > timeout_s:
+                    break
+                with lock:
+                    silent = [c for c, n in received.items() if n == 0]
+                if silent and now - t0 > min(no_frames_s, timeout_s):
+                    raise LiveCollectionError(no_frames_message(
+                        ", ".join(keys.cam_frame(rig_name, c) for c in silent), now - t0, rig_name, silent))
+                sets = sync.poll(time.monotonic_ns())
+                if not sets:
+                    time.sleep(0.01)
+                    continue
+                fs = sets[-1]  # the newest set: stay current, skip what piled up
+                images, dets = {}, {}
+                for c, msg in fs.items.items():
+                    im = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+                    if im is not None:
+                        images[c] = im
+                        dets[c] = detect_board(im, spec)
+                seen = sorted(c for c, d in dets.items() if len(d) >= min_corners)
+                if len(seen) < 2:
+                    continue
+                if any(c in last and _shift_px(dets[c], *last[c]) < min_shift_px for c in seen):
+                    continue  # the board has not moved enough since the last kept set
+                for c in cam_ids:
+                    views[c].append(images.get(c))
+                for c in seen:
+                    last[c] = (dets[c].ids.copy(), dets[c].corners_px.copy())
+                    pose = board_pose(dets[c], rig.cameras[c], spec, min_corners)
+                    if pose is not None:
+                        pnp_px.append(pose[1])
+                for i, a in enumerate(seen):
+                    for b in seen[i + 1:]:
+                        pairs[(a, b)] = pairs.get((a, b), 0) + 1
+                bar.set_postfix_str(" ".join(f"{a}-{b}:{n}" for (a, b), n in sorted(pairs.items()))
+                                    + f" pnp {np.median(pnp_px):.2f}px")
+                bar.update(1)
+        finally:
+            for s in subs:
+                s.undeclare()
+            bar.close()
+    n = len(views[cam_ids[0]])
+    if n < n_views:
+        raise LiveCollectionError(
+            f"only {n} of {n_views} synchronised board views seen by >= 2 cameras in {timeout_s:.0f} s "
+            f"(frames received: {', '.join(f'{c} {k}' for c, k in received.items())}; pairs "
+            f"{dict(pairs) or 'none'}): hold the board where two cameras see it, and move it between views")
+    print(f"views per camera pair: {', '.join(f'{a}-{b} {k}' for (a, b), k in sorted(pairs.items()))}; "
+          f"median single-view PnP error {np.median(pnp_px):.3f} px")
+    return views

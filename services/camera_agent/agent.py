@@ -86,6 +86,7 @@ class AgentConfig:
     duration_s: float | None = None
     loop: bool = False
     retry_s: float = 2.0
+    calibration: bool = False  # frames only: no features, no camera info (no intrinsics yet)
 
 
 def observation_to_msg(obs: CameraObservation, seq: int, width_px: int, height_px: int,
@@ -159,6 +160,10 @@ class CameraAgent:
                             token = declare_alive_token(session, keys.alive_cam(rig, cfg.cam_id))
                             log.info("%s: source back, liveliness restored", cfg.cam_id)
                         now = time.monotonic()
+                        if cfg.calibration:  # frames only, stamped with the image's own size
+                            self._publish_calibration_frame(pub_frame, capture, seq)
+                            seq += 1 + capture.skipped_before
+                            continue
                         if now >= info_due:
                             pub_info.put(CameraInfoMsg.from_camera_model(
                                 self.cam, time.time_ns(), source=self.source.kind))
@@ -213,6 +218,28 @@ class CameraAgent:
             self.source.close()
             log.info("%s stopped: %s", cfg.cam_id, self.counters)
         return 0
+
+    def _publish_calibration_frame(self, pub_frame, capture, seq: int) -> None:
+        self.counters["frames"] += 1
+        self.counters["skipped"] += capture.skipped_before
+        seq += capture.skipped_before
+        if capture.image_bgr is None:
+            return
+        h, w = capture.image_bgr.shape[:2]
+        pub_frame.put(FrameMsg(self.config.cam_id, seq, capture.t_capture_ns,
+                               max(time.time_ns(), capture.t_capture_ns), w, h, ImageEncoding.JPEG,
+                               _encode_jpeg(capture.image_bgr, self.config.jpeg_quality)))
+        self.counters["published"] += 1
+
+
+def _size_arg(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w > 0 and h > 0:
+            return w, h
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in px (e.g. 640x480), got {text!r}")
 
 
 def _encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
@@ -279,6 +306,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim: render this many frames first, then replay them with fresh stamps "
                         "(measures the processing path without rendering; no reference pose)")
     p.add_argument("--loop", action="store_true", help="loop a video file or image folder")
+    p.add_argument("--calibration", action="store_true",
+                   help="calibration mode: publish JPEG frames only (no features, no camera info), and "
+                        "start without --rig, for `handtrack-calibrate intrinsics --live` / "
+                        "`extrinsics --live` on a camera not yet calibrated")
+    p.add_argument("--size", type=_size_arg, default=None,
+                   help="--calibration without --rig: the capture size a device is asked for (640x480)")
     p.add_argument("--log-level", type=log_level, default="INFO", help="DEBUG, INFO, WARNING (INFO)")
     add_zenoh_args(p)
     return p
@@ -336,13 +369,22 @@ def main(argv: list[str] | None = None) -> int:
         if rig is not None and args.cam_id not in rig.cameras:
             raise ConfigError(rig_path, "camera", f"a [[camera]] with id = {args.cam_id!r} "
                               f"(the file has {', '.join(rig.camera_ids)})")
-        if rig is None:
+        if rig is None and not args.calibration:
             raise SourceError("a real camera needs its intrinsics: pass --rig FILE with a [[camera]] entry "
-                              f"for {args.cam_id} (see handtrack-calibrate intrinsics)")
+                              f"for {args.cam_id} (see handtrack-calibrate intrinsics), or run "
+                              "--calibration (frames only) to calibrate it")
+        if args.size is not None and not (args.calibration and rig is None):
+            raise SourceError("--size is for --calibration without --rig (the rig gives the size)")
+        if rig is None:  # --calibration: a nominal camera, only its size is used (to open a device)
+            w, h = args.size or (640, 480)
+            cam = CameraModel.from_intrinsics(args.cam_id, w, h, float(w), float(w), w / 2.0, h / 2.0)
+            rig = Rig(name=args.rig_name, cameras={args.cam_id: cam})
         cam = rig.cameras[args.cam_id]
         source = open_source(args, cam, hand)
         extractor = None
-        if not (args.source == "sim" and args.ideal):
+        if args.calibration and args.ideal:
+            raise SourceError("--calibration publishes frames; --ideal has none")
+        if not (args.source == "sim" and args.ideal) and not args.calibration:
             from services.camera_agent.features import FeatureExtractor
             from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
 
@@ -364,8 +406,12 @@ def main(argv: list[str] | None = None) -> int:
                          rig=rig, hand=hand, fps=args.fps or 30.0, seed=args.seed, ideal=args.ideal,
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
                          publish_frames=not args.no_frames, info_period_s=args.info_period_s,
-                         publish_reference=publish_reference, duration_s=args.duration_s, loop=args.loop)
+                         publish_reference=publish_reference and not args.calibration,
+                         duration_s=args.duration_s, loop=args.loop, calibration=args.calibration)
     agent = CameraAgent(config, cam, source, extractor)
+    if args.calibration:
+        log.info("%s: calibration mode: frames only, no features or camera info%s", args.cam_id,
+                 "" if args.rig else " (no intrinsics yet)")
 
     stop_on_signals(agent.stop_event, log)
     with open_session(zconf) as session:
