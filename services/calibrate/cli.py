@@ -383,9 +383,14 @@ def cmd_glove_colour(args) -> int:
         for p in paths:
             m = args.masks / p.name
             if not m.exists():
-                raise CalibrationError(f"no glove mask {m} for image {p}")
+                if args.skip_unmasked:
+                    continue
+                raise CalibrationError(f"no glove mask {m} for image {p} (--skip-unmasked leaves such "
+                                       "frames out)")
             images.append(read_image(p))
             masks.append(cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 127)
+        if not images:
+            raise CalibrationError(f"no frame of {args.images} has a mask in {args.masks}")
         source = f"{args.images} with masks {args.masks}"
     model = learn_glove_colour(images, masks, source)
     save_glove_colour(model, args.out)
@@ -393,6 +398,35 @@ def cmd_glove_colour(args) -> int:
     print(f"  tight HSV range  {model['tight_hsv'][0]} .. {model['tight_hsv'][1]}")
     print(f"  coarse HSV range {model['coarse_hsv'][0]} .. {model['coarse_hsv'][1]}")
     print(f"wrote {args.out} (camera-agent --glove-colour {args.out})")
+    return 0
+
+
+def cmd_label(args) -> int:
+    from common.hand_model import load_hand_model
+    from services.calibrate.label import label_folder
+    from services.camera_agent.features import FeatureConfig, FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    hand = load_hand_model(args.hand)
+    config = FeatureConfig()
+    if args.glove_colour is not None:
+        from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+
+        try:
+            config = feature_config_with(config, load_glove_colour(args.glove_colour))
+        except ValueError as exc:
+            raise CalibrationError(str(exc)) from None
+    clf = RingClassifier.load(args.ring_classifier or default_classifier_path())
+    stats = label_folder(args.images, args.out, FeatureExtractor(hand, clf, config), args.min_prob)
+    from common.hand_model import FINGERS
+
+    print(f"palm marker found in {stats.with_marker} of {stats.frames} frames; {stats.rings} rings proposed ("
+          + ", ".join(f"{f} {n}" for f, n in zip(FINGERS, stats.per_finger, strict=True)) + ")")
+    print(f"review {args.out / 'review'}, edit {args.out / 'labels.json'}, then:\n"
+          f"  handtrack-calibrate glove-colour --images {args.images} --masks {args.out / 'masks'} "
+          "--skip-unmasked --out glove_colour.json\n"
+          f"  handtrack-calibrate glove --images {args.images} --labels {args.out / 'labels.json'} "
+          "--out ring_classifier.yml.gz")
     return 0
 
 
@@ -508,11 +542,32 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--images", type=Path, help="folder of frames")
     pc.add_argument("--masks", type=Path,
                     help="folder of glove masks with the frames' file names (white = glove)")
+    pc.add_argument("--skip-unmasked", action="store_true",
+                    help="leave out frames without a mask (`label` writes masks only where the palm marker "
+                         "was found)")
     pc.add_argument("--sim", action="store_true", help="learn from renders of the simulated glove")
     pc.add_argument("--seed", type=non_negative_int, default=101)
     pc.add_argument("--frames", type=positive_int, default=60)
     pc.add_argument("--out", type=Path, required=True, help="glove colour file (JSON) to write")
     pc.set_defaults(func=cmd_glove_colour)
+
+    pl = sub.add_parser("label", help="propose glove masks and ring labels on your frames, for review "
+                        "(the inputs of glove-colour --masks and glove --labels)",
+                        description="On every frame where a palm marker is found, the current models "
+                        "propose the glove mask (OUT/masks/) and one ring per finger (OUT/labels.json), "
+                        "with a review picture per frame (OUT/review/). Check the pictures, fix labels.json "
+                        "(delete a wrong ring, correct a finger 0 thumb .. 4 little), delete wrong masks, "
+                        "then train "
+                        "with glove-colour --masks OUT/masks --skip-unmasked and glove --labels "
+                        "OUT/labels.json.")
+    pl.add_argument("--images", type=Path, required=True, help="folder of frames of the glove")
+    pl.add_argument("--out", type=Path, required=True, help="folder to write labels.json, masks/, review/")
+    pl.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
+    pl.add_argument("--ring-classifier", type=Path, help="current ring classifier (default: the shipped one)")
+    pl.add_argument("--glove-colour", type=Path, help="current glove colour model (default: the sim glove's)")
+    pl.add_argument("--min-prob", type=positive_float, default=0.5,
+                    help="classifier probability a ring proposal needs (0.5)")
+    pl.set_defaults(func=cmd_label)
     return p
 
 

@@ -1,0 +1,187 @@
+"""From nothing to a calibrated rig on the simulator, as on hardware: agents in calibration
+mode (no intrinsics), intrinsics and extrinsics --live over real Zenoh, and the quality
+gates that refuse a poor set of views."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.camera import CameraModel
+from common.geometry import invert_transform
+from common.rig import Rig, default_sim_rig_path, load_rig, rig_to_toml
+from common.transport import find_free_tcp_port
+from services.calibrate import cli
+from services.calibrate.board import BoardSpec, random_intrinsics_views, render_board
+from services.calibrate.intrinsics import calibrate_intrinsics, detect_all
+from services.calibrate.quality import intrinsics_quality
+from services.calibrate.sim import extrinsic_board_poses, render_extrinsic_views
+from services.lifecycle import stop_processes
+from sim.render import make_background
+
+SIM_RIG = load_rig(default_sim_rig_path())
+
+
+def _board_folder(folder, cam: CameraModel, n: int, seed: int, **view_kw) -> list[np.ndarray]:
+    folder.mkdir(parents=True, exist_ok=True)
+    spec = BoardSpec()
+    bg = make_background(cam.width_px, cam.height_px, [seed, 7])
+    rng = np.random.default_rng(seed)
+    images = [render_board(spec, cam, v, background=bg, rng=rng).image_bgr
+              for v in random_intrinsics_views(spec, cam, n, seed=seed, min_visible=0.5, **view_kw)]
+    for i, im in enumerate(images):
+        cv2.imwrite(str(folder / f"view{i:03d}.png"), im)
+    return images
+
+
+def _agent(cam_id: str, source, port: int, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.camera_agent.agent", "--id", cam_id, "--source", str(source),
+         "--calibration", "--loop", "--rig-name", "setup", "--connect", f"tcp/127.0.0.1:{port}",
+         "--no-multicast-scouting", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _zenoh(port: int) -> list[str]:
+    return ["--rig-name", "setup", "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"]
+
+
+def test_agent_without_a_rig_points_to_calibration_mode(tmp_path, capsys):
+    from services.camera_agent import agent
+
+    (tmp_path / "a.png").write_bytes(cv2.imencode(".png", np.zeros((48, 64, 3), np.uint8))[1].tobytes())
+    assert agent.main(["--id", "cam0", "--source", str(tmp_path)]) == 2
+    assert "--calibration" in capsys.readouterr().err
+
+
+def test_a_poor_set_of_views_is_refused_with_what_to_capture(tmp_path, capsys):
+    cam = SIM_RIG.cameras["cam0"]
+    # Far and nearly fronto-parallel: the board stays small and square-on.
+    _board_folder(tmp_path / "poor", cam, 12, seed=5, dist_m=(0.75, 0.9), max_tilt_rad=0.12)
+    out = tmp_path / "rig.toml"
+    assert cli.main(["intrinsics", "--images", str(tmp_path / "poor"), "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert "calibration refused" in captured.err and "tilt the board" in captured.err
+    assert "coverage of the image" in captured.out and "REFUSED" in captured.out
+    assert not out.exists()
+    assert cli.main(["intrinsics", "--images", str(tmp_path / "poor"), "--out", str(out), "--accept-poor"]) == 0
+    assert out.exists()
+
+
+def test_implausible_distortion_is_refused():
+    cam = SIM_RIG.cameras["cam0"]
+    spec = BoardSpec()
+    bg = make_background(640, 480, [1, 7])
+    rng = np.random.default_rng(1)
+    images = [render_board(spec, cam, v, background=bg, rng=rng).image_bgr
+              for v in random_intrinsics_views(spec, cam, 12, seed=1, min_visible=0.5)]
+    names, dets, size = detect_all(images, spec, progress=False)
+    res = calibrate_intrinsics(names, dets, size, spec)
+    assert intrinsics_quality(res, dets, size, spec).ok
+    bad = res.camera.dist.copy()
+    bad[4] = -1.66  # the k3 of issue 17's poor set
+    res.camera = CameraModel("cam0", 640, 480, res.camera.K, bad)
+    q = intrinsics_quality(res, dets, size, spec)
+    assert not q.ok and any("k3 = -1.660" in f for f in q.failures)
+
+
+def test_extrinsics_live_from_two_synchronised_agents(tmp_path):
+    spec = BoardSpec()
+    truth = SIM_RIG
+    poses = extrinsic_board_poses(truth, spec, 16, seed=4)
+    views = render_extrinsic_views(truth, spec, poses, seed=4, progress=False)
+    for cid, ims in views.items():
+        (tmp_path / cid).mkdir()
+        for i, im in enumerate(ims):
+            cv2.imwrite(str(tmp_path / cid / f"view{i:03d}.png"), im)
+    ref = truth.reference_camera_id
+    intr = Rig(truth.name, {c: CameraModel(c, m.width_px, m.height_px, m.K, m.dist,
+                                           m.cam2world if c == ref else None)
+                            for c, m in truth.cameras.items()})
+    rig_in = tmp_path / "intrinsics.toml"
+    rig_in.write_text(rig_to_toml(intr))
+    port = find_free_tcp_port()
+    start = f"{time.time() + 2.0:.3f}"  # both play their folders in step: view k at start + k / fps
+    agents = [_agent(c, tmp_path / c, port, "--fps", "4", "--start-at", start, "--log-level", "WARNING")
+              for c in truth.camera_ids]
+    out = tmp_path / "rig.toml"
+    try:
+        rc = cli.main(["extrinsics", "--live", "--rig", str(rig_in), "--views", "12", "--timeout-s", "60",
+                       "--save-images", str(tmp_path / "saved"), "--out", str(out), *_zenoh(port)])
+    finally:
+        stop_processes(agents)
+    assert rc == 0
+    got = load_rig(out)
+    for cid in truth.camera_ids:
+        E = invert_transform(truth.cameras[cid].cam2world) @ got.cameras[cid].cam2world
+        ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
+        dt_mm = np.linalg.norm(got.cameras[cid].cam2world[:3, 3] - truth.cameras[cid].cam2world[:3, 3]) * 1000
+        assert ang < 0.2 and dt_mm < 2.0, (cid, ang, dt_mm)  # issue 7's bars: 0.2 deg, 2 mm
+    saved = sorted(p.name for p in (tmp_path / "saved" / "cam1").iterdir())
+    assert len(saved) == 12  # the DIR/<cam_id>/<view>.png layout `extrinsics --images` reads
+
+
+def test_extrinsics_live_without_agents_fails_fast(tmp_path, capsys):
+    rig_in = tmp_path / "intr.toml"
+    rig_in.write_text(rig_to_toml(SIM_RIG))
+    t0 = time.monotonic()
+    rc = cli.main(["extrinsics", "--live", "--rig", str(rig_in), "--no-frames-s", "1.5",
+                   "--out", str(tmp_path / "rig.toml"), *_zenoh(find_free_tcp_port())])
+    assert rc == 2 and time.monotonic() - t0 < 10
+    err = capsys.readouterr().err
+    assert "no frames on" in err and "--calibration" in err
+
+
+@pytest.mark.parametrize("target", ["board", "markers"])
+def test_print_refuses_an_unknown_suffix(tmp_path, target, capsys):
+    assert cli.main(["print", target, "--out", str(tmp_path / "x.jpg")]) == 2
+    assert ".pdf or .png" in capsys.readouterr().err
+
+
+def test_label_proposes_masks_and_rings_that_train_the_glove_models(tmp_path, capsys):
+    from common.hand_model import load_hand_model
+    from services.calibrate.glove_colour import learn_glove_colour
+    from sim.sequence import render_sequence
+
+    frames = list(render_sequence(load_hand_model(), 202, 30, SIM_RIG, n_backgrounds=8))
+    (tmp_path / "frames").mkdir()
+    for i, ef in enumerate(frames):
+        cv2.imwrite(str(tmp_path / "frames" / f"f{i:03d}.png"), ef.render.image_bgr)
+    out = tmp_path / "labels"
+    assert cli.main(["label", "--images", str(tmp_path / "frames"), "--out", str(out)]) == 0
+    import json
+
+    labels = json.loads((out / "labels.json").read_text())
+    assert len(labels) >= 0.4 * len(frames)  # frames with the palm marker found
+    right = wrong = 0
+    precision = []
+    for name, rings in labels.items():
+        r = frames[int(name[1:4])].render
+        for x, y, f in rings:
+            d = np.linalg.norm(np.nan_to_num(r.ring_centroid_px, nan=1e9) - (x, y), axis=1)
+            right, wrong = (right + 1, wrong) if (np.argmin(d) == f and d.min() < 6) else (right, wrong + 1)
+        m = cv2.imread(str(out / "masks" / name), cv2.IMREAD_GRAYSCALE) > 127
+        precision.append((m & r.glove_mask).sum() / max(m.sum(), 1))
+        assert (out / "review" / name).exists()
+    assert right >= 0.9 * (right + wrong) and right >= 30, (right, wrong)
+    assert np.median(precision) > 0.97, np.median(precision)
+    gc = tmp_path / "glove_colour.json"
+    assert cli.main(["glove-colour", "--images", str(tmp_path / "frames"), "--masks", str(out / "masks"),
+                     "--skip-unmasked", "--out", str(gc)]) == 0
+    truth = learn_glove_colour([ef.render.image_bgr for ef in frames], [ef.render.glove_mask for ef in frames])
+    got = json.loads(gc.read_text())
+    assert np.abs(np.subtract(got["tight_hsv"], truth["tight_hsv"])).max() <= 15, (got["tight_hsv"],
+                                                                                 truth["tight_hsv"])
+    capsys.readouterr()
+    # 60 frames hold a few rings per finger; the default of 50 samples a class wants ~300 frames.
+    assert cli.main(["glove", "--images", str(tmp_path / "frames"), "--labels", str(out / "labels.json"),
+                     "--min-samples-per-class", "1", "--out", str(tmp_path / "rc.yml.gz")]) == 0
+    text = capsys.readouterr().out
+    stats = json.loads(text.split("glove frames: ")[1].split("\n")[0].replace("'", '"'))
+    assert stats["rings_matched"] == stats["rings_labelled"] > 0  # proposals sit on the blobs
