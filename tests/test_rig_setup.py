@@ -70,7 +70,8 @@ def test_a_poor_set_of_views_is_refused_with_what_to_capture(tmp_path, capsys):
     assert "calibration refused" in captured.err and "tilt the board" in captured.err
     assert "coverage of the image" in captured.out and "REFUSED" in captured.out
     assert not out.exists()
-    assert cli.main(["intrinsics", "--images", str(tmp_path / "poor"), "--out", str(out), "--accept-poor"]) == 0
+    assert cli.main(["intrinsics", "--images", str(tmp_path / "poor"), "--out", str(out),
+                     "--accept-poor"]) == 0
     assert out.exists()
 
 
@@ -174,7 +175,8 @@ def test_label_proposes_masks_and_rings_that_train_the_glove_models(tmp_path, ca
     gc = tmp_path / "glove_colour.json"
     assert cli.main(["glove-colour", "--images", str(tmp_path / "frames"), "--masks", str(out / "masks"),
                      "--skip-unmasked", "--out", str(gc)]) == 0
-    truth = learn_glove_colour([ef.render.image_bgr for ef in frames], [ef.render.glove_mask for ef in frames])
+    truth = learn_glove_colour([ef.render.image_bgr for ef in frames],
+                               [ef.render.glove_mask for ef in frames])
     got = json.loads(gc.read_text())
     assert np.abs(np.subtract(got["tight_hsv"], truth["tight_hsv"])).max() <= 15, (got["tight_hsv"],
                                                                                  truth["tight_hsv"])
