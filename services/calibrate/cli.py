@@ -401,6 +401,25 @@ def cmd_glove_colour(args) -> int:
     return 0
 
 
+def _camera_source(text: str) -> tuple[str, str]:
+    cam_id, sep, source = text.partition("=")
+    if not sep or not cam_id or not source:
+        raise argparse.ArgumentTypeError(f"expected ID=SOURCE (e.g. cam0=/dev/video0), got {text!r}")
+    return cam_id, source
+
+
+def _wizard_doc() -> str:
+    from services.calibrate import wizard
+
+    return wizard.__doc__
+
+
+def cmd_wizard(args) -> int:
+    from services.calibrate.wizard import Wizard
+
+    return Wizard(args).run()
+
+
 def cmd_label(args) -> int:
     from common.hand_model import load_hand_model
     from services.calibrate.label import label_folder
@@ -568,6 +587,32 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--min-prob", type=positive_float, default=0.5,
                     help="classifier probability a ring proposal needs (0.5)")
     pl.set_defaults(func=cmd_label)
+
+    from services.calibrate.wizard import STEPS
+
+    pw = sub.add_parser("wizard", help="the guided path: print, intrinsics per camera, extrinsics, hand, "
+                        "glove, a first tracking run; resumable", description=_wizard_doc(),
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    pw.add_argument("--dir", type=Path, required=True,
+                    help="folder for every file of the rig (resumes there)")
+    pw.add_argument("--camera", type=_camera_source, action="append", metavar="ID=SOURCE",
+                    help="a camera and its source (/dev/video0, an index, a video file); repeat per camera")
+    pw.add_argument("--sim", action="store_true", help="the simulator instead of cameras (cam0, cam1)")
+    pw.add_argument("--yes", action="store_true", help="do not wait for Enter between steps")
+    pw.add_argument("--paper", choices=sorted(P_PAPERS), default="a4", help="paper size (default: a4)")
+    pw.add_argument("--views", type=positive_int, default=30, help="board views per calibration (30)")
+    pw.add_argument("--hand-length-mm", type=positive_float, help="hand length, wrist crease to middle tip")
+    pw.add_argument("--hand-frames", type=positive_int, default=20, help="frames on the T2 fixture (20)")
+    pw.add_argument("--glove-frames", type=positive_int, default=300, help="glove frames to label (300)")
+    pw.add_argument("--capture-every-s", type=positive_float, default=0.2,
+                    help="least time between captured frames (0.2)")
+    pw.add_argument("--min-samples-per-class", type=positive_int, default=MIN_SAMPLES_PER_CLASS, metavar="N",
+                    help=f"glove: training blobs a finger needs ({MIN_SAMPLES_PER_CLASS})")
+    pw.add_argument("--track-s", type=positive_float, default=20.0, help="length of the first run (20 s)")
+    pw.add_argument("--redo", action="append", choices=STEPS, help="repeat this step even if done")
+    pw.add_argument("--until", choices=STEPS, help="stop after this step")
+    _add_board_args(pw)
+    pw.set_defaults(func=cmd_wizard)
     return p
 
 

@@ -265,10 +265,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cam", default=None, help="camera id in --rig (default: the first)")
     p.add_argument("--marker-id", type=non_negative_int, default=0,
                    help="palm marker to calibrate (DICT_4X4_50)")
-    p.add_argument("--root-marker-id", type=non_negative_int, default=DEFAULT_ROOT_MARKER_ID)
-    p.add_argument("--root-marker-mm", type=positive_float, default=30.0)
-    p.add_argument("--root-offset-mm", type=float, nargs=3, default=(0.0, 0.0, 0.0),
-                   help="root marker centre in the root frame (axes aligned with the root frame)")
+    p.add_argument("--root-marker-id", type=non_negative_int, default=DEFAULT_ROOT_MARKER_ID,
+                   help="the root marker: a printed DICT_4X4_50 marker (`handtrack-calibrate print markers`) "
+                        "on a fixture the hand lies on, its axes along the root frame's (x towards the "
+                        "middle finger, y towards the thumb, face up = dorsal); see docs/glove.md (default: "
+                        f"{DEFAULT_ROOT_MARKER_ID})")
+    p.add_argument("--root-marker-mm", type=positive_float, default=30.0,
+                   help="root marker side, black square, measured on the print (default: 30)")
+    p.add_argument("--root-offset-mm", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                   help="root marker centre in the root frame (origin at the wrist centre), measured on the "
+                        "fixture (default: 0 0 0)")
     p.add_argument("--sim", action="store_true", help="render frames with the hand model's own T2")
     p.add_argument("--frames", type=positive_int, default=20, help="--sim: frames to render")
     p.add_argument("--seed", type=non_negative_int, default=0)

@@ -113,8 +113,11 @@ def label_folder(images_dir: Path, out_dir: Path, extractor, min_prob: float = M
     from tqdm import tqdm
 
     paths = list_images(images_dir)
-    (out_dir / "masks").mkdir(parents=True, exist_ok=True)
-    (out_dir / "review").mkdir(parents=True, exist_ok=True)
+    for sub in ("masks", "review"):  # a rerun replaces the proposals of the last one
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+        for old in (out_dir / sub).iterdir():
+            if old.is_file() and old.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
+                old.unlink()
     labels: dict[str, list[list[float]]] = {}
     stats = LabelStats()
     for path in tqdm(paths, desc="propose labels", unit="img", disable=not progress):

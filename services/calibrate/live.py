@@ -182,3 +182,51 @@ def collect_live_sets(zenoh_config, rig_name: str, rig, spec: BoardSpec, n_views
     print(f"views per camera pair: {', '.join(f'{a}-{b} {k}' for (a, b), k in sorted(pairs.items()))}; "
           f"median single-view PnP error {np.median(pnp_px):.3f} px")
     return views
+
+
+def capture_frames(zenoh_config, rig_name: str, cam_id: str, n_frames: int, folder, every_s: float = 0.2,
+                   timeout_s: float = 120.0, no_frames_s: float = 10.0, progress: bool = True) -> list:
+    """Save `n_frames` frames of a camera's stream, at least `every_s` apart, as
+    `folder/frame<k>.png` (the input of `label`, `glove`, `hand --images`)."""
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    key = keys.cam_frame(rig_name, cam_id)
+    paths, frames, last_t = [], 0, -float("inf")
+    t0 = time.monotonic()
+    with open_session(zenoh_config) as session:
+        sub = subscribe_ring(session, key, capacity=2)
+        bar = tqdm(total=n_frames, desc=f"frames from {cam_id}", unit="frame", disable=not progress)
+        try:
+            while len(paths) < n_frames:
+                if time.monotonic() - t0 > timeout_s:
+                    raise LiveCollectionError(f"only {len(paths)} of {n_frames} frames from {key} in "
+                                              f"{timeout_s:.0f} s")
+                sample = recv_timeout(sub, 0.5)
+                if sample is None:
+                    if frames == 0 and time.monotonic() - t0 > no_frames_s:
+                        raise LiveCollectionError(no_frames_message(key, time.monotonic() - t0, rig_name,
+                                                                    [cam_id]))
+                    continue
+                try:
+                    msg = decode(sample_payload(sample), "frame")
+                except MessageError:
+                    continue
+                frames += 1
+                if (msg.t_capture_ns - last_t) * 1e-9 < every_s:
+                    continue
+                image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+                if image is None:
+                    continue
+                path = folder / f"frame{len(paths):04d}.png"
+                cv2.imwrite(str(path), image)
+                paths.append(path)
+                last_t = msg.t_capture_ns
+                bar.update(1)
+        finally:
+            sub.undeclare()
+            bar.close()
+    return paths
