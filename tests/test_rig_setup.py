@@ -4,6 +4,8 @@ gates that refuse a poor set of views."""
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 import time
@@ -156,8 +158,6 @@ def test_label_proposes_masks_and_rings_that_train_the_glove_models(tmp_path, ca
         cv2.imwrite(str(tmp_path / "frames" / f"f{i:03d}.png"), ef.render.image_bgr)
     out = tmp_path / "labels"
     assert cli.main(["label", "--images", str(tmp_path / "frames"), "--out", str(out)]) == 0
-    import json
-
     labels = json.loads((out / "labels.json").read_text())
     assert len(labels) >= 0.4 * len(frames)  # frames with the palm marker found
     right = wrong = 0
@@ -187,3 +187,32 @@ def test_label_proposes_masks_and_rings_that_train_the_glove_models(tmp_path, ca
     text = capsys.readouterr().out
     stats = json.loads(text.split("glove frames: ")[1].split("\n")[0].replace("'", '"'))
     assert stats["rings_matched"] == stats["rings_labelled"] > 0  # proposals sit on the blobs
+
+
+def test_wizard_resumes_and_redoes_steps(tmp_path, capsys):
+    d = tmp_path / "rig"
+    assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--until", "print"]) == 0
+    state = json.loads((d / "setup.json").read_text())
+    assert list(state["done"]) == ["print"] and (d / "board.pdf").exists() and (d / "markers.pdf").exists()
+    first = (d / "board.pdf").stat().st_mtime_ns
+    capsys.readouterr()
+    # A rerun skips what is done; --until stops after the step named even when it was skipped.
+    assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--until", "print"]) == 0
+    assert "print: done" in capsys.readouterr().out and (d / "board.pdf").stat().st_mtime_ns == first
+    assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--until", "print", "--redo", "print"]) == 0
+    assert (d / "board.pdf").stat().st_mtime_ns != first
+
+
+def test_wizard_needs_cameras(tmp_path, capsys):
+    assert cli.main(["wizard", "--dir", str(tmp_path / "rig")]) == 2
+    assert "--camera ID=SOURCE" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 2 min: HANDTRACK_SETUP_E2E=1")
+def test_wizard_end_to_end_on_the_simulator(tmp_path):
+    d = tmp_path / "rig"
+    assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--views", "20", "--glove-frames", "200",
+                     "--capture-every-s", "0.1", "--min-samples-per-class", "5", "--track-s", "15"]) == 0
+    state = json.loads((d / "setup.json").read_text())
+    assert list(state["done"]) == ["print", "intrinsics", "extrinsics", "hand", "glove", "track"]
+    assert state["track"]["tracked"] >= 0.5 and state["track"]["root_error_median_mm"] < 10

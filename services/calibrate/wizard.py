@@ -290,10 +290,17 @@ class Wizard:
         check = f"{len(poses)} poses, {100 * tracked:.0f} % tracked"
         errs = [np.linalg.norm(p.root_position_m - _ref_root(refs[p.t_capture_ns]))
                 for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
+        from common.hand_model import JOINT_DOF_NAMES
+
+        joint = [np.mean(np.abs(np.array([p.joints_rad[n] for n in JOINT_DOF_NAMES])
+                                - np.asarray(refs[p.t_capture_ns].pose)[6:]))
+                 for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
         if errs:
-            check += f", root error median {np.median(errs) * 1000:.1f} mm (sim truth)"
+            check += (f", root error median {np.median(errs) * 1000:.1f} mm, joint error mean "
+                      f"{np.mean(joint):.3f} rad (sim truth)")
         self.state["track"] = {"poses": len(poses), "tracked": tracked,
-                               "root_error_median_mm": float(np.median(errs) * 1000) if errs else None}
+                               "root_error_median_mm": float(np.median(errs) * 1000) if errs else None,
+                               "joint_error_mean_rad": float(np.mean(joint)) if joint else None}
         if tracked < MIN_TRACKED:
             raise CalibrationError(f"first run: {check}, under {100 * MIN_TRACKED:.0f} %: see "
                                    "docs/real-rig.md 'When tracking is poor'")
@@ -310,7 +317,9 @@ class Wizard:
             getattr(self, f"step_{step}")()
             if self.args.until == step:
                 break
-        print(f"\nrig files in {self.dir}: rig.toml, hand.toml, glove_colour.json, ring_classifier.yml.gz")
+        files = [n for n in ("rig.toml", "hand.toml", "glove_colour.json", "ring_classifier.yml.gz")
+                 if (self.dir / n).exists()]
+        print(f"\nrig files in {self.dir}: {', '.join(files) or 'none yet'}")
         return 0
 
 
