@@ -292,15 +292,16 @@ class Wizard:
                 for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
         from common.hand_model import JOINT_DOF_NAMES
 
-        joint = [np.mean(np.abs(np.array([p.joints_rad[n] for n in JOINT_DOF_NAMES])
-                                - np.asarray(refs[p.t_capture_ns].pose)[6:]))
+        joint = [np.abs(np.array([p.joints_rad[n] for n in JOINT_DOF_NAMES])
+                        - np.asarray(refs[p.t_capture_ns].pose)[6:])
                  for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
+        joint_med = float(np.median(np.concatenate(joint))) if joint else None
         if errs:
-            check += (f", root error median {np.median(errs) * 1000:.1f} mm, joint error mean "
-                      f"{np.mean(joint):.3f} rad (sim truth)")
+            check += (f", root error median {np.median(errs) * 1000:.1f} mm, joint error median "
+                      f"{joint_med:.3f} rad (sim truth)")
         self.state["track"] = {"poses": len(poses), "tracked": tracked,
                                "root_error_median_mm": float(np.median(errs) * 1000) if errs else None,
-                               "joint_error_mean_rad": float(np.mean(joint)) if joint else None}
+                               "joint_error_median_rad": joint_med}
         if tracked < MIN_TRACKED:
             raise CalibrationError(f"first run: {check}, under {100 * MIN_TRACKED:.0f} %: see "
                                    "docs/real-rig.md 'When tracking is poor'")
