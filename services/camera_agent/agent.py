@@ -3,6 +3,7 @@
     camera-agent --id cam0 --source sim --rig rig.toml      # the simulated glove
     camera-agent --id cam0 --source /dev/video0 --rig rig.toml
     camera-agent --id cam0                                  # the first video device
+    camera-agent --id cam0 --source /dev/video0 --calibration  # not calibrated yet: frames only
 
 Image processing runs here, on the capture machine, so fusion's cost does not grow with
 resolution. See docs/protocol.md for every message.
