@@ -1,5 +1,6 @@
-"""Intrinsics from a live agent stream: a camera agent plays rendered board views (an image
-folder source) over Zenoh, `handtrack-calibrate intrinsics --live` collects and calibrates."""
+"""Intrinsics from a live agent stream: a camera agent in calibration mode (no intrinsics) plays
+rendered board views (an image folder source) over Zenoh, `handtrack-calibrate intrinsics
+--live` collects and calibrates."""
 
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ def test_live_intrinsics_from_an_agent_stream(tmp_path):
     port = find_free_tcp_port()
     agent = subprocess.Popen(
         [sys.executable, "-m", "services.camera_agent.agent", "--id", "cam0", "--source", str(folder),
-         "--rig", str(rig_path), "--fps", "10", "--loop", "--rig-name", "calib", "--listen",
-         f"tcp/127.0.0.1:{port}", "--no-multicast-scouting", "--log-level", "WARNING"],
+         "--calibration", "--fps", "10", "--loop", "--rig-name", "calib", "--listen",
+         f"tcp/127.0.0.1:{port}", "--no-multicast-scouting"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out = tmp_path / "rig.toml"
     try:
@@ -42,6 +43,9 @@ def test_live_intrinsics_from_an_agent_stream(tmp_path):
     finally:
         stop_processes([agent])
     assert rc == 0
+    # No --rig: the agent streams frames with no intrinsics (issue 17's chicken-and-egg).
+    log = agent.stderr.read()
+    assert "calibration mode: frames only" in log and "no intrinsics yet" in log
     got = load_rig(out).cameras["cam0"]
     # JPEG frames (quality 90) and fewer views than the offline bar test: a looser check.
     assert abs(got.fx / cam.fx - 1) < 0.01 and abs(got.fy / cam.fy - 1) < 0.01, (got.fx, cam.fx)
