@@ -30,6 +30,7 @@ from services.calibrate.board import (
 )
 from services.calibrate.extrinsics import calibrate_extrinsics
 from services.calibrate.intrinsics import calibrate_intrinsics, detect_all, list_images, read_image
+from services.calibrate.printables import PAPERS_MM as P_PAPERS
 from services.cli import (
     ArgumentParser,
     console_main,
@@ -68,11 +69,14 @@ def _squares(text: str) -> tuple[int, int]:
 
 
 def _add_board_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("board")
-    g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default 9x6)")
-    g.add_argument("--square-mm", type=positive_float, default=30.0, help="square side (30 mm)")
-    g.add_argument("--marker-mm", type=positive_float, default=22.0, help="ArUco marker side (22 mm)")
-    g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES))
+    g = p.add_argument_group("board (as printed by `handtrack-calibrate print board`)")
+    g.add_argument("--board", type=_squares, default=(9, 6), help="squares COLUMNSxROWS (default: 9x6)")
+    g.add_argument("--square-mm", type=positive_float, default=30.0,
+                   help="chessboard square side, measured on the print (default: 30)")
+    g.add_argument("--marker-mm", type=positive_float, default=22.0,
+                   help="ArUco marker side inside a white square (default: 22)")
+    g.add_argument("--dict", default="DICT_5X5_100", choices=sorted(DICTIONARIES),
+                   help="ArUco dictionary of the board's markers (default: DICT_5X5_100)")
 
 
 def _spec(args) -> BoardSpec:
@@ -139,7 +143,8 @@ def cmd_intrinsics(args) -> int:
         from services.calibrate.live import collect_live_views
 
         images = collect_live_views(zenoh_config_from_args(args), args.rig_name, args.id, spec, args.views,
-                                    min_corners=args.min_corners, timeout_s=args.timeout_s)
+                                    min_corners=args.min_corners, timeout_s=args.timeout_s,
+                                    no_frames_s=args.no_frames_s)
         _save_images(args.save_images, images)
         names, dets, size = detect_all(images, spec)
     else:
@@ -154,11 +159,17 @@ def cmd_intrinsics(args) -> int:
                                reject_k=args.reject_k, n_dist=args.dist_coeffs,
                                cam2world=prev.cam2world if prev is not None else None)
     print(res.report())
+    from services.calibrate.quality import intrinsics_quality
+
+    quality = intrinsics_quality(res, dets, size, spec)
+    print(quality.report())
     if truth is not None:
         c = res.camera
         print(f"  vs rendering camera: fx {100 * (c.fx / truth.fx - 1):+.3f} %"
               f"  fy {100 * (c.fy / truth.fy - 1):+.3f} %"
               f"  cx {c.cx - truth.cx:+.3f} px  cy {c.cy - truth.cy:+.3f} px")
+    if not quality.ok and not args.accept_poor:
+        raise CalibrationError(f"camera {args.id}: calibration refused: {quality.refusal()}")
     cams = dict(base.cameras) if base is not None else {}
     cams[args.id] = res.camera
     rig = Rig(name=base.name if base is not None else args.rig_name, cameras=cams)
@@ -195,10 +206,21 @@ def cmd_extrinsics(args) -> int:
         poses = extrinsic_board_poses(truth, spec, args.views, seed=args.seed)
         images = render_extrinsic_views(truth, spec, poses, seed=args.seed)
         _save_images(args.save_images, images)
+    elif args.live:
+        if args.rig is None:
+            raise CalibrationError("--live needs --rig FILE with every camera's intrinsics")
+        from common.transport import zenoh_config_from_args
+        from services.calibrate.live import collect_live_sets
+
+        rig = load_rig(args.rig)
+        images = collect_live_sets(zenoh_config_from_args(args), args.rig_name, rig, spec, args.views,
+                                   min_corners=args.min_corners, timeout_s=args.timeout_s,
+                                   tolerance_ms=args.tolerance_ms, no_frames_s=args.no_frames_s)
+        _save_images(args.save_images, images)
     else:
         if args.images is None or args.rig is None:
             raise CalibrationError("give --rig FILE (intrinsics) and --images DIR (DIR/<cam_id>/<view>.png), "
-                                   "or --sim")
+                                   "--live, or --sim")
         rig = load_rig(args.rig)
         images = _load_synchronized(args.images, rig)
     from tqdm import tqdm
@@ -207,6 +229,10 @@ def cmd_extrinsics(args) -> int:
             for c, ims in tqdm(images.items(), desc="detect board", unit="cam")}
     res = calibrate_extrinsics(rig, dets, spec, reference_id=args.reference, min_corners=args.min_corners)
     print(res.report())
+    from services.calibrate.quality import extrinsics_quality
+
+    quality = extrinsics_quality(res)
+    print(quality.report())
     if truth is not None:
         print("  vs rendering rig:")
         for cid, cam in res.rig.cameras.items():
@@ -214,6 +240,8 @@ def cmd_extrinsics(args) -> int:
             ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
             dt = np.linalg.norm(cam.cam2world[:3, 3] - truth.cameras[cid].cam2world[:3, 3]) * 1000
             print(f"    {cid:<8} rotation {ang:.3f} deg  translation {dt:.2f} mm")
+    if not quality.ok and not args.accept_poor:
+        raise CalibrationError(f"extrinsics refused: {quality.refusal()}")
     _write_rig(res.rig, args.out)
     return 0
 
@@ -231,6 +259,31 @@ def _load_synchronized(folder: Path, rig: Rig) -> dict[str, list[np.ndarray | No
     stems = sorted(set().union(*[set(v) for v in per_cam.values()]))
     return {cid: [read_image(files[s]) if s in files else None for s in stems]
             for cid, files in per_cam.items()}
+
+
+# ----------------------------------------------------------------------------- print
+
+
+def cmd_print(args) -> int:
+    from services.calibrate import printables as P
+
+    if args.target == "board":
+        fig, layout = P.board_page(_spec(args), args.paper)
+        x0, y0, bw, bh = layout["board_mm"]
+        what = f"ChArUco board {bw:.0f} x {bh:.0f} mm"
+    else:
+        from common.hand_model import load_hand_model
+        from services.camera_agent.features import FeatureConfig
+
+        hand = load_hand_model(args.hand)
+        markers = P.palm_marker_list(hand, None if args.no_root_marker else args.root_marker_id,
+                                     args.root_marker_mm)
+        fig, _ = P.markers_page(markers, FeatureConfig().aruco_dictionary, args.paper)
+        what = "markers " + ", ".join(f"id {m.marker_id} ({m.side_mm:g} mm)" for m in markers)
+    P.save_page(fig, args.out, args.dpi)
+    print(f"wrote {args.out}: {what} on {args.paper.upper()}; print at 100 % (actual size) and check the "
+          "100 mm scale bar with a ruler")
+    return 0
 
 
 # ----------------------------------------------------------------------------- hand, glove
@@ -342,9 +395,14 @@ def cmd_glove_colour(args) -> int:
         for p in paths:
             m = args.masks / p.name
             if not m.exists():
-                raise CalibrationError(f"no glove mask {m} for image {p}")
+                if args.skip_unmasked:
+                    continue
+                raise CalibrationError(f"no glove mask {m} for image {p} (--skip-unmasked leaves such "
+                                       "frames out)")
             images.append(read_image(p))
             masks.append(cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 127)
+        if not images:
+            raise CalibrationError(f"no frame of {args.images} has a mask in {args.masks}")
         source = f"{args.images} with masks {args.masks}"
     model = learn_glove_colour(images, masks, source)
     save_glove_colour(model, args.out)
@@ -360,6 +418,54 @@ def cmd_glove_colour(args) -> int:
         print("  warning: the colour alone does not separate this glove from the background; the agent "
               "keeps only the segment joined to a decoded palm marker, so keep one in view")
     print(f"wrote {args.out} (camera-agent --glove-colour {args.out})")
+    return 0
+
+
+def _camera_source(text: str) -> tuple[str, str]:
+    cam_id, sep, source = text.partition("=")
+    if not sep or not cam_id or not source:
+        raise argparse.ArgumentTypeError(f"expected ID=SOURCE (e.g. cam0=/dev/video0), got {text!r}")
+    return cam_id, source
+
+
+def _wizard_doc() -> str:
+    from services.calibrate import wizard
+
+    return wizard.__doc__
+
+
+def cmd_wizard(args) -> int:
+    from services.calibrate.wizard import Wizard
+
+    return Wizard(args).run()
+
+
+def cmd_label(args) -> int:
+    from common.hand_model import load_hand_model
+    from services.calibrate.label import label_folder
+    from services.camera_agent.features import FeatureConfig, FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    hand = load_hand_model(args.hand)
+    config = FeatureConfig()
+    if args.glove_colour is not None:
+        from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+
+        try:
+            config = feature_config_with(config, load_glove_colour(args.glove_colour))
+        except ValueError as exc:
+            raise CalibrationError(str(exc)) from None
+    clf = RingClassifier.load(args.ring_classifier or default_classifier_path())
+    stats = label_folder(args.images, args.out, FeatureExtractor(hand, clf, config), args.min_prob)
+    from common.hand_model import FINGERS
+
+    print(f"palm marker found in {stats.with_marker} of {stats.frames} frames; {stats.rings} rings proposed ("
+          + ", ".join(f"{f} {n}" for f, n in zip(FINGERS, stats.per_finger, strict=True)) + ")")
+    print(f"review {args.out / 'review'}, edit {args.out / 'labels.json'}, then:\n"
+          f"  handtrack-calibrate glove-colour --images {args.images} --masks {args.out / 'masks'} "
+          "--skip-unmasked --out glove_colour.json\n"
+          f"  handtrack-calibrate glove --images {args.images} --labels {args.out / 'labels.json'} "
+          "--out ring_classifier.yml.gz")
     return 0
 
 
@@ -387,9 +493,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="collect board views from camera --id's frame stream (a running camera-agent)")
     pi.add_argument("--timeout-s", type=positive_float, default=120.0,
                     help="--live: give up after this long (120)")
+    pi.add_argument("--no-frames-s", type=positive_float, default=10.0,
+                    help="--live: give up after this long if no frame arrives at all (10)")
     pi.add_argument("--views", type=positive_int, default=40, help="--sim / --live: number of views")
     pi.add_argument("--seed", type=non_negative_int, default=0)
     pi.add_argument("--save-images", type=Path, help="--sim / --live: also write the views here")
+    pi.add_argument("--accept-poor", action="store_true",
+                    help="write the file even when the quality gates refuse it (coverage, tilt, error, "
+                         "distortion)")
     _add_board_args(pi)
     from common.transport import add_zenoh_args
 
@@ -405,11 +516,40 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--min-corners", type=positive_int, default=6)
     pe.add_argument("--sim", action="store_true")
     pe.add_argument("--sim-rig", help="rig FILE or ring:N to render from (default: the shipped sim rig)")
-    pe.add_argument("--views", type=positive_int, default=32)
+    pe.add_argument("--live", action="store_true",
+                    help="capture synchronised board views from every rig camera's running agent "
+                         "(camera-agent --calibration), paired on t_capture_ns as fusion pairs them")
+    pe.add_argument("--tolerance-ms", type=positive_float, default=16.0,
+                    help="--live: largest stamp difference of a synchronised set (16: half a 30 fps period)")
+    pe.add_argument("--timeout-s", type=positive_float, default=180.0, help="--live: give up after (180)")
+    pe.add_argument("--no-frames-s", type=positive_float, default=10.0,
+                    help="--live: give up after this long if a camera sends no frame at all (10)")
+    pe.add_argument("--views", type=positive_int, default=32, help="--sim / --live: number of views (32)")
     pe.add_argument("--seed", type=non_negative_int, default=0)
     pe.add_argument("--save-images", type=Path)
+    pe.add_argument("--accept-poor", action="store_true",
+                    help="write the rig even when the quality gates refuse it (per-camera error, views)")
     _add_board_args(pe)
+    add_zenoh_args(pe)  # --live
     pe.set_defaults(func=cmd_extrinsics)
+
+    pp = sub.add_parser("print", help="printable ChArUco board or glove markers at true size (PDF or PNG)",
+                        description="Draws the ChArUco board (landscape) or the glove's palm markers and the "
+                        "root marker (portrait) at true size, from the definitions the detectors use, with "
+                        "the ids and a 100 mm scale bar. Print at 100 %% (actual size).")
+    pp.add_argument("target", choices=("board", "markers"))
+    pp.add_argument("--out", type=Path, required=True, help="FILE.pdf or FILE.png")
+    pp.add_argument("--paper", choices=sorted(P_PAPERS), default="a4", help="paper size (default: a4)")
+    pp.add_argument("--dpi", type=positive_int, default=300, help="PNG resolution, stored in the file (300)")
+    pp.add_argument("--hand", type=Path, help="markers: hand model with the palm markers (default: the "
+                                              "shipped hand)")
+    pp.add_argument("--root-marker-id", type=non_negative_int, default=10,
+                    help="markers: id of the root marker of `calibrate hand` (default: 10)")
+    pp.add_argument("--root-marker-mm", type=positive_float, default=30.0,
+                    help="markers: root marker side (default: 30)")
+    pp.add_argument("--no-root-marker", action="store_true", help="markers: palm markers only")
+    _add_board_args(pp)
+    pp.set_defaults(func=cmd_print)
 
     ph = sub.add_parser("hand", help="palm-marker-to-root transform (T2) and link-length scaling")
     from services.calibrate.hand import add_arguments
@@ -444,11 +584,58 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--images", type=Path, help="folder of frames")
     pc.add_argument("--masks", type=Path,
                     help="folder of glove masks with the frames' file names (white = glove)")
+    pc.add_argument("--skip-unmasked", action="store_true",
+                    help="leave out frames without a mask (`label` writes masks only where the palm marker "
+                         "was found)")
     pc.add_argument("--sim", action="store_true", help="learn from renders of the simulated glove")
     pc.add_argument("--seed", type=non_negative_int, default=101)
     pc.add_argument("--frames", type=positive_int, default=60)
     pc.add_argument("--out", type=Path, required=True, help="glove colour file (JSON) to write")
     pc.set_defaults(func=cmd_glove_colour)
+
+    pl = sub.add_parser("label", help="propose glove masks and ring labels on your frames, for review "
+                        "(the inputs of glove-colour --masks and glove --labels)",
+                        description="On every frame where a palm marker is found, the current models "
+                        "propose the glove mask (OUT/masks/) and one ring per finger (OUT/labels.json), "
+                        "with a review picture per frame (OUT/review/). Check the pictures, fix labels.json "
+                        "(delete a wrong ring, correct a finger 0 thumb .. 4 little), delete wrong masks, "
+                        "then train "
+                        "with glove-colour --masks OUT/masks --skip-unmasked and glove --labels "
+                        "OUT/labels.json.")
+    pl.add_argument("--images", type=Path, required=True, help="folder of frames of the glove")
+    pl.add_argument("--out", type=Path, required=True, help="folder to write labels.json, masks/, review/")
+    pl.add_argument("--hand", type=Path, help="hand model TOML (default: the shipped hand)")
+    pl.add_argument("--ring-classifier", type=Path, help="current ring classifier (default: the shipped one)")
+    pl.add_argument("--glove-colour", type=Path, help="current glove colour model (default: the sim glove's)")
+    pl.add_argument("--min-prob", type=positive_float, default=0.5,
+                    help="classifier probability a ring proposal needs (0.5)")
+    pl.set_defaults(func=cmd_label)
+
+    from services.calibrate.wizard import STEPS
+
+    pw = sub.add_parser("wizard", help="the guided path: print, intrinsics per camera, extrinsics, hand, "
+                        "glove, a first tracking run; resumable", description=_wizard_doc(),
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    pw.add_argument("--dir", type=Path, required=True,
+                    help="folder for every file of the rig (resumes there)")
+    pw.add_argument("--camera", type=_camera_source, action="append", metavar="ID=SOURCE",
+                    help="a camera and its source (/dev/video0, an index, a video file); repeat per camera")
+    pw.add_argument("--sim", action="store_true", help="the simulator instead of cameras (cam0, cam1)")
+    pw.add_argument("--yes", action="store_true", help="do not wait for Enter between steps")
+    pw.add_argument("--paper", choices=sorted(P_PAPERS), default="a4", help="paper size (default: a4)")
+    pw.add_argument("--views", type=positive_int, default=30, help="board views per calibration (30)")
+    pw.add_argument("--hand-length-mm", type=positive_float, help="hand length, wrist crease to middle tip")
+    pw.add_argument("--hand-frames", type=positive_int, default=20, help="frames on the T2 fixture (20)")
+    pw.add_argument("--glove-frames", type=positive_int, default=300, help="glove frames to label (300)")
+    pw.add_argument("--capture-every-s", type=positive_float, default=0.2,
+                    help="least time between captured frames (0.2)")
+    pw.add_argument("--min-samples-per-class", type=positive_int, default=MIN_SAMPLES_PER_CLASS, metavar="N",
+                    help=f"glove: training blobs a finger needs ({MIN_SAMPLES_PER_CLASS})")
+    pw.add_argument("--track-s", type=positive_float, default=20.0, help="length of the first run (20 s)")
+    pw.add_argument("--redo", action="append", choices=STEPS, help="repeat this step even if done")
+    pw.add_argument("--until", choices=STEPS, help="stop after this step")
+    _add_board_args(pw)
+    pw.set_defaults(func=cmd_wizard)
     return p
 
 
