@@ -75,10 +75,16 @@ def quiet_opencv() -> None:
     if os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF") != "OFF":  # read when cv2 loads
         return  # the user chose a level
     cv2 = sys.modules.get("cv2")
-    if cv2 is not None:
+    if cv2 is None:
+        return
+    try:  # already loaded: it reads the environment no more
+        import cv2.utils.logging as cv_logging  # OpenCV 4.14 (cv2.setLogLevel is gone)
+
+        cv_logging.setLogLevel(cv_logging.LOG_LEVEL_SILENT)
+    except ImportError:
         try:
-            cv2.setLogLevel(0)  # 0 = LOG_LEVEL_SILENT
-        except Exception:  # an OpenCV without setLogLevel: its warnings stay, nothing else changes
+            cv2.setLogLevel(0)  # older OpenCV: 0 = LOG_LEVEL_SILENT
+        except Exception:  # an OpenCV with neither: its warnings stay, nothing else changes
             pass
 
 

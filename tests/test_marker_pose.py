@@ -379,3 +379,21 @@ def test_convention_wrong_corner_order_does_not_give_true_pose(clean_set):
     r_err_deg = np.rad2deg(rot_err_rad(T_true[:200, :3, :3], T[:, 0, :3, :3]))
     np.testing.assert_allclose(r_err_deg, 90.0, atol=1e-6)
     np.testing.assert_allclose(T[:, 0, :3, :3], T_true[:200, :3, :3] @ rot_z(-np.pi / 2), atol=1e-9)
+
+
+def test_batched_solve_gives_nan_for_a_singular_system_only():
+    """The LM step solve (public np.linalg): one singular system in a batch is NaN, the rest
+    are solved, as the private LAPACK gufunc it replaced did."""
+    from common.marker_pose import _solve
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4, 6, 6)) + 6.0 * np.eye(6)
+    a[2] = 0.0
+    a[2, 0, 0] = 1.0  # rank 1
+    b = rng.normal(size=(4, 6, 1))
+    x = _solve(a, b)
+    assert x.shape == (4, 6, 1)
+    assert np.isnan(x[2]).all()
+    good = [0, 1, 3]
+    np.testing.assert_allclose(a[good] @ x[good], b[good], atol=1e-12)
+    np.testing.assert_allclose(_solve(a[good], b[good]), x[good], atol=0)
