@@ -807,7 +807,8 @@ def _check_pose_vector(name: str, value: Any) -> np.ndarray:
     pose = _array(name, value, ArrayDtype.F8, (N_DOF,))
     if np.abs(pose[:3]).max() > MAX_POSITION_M:
         raise _bad(f"{name}[0:3]", f"a root translation within {MAX_POSITION_M:g} m", pose[:3].tolist())
-    if float(np.linalg.norm(pose[3:6])) > MAX_ROTVEC_RAD:
+    # A component beyond the bound is checked first: the norm of a huge one overflows (numpy 2.4 warns).
+    if np.abs(pose[3:6]).max() > MAX_ROTVEC_RAD or float(np.linalg.norm(pose[3:6])) > MAX_ROTVEC_RAD:
         raise _bad(f"{name}[3:6]", "a rotation vector of norm <= 2 pi rad", pose[3:6].tolist())
     if np.abs(pose[6:]).max() > math.pi:
         raise _bad(f"{name}[6:26]", "finger angles in [-pi, pi] rad", pose[6:].tolist())
@@ -887,7 +888,7 @@ class PoseMsg(_Message):
                           -MAX_POSITION_M, MAX_POSITION_M)
         _set(self, "root_position_m", position)
         q = _array(f"{n}.root_quat_xyzw", self.root_quat_xyzw, ArrayDtype.F8, (4,))
-        if abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOL:
+        if np.abs(q).max() > 1.0 + QUAT_NORM_TOL or abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOL:
             raise _bad(f"{n}.root_quat_xyzw", f"a unit quaternion (+-{QUAT_NORM_TOL:g})", q.tolist())
         _set(self, "root_quat_xyzw", q)
         joints = self.joints_rad

@@ -457,6 +457,19 @@ BAD_NESTED = [
 ]
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_huge_rotation_and_quaternion_are_rejected_without_overflow_warnings() -> None:
+    """|x| near the float max: the norm would overflow (numpy 2.4 warns on it)."""
+    huge = np.array(POSE26, dtype=float)
+    huge[3:6] = [1e200, 1e200, 0.0]
+    with pytest.raises(M.MessageError) as e:
+        make_reference(pose=huge)
+    assert e.value.reason == "bad_field" and "rotation vector" in str(e.value)
+    with pytest.raises(M.MessageError) as e:
+        make_pose(root_quat_xyzw=np.array([1e200, 1e200, 0.0, 1.0]))
+    assert e.value.reason == "bad_field" and "unit quaternion" in str(e.value)
+
+
 @pytest.mark.parametrize(("name", "group", "index", "value"), BAD_NESTED)
 def test_bad_nested_values(name: str, group: str, index: int, value: Any) -> None:
     wire = wire_of(make_features())
