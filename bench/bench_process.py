@@ -20,11 +20,10 @@ START_NS = 1_800_000_000_000_000_000
 
 
 def _write_videos(folder: Path) -> None:
-    from common.motion import GloveMotion, segment_start_ns
-
     from common.hand_model import load_hand_model
     from common.rig import default_sim_rig_path, load_rig
-    from services.camera_agent.sources import SimSource
+    from sim.motion import GloveMotion, segment_start_ns
+    from sim.source import SimSource
 
     hand = load_hand_model()
     rig = load_rig(default_sim_rig_path())

@@ -28,9 +28,8 @@ START_NS = 1_800_000_000_000_000_000
 def _render_session(frames: int, fps: float):
     """Rendered frames of both rig cameras at the same instants, and the reference poses: the
     one place this test uses the simulator."""
-    from common.motion import GloveMotion, segment_start_ns
-
-    from services.camera_agent.sources import SimSource
+    from sim.motion import GloveMotion, segment_start_ns
+    from sim.source import SimSource
 
     hand = load_hand_model()
     rig = load_rig(default_sim_rig_path())
