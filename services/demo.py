@@ -194,8 +194,6 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         }
         if live_port:
             procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
-            print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
-                  file=sys.stderr)
         failed = None
         startup_error = None
         seconds = max(1, math.ceil(duration_s))
@@ -210,6 +208,9 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
                                      "--fps", str(fps), "--seed", str(seed), *zargs], log_dir, cam)
             _wait_until({cam: (lambda c=cam: watcher.summary(0)["frames_per_camera"].get(c, 0) > 0)
                          for cam in ("cam0", "cam1")}, procs, log_dir, startup_timeout_s)
+            if live_port:  # once the session runs, so a failed start stays one error line
+                print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
+                      file=sys.stderr)
             with tqdm(total=seconds, desc="demo", unit="s",
                       bar_format="{desc}: {n}/{total} s |{bar}| {postfix}") as bar:
                 for _ in range(seconds):
