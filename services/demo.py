@@ -202,8 +202,6 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
         }
         if live_port:
             procs["live"] = _spawn(["services.live", "--port", str(live_port), *zargs], log_dir, "live")
-            print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
-                  flush=True)
         # Render ahead: every frame of the run (and 2 s of slack) before the cameras publish, so
         # the figures below are the pipeline's, not the renderer's.
         ahead = [] if live_render else ["--prerender-frames", str(int(math.ceil((duration_s + 2.0) * fps)))]
@@ -222,6 +220,9 @@ def run_demo(duration_s: float, out: Path, summary_path: Path, fps: float, log_d
             _wait_until({cam: (lambda c=cam: watcher.summary(0)["frames_per_camera"].get(c, 0) > 0)
                          for cam in ("cam0", "cam1")}, procs, log_dir, startup_timeout_s)
             watcher.reset()  # the summary covers the timed window only
+            if live_port:  # once the session runs, so a failed start stays one error line
+                print(f"live: Foxglove -> Open connection -> Foxglove WebSocket -> ws://localhost:{live_port}",
+                      flush=True)
             with tqdm(total=seconds, desc="demo", unit="s",
                       bar_format="{desc}: {n}/{total} s |{bar}| {postfix}") as bar:
                 for _ in range(seconds):
