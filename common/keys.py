@@ -9,6 +9,8 @@ Every stream of a rig lives under `handtrack/<rig>/`:
     handtrack/<rig>/reference/pose           ReferencePoseMsg
     handtrack/<rig>/fusion/pose              PoseMsg
     handtrack/<rig>/fusion/status            StatusMsg
+    handtrack/<rig>/gesture/event            GestureEventMsg
+    handtrack/<rig>/gesture/state            GestureStateMsg
 
 Rig and camera ids are one key chunk each: letters, digits, `_`, `-` and `.`, so they
 can never contain the Zenoh wildcards or separators (`/`, `*`, `$`, `#`, `?`).
@@ -44,6 +46,8 @@ class KeyKind(StrEnum):
     REFERENCE_POSE = "reference_pose"
     FUSION_POSE = "fusion_pose"
     FUSION_STATUS = "fusion_status"
+    GESTURE_EVENT = "gesture_event"
+    GESTURE_STATE = "gesture_state"
 
 
 CAM_KINDS: frozenset[KeyKind] = frozenset({KeyKind.FRAME, KeyKind.FEATURES, KeyKind.INFO, KeyKind.ALIVE_CAM})
@@ -128,6 +132,16 @@ def fusion_status(rig: str) -> str:
     return f"{_rig(rig)}/fusion/status"
 
 
+def gesture_event(rig: str) -> str:
+    """One message per recognised dynamic gesture (gesture-service)."""
+    return f"{_rig(rig)}/gesture/event"
+
+
+def gesture_state(rig: str) -> str:
+    """The current static posture, at the pose rate (gesture-service)."""
+    return f"{_rig(rig)}/gesture/state"
+
+
 def rig_all(rig: str) -> str:
     """`handtrack/<rig>/**`: everything of one rig (what the recorder subscribes to)."""
     return f"{_rig(rig)}/**"
@@ -138,6 +152,8 @@ _FIXED_TAILS: dict[tuple[str, str], KeyKind] = {
     ("reference", "pose"): KeyKind.REFERENCE_POSE,
     ("fusion", "pose"): KeyKind.FUSION_POSE,
     ("fusion", "status"): KeyKind.FUSION_STATUS,
+    ("gesture", "event"): KeyKind.GESTURE_EVENT,
+    ("gesture", "state"): KeyKind.GESTURE_STATE,
 }
 
 

@@ -62,6 +62,8 @@ class MsgType(StrEnum):
     REFERENCE_POSE = "reference_pose"
     POSE = "pose"
     STATUS = "status"
+    GESTURE_EVENT = "gesture_event"
+    GESTURE_STATE = "gesture_state"
 
 
 class ImageEncoding(StrEnum):
@@ -105,6 +107,8 @@ MAX_PAYLOAD_BYTES: dict[MsgType, int] = {
     MsgType.REFERENCE_POSE: 256 * KIB,
     MsgType.POSE: 256 * KIB,
     MsgType.STATUS: 256 * KIB,
+    MsgType.GESTURE_EVENT: 16 * KIB,  # a name, four stamps and a few numbers: < 1 KiB
+    MsgType.GESTURE_STATE: 16 * KIB,
 }
 MAX_ANY_PAYLOAD_BYTES = max(MAX_PAYLOAD_BYTES.values())
 
@@ -1012,9 +1016,110 @@ class StatusMsg(_Message):
         return cls(w["t_publish_ns"], w["service"], w["counters"], w["cameras"], w["detail"])
 
 
-Message = FrameMsg | FeaturesMsg | CameraInfoMsg | ReferencePoseMsg | PoseMsg | StatusMsg
+@dataclass(frozen=True, eq=False)
+class GestureEventMsg(_Message):
+    """One recognised dynamic gesture (`handtrack/<rig>/gesture/event`).
+
+    `t_start_ns`..`t_end_ns`: capture times of the first and last pose of the movement it
+    matched; `t_capture_ns`: capture time of the pose that completed it (the end of the rest
+    that closed the movement), so `t_capture_ns >= t_end_ns >= t_start_ns`.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.GESTURE_EVENT
+    t_capture_ns: int
+    t_publish_ns: int
+    seq: int
+    name: str
+    t_start_ns: int
+    t_end_ns: int
+    confidence: float
+    distance: float
+    n_poses: int
+    first_pose_seq: int
+    last_pose_seq: int
+
+    def __post_init__(self) -> None:
+        n = "gesture_event"
+        for f in ("t_capture_ns", "t_publish_ns", "seq", "t_start_ns", "t_end_ns", "first_pose_seq",
+                  "last_pose_seq"):
+            _set(self, f, _int(f"{n}.{f}", getattr(self, f)))
+        _check_publish_after_capture(n, self.t_capture_ns, self.t_publish_ns)
+        if not self.t_start_ns <= self.t_end_ns <= self.t_capture_ns:
+            raise _bad(f"{n}.t_end_ns", "t_start_ns <= t_end_ns <= t_capture_ns",
+                       [self.t_start_ns, self.t_end_ns, self.t_capture_ns])
+        if self.last_pose_seq < self.first_pose_seq:
+            raise _bad(f"{n}.last_pose_seq", f">= first_pose_seq {self.first_pose_seq}", self.last_pose_seq)
+        _set(self, "name", _id(f"{n}.name", self.name))
+        _set(self, "confidence", _float(f"{n}.confidence", self.confidence, 0.0, 1.0))
+        _set(self, "distance", _float(f"{n}.distance", self.distance, 0.0))
+        _set(self, "n_poses", _int(f"{n}.n_poses", self.n_poses, 1, 1 << 20))
+
+    def _fields(self) -> dict[str, Any]:
+        return {"t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns, "seq": self.seq,
+                "name": self.name, "t_start_ns": self.t_start_ns, "t_end_ns": self.t_end_ns,
+                "confidence": self.confidence, "distance": self.distance, "n_poses": self.n_poses,
+                "first_pose_seq": self.first_pose_seq, "last_pose_seq": self.last_pose_seq}
+
+    @classmethod
+    def _from_fields(cls, w: _Wire) -> GestureEventMsg:
+        return cls(w["t_capture_ns"], w["t_publish_ns"], w["seq"], w["name"], w["t_start_ns"], w["t_end_ns"],
+                   w["confidence"], w["distance"], w["n_poses"], w["first_pose_seq"], w["last_pose_seq"])
+
+
+@dataclass(frozen=True, eq=False)
+class GestureStateMsg(_Message):
+    """The current static posture (`handtrack/<rig>/gesture/state`), one per pose.
+
+    `posture` is an id ("none" when no posture fits or the hand is lost); `count` the number
+    it shows (point 1 .. open 5, else 0); `flexion` per finger (thumb..little, 0 open,
+    1 fist), `pinch` the thumb-index closeness (0..1); `moving` True inside a movement segment.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.GESTURE_STATE
+    t_capture_ns: int
+    t_publish_ns: int
+    pose_seq: int
+    posture: str
+    confidence: float
+    count: int
+    flexion: tuple[float, ...]
+    pinch: float
+    moving: bool
+
+    def __post_init__(self) -> None:
+        n = "gesture_state"
+        _set(self, "t_capture_ns", _int(f"{n}.t_capture_ns", self.t_capture_ns))
+        _set(self, "t_publish_ns", _int(f"{n}.t_publish_ns", self.t_publish_ns))
+        _check_publish_after_capture(n, self.t_capture_ns, self.t_publish_ns)
+        _set(self, "pose_seq", _int(f"{n}.pose_seq", self.pose_seq))
+        _set(self, "posture", _id(f"{n}.posture", self.posture))
+        _set(self, "confidence", _float(f"{n}.confidence", self.confidence, 0.0, 1.0))
+        _set(self, "count", _int(f"{n}.count", self.count, 0, 5))
+        flex = _sequence(f"{n}.flexion", self.flexion, len(FINGERS))
+        if len(flex) != len(FINGERS):
+            raise _bad(f"{n}.flexion", f"{len(FINGERS)} numbers (thumb..little)", len(flex))
+        # Flexion is 0 for the open hand and 1 for the fist; joint limits keep it within [-1, 3].
+        _set(self, "flexion", tuple(_float(f"{n}.flexion[{i}]", v, -1.0, 3.0) for i, v in enumerate(flex)))
+        _set(self, "pinch", _float(f"{n}.pinch", self.pinch, 0.0, 1.0))
+        _set(self, "moving", _bool(f"{n}.moving", self.moving))
+
+    def _fields(self) -> dict[str, Any]:
+        return {"t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns,
+                "pose_seq": self.pose_seq,
+                "posture": self.posture, "confidence": self.confidence, "count": self.count,
+                "flexion": list(self.flexion), "pinch": self.pinch, "moving": self.moving}
+
+    @classmethod
+    def _from_fields(cls, w: _Wire) -> GestureStateMsg:
+        return cls(w["t_capture_ns"], w["t_publish_ns"], w["pose_seq"], w["posture"], w["confidence"],
+                   w["count"], w["flexion"], w["pinch"], w["moving"])
+
+
+Message = (FrameMsg | FeaturesMsg | CameraInfoMsg | ReferencePoseMsg | PoseMsg | StatusMsg | GestureEventMsg
+           | GestureStateMsg)
 MESSAGE_CLASSES: dict[MsgType, type[_Message]] = {
-    cls.TYPE: cls for cls in (FrameMsg, FeaturesMsg, CameraInfoMsg, ReferencePoseMsg, PoseMsg, StatusMsg)
+    cls.TYPE: cls for cls in (FrameMsg, FeaturesMsg, CameraInfoMsg, ReferencePoseMsg, PoseMsg, StatusMsg,
+                              GestureEventMsg, GestureStateMsg)
 }
 
 

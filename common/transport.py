@@ -99,6 +99,9 @@ QOS_BY_KIND: Mapping[KeyKind, QoS] = MappingProxyType({
     # express: sent at once instead of batched; a pose is small and latency is its point.
     KeyKind.FUSION_POSE: QoS(_DROP, zenoh.Priority.DATA_HIGH, express=True),
     KeyKind.FUSION_STATUS: QoS(_DROP, zenoh.Priority.DATA_LOW),
+    # An event is rare and acted on (an application's command): express, high priority.
+    KeyKind.GESTURE_EVENT: QoS(_DROP, zenoh.Priority.DATA_HIGH, express=True),
+    KeyKind.GESTURE_STATE: QoS(_DROP, zenoh.Priority.DATA),
 })
 
 MSG_TYPE_BY_KIND: Mapping[KeyKind, MsgType] = MappingProxyType({
@@ -108,6 +111,8 @@ MSG_TYPE_BY_KIND: Mapping[KeyKind, MsgType] = MappingProxyType({
     KeyKind.REFERENCE_POSE: MsgType.REFERENCE_POSE,
     KeyKind.FUSION_POSE: MsgType.POSE,
     KeyKind.FUSION_STATUS: MsgType.STATUS,
+    KeyKind.GESTURE_EVENT: MsgType.GESTURE_EVENT,
+    KeyKind.GESTURE_STATE: MsgType.GESTURE_STATE,
 })
 
 

@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim postures at 30 fps (36000 = 20 min)")
     q.add_argument("--hand", type=Path, default=None, help="hand-model file (default: shipped)")
     q.set_defaults(func=_cmd_fit_prior)
+    from services.eval import gesture_eval
+
+    gesture_eval.add_parser(sub)
     return p
 
 

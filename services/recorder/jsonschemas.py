@@ -188,10 +188,46 @@ LIVELINESS = _schema(
     {"key": {"type": "string"}, "cam_id": {"type": ["string", "null"]}, "alive": {"type": "boolean"}},
 )
 
+GESTURE_STATE = _schema(
+    "handtrack.GestureState",
+    "The static posture of gesture-service (gesture/state), one per pose; log time = t_capture_ns.",
+    {
+        "t_capture_ns": _INT_NS,
+        "pose_seq": {"type": "integer", "minimum": 0},
+        "posture": {"type": "string", "description": "posture name, or none"},
+        "posture_index": {"type": "integer", "minimum": -1,
+                          "description": "index of the posture in the recogniser's list (-1: none), to plot"},
+        "confidence": _number("0..1", 0.0),
+        "count": {"type": "integer", "minimum": 0, "maximum": 5, "description": "the number shown (0: none)"},
+        "flexion": _object({f: _number(f"{f} flexion (0 open, 1 fist)") for f in
+                            ("thumb", "index", "middle", "ring", "little")}, "flexion per finger"),
+        "pinch": _number("thumb-index closeness (0 apart, 1 touching)", 0.0),
+        "moving": {"type": "boolean", "description": "inside a movement segment"},
+    },
+)
+
+GESTURE_EVENT = _schema(
+    "handtrack.GestureEvent",
+    "A recognised dynamic gesture (gesture/event); log time = t_capture_ns of the pose that completed it.",
+    {
+        "t_capture_ns": _INT_NS,
+        "seq": {"type": "integer", "minimum": 0},
+        "name": {"type": "string"},
+        "t_start_ns": _INT_NS,
+        "t_end_ns": _INT_NS,
+        "duration_s": _number("t_end_ns - t_start_ns (s)", 0.0),
+        "confidence": _number("0..1", 0.0),
+        "distance": _number("DTW distance to the nearest template", 0.0),
+        "n_poses": {"type": "integer", "minimum": 1},
+        "first_pose_seq": {"type": "integer", "minimum": 0},
+        "last_pose_seq": {"type": "integer", "minimum": 0},
+    },
+)
+
 SCHEMAS: dict[str, dict[str, Any]] = {
     s["title"]: s
     for s in (HAND_JOINTS, REFERENCE_JOINTS, POSE_ERRORS, FUSION_STATUS, FUSION_DIAGNOSTICS,
-              CAMERA_DIAGNOSTICS, RECORDER_STATS, LIVELINESS)
+              CAMERA_DIAGNOSTICS, RECORDER_STATS, LIVELINESS, GESTURE_STATE, GESTURE_EVENT)
 }
 
 __all__ = ["SCHEMAS"]

@@ -40,7 +40,10 @@ from services.recorder.mcapio import (
 
 log = logging.getLogger("recorder")
 
-FUSION_KINDS = frozenset({KeyKind.FUSION_POSE, KeyKind.FUSION_STATUS})
+# Outputs computed from the camera streams (fusion, and gesture-service from fusion's poses):
+# replayed only with --include-fusion, so a re-processing session does not hear them twice.
+FUSION_KINDS = frozenset({KeyKind.FUSION_POSE, KeyKind.FUSION_STATUS, KeyKind.GESTURE_EVENT,
+                          KeyKind.GESTURE_STATE})
 LINGER_S = 0.3  # after the last put, give Zenoh time to send what it has queued before closing
 PREAMBLE_S = 0.2  # after announcing the cameras' info, before the first timed message
 
@@ -86,7 +89,7 @@ def select_topics(channels: list[tuple[str, str]], opts: ReplayOptions) -> tuple
         if patterns and not any(p.intersects(zenoh.KeyExpr(topic)) for p in patterns):
             continue
         if parsed.kind in FUSION_KINDS and not opts.include_fusion:
-            skipped.append(f"{topic} (fusion output; --include-fusion replays it)")
+            skipped.append(f"{topic} (fusion or gesture output; --include-fusion replays it)")
             continue
         chosen.append(topic)
     return chosen, skipped

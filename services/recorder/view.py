@@ -16,6 +16,9 @@ Topics (`<cam>` is a camera id):
                        <pose frame> -> hand (fused root), <reference frame> -> hand_reference
   /hand/skeleton       foxglove.SceneUpdate        entities "fused" and "reference": bones + joints
   /hand/joints, /hand/reference/joints, /hand/errors, /fusion/diagnostics, /fusion/status   JSON
+  /gesture/state       JSON handtrack.GestureState     log time = t_capture_ns (one per pose)
+  /gesture/event       JSON handtrack.GestureEvent     log time = t_capture_ns of the completing pose
+  /gesture/marker      foxglove.SceneUpdate        the gesture's name above the hand for 1 s
 
 The annotations of a frame wait (at most `annotation_hold_ns`) for the fused pose of the
 same capture time, which fusion publishes after the features; they are then written
@@ -67,6 +70,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+from google.protobuf.duration_pb2 import Duration
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.schema import build_file_descriptor_set
 
@@ -78,6 +82,8 @@ from common.messages import (
     CameraInfoMsg,
     FeaturesMsg,
     FrameMsg,
+    GestureEventMsg,
+    GestureStateMsg,
     Message,
     PoseMsg,
     ReferencePoseMsg,
@@ -95,6 +101,10 @@ REFERENCE_JOINTS_TOPIC = "/hand/reference/joints"
 ERRORS_TOPIC = "/hand/errors"
 FUSION_STATUS_TOPIC = "/fusion/status"
 FUSION_DIAGNOSTICS_TOPIC = "/fusion/diagnostics"
+GESTURE_STATE_TOPIC = "/gesture/state"
+GESTURE_EVENT_TOPIC = "/gesture/event"
+GESTURE_MARKER_TOPIC = "/gesture/marker"
+GESTURE_MARKER_NS = 1_000_000_000  # the event's name stays in the 3D view this long
 
 # OpenCV pixel centres are integers; Foxglove's image origin is the top-left pixel's corner.
 FOXGLOVE_PIXEL_OFFSET = 0.5
@@ -341,6 +351,10 @@ class FoxgloveView:
             out.extend(self._on_pose(msg))
         elif isinstance(msg, ReferencePoseMsg):
             out.extend(self._on_reference(msg))
+        elif isinstance(msg, GestureStateMsg):
+            out.append(self._gesture_state(msg))
+        elif isinstance(msg, GestureEventMsg):
+            out.extend(self._gesture_event(msg))
         elif isinstance(msg, StatusMsg):
             self._untimed.append((FUSION_STATUS_TOPIC, t_recv_ns, {
                 "t_publish_ns": msg.t_publish_ns, "service": msg.service, "counters": dict(msg.counters),
@@ -597,6 +611,41 @@ class FoxgloveView:
         else:
             out.extend(self._release_annotations(t))
         return out
+
+    @staticmethod
+    def _gesture_state(msg: GestureStateMsg) -> Output:
+        from services.gesture.recogniser import POSTURE_NAMES
+
+        return Output(GESTURE_STATE_TOPIC, msg.t_capture_ns, {
+            "t_capture_ns": msg.t_capture_ns, "pose_seq": msg.pose_seq, "posture": msg.posture,
+            "posture_index": POSTURE_NAMES.index(msg.posture) if msg.posture in POSTURE_NAMES else -1,
+            "confidence": msg.confidence, "count": msg.count,
+            "flexion": dict(zip(FINGERS, msg.flexion, strict=True)), "pinch": msg.pinch,
+            "moving": msg.moving},
+            "handtrack.GestureState")
+
+    def _gesture_event(self, msg: GestureEventMsg) -> list[Output]:
+        t = msg.t_capture_ns
+        event = Output(GESTURE_EVENT_TOPIC, t, {
+            "t_capture_ns": t, "seq": msg.seq, "name": msg.name, "t_start_ns": msg.t_start_ns,
+            "t_end_ns": msg.t_end_ns, "duration_s": (msg.t_end_ns - msg.t_start_ns) / 1e9,
+            "confidence": msg.confidence, "distance": msg.distance, "n_poses": msg.n_poses,
+            "first_pose_seq": msg.first_pose_seq, "last_pose_seq": msg.last_pose_seq},
+            "handtrack.GestureEvent")
+        state = self._pose_for(self.fused, t, newest_only_before=True)
+        frame = state.frame_id if state is not None else WORLD
+        entity = SceneEntity(timestamp=_ts(t), frame_id=frame, id="gesture",
+                             lifetime=Duration(seconds=GESTURE_MARKER_NS // 10**9,
+                                               nanos=GESTURE_MARKER_NS % 10**9))
+        text = TextPrimitive(text=f"{msg.name} ({msg.confidence:.2f})", billboard=True, font_size=18.0,
+                             scale_invariant=True, color=_color((1.0, 1.0, 0.3, 1.0)))
+        if state is not None:
+            p = state.root2frame[:3, 3]
+            text.pose.position.x, text.pose.position.y, text.pose.position.z = float(p[0]), float(p[1]), \
+                float(p[2]) + 0.25
+        text.pose.orientation.w = 1.0
+        entity.texts.append(text)
+        return [event, Output(GESTURE_MARKER_TOPIC, t, SceneUpdate(entities=[entity]))]
 
     def _on_reference(self, msg: ReferencePoseMsg) -> list[Output]:
         state = hand_state(msg, self.hand)
