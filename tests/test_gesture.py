@@ -285,8 +285,25 @@ def test_gesture_service_on_zenoh_and_the_recorder_records_its_topics(tmp_path):
     assert names == ["swipe_left", "grab", "release"], names
     assert n_states >= 0.9 * len(t_rel)
     topics: dict[str, int] = {}
-    for _s, channel, _m in read_all_messages(out):
+    schemas = {}
+    for schema, channel, _m in read_all_messages(out):
         topics[channel.topic] = topics.get(channel.topic, 0) + 1
+        schemas[channel.topic] = schema
+    # the layout's gesture panels show topics and fields this recording has
+    panels = json.loads((ROOT / "deploy" / "foxglove" / "handtrack-layout.json").read_text())["configById"]
+    assert schemas["/gesture/marker"].name == "foxglove.SceneUpdate"
+    assert "/gesture/marker" in panels["3D!hand"]["topics"]
+    gesture_paths = [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]
+                     if p["value"].startswith("/gesture/")]
+    assert any(p.startswith("/gesture/event.") for p in gesture_paths)
+    for path in gesture_paths:
+        topic, *fields = path.split(".")
+        node = json.loads(schemas[topic].data)
+        for name in fields:
+            node = node["properties"][name]
+        assert "number" in node["type"] or node["type"] == "integer", path
+    assert {panels[k]["topicPath"] for k in panels if k.startswith("RawMessages!gesture")} == {
+        "/gesture/state", "/gesture/event"}
     assert topics.get(f"handtrack/{rig}/gesture/event") == 3
     assert topics.get(f"handtrack/{rig}/gesture/state", 0) >= 0.8 * len(t_rel)
     assert topics.get("/gesture/event") == 3 and topics.get("/gesture/marker") == 3
@@ -296,3 +313,17 @@ def test_gesture_service_on_zenoh_and_the_recorder_records_its_topics(tmp_path):
 def test_posture_names_cover_the_issue():
     for name in ("open", "fist", "point", "pinch", "ok", "thumbs_up", "two", "three", "four"):
         assert name in POSTURE_NAMES
+
+
+def test_protocol_md_gesture_example_reads_real_messages():
+    import re
+
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    match = re.search(r"<!-- test: exec gesture[^>]*-->\s*```python\n(.*?)```", text, re.S)
+    assert match, "docs/protocol.md lost its gesture example block"
+    ns: dict = {"msgpack": msgpack}
+    exec(compile(match.group(1), "protocol.md gesture block", "exec"), ns)  # our own, versioned doc
+    assert ns["read_gesture_event"](_event().encode()) == ("swipe_left", T0 - 500, T0, 0.8)
+    assert ns["read_gesture_state"](_state(posture="two", count=2).encode()) == ("two", 2, 0.9)
+    with pytest.raises(ValueError, match="gesture_event"):
+        ns["read_gesture_event"](_state().encode())

@@ -71,7 +71,8 @@ def layout_topics() -> set[str]:
             topics |= {p["value"].split(".")[0] for p in cfg["paths"]}
         elif key.startswith("RawMessages!"):
             topics.add(cfg["topicPath"])
-    return topics
+    # gesture-service's topics: not in this session (no gesture-service); tests/test_gesture.py
+    return {t for t in topics if not t.startswith("/gesture/")}
 
 
 @pytest.fixture(scope="module")
@@ -141,6 +142,8 @@ def test_the_live_client_gets_every_layout_channel_with_the_recordings_schemas_a
     panels = json.loads(LAYOUT.read_text())["configById"]
     for path in [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]]:
         topic, *fields = path.split(".")  # every plotted field is in the advertised JSON schema
+        if topic.startswith("/gesture/"):
+            continue
         node = json.loads(fast.channels[topic].schema) if topic in fast.channels else None
         if topic == "/recorder/stats":  # the recorder's own counters: only in the file
             node = json.loads(file_schemas[topic].data)

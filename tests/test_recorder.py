@@ -516,9 +516,11 @@ def test_the_foxglove_layout_shows_topics_and_fields_the_recorder_writes(recordi
         assert written[mode["imageTopic"]].name == "foxglove.CompressedImage"
         assert written[mode["calibrationTopic"]].name == "foxglove.CameraCalibration"
         assert [written[t].name for t in mode["annotations"]] == ["foxglove.ImageAnnotations"]
-    assert {written[t].name for t in panels["3D!hand"]["topics"]} == {"foxglove.SceneUpdate",
-                                                                      "foxglove.FrameTransforms"}
-    plotted = [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]]
+    # gesture-service's topics are not in this recording: tests/test_gesture.py checks them
+    assert {written[t].name for t in panels["3D!hand"]["topics"] if not t.startswith("/gesture/")} == {
+        "foxglove.SceneUpdate", "foxglove.FrameTransforms"}
+    plotted = [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]
+               if not p["value"].startswith("/gesture/")]
     assert any(".joints_rad." in p for p in plotted) and any(p.startswith("/hand/errors.") for p in plotted)
     for path in plotted:  # every plotted field exists in its topic's JSON schema
         topic, *fields = path.split(".")

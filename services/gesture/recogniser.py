@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from common.hand_model import HandModel
-from common.kinematics import curvatures_rad, finger_points_root
+from common.kinematics import curvatures_rad
 
 GESTURE_SET_VERSION = 1
 POSTURE_NONE = "none"
@@ -105,10 +105,22 @@ class PoseFeatures:
         self._c_open = curvatures_rad(np.clip(a_open, lim[..., 0], lim[..., 1]), hand)[0]
         self._c_fist = curvatures_rad(np.clip(a_fist, lim[..., 0], lim[..., 1]), hand)[0]
 
+    def tips_root(self, a: np.ndarray) -> np.ndarray:
+        """(..., 5, 4) angles -> (..., 5, 3) fingertips in the root frame: the chain of
+        common.kinematics (base2root Rz(abd) Ry(f1) Tx(L1) Ry(f2) Tx(L2) Ry(f3) Tx(L3)) in
+        closed form, 4x faster than the general chain_points for one pose."""
+        phi = np.cumsum(a[..., 1:], axis=-1)
+        L = self.hand.link_lengths_m
+        x = np.sum(L * np.cos(phi), axis=-1)
+        z = -np.sum(L * np.sin(phi), axis=-1)
+        v = np.stack([x * np.cos(a[..., 0]), x * np.sin(a[..., 0]), z], axis=-1)
+        b2r = self.hand.base2root
+        return np.einsum("fij,...fj->...fi", b2r[:, :3, :3], v) + b2r[:, :3, 3]
+
     def fingers(self, finger_angles_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(..., 20) -> flexion (..., 5) and closeness (...)."""
         a = np.asarray(finger_angles_rad, float).reshape(*np.shape(finger_angles_rad)[:-1], 5, 4)
-        tips = finger_points_root(a, self.hand)[..., 3, :]
+        tips = self.tips_root(a)
         ratio = np.clip(np.linalg.norm(tips, axis=-1) / self._reach_m, 0.0, 1.0)
         major = 2.0 * np.interp(ratio, self._sinc_y, self._sinc_x)
         flex = (major - self._c_open) / (self._c_fist - self._c_open)
@@ -176,6 +188,11 @@ class GestureSet:
     def names(self) -> tuple[str, ...]:
         return tuple(self.templates)
 
+    def group_starts(self) -> np.ndarray:
+        """Index of each gesture's first template in `stacked()` (templates are grouped)."""
+        _, owner = self.stacked()
+        return np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """All templates (M, n_samples, 9) and the index of each one's gesture (M,), cached."""
         key = tuple((n, id(t), len(t)) for n, t in self.templates.items())
@@ -226,18 +243,27 @@ class GestureSet:
 N_FEATURES = 9  # root x, y, z (normalised), flexion x 5, closeness
 
 
-def segment_features(t_ns: np.ndarray, root_m: np.ndarray, flex: np.ndarray, close: np.ndarray,
-                     config: RecogniserConfig) -> np.ndarray:
-    """A segment's poses -> (n_samples, 9): equal-time resampled, the root relative to its start
-    divided by max(extent, min_extent_m), then weighted for the DTW's squared distance."""
+def segment_features(t_ns: np.ndarray, poses: np.ndarray, config: RecogniserConfig) -> np.ndarray:
+    """A segment's (n,) stamps and (n, 9) per-pose features (root position in the gesture frame,
+    flexion x 5, closeness) -> (n_samples, 9): equal-time resampled, the root relative to its
+    start divided by max(extent, min_extent_m), then weighted for the DTW's squared distance."""
     t = np.asarray(t_ns, dtype=np.int64)
     t = (t - t[0]) / 1e9
-    rel = root_m - root_m[0]
-    extent = max(float(np.max(np.linalg.norm(rel, axis=1))), config.min_extent_m)
-    x = np.concatenate([rel / extent * config.root_weight,
-                        np.column_stack([flex, close]) * config.posture_weight], axis=1)
+    x = np.array(poses, dtype=float)
+    x[:, :3] -= x[0, :3]
+    extent = max(float(np.sqrt(np.max(np.sum(x[:, :3] ** 2, axis=1)))), config.min_extent_m)
+    x[:, :3] *= config.root_weight / extent
+    x[:, 3:] *= config.posture_weight
     ts = np.linspace(0.0, t[-1], config.n_samples) if t[-1] > 0 else np.zeros(config.n_samples)
-    return np.stack([np.interp(ts, t, x[:, d]) for d in range(x.shape[1])], axis=1)
+    # linear interpolation of every column at once (np.interp per column costs 9x)
+    if len(t) > 1:
+        hi = np.clip(np.searchsorted(t, ts, side="right"), 1, len(t) - 1)
+    else:
+        hi = np.zeros(len(ts), int)
+    lo = np.maximum(hi - 1, 0)
+    span = t[hi] - t[lo]
+    w = np.where(span > 0, (ts - t[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
+    return x[lo] * (1.0 - w) + x[hi] * w
 
 
 def dtw_distances(query: np.ndarray, templates: np.ndarray, band: int, method: str = "dtw") -> np.ndarray:
@@ -247,20 +273,30 @@ def dtw_distances(query: np.ndarray, templates: np.ndarray, band: int, method: s
     (0, 0) to (N-1, N-1): one vectorised row per query sample, so about 0.1 ms for 100 templates."""
     if method == "euclidean":
         return np.sum((templates - query[None]) ** 2, axis=(1, 2)) / len(query)
-    # Elementwise, not a matrix product: BLAS threads cost more than they save at this size.
-    cost = np.sum((query[None, :, None, :] - templates[:, None, :, :]) ** 2, axis=-1)  # (K, i, j)
-    K, N, _ = cost.shape
-    idx = np.arange(N)
-    outside = np.abs(idx[:, None] - idx[None, :]) > band  # (i, j)
-    cost = np.where(outside[None], np.inf, cost)
-    prev = np.full((K, N), np.inf)
-    prev[:, 0] = cost[:, 0, 0]
+    # |q - t|^2 = |q|^2 + |t|^2 - 2 q.t, the cross term as one (N, D) x (D, K N) product.
+    K, N, D = templates.shape
+    cross = (query @ templates.reshape(K * N, D).T).reshape(N, K, N).transpose(1, 0, 2)  # (K, i, j)
+    cost = np.sum(query**2, axis=1)[None, :, None] + np.sum(templates**2, axis=2)[:, None, :] - 2.0 * cross
+    cost[:, _band_mask(N, band)] = np.inf
+    # prev[:, 2 + j]: the best path cost ending at template sample j (two inf columns in front)
+    prev = np.full((K, N + 2), np.inf)
+    prev[:, 2] = cost[:, 0, 0]
     for i in range(1, N):
-        best = prev.copy()
-        np.minimum(best[:, 1:], prev[:, :-1], out=best[:, 1:])
-        np.minimum(best[:, 2:], prev[:, :-2], out=best[:, 2:])
-        prev = cost[:, i, :] + best
-    return np.maximum(prev[:, N - 1], 0.0) / N
+        step = np.minimum(np.minimum(prev[:, 2:], prev[:, 1:-1]), prev[:, :-2])
+        prev[:, 2:] = cost[:, i, :] + step
+    return np.maximum(prev[:, N + 1], 0.0) / N
+
+
+_BAND_MASKS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _band_mask(n: int, band: int) -> np.ndarray:
+    """(n, n) True outside the Sakoe-Chiba band |i - j| <= band."""
+    key = (n, band)
+    if key not in _BAND_MASKS:
+        idx = np.arange(n)
+        _BAND_MASKS[key] = np.abs(idx[:, None] - idx[None, :]) > band
+    return _BAND_MASKS[key]
 
 
 def classify(features: np.ndarray, gestures: GestureSet, config: RecogniserConfig, shortlist: int = 3):
@@ -271,12 +307,13 @@ def classify(features: np.ndarray, gestures: GestureSet, config: RecogniserConfi
     names = gestures.names
     stacked = gestures.stacked()
     allt, owner = stacked
+    starts = gestures.group_starts()
     eu = dtw_distances(features, allt, config.band, "euclidean")
-    per = np.full(len(names), np.inf)
-    np.minimum.at(per, owner, eu)
+    per = np.minimum.reduceat(eu, starts)
     if config.method != "euclidean":
         short = np.argsort(per)[:shortlist]
-        sel = np.isin(owner, short)
+        bounds = np.append(starts, len(allt))
+        sel = np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in short])
         d = dtw_distances(features, allt[sel], config.band, config.method)
         per = np.full(len(names), np.inf)
         np.minimum.at(per, owner[sel], d)
@@ -313,7 +350,7 @@ class Recogniser:
         self.posture = POSTURE_NONE
         self._candidate, self._candidate_n = POSTURE_NONE, 0
         n = max(self.config.pre_roll_frames, 2) + 1
-        self._recent: deque = deque(maxlen=n)  # (t_ns, root, flex, close) before a segment starts
+        self._recent: deque = deque(maxlen=n)  # (t_ns, (9,) root + flexion + closeness) before a segment
         self._segment: list | None = None
         self._quiet = 0
         self.last_features: tuple[np.ndarray, float] = (np.zeros(5), 0.0)  # flexion, closeness
@@ -355,8 +392,9 @@ class Recogniser:
         dt = (item[0] - prev[0]) / 1e9
         if dt <= 0:
             return 0.0
-        speed = float(np.linalg.norm(item[1] - prev[1])) / dt
-        rate = float(np.max(np.abs(np.append(item[2] - prev[2], item[3] - prev[3])))) / dt
+        d = item[1] - prev[1]
+        speed = math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) / dt
+        rate = float(np.max(np.abs(d[3:]))) / dt
         c = self.config
         return max(speed / c.on_speed_m_s, rate / c.on_flex_per_s)
 
@@ -372,8 +410,7 @@ class Recogniser:
             return []
         if self.gestures is None:
             return []
-        feats = segment_features(t, np.stack([s[1] for s in seg]), np.stack([s[2] for s in seg]),
-                                 np.array([s[3] for s in seg]), c)
+        feats = segment_features(t, np.array([s[1] for s in seg]), c)
         name, dist, conf, second = classify(feats, self.gestures, c)
         if name is None:
             self.counters["rejected"] += 1
@@ -383,8 +420,7 @@ class Recogniser:
 
     def last_segment_features(self, seg: list) -> np.ndarray:
         t = np.array([s[0] for s in seg], dtype=np.int64)
-        return segment_features(t, np.stack([s[1] for s in seg]), np.stack([s[2] for s in seg]),
-                                np.array([s[3] for s in seg]), self.config)
+        return segment_features(t, np.array([s[1] for s in seg]), self.config)
 
     def step(self, t_ns: int, pose: np.ndarray, tracked: bool = True):
         """One pose (26-vector, root2world). `tracked` False (a lost hand) ends any segment
@@ -399,8 +435,11 @@ class Recogniser:
         pose = np.asarray(pose, float)
         flex, close = self.features.fingers(pose[6:])
         self.last_features = (flex, float(close))
-        root = self._R @ pose[:3]
-        item = (int(t_ns), root, flex, float(close))
+        vec = np.empty(9)
+        vec[:3] = self._R @ pose[:3]
+        vec[3:8] = flex
+        vec[8] = close
+        item = (int(t_ns), vec)
         state = self._update_posture(flex, float(close))
         c = self.config
         if self._recent and item[0] <= self._recent[-1][0]:

@@ -21,9 +21,11 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
+
 from common import keys
 from common.config import ConfigError
-from common.hand_model import load_hand_model
+from common.hand_model import JOINT_DOF_NAMES, load_hand_model
 from common.messages import GestureEventMsg, GestureStateMsg, MsgType, PoseMsg, TrackStatus
 from common.transport import (
     DropCounter,
@@ -81,7 +83,11 @@ class GestureService:
         while len(self._seq_order) > SEQ_MEMORY:
             self._seq_by_t.pop(self._seq_order.popleft(), None)
         tracked = msg.status != TrackStatus.LOST
-        state, events = self.recogniser.step(msg.t_capture_ns, msg.to_pose_vector(), tracked)
+        # The recogniser uses the root position and the finger angles, not the root rotation.
+        pose = np.zeros(26)
+        pose[:3] = msg.root_position_m
+        pose[6:] = [msg.joints_rad[k] for k in JOINT_DOF_NAMES]
+        state, events = self.recogniser.step(msg.t_capture_ns, pose, tracked)
         feats = self.recogniser.last_features
         now = max(time.time_ns(), msg.t_capture_ns)
         smsg = GestureStateMsg(msg.t_capture_ns, now, msg.seq, state.name, state.confidence, state.count,
