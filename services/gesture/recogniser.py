@@ -75,6 +75,12 @@ class RecogniserConfig:
     min_segment_s: float = 0.15
     max_segment_s: float = 4.0
     pre_roll_frames: int = 2  # poses before the start threshold kept in the segment
+    # A movement is a gesture candidate only if the root travels this far or a flexion (or the
+    # pinch closeness) changes this much: tracker noise at rest made 0.17-0.6 s movements of
+    # at most 0.037 m and 0.21 (17 of them on 117 s of the chain); the smallest gestures
+    # scripted are a 0.045 m wave and a full (1.0) flexion change.
+    min_motion_m: float = 0.04
+    min_posture_change: float = 0.4
     min_extent_m: float = 0.10  # trajectories are divided by max(extent, this): a still hand stays still
     n_samples: int = 16  # equal-time samples per segment
     band: int = 4  # DTW Sakoe-Chiba band half-width (samples)
@@ -343,7 +349,8 @@ class Recogniser:
         self.features = PoseFeatures(hand, self.config)
         self._R = _frame_world2gesture(world2gesture)
         self.counters: dict[str, int] = {"poses": 0, "segments": 0, "events": 0, "rejected": 0,
-                                         "too_long": 0, "too_short": 0, "gaps": 0}
+                                         "too_long": 0, "too_short": 0, "too_small": 0,
+                                         "gaps": 0}
         self.reset()
 
     def reset(self) -> None:
@@ -408,9 +415,15 @@ class Recogniser:
         if dur_s < c.min_segment_s:
             self.counters["too_short"] += 1
             return []
+        X = np.array([s[1] for s in seg])
+        travel = float(np.sqrt(np.max(np.sum((X[:, :3] - X[0, :3]) ** 2, axis=1))))
+        change = float(np.max(X[:, 3:].max(axis=0) - X[:, 3:].min(axis=0)))
+        if travel < c.min_motion_m and change < c.min_posture_change:
+            self.counters["too_small"] += 1
+            return []
         if self.gestures is None:
             return []
-        feats = segment_features(t, np.array([s[1] for s in seg]), c)
+        feats = segment_features(t, X, c)
         name, dist, conf, second = classify(feats, self.gestures, c)
         if name is None:
             self.counters["rejected"] += 1
@@ -477,7 +490,10 @@ def segments_of(hand: HandModel, t_ns: np.ndarray, poses: np.ndarray, config: Re
         seg = rec._segment
         n_trim = max(config.rest_frames - 1, 0)
         trimmed = seg[: len(seg) - n_trim] if len(seg) > config.rest_frames + 2 else seg
-        if (trimmed[-1][0] - trimmed[0][0]) / 1e9 >= config.min_segment_s:
+        X = np.array([s[1] for s in trimmed])
+        big = (np.sqrt(np.max(np.sum((X[:, :3] - X[0, :3]) ** 2, axis=1))) >= config.min_motion_m
+               or np.max(X[:, 3:].max(axis=0) - X[:, 3:].min(axis=0)) >= config.min_posture_change)
+        if (trimmed[-1][0] - trimmed[0][0]) / 1e9 >= config.min_segment_s and big:
             out.append((int(trimmed[0][0]), int(trimmed[-1][0]), rec.last_segment_features(trimmed)))
         return orig(t_detect_ns)
 
