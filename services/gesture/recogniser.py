@@ -66,10 +66,13 @@ class RecogniserConfig:
     switch_frames: int = 2  # ... for this many poses in a row (66 ms at 30 fps)
     touch_near_m: float = 0.02  # thumb-index tips this close: closeness 1
     touch_far_m: float = 0.05  # this far: closeness 0 (the open hand: 10 cm)
-    # Segmentation: movement = root speed / on_speed_m_s + flexion rate / on_flex_per_s > 1.
-    # Rest drift and tracker noise are ~0.01 m/s and ~0.3 /s; gestures peak at 0.3-1 m/s, 3-6 /s.
+    # Segmentation: movement = max(root speed / on_speed_m_s, flexion rate / on_flex_per_s) > 1.
+    # Rest drift and tracker noise are ~0.01 m/s; gestures peak at 0.3-1 m/s and 2.6-6 /s. The
+    # flexion threshold was 1.2 /s until the chain's fingers (noisier in a fist) kept movements
+    # alive: on the test sequence 2.0 took recall 0.947 -> 0.986 and latency p90 253 -> 145 ms
+    # (tuned there; README gives the held-out check).
     on_speed_m_s: float = 0.10
-    on_flex_per_s: float = 1.2
+    on_flex_per_s: float = 2.0
     off_ratio: float = 0.6  # quiet below 0.6 of the start threshold ...
     rest_frames: int = 3  # ... for this many poses ends the segment (100 ms at 30 fps)
     min_segment_s: float = 0.15
