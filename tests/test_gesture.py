@@ -304,6 +304,18 @@ def test_gesture_service_on_zenoh_and_the_recorder_records_its_topics(tmp_path):
         assert "number" in node["type"] or node["type"] == "integer", path
     assert {panels[k]["topicPath"] for k in panels if k.startswith("RawMessages!gesture")} == {
         "/gesture/state", "/gesture/event"}
+    # demonstrations from the recording and a labels CSV (seconds from its first pose)
+    from services.gesture import cli as gcli
+
+    labels = tmp_path / "labels.csv"
+    labels.write_text("name,t_start,t_end\n" + "".join(
+        f"{k},{(a - script.t0_ns) / 1e9:.3f},{(b - script.t0_ns) / 1e9:.3f}\n" for k, a, b in script.labels))
+    assert gcli.main(["record", "grab", "--recording", str(out), "--labels", str(labels),
+                      "--out", str(tmp_path / "demos")]) == 0
+    name, feats = gcli.load_demos(tmp_path / "demos" / "grab.npz")
+    assert name == "grab" and feats.shape == (1, RecogniserConfig().n_samples, 9)
+    assert gcli.main(["record", "tap", "--recording", str(out), "--labels", str(labels),
+                      "--out", str(tmp_path / "demos")]) == 2  # no range labelled tap
     assert topics.get(f"handtrack/{rig}/gesture/event") == 3
     assert topics.get(f"handtrack/{rig}/gesture/state", 0) >= 0.8 * len(t_rel)
     assert topics.get("/gesture/event") == 3 and topics.get("/gesture/marker") == 3
