@@ -37,19 +37,35 @@ class RootCandidate:
 
 def root_candidates(obs: CameraObservation, cam: CameraModel, hand: HandModel) -> list[RootCandidate]:
     """Both N-vector solutions (refined) of every known palm marker the camera sees."""
-    seen = [(marker_id, hand.palm_markers[marker_id], corners_px)
-            for marker_id, corners_px in obs.markers.items() if marker_id in hand.palm_markers]
-    if not seen:
-        return []
-    corners_norm = cam.undistort_pixels(np.array([px for _, _, px in seen], dtype=float))  # (k, 4, 2)
+    return root_candidates_all({obs.cam_id: obs}, {obs.cam_id: cam}, hand)
+
+
+def root_candidates_all(observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
+                        hand: HandModel) -> list[RootCandidate]:
+    """`root_candidates` of every camera, in camera then marker order, with every marker of
+    one size solved in one batch (marker_poses costs about the same for one or ten)."""
+    rows = []  # (cam_id, marker_id, marker, normalised corners (4, 2), focal px)
+    for cam_id, obs in observations.items():
+        seen = [(marker_id, hand.palm_markers[marker_id], corners_px)
+                for marker_id, corners_px in obs.markers.items() if marker_id in hand.palm_markers]
+        if not seen:
+            continue
+        cam = cameras[cam_id]
+        corners_norm = cam.undistort_pixels(np.array([px for _, _, px in seen], dtype=float))  # (k, 4, 2)
+        rows += [(cam_id, marker_id, marker, c, cam.fx)
+                 for (marker_id, marker, _), c in zip(seen, corners_norm, strict=True)]
+    solved: list = [None] * len(rows)
+    for side in {r[2].side_m for r in rows}:
+        idx = [i for i, r in enumerate(rows) if r[2].side_m == side]
+        T, valid, err = marker_poses(np.stack([rows[i][3] for i in idx]), side)
+        for j, i in enumerate(idx):
+            solved[i] = (T[j], valid[j], err[j])
     out: list[RootCandidate] = []
-    for (marker_id, marker, _), corners in zip(seen, corners_norm, strict=True):
-        T, valid, err = marker_poses(corners, marker.side_m)
+    for (cam_id, marker_id, marker, _, fx), (T, valid, err) in zip(rows, solved, strict=True):
         root2cam = T @ invert_transform(marker.marker2root)
         for rank in range(2):
             if valid[rank]:
-                err_px = float(err[rank] * cam.fx)
-                out.append(RootCandidate(obs.cam_id, marker_id, rank, root2cam[rank], err_px))
+                out.append(RootCandidate(cam_id, marker_id, rank, root2cam[rank], float(err[rank] * fx)))
     return out
 
 

@@ -25,8 +25,9 @@ square share one circumcircle, so no other triple is better conditioned in gener
 Latency: a tracker calls this for one marker (two candidates) at a time, so the cost is
 numpy's per-call overhead, not arithmetic. The code therefore keeps the number of numpy calls
 small: structure in constant maps applied by one matmul, component- or feature-major arrays so
-elementwise steps act on contiguous rows, numpy's LAPACK gufuncs called directly, one
-error-state context per function. The arithmetic is the paper's and the refinement's.
+elementwise steps act on contiguous rows, one error-state context per function, and callers
+batch every marker of every camera into one call (np.linalg's per-call checks are then paid
+once). The arithmetic is the paper's and the refinement's.
 """
 
 from __future__ import annotations
@@ -37,19 +38,28 @@ import numpy as np
 
 from common.geometry import check_shape
 
-try:  # numpy's batched LAPACK gufuncs without np.linalg's per-call Python checks (10-30 us)
-    from numpy.linalg import _umath_linalg
 
-    def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """np.linalg.solve for (..., k, k), (..., k, n); a singular system gives NaN."""
-        return _umath_linalg.solve(a, b, signature="dd->d")
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve for (..., k, k), (..., k, n); a singular system gives NaN (the others
+    are still solved). np.linalg's checks cost ~13 us a call over its LAPACK gufunc; the
+    tracker pays them once per frame set by solving every camera's markers in one batch."""
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:  # rare: solve one by one, NaN for the singular ones
+        out = np.full(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]) + b.shape[-2:], np.nan)
+        a_b, b_b = np.broadcast_to(a, out.shape[:-2] + a.shape[-2:]), np.broadcast_to(b, out.shape)
+        for i in np.ndindex(out.shape[:-2]):
+            try:
+                out[i] = np.linalg.solve(a_b[i], b_b[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
 
-    def _eigvals(a: np.ndarray) -> np.ndarray:
-        """np.linalg.eigvals for finite (..., k, k), always complex."""
-        return _umath_linalg.eigvals(a, signature="d->D")
 
-except ImportError:  # pragma: no cover - other numpy layouts
-    _solve, _eigvals = np.linalg.solve, np.linalg.eigvals
+def _eigvals(a: np.ndarray) -> np.ndarray:
+    """np.linalg.eigvals for finite (..., k, k), always complex."""
+    return np.linalg.eigvals(a).astype(complex, copy=False)
+
 
 _TINY = 1e-300
 

@@ -269,6 +269,9 @@ class _CameraStack:
     tip_probs: np.ndarray  # (C, T, 5), padded with 0
     edges: _ImageStack | None
     mask: _ImageStack | None
+    cam_params: np.ndarray  # (C, 4) fx, fy, cx, cy (the compiled kernel's projection)
+    dist: np.ndarray  # (C, 8)
+    wh: np.ndarray  # (C, 2) image width, height (px)
 
     @staticmethod
     def build(evidence: list[CameraEvidence]) -> _CameraStack:
@@ -284,8 +287,12 @@ class _CameraStack:
         edges = None if first.edges is None else _ImageStack.build([ev.edges for ev in evidence], origins)
         mask = None if first.mask is None else _ImageStack.build([ev.mask for ev in evidence], origins)
         R = T[:, :3, :3]
+        cams = [ev.cam for ev in evidence]
         return _CameraStack(tuple(evidence), R, T[:, :3, 3], -np.einsum("cji,cj->ci", R, T[:, :3, 3]),
-                            np.array([ev.cam.K[0, 0] for ev in evidence]), tip_px, tip_probs, edges, mask)
+                            np.array([c.K[0, 0] for c in cams]), tip_px, tip_probs, edges, mask,
+                            np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cams]),
+                            np.array([c.dist for c in cams]),
+                            np.array([[c.width_px, c.height_px] for c in cams], dtype=float))
 
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """(C, ..., 3) camera-frame points -> pixels (C, ..., 2), each by its own camera."""
@@ -303,6 +310,9 @@ class ObservationModel:
     hand: HandModel
     config: ObsModelConfig = field(default_factory=ObsModelConfig)
     prior: PosturePrior | None = None
+    # "auto": the compiled image terms (common/score_kernel.py) when numba is there, else
+    # numpy; "numpy": always this module's arrays (the reference the kernel is tested against).
+    kernel: str = "auto"
 
     def __post_init__(self):
         cfg = self.config
@@ -313,6 +323,13 @@ class ObservationModel:
         self._edge_weights = c * np.exp(-self._edge_offsets_px**2 / (2 * cfg.edge_sigma_px**2))
         self._sides = np.array([-1.0, 1.0])[None, :, None, None, None]
         self._stack_cache: list[tuple[tuple[int, ...], list[_CameraStack]]] = []
+        if self.kernel not in ("auto", "numpy"):
+            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {self.kernel!r}")
+        self._kernel = None
+        if self.kernel == "auto":
+            from common import score_kernel
+
+            self._kernel = score_kernel._load()
 
     def finger_points(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """(H,) finger ids and (H, 4) angles -> (H, 5, 3) chain points in the root frame."""
@@ -341,6 +358,8 @@ class ObservationModel:
     def _score_stack(self, st: _CameraStack, finger: np.ndarray, pts_root: np.ndarray) -> dict:
         """Per-term log-likelihoods (H,), summed over the stacked cameras."""
         cfg = self.config
+        if self._kernel is not None and pts_root.ndim == 3:
+            return self._score_stack_compiled(st, finger, pts_root)
         # pts_root (H, 5, 3), or (C, H, 5, 3) when each camera scores shifted angles.
         spec = "cij,chpj->chpi" if pts_root.ndim == 4 else "cij,hpj->chpi"
         pts_cam = np.einsum(spec, st.R, pts_root) + st.t[:, None, None, :]  # (C, H, 5, 3)
@@ -400,6 +419,26 @@ class ObservationModel:
             hit = st.edges.lookup_image(probe_x, probe_y)  # (C, 2, H, 3, S, K)
             found = hit.reshape(-1, len(k)).view(np.uint8) @ self._edge_weights  # c * sum_k gauss(k)
             out["edge"] = np.log1p(found).reshape(C, 2, n, 3 * S).sum(axis=(0, 1, 3))
+        return out
+
+    def _score_stack_compiled(self, st: _CameraStack, finger: np.ndarray, pts_root: np.ndarray) -> dict:
+        """_score_stack by the compiled kernel (the same terms, to rounding)."""
+        from common.score_kernel import score_terms
+
+        cfg = self.config
+        raw = score_terms(self._kernel, st, finger, np.ascontiguousarray(pts_root), self)
+        out: dict[str, np.ndarray] = {}
+        if st.tip_px.shape[1]:
+            out["tip"] = raw[:, 0]
+        if cfg.occlusion_aware_tip:
+            out["tip"] = out.get("tip", 0.0) + np.log(cfg.tip_q) * raw[:, 1]
+        if st.mask is not None:
+            p_in = cfg.silhouette_inside_prob
+            log_in, log_out = np.log(p_in), np.log(1 - p_in)
+            n_axis = len(st.fx) * 3 * cfg.samples_per_link
+            out["silhouette"] = log_out * n_axis + (log_in - log_out) * raw[:, 2]
+        if st.edges is not None:
+            out["edge"] = raw[:, 3]
         return out
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],

@@ -41,6 +41,7 @@ from common.hypotheses import (
     ray_hypotheses,
     refine_root_world,
     root_candidates,
+    root_candidates_all,
     triangulated_targets,
 )
 from common.ik import HandIK
@@ -355,8 +356,7 @@ class Tracker:
         return chosen
 
     def _root_type2(self, t_ns, observations, cameras) -> np.ndarray | None:
-        cands = [c for cam_id, obs in observations.items()
-                 for c in root_candidates(obs, cameras[cam_id], self.hand)]
+        cands = root_candidates_all(observations, cameras, self.hand)
         if not cands:
             return None
         rows = marker_observations(observations, cameras, self.hand)

@@ -1,0 +1,211 @@
+"""The observation model's image terms (obs_model._score_stack) as one compiled loop (numba).
+
+The numpy version in common/obs_model.py is the reference: it builds arrays of every
+(camera, hypothesis, link, sample, side, probe) and pays numpy's fixed cost of about 100
+calls per scoring, plus about 10 us per hypothesis in temporaries. This kernel walks the
+same points once per hypothesis and camera with no temporaries, in the same arithmetic
+(projection with OpenCV's distortion, the same roundings of probe pixels), so its terms
+match the reference to rounding (tests/test_score_kernel.py: 1e-9).
+
+numba compiles on first use (a few seconds) and caches the machine code next to this file
+(`cache=True`); `available()` is False when numba is missing or HANDTRACK_KERNEL=numpy.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+_KERNEL = None
+_ERROR: str | None = None
+
+
+def available() -> bool:
+    """True when the compiled kernel can be used (numba importable, not switched off)."""
+    return _load() is not None
+
+
+def _load():
+    global _KERNEL, _ERROR
+    if _KERNEL is not None or _ERROR is not None:
+        return _KERNEL
+    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
+        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
+        return None
+    try:
+        import numba
+    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
+        _ERROR = f"numba not importable ({exc})"
+        return None
+    jit = numba.njit(cache=True, nogil=True)
+    g = globals()
+    for name in ("_project", "_lookup", "_div0"):  # the loop's helpers, compiled into it
+        g[name] = jit(g[name])
+    _KERNEL = jit(_score_loop)
+    return _KERNEL
+
+
+def _project(p0, p1, p2, cp, dist, out, j):
+    """One camera-frame point -> distorted pixel into out[j] (CameraModel.project, then the
+    scoring's clamp of behind-camera points to -FAR)."""
+    far = 1e6
+    if p2 > 0.0:
+        x, y = p0 / p2, p1 / p2
+        k1, k2, q1, q2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+        k4, k5, k6 = dist[5], dist[6], dist[7]
+        xx, yy = x * x, y * y
+        r2 = xx + yy
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if k4 != 0.0 or k5 != 0.0 or k6 != 0.0:
+            radial = radial / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        if q1 != 0.0 or q2 != 0.0:
+            xy2 = 2.0 * x * y
+            xd = x * radial + q1 * xy2 + q2 * (r2 + 2.0 * xx)
+            yd = y * radial + q1 * (r2 + 2.0 * yy) + q2 * xy2
+        else:
+            xd, yd = x * radial, y * radial
+        u = cp[0] * xd + cp[2]
+        v = cp[1] * yd + cp[3]
+        out[j, 0] = min(max(u, -far), far) if u == u else -far
+        out[j, 1] = min(max(v, -far), far) if v == v else -far
+    else:  # behind the camera (or NaN): fmax(NaN, -FAR) = -FAR in the reference
+        out[j, 0] = -far
+        out[j, 1] = -far
+
+
+def _lookup(flat, off, w, h, x_img, y_img):
+    """_ImageStack.lookup_image for one point (already in bordered-image coordinates)."""
+    x = min(max(x_img, 0.0), w - 0.5)
+    y = min(max(y_img, 0.0), h - 0.5)
+    return flat[int(y) * w + int(x) + off]
+
+
+def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, tip_probs, tip_norm,
+                tip_two_s2, occl, palm_lo, palm_hi, has_mask, mask_flat, mask_geo, has_edges, edge_flat,
+                edge_geo, fractions, offsets, weights, out):
+    """Per hypothesis h: out[h] = (tip, shown count, silhouette inside count, edge)."""
+    C = R.shape[0]
+    H = pts_root.shape[0]
+    S = fractions.shape[0]
+    K = offsets.shape[0]
+    T = tip_px.shape[1]
+    sampled = has_mask or has_edges
+    n_pts = 7 + 3 * S if sampled else 1
+    cam = np.empty((n_pts, 3))
+    px = np.empty((n_pts, 2))
+    for h in range(H):
+        f = finger[h]
+        tip_sum = 0.0
+        shown = 0
+        n_in = 0
+        edge = 0.0
+        for c in range(C):
+            # Camera-frame chain points: ring (0), link starts (1..3), link ends (4..6), axis samples.
+            for q in range(5):
+                a0, a1, a2 = pts_root[h, q, 0], pts_root[h, q, 1], pts_root[h, q, 2]
+                for i in range(3):
+                    v = R[c, i, 0] * a0 + R[c, i, 1] * a1 + R[c, i, 2] * a2 + t[c, i]
+                    if q == 4:
+                        cam[0, i] = v
+                    elif sampled:
+                        if q < 3:
+                            cam[1 + q, i] = v
+                        if q >= 1:
+                            cam[3 + q, i] = v
+            if sampled:
+                for li in range(3):
+                    for s in range(S):
+                        fr = fractions[s]
+                        for i in range(3):
+                            a = cam[1 + li, i]
+                            cam[7 + li * S + s, i] = a + (cam[4 + li, i] - a) * fr
+            for j in range(n_pts):
+                _project(cam[j, 0], cam[j, 1], cam[j, 2], cam_p[c], dist[c], px, j)
+            rx, ry = px[0, 0], px[0, 1]
+            if T > 0:
+                found = 0.0
+                for k in range(T):
+                    dx = rx - tip_px[c, k, 0]
+                    dy = ry - tip_px[c, k, 1]
+                    found += tip_probs[c, k, f] * np.exp(-(dx * dx + dy * dy) / tip_two_s2)
+                tip_sum += np.log1p(found / tip_norm)
+            if occl:
+                inside = rx >= -0.5 and rx < wh[c, 0] - 0.5 and ry >= -0.5 and ry < wh[c, 1] - 0.5
+                if inside:
+                    # _behind_palm: the line of sight from the camera centre to the ring (root frame).
+                    t_near, t_far, valid = -np.inf, np.inf, False
+                    for i in range(3):
+                        ci = centre[c, i]
+                        d = pts_root[h, 4, i] - ci
+                        t1 = (palm_lo[i] - ci) / d if d != 0.0 else _div0(palm_lo[i] - ci)
+                        t2 = (palm_hi[i] - ci) / d if d != 0.0 else _div0(palm_hi[i] - ci)
+                        if t1 == t1 and t2 == t2:
+                            valid = True
+                            t_near = max(t_near, min(t1, t2))
+                            t_far = min(t_far, max(t1, t2))
+                    hidden = valid and t_near < t_far and t_far > 0.0 and t_near < 1.0 - 1e-6
+                    if not hidden:
+                        shown += 1
+            if not sampled:
+                continue
+            if has_mask:
+                ox, oy = mask_geo[c, 0], mask_geo[c, 1]
+                w, hh, off = int(mask_geo[c, 2]), int(mask_geo[c, 3]), int(mask_geo[c, 4])
+                for j in range(7, n_pts):
+                    if _lookup(mask_flat, off, w, hh, px[j, 0] - ox, px[j, 1] - oy):
+                        n_in += 1
+            if has_edges:
+                ox, oy = edge_geo[c, 0], edge_geo[c, 1]
+                w, hh, off = int(edge_geo[c, 2]), int(edge_geo[c, 3]), int(edge_geo[c, 4])
+                fx = cam_p[c, 0]
+                for li in range(3):
+                    tx = px[4 + li, 0] - px[1 + li, 0]
+                    ty = px[4 + li, 1] - px[1 + li, 1]
+                    inv_len = 1.0 / max(np.sqrt(tx * tx + ty * ty), 1e-9)
+                    nx, ny = -ty * inv_len, tx * inv_len
+                    r_m = radii[f, li]
+                    for s in range(S):
+                        j = 7 + li * S + s
+                        radius = fx * r_m / max(cam[j, 2], 1e-6)
+                        ix, iy = px[j, 0] - ox, px[j, 1] - oy
+                        for side in (-1.0, 1.0):
+                            bx, by = ix + side * (radius * nx), iy + side * (radius * ny)
+                            found = 0.0
+                            for k in range(K):
+                                if _lookup(edge_flat, off, w, hh, bx + offsets[k] * nx, by + offsets[k] * ny):
+                                    found += weights[k]
+                            edge += np.log1p(found)
+        out[h, 0] = tip_sum
+        out[h, 1] = shown
+        out[h, 2] = n_in
+        out[h, 3] = edge
+
+
+def _div0(x):
+    """x / 0.0 as numpy gives it (inf with x's sign, NaN for 0)."""
+    if x > 0.0:
+        return np.inf
+    if x < 0.0:
+        return -np.inf
+    return np.nan
+
+
+def score_terms(kernel, st, finger: np.ndarray, pts_root: np.ndarray, model) -> np.ndarray:
+    """(H, 4) tip, shown count, silhouette count and edge sums of one camera stack."""
+    cfg = model.config
+    geo = []
+    for images in (st.mask, st.edges):
+        if images is None:
+            geo.append((np.zeros(1, bool), np.zeros((len(st.fx), 5))))
+        else:
+            g = np.column_stack([images.origin_xy - 1.5, images.width, images.height, images.offset])
+            geo.append((images.flat, g))
+    out = np.empty((len(finger), 4))
+    kernel(st.R, st.t, st.cam_centre_root, st.cam_params, st.dist, st.wh, pts_root, finger,
+           model.hand.link_radii_m, st.tip_px, st.tip_probs,
+           2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2,
+           2 * cfg.tip_sigma_px**2, cfg.occlusion_aware_tip, *model.hand.palm_box_root,
+           st.mask is not None, geo[0][0], geo[0][1], st.edges is not None, geo[1][0], geo[1][1],
+           model._axis_fractions, model._edge_offsets_px, model._edge_weights, out)
+    return out
