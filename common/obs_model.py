@@ -47,9 +47,12 @@ class ObsModelConfig:
     tip_sigma_px: float = 3.0
     tip_q: float = 0.2  # fingertip feature missed or occluded
     tip_lambda_per_px2: float = 2e-4  # clutter density of fingertip features
-    # eq 12's q only for rings a hypothesis shows: type2 worst-DOF RMSE 0.270 -> 0.255 rad on the
-    # default sequence, but +1 ms per frame set, which the latency budget cannot spare yet.
-    occlusion_aware_tip: bool = False
+    # eq 12's q only for rings a hypothesis shows (one hidden behind the palm or outside the image
+    # explains a missing feature). type2, 600 rendered frames, 2 refinement rounds (finger median
+    # / worst-DOF RMSE, rad): seed 7 0.0344 / 0.119 without, 0.0336 / 0.103 with; seed 11
+    # 0.0390 / 0.346, 0.0376 / 0.227. Costs < 0.1 ms per frame set in the compiled kernel
+    # (about 1 ms with numpy's arrays).
+    occlusion_aware_tip: bool = True
     prediction_sigma_rad: float = 0.08  # at zero extrapolation period
     prediction_sigma_rate_rad_per_s: float = 1.5
     weight_edge: float = 1.0
@@ -426,7 +429,7 @@ class ObservationModel:
         from common.score_kernel import score_terms
 
         cfg = self.config
-        raw = score_terms(self._kernel, st, finger, np.ascontiguousarray(pts_root), self)
+        raw = score_terms(self._kernel, st, finger, pts_root, self)
         out: dict[str, np.ndarray] = {}
         if st.tip_px.shape[1]:
             out["tip"] = raw[:, 0]

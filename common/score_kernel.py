@@ -40,9 +40,11 @@ def _load():
         return None
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
-    for name in ("_project", "_lookup", "_div0"):  # the loop's helpers, compiled into it
+    for name in ("_project", "_lookup", "_outside", "_div0"):  # the loop's helpers, compiled into it
         g[name] = jit(g[name])
-    _KERNEL = jit(_score_loop)
+    kernel = jit(_score_loop)
+    _warm_up(kernel)
+    _KERNEL = kernel
     return _KERNEL
 
 
@@ -75,10 +77,17 @@ def _project(p0, p1, p2, cp, dist, out, j):
 
 
 def _lookup(flat, off, w, h, x_img, y_img):
-    """_ImageStack.lookup_image for one point (already in bordered-image coordinates)."""
-    x = min(max(x_img, 0.0), w - 0.5)
-    y = min(max(y_img, 0.0), h - 0.5)
-    return flat[int(y) * w + int(x) + off]
+    """_ImageStack.lookup_image for one point (already in bordered-image coordinates): a point
+    that the clip would put on the (all False) border is False without the lookup."""
+    if x_img >= 1.0 and x_img < w - 1.0 and y_img >= 1.0 and y_img < h - 1.0:
+        return flat[int(y_img) * w + int(x_img) + off]
+    return False
+
+
+def _outside(a, b, lo, hi):
+    """Both ends a, b of a straight run of probes beyond the same edge of [lo, hi): every
+    probe between them is on the border."""
+    return (a < lo and b < lo) or (a >= hi and b >= hi)
 
 
 def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, tip_probs, tip_norm,
@@ -158,6 +167,7 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
             if has_edges:
                 ox, oy = edge_geo[c, 0], edge_geo[c, 1]
                 w, hh, off = int(edge_geo[c, 2]), int(edge_geo[c, 3]), int(edge_geo[c, 4])
+                x_hi, y_hi = w - 1.0, hh - 1.0
                 fx = cam_p[c, 0]
                 for li in range(3):
                     tx = px[4 + li, 0] - px[1 + li, 0]
@@ -172,9 +182,14 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
                         for side in (-1.0, 1.0):
                             bx, by = ix + side * (radius * nx), iy + side * (radius * ny)
                             found = 0.0
-                            for k in range(K):
-                                if _lookup(edge_flat, off, w, hh, bx + offsets[k] * nx, by + offsets[k] * ny):
-                                    found += weights[k]
+                            x0, x1 = bx + offsets[0] * nx, bx + offsets[K - 1] * nx
+                            y0, y1 = by + offsets[0] * ny, by + offsets[K - 1] * ny
+                            if not (_outside(x0, x1, 1.0, x_hi) or _outside(y0, y1, 1.0, y_hi)):
+                                for k in range(K):  # _lookup, written out (about 2x faster here)
+                                    px_k, py_k = bx + offsets[k] * nx, by + offsets[k] * ny
+                                    if px_k >= 1.0 and px_k < x_hi and py_k >= 1.0 and py_k < y_hi:
+                                        if edge_flat[int(py_k) * w + int(px_k) + off]:
+                                            found += weights[k]
                             edge += np.log1p(found)
         out[h, 0] = tip_sum
         out[h, 1] = shown
@@ -191,21 +206,49 @@ def _div0(x):
     return np.nan
 
 
+def _stack_args(st, model) -> tuple:
+    """The kernel's per-stack arguments (built once per camera stack, which a frame set's
+    scorings share)."""
+    args = st.__dict__.get("_kernel_args")
+    if args is None:
+        cfg = model.config
+        geo = []
+        for images in (st.mask, st.edges):
+            if images is None:
+                geo += [False, np.zeros(1, bool), np.zeros((len(st.fx), 5))]
+            else:
+                g = np.column_stack([images.origin_xy - 1.5, images.width, images.height, images.offset])
+                geo += [True, np.array(images.flat, bool), g.astype(float)]
+        args = (tuple(np.array(a, float) for a in (st.R, st.t, st.cam_centre_root, st.cam_params, st.dist,
+                                                    st.wh)),  # own C-ordered copies: one compiled signature
+                (np.array(model.hand.link_radii_m, float), np.array(st.tip_px, float),
+                 np.array(st.tip_probs, float),
+                 2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2,
+                 2 * cfg.tip_sigma_px**2, bool(cfg.occlusion_aware_tip),
+                 *(np.array(b, float) for b in model.hand.palm_box_root), *geo,
+                 *(np.array(a, float) for a in (model._axis_fractions, model._edge_offsets_px,
+                                                model._edge_weights))))
+        object.__setattr__(st, "_kernel_args", args)  # the stack is frozen; this is a cache
+    return args
+
+
 def score_terms(kernel, st, finger: np.ndarray, pts_root: np.ndarray, model) -> np.ndarray:
     """(H, 4) tip, shown count, silhouette count and edge sums of one camera stack."""
-    cfg = model.config
-    geo = []
-    for images in (st.mask, st.edges):
-        if images is None:
-            geo.append((np.zeros(1, bool), np.zeros((len(st.fx), 5))))
-        else:
-            g = np.column_stack([images.origin_xy - 1.5, images.width, images.height, images.offset])
-            geo.append((images.flat, g))
+    cams, rest = _stack_args(st, model)
     out = np.empty((len(finger), 4))
-    kernel(st.R, st.t, st.cam_centre_root, st.cam_params, st.dist, st.wh, pts_root, finger,
-           model.hand.link_radii_m, st.tip_px, st.tip_probs,
-           2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2,
-           2 * cfg.tip_sigma_px**2, cfg.occlusion_aware_tip, *model.hand.palm_box_root,
-           st.mask is not None, geo[0][0], geo[0][1], st.edges is not None, geo[1][0], geo[1][1],
-           model._axis_fractions, model._edge_offsets_px, model._edge_weights, out)
+    kernel(*cams, np.ascontiguousarray(pts_root, float), np.ascontiguousarray(finger, np.int64), *rest, out)
     return out
+
+
+def _warm_up(kernel) -> None:
+    """One tiny call, so that compiling (or loading the cached machine code, about 1 s) happens
+    when the kernel is loaded, not in a tracker's first frame set."""
+    C, H = 1, 1
+    eye = np.eye(3)[None]
+    images = np.zeros(16, bool)
+    geo = np.array([[0.0, 0.0, 4.0, 4.0, 0.0]])
+    kernel(eye, np.array([[0.0, 0.0, 1.0]]), np.zeros((C, 3)), np.array([[500.0, 500.0, 2.0, 2.0]]),
+           np.zeros((C, 8)), np.array([[4.0, 4.0]]), np.zeros((H, 5, 3)), np.zeros(H, np.int64),
+           np.full((5, 3), 0.01), np.zeros((C, 1, 2)), np.zeros((C, 1, 5)), 1.0, 18.0, True,
+           np.zeros(3), np.ones(3), True, images, geo, True, images, geo, np.array([0.5]),
+           np.array([-1.0, 0.0, 1.0]), np.ones(3), np.empty((H, 4)))

@@ -81,9 +81,12 @@ class TrackerConfig:
     ray_step_m: float = 0.002  # reachable-segment sampling step
     min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
-    # Local coordinate search rounds around each finger's best. Measured on the default
-    # sequence (type2): 2 rounds give finger median 0.038 rad / worst-DOF RMSE 0.125 rad but
-    # cost 1.6 ms more per frame set than 1 round (0.042 / 0.136), which the 10 ms budget needs.
+    # Local coordinate search rounds around each finger's best. Measured on type2 (600 rendered
+    # frames, ring fit and occlusion-aware tip term on; finger median / worst-DOF RMSE, rad):
+    # seed 7 1 round 0.0342 / 0.112, 2 rounds 0.0336 / 0.103; seed 11 0.0404 / 0.327, 0.0376 /
+    # 0.227, for about 0.5 ms CPU more per frame set (1.6 ms before the compiled kernel). Not the
+    # default: with 2 rounds a finger no camera sees follows the others half as well (the ring
+    # finger of tests/test_tracker.py: 0.27-0.30 rad median error with 1 round, 0.49-0.55 with 2).
     refine_rounds: int = 1
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     # Refine with each finger's prior conditioned on the other fingers (needs a joint prior).
