@@ -48,11 +48,9 @@ class ObsModelConfig:
     tip_q: float = 0.2  # fingertip feature missed or occluded
     tip_lambda_per_px2: float = 2e-4  # clutter density of fingertip features
     # eq 12's q only for rings a hypothesis shows (one hidden behind the palm or outside the image
-    # explains a missing feature). type2, 600 rendered frames, 2 refinement rounds (finger median
-    # / worst-DOF RMSE, rad): seed 7 0.0344 / 0.119 without, 0.0336 / 0.103 with; seed 11
-    # 0.0390 / 0.346, 0.0376 / 0.227. Costs < 0.1 ms per frame set in the compiled kernel
-    # (about 1 ms with numpy's arrays).
-    occlusion_aware_tip: bool = True
+    # explains a missing feature). The type2 tracker switches it on (TrackerConfig.
+    # occlusion_aware_tip, measured there); < 0.1 ms per frame set in the compiled kernel.
+    occlusion_aware_tip: bool = False
     prediction_sigma_rad: float = 0.08  # at zero extrapolation period
     prediction_sigma_rate_rad_per_s: float = 1.5
     weight_edge: float = 1.0

@@ -124,6 +124,14 @@ class TrackerConfig:
     per_camera_fingers: bool = False  # the fingers too: shifted by their motion over dt
     finger_shift: str = "linear"  # the slope of the last 4 postures, or "eq10" (the damped prediction)
     max_camera_dt_s: float = 0.05
+    # The observation model's occlusion-aware tip term (ObsModelConfig.occlusion_aware_tip);
+    # None: on in type2, the model's own setting in single and type1. Measured on 600 rendered
+    # frames (finger median / worst-DOF RMSE, rad; off -> on): type2 seed 7 0.0340 / 0.141 ->
+    # 0.0342 / 0.112, seed 11 0.0408 / 0.337 -> 0.0404 / 0.327 (with 2 refinement rounds 0.0390 /
+    # 0.346 -> 0.0376 / 0.227); type1 seed 7 0.0475 / 0.309 -> 0.0511 / 0.471 (each camera's
+    # own root shows rings where the other camera's features are), phase1 and single 0.001 rad
+    # worse medians. Cost: < 0.1 ms per frame set in the compiled kernel (1 ms with numpy's).
+    occlusion_aware_tip: bool | None = None
     # Continuous fit of each finger to its rings' rays after the search (common/ring_fit.py);
     # None switches it off.
     ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
@@ -146,8 +154,14 @@ class TrackResult:
 class Tracker:
     def __init__(self, hand: HandModel, model: ObservationModel, config: TrackerConfig | None = None,
                  ik: HandIK | None = None):
-        self.hand, self.model = hand, model
         self.config = config or TrackerConfig()
+        occlusion = self.config.occlusion_aware_tip
+        if occlusion is None:
+            occlusion = True if self.config.mode == Mode.TYPE2 else model.config.occlusion_aware_tip
+        if occlusion != model.config.occlusion_aware_tip:
+            cfg = model.config.replace(occlusion_aware_tip=occlusion)
+            model = ObservationModel(model.hand, cfg, model.prior, model.kernel)
+        self.hand, self.model = hand, model
         self.ik = ik or HandIK.for_hypotheses(hand)
         self.fingers = PosturePredictor(dof=20)
         self._last_fingers = np.zeros((5, 4))  # the paper starts from the open hand
