@@ -218,7 +218,7 @@ def _stack_args(st, model) -> tuple:
                 geo += [False, np.zeros(1, bool), np.zeros((len(st.fx), 5))]
             else:
                 g = np.column_stack([images.origin_xy - 1.5, images.width, images.height, images.offset])
-                geo += [True, np.array(images.flat, bool), g.astype(float)]
+                geo += [True, np.ascontiguousarray(images.flat, bool), g.astype(float)]  # no copy
         args = (tuple(np.array(a, float) for a in (st.R, st.t, st.cam_centre_root, st.cam_params, st.dist,
                                                     st.wh)),  # own C-ordered copies: one compiled signature
                 (np.array(model.hand.link_radii_m, float), np.array(st.tip_px, float),
