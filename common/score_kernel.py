@@ -40,7 +40,7 @@ def _load():
         return None
     jit = numba.njit(cache=True, nogil=True)
     g = globals()
-    for name in ("_project", "_lookup", "_outside", "_div0"):  # the loop's helpers, compiled into it
+    for name in ("_project", "_outside", "_div0"):  # the loop's helpers, compiled into it
         g[name] = jit(g[name])
     kernel = jit(_score_loop)
     _warm_up(kernel)
@@ -48,40 +48,27 @@ def _load():
     return _KERNEL
 
 
-def _project(p0, p1, p2, cp, dist, out, j):
-    """One camera-frame point -> distorted pixel into out[j] (CameraModel.project, then the
-    scoring's clamp of behind-camera points to -FAR)."""
+def _project(p0, p1, p2, fx, fy, cx, cy, k1, k2, q1, q2, k3, k4, k5, k6, rational, tangential):
+    """One camera-frame point -> distorted pixel (CameraModel.project, then the scoring's clamp
+    of behind-camera points to -FAR). Scalars only: array views per call cost ~50 ns each."""
     far = 1e6
-    if p2 > 0.0:
-        x, y = p0 / p2, p1 / p2
-        k1, k2, q1, q2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
-        k4, k5, k6 = dist[5], dist[6], dist[7]
-        xx, yy = x * x, y * y
-        r2 = xx + yy
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        if k4 != 0.0 or k5 != 0.0 or k6 != 0.0:
-            radial = radial / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        if q1 != 0.0 or q2 != 0.0:
-            xy2 = 2.0 * x * y
-            xd = x * radial + q1 * xy2 + q2 * (r2 + 2.0 * xx)
-            yd = y * radial + q1 * (r2 + 2.0 * yy) + q2 * xy2
-        else:
-            xd, yd = x * radial, y * radial
-        u = cp[0] * xd + cp[2]
-        v = cp[1] * yd + cp[3]
-        out[j, 0] = min(max(u, -far), far) if u == u else -far
-        out[j, 1] = min(max(v, -far), far) if v == v else -far
-    else:  # behind the camera (or NaN): fmax(NaN, -FAR) = -FAR in the reference
-        out[j, 0] = -far
-        out[j, 1] = -far
-
-
-def _lookup(flat, off, w, h, x_img, y_img):
-    """_ImageStack.lookup_image for one point (already in bordered-image coordinates): a point
-    that the clip would put on the (all False) border is False without the lookup."""
-    if x_img >= 1.0 and x_img < w - 1.0 and y_img >= 1.0 and y_img < h - 1.0:
-        return flat[int(y_img) * w + int(x_img) + off]
-    return False
+    if not p2 > 0.0:  # behind the camera (or NaN): fmax(NaN, -FAR) = -FAR in the reference
+        return -far, -far
+    x, y = p0 / p2, p1 / p2
+    xx, yy = x * x, y * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if rational:
+        radial = radial / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    if tangential:
+        xy2 = 2.0 * x * y
+        xd = x * radial + q1 * xy2 + q2 * (r2 + 2.0 * xx)
+        yd = y * radial + q1 * (r2 + 2.0 * yy) + q2 * xy2
+    else:
+        xd, yd = x * radial, y * radial
+    u = fx * xd + cx
+    v = fy * yd + cy
+    return (min(max(u, -far), far) if u == u else -far), (min(max(v, -far), far) if v == v else -far)
 
 
 def _outside(a, b, lo, hi):
@@ -129,8 +116,14 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
                         for i in range(3):
                             a = cam[1 + li, i]
                             cam[7 + li * S + s, i] = a + (cam[4 + li, i] - a) * fr
+            fx_c, fy_c, cx_c, cy_c = cam_p[c, 0], cam_p[c, 1], cam_p[c, 2], cam_p[c, 3]
+            k1, k2, q1, q2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+            k4, k5, k6 = dist[c, 5], dist[c, 6], dist[c, 7]
+            rational = k4 != 0.0 or k5 != 0.0 or k6 != 0.0
+            tangential = q1 != 0.0 or q2 != 0.0
             for j in range(n_pts):
-                _project(cam[j, 0], cam[j, 1], cam[j, 2], cam_p[c], dist[c], px, j)
+                px[j, 0], px[j, 1] = _project(cam[j, 0], cam[j, 1], cam[j, 2], fx_c, fy_c, cx_c, cy_c,
+                                              k1, k2, q1, q2, k3, k4, k5, k6, rational, tangential)
             rx, ry = px[0, 0], px[0, 1]
             if T > 0:
                 found = 0.0
@@ -161,9 +154,11 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
             if has_mask:
                 ox, oy = mask_geo[c, 0], mask_geo[c, 1]
                 w, hh, off = int(mask_geo[c, 2]), int(mask_geo[c, 3]), int(mask_geo[c, 4])
-                for j in range(7, n_pts):
-                    if _lookup(mask_flat, off, w, hh, px[j, 0] - ox, px[j, 1] - oy):
-                        n_in += 1
+                for j in range(7, n_pts):  # _ImageStack.lookup_image; on the border: False
+                    x_img, y_img = px[j, 0] - ox, px[j, 1] - oy
+                    if x_img >= 1.0 and x_img < w - 1.0 and y_img >= 1.0 and y_img < hh - 1.0:
+                        if mask_flat[int(y_img) * w + int(x_img) + off]:
+                            n_in += 1
             if has_edges:
                 ox, oy = edge_geo[c, 0], edge_geo[c, 1]
                 w, hh, off = int(edge_geo[c, 2]), int(edge_geo[c, 3]), int(edge_geo[c, 4])
@@ -185,7 +180,7 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
                             x0, x1 = bx + offsets[0] * nx, bx + offsets[K - 1] * nx
                             y0, y1 = by + offsets[0] * ny, by + offsets[K - 1] * ny
                             if not (_outside(x0, x1, 1.0, x_hi) or _outside(y0, y1, 1.0, y_hi)):
-                                for k in range(K):  # _lookup, written out (about 2x faster here)
+                                for k in range(K):  # _ImageStack.lookup_image; on the border: False
                                     px_k, py_k = bx + offsets[k] * nx, by + offsets[k] * ny
                                     if px_k >= 1.0 and px_k < x_hi and py_k >= 1.0 and py_k < y_hi:
                                         if edge_flat[int(py_k) * w + int(px_k) + off]:
