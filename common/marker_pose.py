@@ -25,8 +25,9 @@ square share one circumcircle, so no other triple is better conditioned in gener
 Latency: a tracker calls this for one marker (two candidates) at a time, so the cost is
 numpy's per-call overhead, not arithmetic. The code therefore keeps the number of numpy calls
 small: structure in constant maps applied by one matmul, component- or feature-major arrays so
-elementwise steps act on contiguous rows, one error-state context per function. The
-arithmetic is the paper's and the refinement's.
+elementwise steps act on contiguous rows, one error-state context per function, and callers
+batch every marker of every camera into one call (np.linalg's per-call checks are then paid
+once). The arithmetic is the paper's and the refinement's.
 """
 
 from __future__ import annotations
@@ -39,21 +40,25 @@ from common.geometry import check_shape
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.linalg.solve for (..., k, k), (..., k, n); a singular system gives NaN, the others
-    their solution (np.linalg.solve raises for the whole batch instead)."""
+    """np.linalg.solve for (..., k, k), (..., k, n); a singular system gives NaN (the others
+    are still solved). np.linalg's checks cost ~13 us a call over its LAPACK gufunc; the
+    tracker pays them once per frame set by solving every camera's markers in one batch."""
     try:
         return np.linalg.solve(a, b)
-    except np.linalg.LinAlgError:
-        singular = ~(np.abs(np.linalg.det(a)) > 0.0)  # det 0 (or NaN)
+    except np.linalg.LinAlgError:  # rare: solve one by one, NaN for the singular ones
         out = np.full(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]) + b.shape[-2:], np.nan)
-        if not _all(singular):
-            out[~singular] = np.linalg.solve(a[~singular], b[~singular])
+        a_b, b_b = np.broadcast_to(a, out.shape[:-2] + a.shape[-2:]), np.broadcast_to(b, out.shape)
+        for i in np.ndindex(out.shape[:-2]):
+            try:
+                out[i] = np.linalg.solve(a_b[i], b_b[i])
+            except np.linalg.LinAlgError:
+                pass
         return out
 
 
 def _eigvals(a: np.ndarray) -> np.ndarray:
-    """np.linalg.eigvals for finite (..., k, k); real when every eigenvalue is real."""
-    return np.linalg.eigvals(a)
+    """np.linalg.eigvals for finite (..., k, k), always complex."""
+    return np.linalg.eigvals(a).astype(complex, copy=False)
 
 
 _TINY = 1e-300

@@ -41,6 +41,7 @@ from common.hypotheses import (
     ray_hypotheses,
     refine_root_world,
     root_candidates,
+    root_candidates_all,
     triangulated_targets,
 )
 from common.ik import HandIK
@@ -80,9 +81,12 @@ class TrackerConfig:
     ray_step_m: float = 0.002  # reachable-segment sampling step
     min_tip_prob: float = 0.15  # feature class probability that makes a finger try it
     ambiguity_ratio: float = 4.0  # flip candidates this close are settled by continuity
-    # Local coordinate search rounds around each finger's best. Measured on the default
-    # sequence (type2): 2 rounds give finger median 0.038 rad / worst-DOF RMSE 0.125 rad but
-    # cost 1.6 ms more per frame set than 1 round (0.042 / 0.136), which the 10 ms budget needs.
+    # Local coordinate search rounds around each finger's best. Measured on type2 (600 rendered
+    # frames, ring fit and occlusion-aware tip term on; finger median / worst-DOF RMSE, rad):
+    # seed 7 1 round 0.0342 / 0.112, 2 rounds 0.0336 / 0.103; seed 11 0.0404 / 0.327, 0.0376 /
+    # 0.227, for about 0.5 ms CPU more per frame set (1.6 ms before the compiled kernel). Not the
+    # default: with 2 rounds a finger no camera sees follows the others half as well (the ring
+    # finger of tests/test_tracker.py: 0.27-0.30 rad median error with 1 round, 0.49-0.55 with 2).
     refine_rounds: int = 1
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     # Refine with each finger's prior conditioned on the other fingers (needs a joint prior).
@@ -120,6 +124,14 @@ class TrackerConfig:
     per_camera_fingers: bool = False  # the fingers too: shifted by their motion over dt
     finger_shift: str = "linear"  # the slope of the last 4 postures, or "eq10" (the damped prediction)
     max_camera_dt_s: float = 0.05
+    # The observation model's occlusion-aware tip term (ObsModelConfig.occlusion_aware_tip);
+    # None: on in type2, the model's own setting in single and type1. Measured on 600 rendered
+    # frames (finger median / worst-DOF RMSE, rad; off -> on): type2 seed 7 0.0340 / 0.141 ->
+    # 0.0342 / 0.112, seed 11 0.0408 / 0.337 -> 0.0404 / 0.327 (with 2 refinement rounds 0.0390 /
+    # 0.346 -> 0.0376 / 0.227); type1 seed 7 0.0475 / 0.309 -> 0.0511 / 0.471 (each camera's
+    # own root shows rings where the other camera's features are), phase1 and single 0.001 rad
+    # worse medians. Cost: < 0.1 ms per frame set in the compiled kernel (1 ms with numpy's).
+    occlusion_aware_tip: bool | None = None
     # Continuous fit of each finger to its rings' rays after the search (common/ring_fit.py);
     # None switches it off.
     ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
@@ -142,8 +154,14 @@ class TrackResult:
 class Tracker:
     def __init__(self, hand: HandModel, model: ObservationModel, config: TrackerConfig | None = None,
                  ik: HandIK | None = None):
-        self.hand, self.model = hand, model
         self.config = config or TrackerConfig()
+        occlusion = self.config.occlusion_aware_tip
+        if occlusion is None:
+            occlusion = True if self.config.mode == Mode.TYPE2 else model.config.occlusion_aware_tip
+        if occlusion != model.config.occlusion_aware_tip:
+            cfg = model.config.replace(occlusion_aware_tip=occlusion)
+            model = ObservationModel(model.hand, cfg, model.prior, model.kernel)
+        self.hand, self.model = hand, model
         self.ik = ik or HandIK.for_hypotheses(hand)
         self.fingers = PosturePredictor(dof=20)
         self._last_fingers = np.zeros((5, 4))  # the paper starts from the open hand
@@ -355,8 +373,7 @@ class Tracker:
         return chosen
 
     def _root_type2(self, t_ns, observations, cameras) -> np.ndarray | None:
-        cands = [c for cam_id, obs in observations.items()
-                 for c in root_candidates(obs, cameras[cam_id], self.hand)]
+        cands = root_candidates_all(observations, cameras, self.hand)
         if not cands:
             return None
         rows = marker_observations(observations, cameras, self.hand)
