@@ -198,7 +198,9 @@ def test_wizard_resumes_and_redoes_steps(tmp_path, capsys):
     capsys.readouterr()
     # A rerun skips what is done; --until stops after the step named even when it was skipped.
     assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--until", "print"]) == 0
-    assert "print: done" in capsys.readouterr().out and (d / "board.pdf").stat().st_mtime_ns == first
+    out = capsys.readouterr().out
+    assert "print: done" in out and (d / "board.pdf").stat().st_mtime_ns == first
+    assert "intrinsics" not in out and list(json.loads((d / "setup.json").read_text())["done"]) == ["print"]
     assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--until", "print", "--redo", "print"]) == 0
     assert (d / "board.pdf").stat().st_mtime_ns != first
 

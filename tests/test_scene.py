@@ -14,10 +14,12 @@ from sim.seeds import SEED_RANGES, TEST_SEEDS, TRAIN_SEEDS, VALIDATION_SEEDS, re
 from sim.sequence import render_sequence
 from sim.source import SimSource
 
-# Checksums of default-scene renders taken before sim.scene existed: the default scene must
-# stay bit-for-bit what the existing bars were measured on.
-DEFAULT_SEQUENCE_SHA = "4a1f8db87ab3576e"  # render_sequence(hand, 7, 3, sim rig): images + labels
-DEFAULT_SOURCE_SHA = "ac01e938c4d1398d"  # SimSource(cam0, seed 3) at two instants
+# Checksums of default-scene renders: the default scene must stay bit-for-bit what the existing
+# bars were measured on. They hold for the pinned numpy and OpenCV: moving from numpy 2.2.6 /
+# OpenCV 4.12 to 2.4.6 / 4.14 changed 2.2 % of the pixels (labels identical; was 4a1f8db87ab3576e
+# and ac01e938c4d1398d), and the default-scene detector tests were rerun on the new pins.
+DEFAULT_SEQUENCE_SHA = "57541d1e8c161980"  # render_sequence(hand, 7, 3, sim rig): images + labels
+DEFAULT_SOURCE_SHA = "a9a8f5971ad82997"  # SimSource(cam0, seed 3) at two instants
 
 N_DRAWS = 200
 

@@ -312,11 +312,11 @@ class Wizard:
         for step in STEPS:
             if step in self.state["done"] and step not in redo:
                 print(f"== {step}: done ({self.state['done'][step]['check']})")
-                continue
-            self._say(f"step {STEPS.index(step) + 1} of {len(STEPS)}: {step}")
-            self.port = find_free_tcp_port()  # a fresh private port per step
-            getattr(self, f"step_{step}")()
-            if self.args.until == step:
+            else:
+                self._say(f"step {STEPS.index(step) + 1} of {len(STEPS)}: {step}")
+                self.port = find_free_tcp_port()  # a fresh private port per step
+                getattr(self, f"step_{step}")()
+            if self.args.until == step:  # also when the step was already done
                 break
         files = [n for n in ("rig.toml", "hand.toml", "glove_colour.json", "ring_classifier.yml.gz")
                  if (self.dir / n).exists()]
