@@ -353,7 +353,6 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
     n_end = max(2, n_s // 8)  # samples averaged for the levels at each end
     k = max(6, int(side_px * (1 - 2 * cfg.ls_side_trim) / cfg.ls_profile_spacing_px))
     t = np.linspace(cfg.ls_side_trim, 1 - cfg.ls_side_trim, k)
-    T2 = np.stack([np.ones(k), t, t * t], axis=1)  # (k, 3)
     for _ in range(max(1, cfg.ls_iterations)):
         a, d, n = _side_normals(c)
         # extent of the marker along each side's normal (foreshortened cell and quiet zone)
@@ -388,22 +387,10 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         w = ((e > -r_in[:, None] + 0.3) & (e < r_out[:, None] - 0.3)).astype(np.float64)
         if np.any(w.sum(axis=1) < 4):
             return None
-        wk = w
-        for it in range(cfg.ls_robust_iterations + 1):
-            S = wk @ T2  # (4, 3): sum w, sum w t, sum w t^2
-            Se = (wk * e) @ T2[:, :2]  # (4, 2): sum w e, sum w t e
-            det = S[:, 0] * S[:, 2] - S[:, 1] ** 2
-            if np.any(det < 1e-9):
-                return None
-            alpha = (S[:, 2] * Se[:, 0] - S[:, 1] * Se[:, 1]) / det
-            beta = (S[:, 0] * Se[:, 1] - S[:, 1] * Se[:, 0]) / det
-            if it == cfg.ls_robust_iterations:
-                break
-            r = (e - alpha[:, None] - beta[:, None] * t[None, :]) / cfg.ls_robust_c_px
-            w2 = w * np.square(np.clip(1.0 - r * r, 0.0, None))
-            if np.any(w2.sum(axis=1) < 2.0):
-                break
-            wk = w2
+        fit = _lines_from_edges(e, w, t, cfg)
+        if fit is None:
+            return None
+        alpha, beta = fit
         # side j: x = P_j + v D_j; corner i joins side i - 1 and side i
         P = a + alpha[:, None] * n
         D = d + beta[:, None] * n
@@ -497,7 +484,7 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
 def _lines_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, cfg: FeatureConfig):
     """Per side: the line e = alpha + beta t through the edge offsets e (4, k) with weights
     w (4, k), reweighted by Tukey's biweight. (alpha, beta) or None."""
-    T2 = np.stack([np.ones(len(t)), t, t * t], axis=1)
+    T2 = np.stack([np.ones(len(t)), t, t * t], axis=1)  # (k, 3): S = w @ T2 sums w, w t, w t^2
     wk = w
     alpha = beta = None
     for it in range(cfg.ls_robust_iterations + 1):

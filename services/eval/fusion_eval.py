@@ -102,6 +102,24 @@ def generate_sequence(hand: HandModel, rig: Rig, seed: int, frames: int, fps: fl
     return seq
 
 
+def condition_figures(est: np.ndarray, ref: np.ndarray, status: list, fusion_ms: list,
+                      hand: HandModel) -> dict:
+    """A condition's figures from its estimates and truths (N, 26) on the frames it tracked,
+    the status and fusion time of every frame; `_errors_rad` (the figures) and `_raw` (pooling
+    scenes) are dropped from the JSON."""
+    out = finger_dof_errors(est, ref, hand)
+    out.update(root_errors(est, ref))
+    out["curvature"] = curvature_errors(est, ref, hand)
+    out["continuity"] = float(np.mean([s != Status.LOST for s in status]))
+    out["tracking_share"] = float(np.mean([s == Status.TRACKING for s in status]))
+    out["fusion_ms_p50"] = float(np.percentile(fusion_ms, 50))
+    out["fusion_ms_p99"] = float(np.percentile(fusion_ms, 99))
+    out["frames"] = len(status)
+    out["_errors_rad"] = est[:, 6:] - ref[:, 6:]
+    out["_raw"] = (est, ref, status, fusion_ms)
+    return out
+
+
 def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: PosturePrior | None,
                   progress: bool = True) -> dict:
     if name == "type2-async":
@@ -142,17 +160,7 @@ def run_condition(name: str, seq: Sequence, hand: HandModel, rig: Rig, prior: Po
         ref.append(truth[0])
     est_a = np.array(est).reshape(-1, 26)
     ref_a = np.array(ref).reshape(-1, 26)
-    out = finger_dof_errors(est_a, ref_a, hand)
-    out.update(root_errors(est_a, ref_a))
-    out["curvature"] = curvature_errors(est_a, ref_a, hand)
-    out["continuity"] = float(np.mean([s != Status.LOST for s in status]))
-    out["tracking_share"] = float(np.mean([s == Status.TRACKING for s in status]))
-    out["fusion_ms_p50"] = float(np.percentile(fusion_ms, 50))
-    out["fusion_ms_p99"] = float(np.percentile(fusion_ms, 99))
-    out["frames"] = len(seq.t_ns)
-    out["_errors_rad"] = (est_a[:, 6:] - ref_a[:, 6:])  # for the figures, dropped from JSON
-    out["_raw"] = (est_a, ref_a, status, fusion_ms)  # for pooling scenes, dropped from JSON
-    return out
+    return condition_figures(est_a, ref_a, status, fusion_ms, hand)
 
 
 # --- type2-async: free-running cameras ---------------------------------------------------------
@@ -253,17 +261,8 @@ def run_async_condition(seq: Sequence, hand: HandModel, rig: Rig, prior: Posture
                 truth_t.append(fs.t_capture_ns)
         est_a = np.array(est).reshape(-1, 26)
         ref_a = motion.pose(np.array(truth_t, dtype=np.int64)).reshape(-1, 26)
-        r = finger_dof_errors(est_a, ref_a, hand)
-        r.update(root_errors(est_a, ref_a))
-        r["curvature"] = curvature_errors(est_a, ref_a, hand)
-        r["continuity"] = float(np.mean([s != Status.LOST for s in status]))
-        r["tracking_share"] = float(np.mean([s == Status.TRACKING for s in status]))
+        r = condition_figures(est_a, ref_a, status, fusion_ms, hand)
         r["both_cameras_share"] = float(np.mean(np.array(n_cams) >= len(cams)))
-        r["fusion_ms_p50"] = float(np.percentile(fusion_ms, 50))
-        r["fusion_ms_p99"] = float(np.percentile(fusion_ms, 99))
-        r["frames"] = len(sets)
-        r["_errors_rad"] = est_a[:, 6:] - ref_a[:, 6:]
-        r["_raw"] = (est_a, ref_a, status, fusion_ms)
         out[variant] = r
     chosen = out["per_camera_time" if TrackerConfig().per_camera_time else "simultaneous"]
     result = dict(chosen)
@@ -283,17 +282,7 @@ def pool_conditions(parts: list[dict], hand: HandModel) -> dict:
     ref = np.concatenate([p["_raw"][1] for p in parts])
     status = [s for p in parts for s in p["_raw"][2]]
     fusion_ms = [m for p in parts for m in p["_raw"][3]]
-    out = finger_dof_errors(est, ref, hand)
-    out.update(root_errors(est, ref))
-    out["curvature"] = curvature_errors(est, ref, hand)
-    out["continuity"] = float(np.mean([s != Status.LOST for s in status]))
-    out["tracking_share"] = float(np.mean([s == Status.TRACKING for s in status]))
-    out["fusion_ms_p50"] = float(np.percentile(fusion_ms, 50))
-    out["fusion_ms_p99"] = float(np.percentile(fusion_ms, 99))
-    out["frames"] = len(status)
-    out["_errors_rad"] = est[:, 6:] - ref[:, 6:]
-    out["_raw"] = (est, ref, status, fusion_ms)
-    return out
+    return condition_figures(est, ref, status, fusion_ms, hand)
 
 
 def detector_split(scores: dict[str, list]) -> tuple[dict, dict]:
