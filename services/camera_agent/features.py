@@ -390,16 +390,9 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         fit = _lines_from_edges(e, w, t, cfg)
         if fit is None:
             return None
-        alpha, beta = fit
-        # side j: x = P_j + v D_j; corner i joins side i - 1 and side i
-        P = a + alpha[:, None] * n
-        D = d + beta[:, None] * n
-        Pa, Da = P[_PREV], D[_PREV]
-        den = _cross2(D, Da)
-        if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+        c = _corners_from_lines(a, d, n, *fit, side_px)
+        if c is None:
             return None
-        v = _cross2(Pa - P, Da) / den  # from P + v D = Pa + u Da
-        c = P + v[:, None] * D
     return c + off
 
 
@@ -469,16 +462,24 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
         fit = _lines_from_edges(e, w, t, cfg)
         if fit is None:
             return None
-        alpha, beta = fit
-        P = a + alpha[:, None] * n
-        D = d + beta[:, None] * n
-        Pa, Da = P[_PREV], D[_PREV]
-        den = _cross2(D, Da)
-        if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+        c = _corners_from_lines(a, d, n, *fit, side_px)
+        if c is None:
             return None
-        v = _cross2(Pa - P, Da) / den
-        c = P + v[:, None] * D
     return c + off
+
+
+def _corners_from_lines(a: np.ndarray, d: np.ndarray, n: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
+                        side_px: float) -> np.ndarray | None:
+    """(4, 2) corners where the fitted sides meet: side j is x = P_j + v D_j with P = a + alpha n,
+    D = d + beta n, and corner i joins side i - 1 and side i; None for near-parallel sides."""
+    P = a + alpha[:, None] * n
+    D = d + beta[:, None] * n
+    Pa, Da = P[_PREV], D[_PREV]
+    den = _cross2(D, Da)
+    if np.any(np.abs(den) < 1e-6 * side_px * side_px):
+        return None
+    v = _cross2(Pa - P, Da) / den  # from P + v D = Pa + u Da
+    return P + v[:, None] * D
 
 
 def _lines_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, cfg: FeatureConfig):
