@@ -6,11 +6,15 @@ Every stream of a rig lives under `handtrack/<rig>/`:
     handtrack/<rig>/cam/<cam_id>/features    FeaturesMsg
     handtrack/<rig>/cam/<cam_id>/info        CameraInfoMsg
     handtrack/<rig>/alive/cam/<cam_id>       liveliness token (no payload)
-    handtrack/<rig>/reference/pose           ReferencePoseMsg
-    handtrack/<rig>/fusion/pose              PoseMsg
-    handtrack/<rig>/fusion/status            StatusMsg
-    handtrack/<rig>/gesture/event            GestureEventMsg
-    handtrack/<rig>/gesture/state            GestureStateMsg
+    handtrack/<rig>/reference/pose[/<hand_id>]   ReferencePoseMsg
+    handtrack/<rig>/fusion/pose[/<hand_id>]      PoseMsg
+    handtrack/<rig>/fusion/status                StatusMsg
+    handtrack/<rig>/gesture/event[/<hand_id>]    GestureEventMsg
+    handtrack/<rig>/gesture/state[/<hand_id>]    GestureStateMsg
+
+The per-hand streams: the rig's first hand (the only one in a one-hand rig) is on the bare
+key; each further hand of a multi-hand rig is on the key with its `<hand_id>` chunk
+(docs/protocol.md, "Hands"). `<stream>_all(rig)` (`.../fusion/pose/**`) matches both forms.
 
 Rig and camera ids are one key chunk each: letters, digits, `_`, `-` and `.`, so they
 can never contain the Zenoh wildcards or separators (`/`, `*`, `$`, `#`, `?`).
@@ -54,10 +58,15 @@ CAM_KINDS: frozenset[KeyKind] = frozenset({KeyKind.FRAME, KeyKind.FEATURES, KeyK
 MESSAGE_KINDS: frozenset[KeyKind] = frozenset(KeyKind) - {KeyKind.ALIVE_CAM}  # keys that carry payloads
 
 
+HAND_KINDS: frozenset[KeyKind] = frozenset({KeyKind.REFERENCE_POSE, KeyKind.FUSION_POSE, KeyKind.GESTURE_EVENT,
+                                           KeyKind.GESTURE_STATE})  # may end in /<hand_id>
+
+
 class ParsedKey(NamedTuple):
     rig: str
     kind: KeyKind
     cam_id: str | None
+    hand_id: str | None = None  # the /<hand_id> chunk of a per-hand stream, None on the bare key
 
 
 def id_problem(value: object) -> str | None:
@@ -119,27 +128,50 @@ def alive_cams(rig: str) -> str:
     return f"{_rig(rig)}/alive/cam/*"
 
 
-def reference_pose(rig: str) -> str:
-    """Ground-truth hand pose (simulated glove or a real data glove)."""
-    return f"{_rig(rig)}/reference/pose"
+def _hand(base: str, hand_id: str | None) -> str:
+    return base if hand_id is None else f"{base}/{check_id('hand_id', hand_id)}"
 
 
-def fusion_pose(rig: str) -> str:
-    return f"{_rig(rig)}/fusion/pose"
+def reference_pose(rig: str, hand_id: str | None = None) -> str:
+    """Ground-truth hand pose (simulated glove or a real data glove); `hand_id` for a further hand."""
+    return _hand(f"{_rig(rig)}/reference/pose", hand_id)
+
+
+def fusion_pose(rig: str, hand_id: str | None = None) -> str:
+    """The fused pose of the rig's first hand, or with `hand_id` of a further hand."""
+    return _hand(f"{_rig(rig)}/fusion/pose", hand_id)
 
 
 def fusion_status(rig: str) -> str:
     return f"{_rig(rig)}/fusion/status"
 
 
-def gesture_event(rig: str) -> str:
+def gesture_event(rig: str, hand_id: str | None = None) -> str:
     """One message per recognised dynamic gesture (gesture-service)."""
-    return f"{_rig(rig)}/gesture/event"
+    return _hand(f"{_rig(rig)}/gesture/event", hand_id)
 
 
-def gesture_state(rig: str) -> str:
+def gesture_state(rig: str, hand_id: str | None = None) -> str:
     """The current static posture, at the pose rate (gesture-service)."""
-    return f"{_rig(rig)}/gesture/state"
+    return _hand(f"{_rig(rig)}/gesture/state", hand_id)
+
+
+def reference_pose_all(rig: str) -> str:
+    """Every hand's reference pose: `handtrack/<rig>/reference/pose/**` (the bare key included)."""
+    return f"{reference_pose(rig)}/**"
+
+
+def fusion_pose_all(rig: str) -> str:
+    """Every hand's fused pose: `handtrack/<rig>/fusion/pose/**` (the bare key included)."""
+    return f"{fusion_pose(rig)}/**"
+
+
+def gesture_event_all(rig: str) -> str:
+    return f"{gesture_event(rig)}/**"
+
+
+def gesture_state_all(rig: str) -> str:
+    return f"{gesture_state(rig)}/**"
 
 
 def rig_all(rig: str) -> str:
@@ -178,6 +210,11 @@ def parse_key(key: str) -> ParsedKey:
         kind, cam_id = KeyKind.ALIVE_CAM, tail[2]
     elif len(tail) == 2 and tuple(tail) in _FIXED_TAILS:
         return ParsedKey(rig, _FIXED_TAILS[(tail[0], tail[1])], None)
+    elif len(tail) == 3 and _FIXED_TAILS.get((tail[0], tail[1])) in HAND_KINDS:
+        problem = id_problem(tail[2])
+        if problem is not None:
+            raise ValueError(f"key {key!r}: hand_id: {problem}")
+        return ParsedKey(rig, _FIXED_TAILS[(tail[0], tail[1])], None, tail[2])
     else:
         raise ValueError(f"key {key!r}: not a handtrack stream key")
     problem = id_problem(cam_id)

@@ -444,6 +444,10 @@ class _Wire:
         except KeyError:
             raise MessageError(Reason.BAD_FIELD, f"{self.where}.{key}: missing") from None
 
+    def get(self, key: str, default: Any = None) -> Any:
+        """An optional field (added compatibly): `default` when absent."""
+        return self.m.get(key, default)
+
     def array(self, key: str, dtype: ArrayDtype, optional: bool = False) -> np.ndarray | None:
         value = self[key]
         if value is None and optional:
@@ -807,6 +811,27 @@ class CameraInfoMsg(_Message):
                    cam.cam2world if include_extrinsics else None, source)
 
 
+HAND_SIDES = ("right", "left")
+
+
+def _hand_id(name: str, value: Any) -> str | None:
+    return None if value is None else _id(name, value)
+
+
+def _side(name: str, value: Any) -> str | None:
+    if value is not None and value not in HAND_SIDES:
+        raise _bad(name, "'right' or 'left'", value)
+    return value
+
+
+def _hand_fields(msg: Any, with_side: bool = True) -> dict[str, Any]:
+    """The optional per-hand fields, sent only when set (docs/protocol.md, "Hands")."""
+    out = {} if msg.hand_id is None else {"hand_id": msg.hand_id}
+    if with_side and msg.side is not None:
+        out["side"] = msg.side
+    return out
+
+
 def _check_pose_vector(name: str, value: Any) -> np.ndarray:
     pose = _array(name, value, ArrayDtype.F8, (N_DOF,))
     if np.abs(pose[:3]).max() > MAX_POSITION_M:
@@ -833,6 +858,8 @@ class ReferencePoseMsg(_Message):
     frame_id: str
     pose: np.ndarray
     source: str = ""
+    hand_id: str | None = None  # None: the rig's only / first hand (older producers)
+    side: str | None = None  # "right" / "left", None when not said
 
     def __post_init__(self) -> None:
         n = "reference_pose"
@@ -842,16 +869,18 @@ class ReferencePoseMsg(_Message):
         _set(self, "frame_id", _id(f"{n}.frame_id", self.frame_id))
         _set(self, "pose", _check_pose_vector(f"{n}.pose", self.pose))
         _set(self, "source", _text(f"{n}.source", self.source))
+        _set(self, "hand_id", _hand_id(f"{n}.hand_id", self.hand_id))
+        _set(self, "side", _side(f"{n}.side", self.side))
 
     def _fields(self) -> dict[str, Any]:
         return {"t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns,
                 "frame_id": self.frame_id, "pose": array_to_wire(self.pose, ArrayDtype.F8),
-                "source": self.source}
+                "source": self.source, **_hand_fields(self)}
 
     @classmethod
     def _from_fields(cls, w: _Wire) -> ReferencePoseMsg:
         return cls(w["t_capture_ns"], w["t_publish_ns"], w["frame_id"], w.array("pose", ArrayDtype.F8),
-                   w["source"])
+                   w["source"], w.get("hand_id"), w.get("side"))
 
 
 _JOINT_SET = frozenset(JOINT_DOF_NAMES)
@@ -879,6 +908,8 @@ class PoseMsg(_Message):
     hypotheses: int = 0
     log_score: float = 0.0
     timings_ms: dict[str, float] = field(default_factory=dict)
+    hand_id: str | None = None  # None: the rig's only / first hand (older producers)
+    side: str | None = None  # "right" / "left", None when not said
 
     def __post_init__(self) -> None:
         n = "pose"
@@ -910,9 +941,12 @@ class PoseMsg(_Message):
         _set(self, "hypotheses", _int(f"{n}.hypotheses", self.hypotheses, 0, 1 << 31))
         _set(self, "log_score", _float(f"{n}.log_score", self.log_score))
         _set(self, "timings_ms", _float_map(f"{n}.timings_ms", self.timings_ms, 0.0, MAX_TIMING_MS))
+        _set(self, "hand_id", _hand_id(f"{n}.hand_id", self.hand_id))
+        _set(self, "side", _side(f"{n}.side", self.side))
 
     def _fields(self) -> dict[str, Any]:
         return {
+            **_hand_fields(self),
             "t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns, "mode": self.mode.value,
             "frame_id": self.frame_id, "seq": self.seq,
             "root_position_m": array_to_wire(self.root_position_m, ArrayDtype.F8),
@@ -928,7 +962,7 @@ class PoseMsg(_Message):
             w["t_capture_ns"], w["t_publish_ns"], w["mode"], w["frame_id"], w["seq"],
             w.array("root_position_m", ArrayDtype.F8), w.array("root_quat_xyzw", ArrayDtype.F8),
             w["joints_rad"], w["status"], w["cameras_used"], w["hypotheses"], w["log_score"],
-            w["timings_ms"],
+            w["timings_ms"], w.get("hand_id"), w.get("side"),
         )
 
     def to_pose_vector(self) -> np.ndarray:
@@ -952,13 +986,15 @@ class PoseMsg(_Message):
         hypotheses: int = 0,
         log_score: float = 0.0,
         timings_ms: dict[str, float] | None = None,
+        hand_id: str | None = None,
+        side: str | None = None,
     ) -> PoseMsg:
         """Message from a 26-vector (see `to_pose_vector`); the quaternion has w >= 0."""
         p = _check_pose_vector("pose", pose)
         quat = matrix_to_quat_xyzw(rotvec_to_matrix(p[3:6]))
         joints = {k: float(v) for k, v in zip(JOINT_DOF_NAMES, p[6:], strict=True)}
         return cls(t_capture_ns, t_publish_ns, mode, frame_id, seq, p[:3], quat, joints, status,
-                   tuple(cameras_used), hypotheses, log_score, dict(timings_ms or {}))
+                   tuple(cameras_used), hypotheses, log_score, dict(timings_ms or {}), hand_id, side)
 
 
 def _detail_value(name: str, value: Any) -> float | int | str:
@@ -1038,6 +1074,7 @@ class GestureEventMsg(_Message):
     n_poses: int
     first_pose_seq: int
     last_pose_seq: int
+    hand_id: str | None = None  # the pose stream's hand_id, None for a hand without one
 
     def __post_init__(self) -> None:
         n = "gesture_event"
@@ -1054,17 +1091,20 @@ class GestureEventMsg(_Message):
         _set(self, "confidence", _float(f"{n}.confidence", self.confidence, 0.0, 1.0))
         _set(self, "distance", _float(f"{n}.distance", self.distance, 0.0))
         _set(self, "n_poses", _int(f"{n}.n_poses", self.n_poses, 1, 1 << 20))
+        _set(self, "hand_id", _hand_id(f"{n}.hand_id", self.hand_id))
 
     def _fields(self) -> dict[str, Any]:
         return {"t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns, "seq": self.seq,
                 "name": self.name, "t_start_ns": self.t_start_ns, "t_end_ns": self.t_end_ns,
                 "confidence": self.confidence, "distance": self.distance, "n_poses": self.n_poses,
-                "first_pose_seq": self.first_pose_seq, "last_pose_seq": self.last_pose_seq}
+                "first_pose_seq": self.first_pose_seq, "last_pose_seq": self.last_pose_seq,
+                **_hand_fields(self, with_side=False)}
 
     @classmethod
     def _from_fields(cls, w: _Wire) -> GestureEventMsg:
         return cls(w["t_capture_ns"], w["t_publish_ns"], w["seq"], w["name"], w["t_start_ns"], w["t_end_ns"],
-                   w["confidence"], w["distance"], w["n_poses"], w["first_pose_seq"], w["last_pose_seq"])
+                   w["confidence"], w["distance"], w["n_poses"], w["first_pose_seq"], w["last_pose_seq"],
+                   w.get("hand_id"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -1086,6 +1126,7 @@ class GestureStateMsg(_Message):
     flexion: tuple[float, ...]
     pinch: float
     moving: bool
+    hand_id: str | None = None  # the pose stream's hand_id, None for a hand without one
 
     def __post_init__(self) -> None:
         n = "gesture_state"
@@ -1103,17 +1144,19 @@ class GestureStateMsg(_Message):
         _set(self, "flexion", tuple(_float(f"{n}.flexion[{i}]", v, -1.0, 3.0) for i, v in enumerate(flex)))
         _set(self, "pinch", _float(f"{n}.pinch", self.pinch, 0.0, 1.0))
         _set(self, "moving", _bool(f"{n}.moving", self.moving))
+        _set(self, "hand_id", _hand_id(f"{n}.hand_id", self.hand_id))
 
     def _fields(self) -> dict[str, Any]:
         return {"t_capture_ns": self.t_capture_ns, "t_publish_ns": self.t_publish_ns,
                 "pose_seq": self.pose_seq,
                 "posture": self.posture, "confidence": self.confidence, "count": self.count,
-                "flexion": list(self.flexion), "pinch": self.pinch, "moving": self.moving}
+                "flexion": list(self.flexion), "pinch": self.pinch, "moving": self.moving,
+                **_hand_fields(self, with_side=False)}
 
     @classmethod
     def _from_fields(cls, w: _Wire) -> GestureStateMsg:
         return cls(w["t_capture_ns"], w["t_publish_ns"], w["pose_seq"], w["posture"], w["confidence"],
-                   w["count"], w["flexion"], w["pinch"], w["moving"])
+                   w["count"], w["flexion"], w["pinch"], w["moving"], w.get("hand_id"))
 
 
 Message = (FrameMsg | FeaturesMsg | CameraInfoMsg | ReferencePoseMsg | PoseMsg | StatusMsg | GestureEventMsg

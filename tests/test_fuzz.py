@@ -360,3 +360,20 @@ def test_bad_key_chunks_are_unknown_keys_in_one_place(chunk: str) -> None:
     assert parse_stream_key(_k("cam/cam0/features")).cam_id == "cam0"
     with pytest.raises(ValueError):
         parse_stream_key(_k("alive/cam/cam0"))  # carries no messages
+
+
+def test_per_hand_keys_parse_and_bad_hand_chunks_are_unknown_keys() -> None:
+    from common.keys import parse_stream_key
+
+    for stream, kind in (("fusion/pose", "fusion_pose"), ("reference/pose", "reference_pose"),
+                         ("gesture/event", "gesture_event"), ("gesture/state", "gesture_state")):
+        bare, per_hand = parse_stream_key(_k(stream)), parse_stream_key(_k(f"{stream}/left"))
+        assert bare.kind == per_hand.kind == kind
+        assert (bare.hand_id, per_hand.hand_id) == (None, "left")
+        for chunk in ("a b", "..", "x" * 65, "l/extra"):
+            with pytest.raises(ValueError):
+                parse_stream_key(_k(f"{stream}/{chunk}"))
+    with pytest.raises(ValueError):
+        parse_stream_key(_k("fusion/status/left"))  # status is one per fusion service
+    assert keys.fusion_pose(RIG, "left").endswith("/fusion/pose/left")
+    assert keys.fusion_pose_all(RIG).endswith("/fusion/pose/**")

@@ -768,3 +768,23 @@ def test_bad_samples_cost_less_to_reject_than_a_good_one_to_decode() -> None:
         bad_s = cost(payload)
         # measured: good 390 us; these 30-60 us (one msgpack unpack, no field built)
         assert bad_s < 0.5 * good_s, (reason, bad_s * 1e6, good_s * 1e6)
+
+
+# --- per-hand fields (docs/protocol.md, "Hands") ------------------------------------------------
+
+
+def test_hand_fields_are_optional_round_trip_and_validated() -> None:
+    plain = make_pose()
+    assert "hand_id" not in plain.to_wire() and "side" not in plain.to_wire()
+    assert M.decode(plain.encode()).hand_id is None
+    left = make_pose(hand_id="left_glove", side="left")
+    back = M.decode(left.encode())
+    assert (back.hand_id, back.side) == ("left_glove", "left")
+    ref = M.decode(make_reference(hand_id="h2", side="right").encode())
+    assert (ref.hand_id, ref.side) == ("h2", "right")
+    for field_name, bad in (("hand_id", "a b"), ("hand_id", 3), ("side", "both"), ("side", "")):
+        wire = wire_of(left)
+        wire[field_name] = bad
+        assert reason_of(pack(wire)) == "bad_field", (field_name, bad)
+    with pytest.raises(M.MessageError):
+        make_pose(side="Left")
