@@ -58,8 +58,8 @@ CAM_KINDS: frozenset[KeyKind] = frozenset({KeyKind.FRAME, KeyKind.FEATURES, KeyK
 MESSAGE_KINDS: frozenset[KeyKind] = frozenset(KeyKind) - {KeyKind.ALIVE_CAM}  # keys that carry payloads
 
 
-HAND_KINDS: frozenset[KeyKind] = frozenset({KeyKind.REFERENCE_POSE, KeyKind.FUSION_POSE, KeyKind.GESTURE_EVENT,
-                                           KeyKind.GESTURE_STATE})  # may end in /<hand_id>
+HAND_KINDS: frozenset[KeyKind] = frozenset(  # keys that may end in /<hand_id>
+    {KeyKind.REFERENCE_POSE, KeyKind.FUSION_POSE, KeyKind.GESTURE_EVENT, KeyKind.GESTURE_STATE})
 
 
 class ParsedKey(NamedTuple):
