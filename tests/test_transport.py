@@ -88,13 +88,13 @@ def test_parse_key_recognises_every_kind() -> None:
         keys.fusion_status("r"): ("r", K.FUSION_STATUS, None),
     }
     for key, expected in cases.items():
-        assert keys.parse_key(key) == expected
+        assert keys.parse_key(key)[:3] == expected and keys.parse_key(key).hand_id is None
         assert keys.parse_key(key).kind == expected[1]
 
 
 @pytest.mark.parametrize("key", [
     "handtrack/r/cam/*/frame", "handtrack/r/**", "handtrack/r/cam/c0/depth", "other/r/fusion/pose",
-    "handtrack/r/fusion/pose/extra", "handtrack/r/alive/cam/c/0", "handtrack//fusion/pose", "handtrack/r",
+    "handtrack/r/fusion/pose/left/extra", "handtrack/r/fusion/status/left", "handtrack/r/alive/cam/c/0", "handtrack//fusion/pose", "handtrack/r",
     "handtrack/r$/fusion/pose",
 ])
 def test_parse_key_rejects_other_keys(key: str) -> None:
