@@ -5,6 +5,9 @@ Pose vector layout (26,), see docs/hand-model.md:
   3..5   root rotation vector of root2parent (rad)
   6..9   thumb: cmc_abd, cmc_flex, mcp, ip
   10..25 index, middle, ring, little: mcp_abd, mcp_flex, pip, dip
+
+A left hand (`side = "left"`) is built from parameters written as for a right hand, mirrored
+through the root frame's x-z plane (MIRROR_Y): the same joint angles give the mirrored posture.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 
 from common.config import ConfigError, Fields, load_toml
 from common.geometry import make_transform, rot_x, rot_y, rot_z, rotvec_to_matrix
+from common.keys import id_problem
 
 FINGERS: tuple[str, ...] = ("thumb", "index", "middle", "ring", "little")
 THUMB_JOINTS: tuple[str, ...] = ("cmc_abd", "cmc_flex", "mcp", "ip")
@@ -27,6 +31,12 @@ N_DOF = 26
 N_FINGERS = 5
 DOF_PER_FINGER = 4
 FINGER_DOF_OFFSET = 6
+SIDES: tuple[str, ...] = ("right", "left")
+# Mirror through the root frame's x-z plane: a left hand's base2root = MIRROR_Y @ right's
+# (improper rotation blocks, used only as column axes and transposes), its marker2root
+# = MIRROR_Y @ right's @ MIRROR_Y (proper: a printed marker is not mirrored).
+MIRROR_Y = np.diag([1.0, -1.0, 1.0, 1.0])
+_SHIPPED_HAND_FILES = {"right": "default_hand.toml", "left": "default_left_hand.toml"}
 
 
 def joint_names(finger: str) -> tuple[str, ...]:
@@ -72,6 +82,22 @@ class HandModel:
     ring_colors_rgb: np.ndarray  # (5, 3) uint8
     palm_markers: dict[int, PalmMarker] = field(default_factory=dict)
     source_path: str = ""
+    hand_id: str = ""  # the hand's id in a rig (common.keys.id_problem); "" = the side
+
+    def __post_init__(self):
+        if self.side not in SIDES:
+            raise ValueError(f"HandModel.side: expected one of {SIDES}, got {self.side!r}")
+        if not self.hand_id:
+            object.__setattr__(self, "hand_id", self.side)
+
+    @property
+    def is_left(self) -> bool:
+        return self.side == "left"
+
+    @property
+    def handedness(self) -> float:
+        """+1 for a right hand, -1 for a left one: the sign of root y towards the thumb."""
+        return -1.0 if self.is_left else 1.0
 
     @property
     def finger_lengths_m(self) -> np.ndarray:
@@ -125,12 +151,30 @@ def _rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     return rot_z(rpy[2]) @ rot_y(rpy[1]) @ rot_x(rpy[0])
 
 
+def mirror_for_side(side: str, T: np.ndarray, *, both_sides: bool) -> np.ndarray:
+    """A right-hand-convention transform (..., 4, 4) as the `side` hand's: unchanged for a right
+    hand; for a left one MIRROR_Y @ T (both_sides False: base2root) or MIRROR_Y @ T @ MIRROR_Y
+    (both_sides True: marker2root, a proper rotation). Each is its own inverse, so the same call
+    turns a left hand's transform back into the file's right-hand convention."""
+    T = np.asarray(T, dtype=float)
+    if side != "left":
+        return T.copy()
+    out = MIRROR_Y @ T
+    return out @ MIRROR_Y if both_sides else out
+
+
 def hand_from_dict(data: dict, path: str | Path = "<hand model>") -> HandModel:
-    """Build and validate a HandModel from a parsed TOML table."""
+    """Build and validate a HandModel from a parsed TOML table.
+
+    `side = "left"` mirrors the right-hand-convention frames (mirror_for_side)."""
     top = Fields(str(path), data)
     side = top.string("side", "right")
-    if side != "right":
-        raise top.error("side", "'right' (left hands: mirror the camera, not supported yet)", side)
+    if side not in SIDES:
+        raise top.error("side", "'right' or 'left'", side)
+    hand_id = top.string("hand_id", side)
+    problem = id_problem(hand_id)
+    if problem is not None:
+        raise top.error("hand_id", f"a hand id ({problem})", hand_id)
     coupling = top.sub("coupling")
     ring = top.sub("ring_marker")
     palm = top.sub("palm")
@@ -140,7 +184,8 @@ def hand_from_dict(data: dict, path: str | Path = "<hand model>") -> HandModel:
         f = fingers.sub(name)
         pos = f.array("base_position_m", shape=(3,))
         rpy = f.array("base_rpy_rad", shape=(3,))
-        base2root.append(make_transform(_rpy_to_matrix(rpy), pos))
+        base2root.append(mirror_for_side(side, make_transform(_rpy_to_matrix(rpy), pos),
+                                         both_sides=False))
         ll = f.array("link_lengths_m", shape=(3,))
         if np.any(ll <= 0):
             raise f.error("link_lengths_m", "three lengths > 0 (m)", ll.tolist())
@@ -167,10 +212,10 @@ def hand_from_dict(data: dict, path: str | Path = "<hand model>") -> HandModel:
             marker_id=mid,
             face=face,
             side_m=m.number("side_m", positive=True),
-            marker2root=make_transform(
+            marker2root=mirror_for_side(side, make_transform(
                 rotvec_to_matrix(m.array("marker2root_rotvec_rad", shape=(3,))),
                 m.array("marker2root_translation_m", shape=(3,)),
-            ),
+            ), both_sides=True),
         )
     if not markers:
         raise top.error("palm_marker", "at least one [[palm_marker]]")
@@ -190,16 +235,60 @@ def hand_from_dict(data: dict, path: str | Path = "<hand model>") -> HandModel:
         ring_colors_rgb=np.stack(colors).astype(np.uint8),
         palm_markers=markers,
         source_path=str(path),
+        hand_id=hand_id,
     )
 
 
+def default_hand_path(side: str = "right") -> Path:
+    """Path of the shipped default hand file of `side` ("right" or "left")."""
+    if side not in SIDES:
+        raise ValueError(f"side: expected one of {SIDES}, got {side!r}")
+    return Path(str(resources.files("common") / "data" / _SHIPPED_HAND_FILES[side]))
+
+
+def resolve_hand_arg(value: str | Path | None) -> Path | None:
+    """A `--hand` value: the words "right" / "left" name the shipped default hands (a file
+    called so is given as ./left); None stays None (the default right hand); else a path."""
+    if value is None:
+        return None
+    if str(value) in SIDES:
+        return default_hand_path(str(value))
+    return Path(value)
+
+
 def load_hand_model(path: str | Path | None = None) -> HandModel:
-    """Load a hand-model TOML file; None loads the shipped default adult hand."""
-    if path is None:
-        ref = resources.files("common") / "data" / "default_hand.toml"
-        with resources.as_file(ref) as p:
-            return hand_from_dict(load_toml(p), p)
-    return hand_from_dict(load_toml(path), path)
+    """Load a hand-model TOML file; None loads the shipped default adult right hand, the
+    words "right" / "left" the shipped default hands (resolve_hand_arg)."""
+    p = resolve_hand_arg(path) or default_hand_path("right")
+    return hand_from_dict(load_toml(p), p)
+
+
+def load_default_hand(side: str = "right") -> HandModel:
+    """The shipped default hand of `side` ("right": ids 0/1, "left": ids 2/3)."""
+    return load_hand_model(default_hand_path(side))
+
+
+def check_hands(hands) -> None:
+    """Raise ConfigError if two hands of one rig share a hand_id or a palm-marker id."""
+    ids: dict[str, HandModel] = {}
+    markers: dict[int, HandModel] = {}
+
+    def where(h: HandModel) -> str:
+        return h.source_path or h.name
+
+    for h in hands:
+        if h.hand_id in ids:
+            raise ConfigError(where(h), "hand_id",
+                              f"a hand_id unique in the rig (also used by {where(ids[h.hand_id])})",
+                              h.hand_id)
+        ids[h.hand_id] = h
+        for mid in h.palm_markers:
+            if mid in markers:
+                other = markers[mid]
+                raise ConfigError(where(h), "palm_marker.id",
+                                  f"palm-marker ids unique in the rig (id {mid} is also a marker of hand "
+                                  f"{other.hand_id!r}, {where(other)})", mid)
+            markers[mid] = h
 
 
 def open_hand_pose(root2parent_rotvec_rad=(0.0, 0.0, 0.0), root_t_m=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -219,7 +308,8 @@ def split_pose(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 __all__ = [
-    "ConfigError", "DOF_NAMES", "FINGERS", "HandModel", "JOINT_DOF_NAMES", "N_DOF", "PalmMarker",
-    "finger_slice", "hand_from_dict", "joint_names", "load_hand_model", "open_hand_pose",
-    "split_pose",
+    "ConfigError", "DOF_NAMES", "FINGERS", "HandModel", "JOINT_DOF_NAMES", "MIRROR_Y", "N_DOF",
+    "PalmMarker", "SIDES", "check_hands", "default_hand_path", "finger_slice", "hand_from_dict",
+    "joint_names", "load_default_hand", "load_hand_model", "mirror_for_side", "open_hand_pose",
+    "resolve_hand_arg", "split_pose",
 ]

@@ -180,17 +180,19 @@ class SceneParams:
 
 
 def hand_to_dict(hand: HandModel) -> dict:
-    """A HandModel as hand-model TOML data (`common.hand_model.hand_from_dict` reads it back)."""
+    """A HandModel as hand-model TOML data (`common.hand_model.hand_from_dict` reads it back);
+    a left hand's frames are written back in the file's right-hand convention."""
     from common.geometry import matrix_to_rotvec
-    from common.hand_model import FINGERS, joint_names
+    from common.hand_model import FINGERS, joint_names, mirror_for_side
 
+    b2r = mirror_for_side(hand.side, hand.base2root, both_sides=False)
     fingers = {}
     for f, name in enumerate(FINGERS):
-        R = hand.base2root[f, :3, :3]
+        R = b2r[f, :3, :3]
         rpy = [math.atan2(R[2, 1], R[2, 2]), math.asin(max(-1.0, min(1.0, -R[2, 0]))),
                math.atan2(R[1, 0], R[0, 0])]  # R = Rz(yaw) Ry(pitch) Rx(roll)
         fingers[name] = {
-            "base_position_m": [float(x) for x in hand.base2root[f, :3, 3]],
+            "base_position_m": [float(x) for x in b2r[f, :3, 3]],
             "base_rpy_rad": [float(x) for x in rpy],
             "link_lengths_m": [float(x) for x in hand.link_lengths_m[f]],
             "link_radii_m": [float(x) for x in hand.link_radii_m[f]],
@@ -198,11 +200,14 @@ def hand_to_dict(hand: HandModel) -> dict:
             "limits_rad": {j: [float(v) for v in hand.limits_rad[f, i]]
                            for i, j in enumerate(joint_names(name))},
         }
-    markers = [{"id": int(m.marker_id), "face": m.face, "side_m": float(m.side_m),
-                "marker2root_translation_m": [float(x) for x in m.marker2root[:3, 3]],
-                "marker2root_rotvec_rad": [float(x) for x in matrix_to_rotvec(m.marker2root[:3, :3])]}
-               for m in hand.palm_markers.values()]
-    return {"name": hand.name, "side": hand.side, "hand_length_m": float(hand.hand_length_m),
+    markers = []
+    for m in hand.palm_markers.values():
+        T = mirror_for_side(hand.side, m.marker2root, both_sides=True)
+        markers.append({"id": int(m.marker_id), "face": m.face, "side_m": float(m.side_m),
+                        "marker2root_translation_m": [float(x) for x in T[:3, 3]],
+                        "marker2root_rotvec_rad": [float(x) for x in matrix_to_rotvec(T[:3, :3])]})
+    return {"name": hand.name, "side": hand.side, "hand_id": hand.hand_id,
+            "hand_length_m": float(hand.hand_length_m),
             "coupling": {"dip_over_pip": float(hand.dip_over_pip)},
             "ring_marker": {"fraction_of_distal": float(hand.ring_fraction)},
             "palm": {"width_m": float(hand.palm_width_m), "thickness_m": float(hand.palm_thickness_m),

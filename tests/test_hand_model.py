@@ -17,10 +17,14 @@ from common.hand_model import (
     JOINT_DOF_NAMES,
     N_DOF,
     HandModel,
+    check_hands,
+    default_hand_path,
     finger_slice,
     hand_from_dict,
+    load_default_hand,
     load_hand_model,
     open_hand_pose,
+    resolve_hand_arg,
     split_pose,
 )
 
@@ -248,7 +252,8 @@ MALFORMED = {
     "colour out of range": ("ring_color_rgb = [230, 30, 30]", "ring_color_rgb = [300, 30, 30]",
                             "finger.thumb.ring_color_rgb"),
     "coupling out of range": ("dip_over_pip = 0.6667", "dip_over_pip = -0.5", "coupling.dip_over_pip"),
-    "left hand": ('side = "right"', 'side = "left"', "side"),
+    "unknown side": ('side = "right"', 'side = "both"', "side"),
+    "bad hand id": ('hand_id = "right"', 'hand_id = "a/b"', "hand_id"),
 }
 
 
@@ -316,3 +321,101 @@ def test_hand_from_dict_uses_given_path_in_errors(default_text):
     del data["finger"]["ring"]["link_radii_m"]
     with pytest.raises(ConfigError, match=r"my-hand\.toml: field 'finger\.ring\.link_radii_m'"):
         hand_from_dict(data, "my-hand.toml")
+
+
+# --- the left hand, hand ids, several hands of one rig -------------------------------------
+
+M3 = np.diag([1.0, -1.0, 1.0])
+
+
+def test_shipped_left_hand_is_the_mirrored_right_hand(hand):
+    left = load_default_hand("left")
+    assert (left.side, left.hand_id, left.is_left, left.handedness) == ("left", "left", True, -1.0)
+    assert (hand.side, hand.hand_id, hand.is_left, hand.handedness) == ("right", "right", False, 1.0)
+    assert sorted(left.palm_markers) == [2, 3]
+    assert (left.marker(2).face, left.marker(3).face) == ("dorsal", "palmar")
+    np.testing.assert_array_equal(left.link_lengths_m, hand.link_lengths_m)
+    np.testing.assert_array_equal(left.limits_rad, hand.limits_rad)
+    # base2root = M @ right's: improper rotation blocks, mirrored origins.
+    np.testing.assert_allclose(left.base2root[:, :3, :3], M3 @ hand.base2root[:, :3, :3], atol=0)
+    np.testing.assert_allclose(np.linalg.det(left.base2root[:, :3, :3]), -1.0, atol=1e-12)
+    np.testing.assert_allclose(left.base2root[:, :3, 3], hand.base2root[:, :3, 3] @ M3, atol=0)
+    assert np.all(left.base2root[0, 1, 3] < 0)  # the thumb is on the -y side of a left hand
+    lo_r, hi_r = hand.palm_box_root
+    lo_l, hi_l = left.palm_box_root
+    np.testing.assert_allclose([lo_l[1], hi_l[1]], [-hi_r[1], -lo_r[1]], atol=1e-15)
+
+
+def test_left_palm_markers_are_proper_rotations_on_the_mirrored_palm(hand):
+    left = load_default_hand("left")
+    for mid_r, mid_l in ((0, 2), (1, 3)):
+        r, m = hand.marker(mid_r), left.marker(mid_l)
+        R = m.marker2root[:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(m.marker2root[:3, 3], M3 @ r.marker2root[:3, 3], atol=1e-15)
+        # the printed face points out of the same palm face as on the right hand
+        np.testing.assert_allclose(R[:, 2], r.marker2root[:3, 2], atol=1e-12)
+        assert m.side_m == r.side_m
+    # the palmar marker sits towards the little finger: -y on a right hand, +y on a left one
+    assert hand.marker(1).marker2root[1, 3] < 0 < left.marker(3).marker2root[1, 3]
+
+
+def test_resolve_hand_arg_words_and_paths(tmp_path):
+    assert resolve_hand_arg(None) is None
+    assert resolve_hand_arg("right") == DEFAULT_TOML == default_hand_path("right")
+    assert resolve_hand_arg("left").name == "default_left_hand.toml"
+    assert resolve_hand_arg(tmp_path / "x.toml") == tmp_path / "x.toml"
+    assert load_hand_model("left").hand_id == "left"
+    assert load_hand_model(None).hand_id == "right"
+    with pytest.raises(ValueError, match="side"):
+        default_hand_path("middle")
+
+
+def test_hand_id_defaults_to_the_side(tmp_path, default_text):
+    path = _variant(tmp_path, default_text, 'hand_id = "right"\n', "")
+    assert load_hand_model(path).hand_id == "right"
+    path = _variant(tmp_path, default_text.replace('side = "right"', 'side = "left"'),
+                    'hand_id = "right"\n', "")
+    assert load_hand_model(path).hand_id == "left"
+
+
+def test_hand_model_refuses_an_unknown_side(hand):
+    import dataclasses
+
+    with pytest.raises(ValueError, match="side"):
+        dataclasses.replace(hand, side="up")
+
+
+def test_check_hands_accepts_the_two_default_gloves(hand):
+    check_hands([hand, load_default_hand("left")])
+    check_hands([hand])
+
+
+def test_check_hands_refuses_a_shared_hand_id_or_marker_id(hand, tmp_path, default_text):
+    with pytest.raises(ConfigError, match="hand_id") as info:
+        check_hands([hand, hand])
+    assert info.value.field == "hand_id"
+    # a left glove that reuses the right glove's marker ids (a left file with ids 0/1)
+    path = tmp_path / "left01.toml"
+    path.write_text(default_text.replace('side = "right"', 'side = "left"').replace('hand_id = "right"',
+                                                                                      'hand_id = "left"'))
+    left01 = load_hand_model(path)
+    with pytest.raises(ConfigError, match=r"id 0 is also a marker of hand 'right'") as info:
+        check_hands([hand, left01])
+    assert info.value.field == "palm_marker.id" and info.value.path == str(path)
+
+
+def test_left_hand_written_back_in_the_file_convention_round_trips():
+    from sim.scene import hand_to_dict
+
+    left = load_default_hand("left")
+    data = hand_to_dict(left)
+    assert data["side"] == "left" and data["hand_id"] == "left"
+    raw = tomllib.loads(default_hand_path("left").read_text())
+    np.testing.assert_allclose(data["finger"]["thumb"]["base_position_m"],
+                               raw["finger"]["thumb"]["base_position_m"], atol=1e-15)
+    back = hand_from_dict(data)
+    np.testing.assert_allclose(back.base2root, left.base2root, atol=1e-12)
+    for mid, m in left.palm_markers.items():
+        np.testing.assert_allclose(back.marker(mid).marker2root, m.marker2root, atol=1e-12)

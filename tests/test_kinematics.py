@@ -15,7 +15,7 @@ import pytest
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
-from common.hand_model import FINGERS, HandModel, load_hand_model, open_hand_pose
+from common.hand_model import FINGERS, HandModel, load_default_hand, load_hand_model, open_hand_pose
 from common.kinematics import (
     N_POINTS,
     POINT_BASE,
@@ -417,3 +417,139 @@ def test_curvature_range(hand):
         assert np.all(np.isfinite(c))
         assert np.all((c >= 0) & (c <= 2 * np.pi))
     assert minor.max() > 5.0  # the range is used, not stuck near 0
+
+
+# --- the left hand: the same angles give the mirrored posture ------------------------------
+
+M3 = np.diag([1.0, -1.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def left() -> HandModel:
+    return load_default_hand("left")
+
+
+def _random_fingers(hand, n, seed):
+    lo, hi = hand.limits_rad[..., 0], hand.limits_rad[..., 1]
+    return np.random.default_rng(seed).uniform(lo, hi, (n, 5, 4))
+
+
+def test_left_fk_is_the_mirror_of_the_right_for_random_postures(hand, left):
+    angles = _random_fingers(hand, 500, 1)
+    np.testing.assert_allclose(finger_points_root(angles, left), finger_points_root(angles, hand) @ M3,
+                               atol=1e-12, rtol=0)
+    # full poses: a mirrored root pose (M R M, M t) keeps the identity in the parent frame
+    pose_r = np.zeros((500, 26))
+    pose_r[:, 6:] = angles.reshape(500, 20)
+    rng = np.random.default_rng(2)
+    pose_r[:, :3] = rng.uniform(-0.3, 0.3, (500, 3))
+    pose_r[:, 3:6] = rng.uniform(-2, 2, (500, 3))
+    Rr = Rotation.from_rotvec(pose_r[:, 3:6]).as_matrix()
+    pose_l = pose_r.copy()
+    pose_l[:, :3] = pose_r[:, :3] @ M3
+    pose_l[:, 3:6] = Rotation.from_matrix(M3 @ Rr @ M3).as_rotvec()
+    pts_r = forward_kinematics(pose_r, hand).points_m
+    pts_l = forward_kinematics(pose_l, left).points_m
+    np.testing.assert_allclose(pts_l, pts_r @ M3, atol=1e-12, rtol=0)
+
+
+def test_left_fk_matches_the_explicit_matrix_product(left):
+    angles = _random_fingers(left, 20, 3)
+    for a in angles:
+        pts = finger_points_root(a, left)
+        for f in range(5):
+            T = left.base2root[f] @ Rz(a[f, 0]) @ Ry(a[f, 1])
+            ref = [T[:3, 3]]
+            for k in range(3):
+                T = T @ Tx(left.link_lengths_m[f, k])
+                ref.append(T[:3, 3])
+                if k < 2:
+                    T = T @ Ry(a[f, k + 2])
+            np.testing.assert_allclose(pts[f, :4], ref, atol=1e-12)
+
+
+def test_left_curvatures_equal_the_right(hand, left):
+    angles = _random_fingers(hand, 200, 4)
+    for a, b in zip(curvatures_rad(angles, hand), curvatures_rad(angles, left), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_left_finger_ik_round_trip(hand, left):
+    from common.ik import FingerIK
+
+    ik_l, ik_r = FingerIK(left), FingerIK(hand)
+    angles = _random_fingers(left, 300, 5)
+    angles[..., 3] = left.dip_over_pip * angles[..., 2]  # the coupled postures FingerIK solves
+    angles = left.clip_fingers(angles)
+    ok = np.isclose(angles[..., 3], left.dip_over_pip * angles[..., 2], rtol=0, atol=1e-15)
+    rings = finger_points_root(angles, left)[..., POINT_RING, :]
+    for f in range(1, 5):
+        res = ik_l.solve(f, rings[ok[:, f], f])
+        assert res.feasible.all()
+        np.testing.assert_allclose(res.angles_rad, angles[ok[:, f], f], atol=1e-8)
+        # and the same solution the right hand finds for the mirrored target
+        res_r = ik_r.solve(f, rings[ok[:, f], f] @ M3)
+        np.testing.assert_allclose(res.angles_rad, res_r.angles_rad, atol=1e-12)
+        assert ik_l.reach_m(f) == ik_r.reach_m(f)
+
+
+def test_left_thumb_table_and_solver(hand, left):
+    from common.ik import HandIK, ThumbIK, build_thumb_table
+
+    tab_l, tab_r = build_thumb_table(left), build_thumb_table(hand)
+    np.testing.assert_array_equal(tab_l.angles_rad, tab_r.angles_rad)
+    np.testing.assert_allclose(tab_l.ring_root_m, tab_r.ring_root_m @ M3, atol=1e-15)
+    np.testing.assert_allclose(tab_l.distance_m, tab_r.distance_m, atol=1e-15)
+    thumb = ThumbIK(left)
+    angles = _random_fingers(left, 200, 6)[:, 0]
+    rings = finger_points_root(np.broadcast_to(angles[:, None], (200, 5, 4)), left)[:, 0, POINT_RING]
+    res = thumb.solve(rings)
+    assert res.feasible.mean() > 0.97
+    got = finger_points_root(np.broadcast_to(res.angles_rad[:, None], (200, 5, 4)), left)[:, 0, POINT_RING]
+    assert np.median(np.linalg.norm(got - rings, axis=-1)[res.feasible]) < 1e-5
+    assert HandIK(left, thumb).solve(0, rings[:5]).feasible.all() == res.feasible[:5].all()
+
+
+def test_left_ring_fit_jacobian_and_recovery(hand, left):
+    from common.ring_fit import RingFit, RingFitConfig, RingRays
+
+    fit = RingFit(left, RingFitConfig(sigma_px=0.001, iterations=6, gate_px=60.0))
+    truth = _random_fingers(left, 1, 7)[0]
+    truth[1:, 3] = left.dip_over_pip * truth[1:, 2]
+    truth = left.clip_fingers(truth)
+    ring, J = fit.ring_and_jacobian(truth)
+    np.testing.assert_allclose(ring, finger_points_root(truth, left)[:, POINT_RING], atol=1e-12)
+    eps = 1e-7
+    numeric = np.stack([(fit.rings((truth + eps * fit._dirs[:, p])[:, None])[:, 0] - ring) / eps
+                        for p in range(4)], axis=-1)
+    np.testing.assert_allclose(J, numeric, atol=1e-6)
+    origins = [np.array([0.3, -0.2, 0.5]), np.array([-0.3, -0.2, 0.5])]
+    dirs = [(ring - o) / np.linalg.norm(ring - o, axis=1, keepdims=True) for o in origins]
+    rays = RingRays.build(origins, dirs, [np.eye(5), np.eye(5)], [600.0, 600.0])
+    start = left.clip_fingers(truth + np.array([0.0, 0.04, -0.05, 0.0]))
+    out, fitted = fit.fit(start, rays)
+    assert fitted.all()
+    assert np.median(np.linalg.norm(fit.rings(out[:, None])[:, 0] - ring, axis=1)) < 1e-5
+    # the right hand's fit on the mirrored rays takes the same steps in joint space
+    fit_r = RingFit(hand, RingFitConfig(sigma_px=0.001, iterations=6, gate_px=60.0))
+    rays_r = RingRays.build([o @ M3 for o in origins], [d @ M3 for d in dirs], [np.eye(5), np.eye(5)],
+                            [600.0, 600.0])
+    out_r, fitted_r = fit_r.fit(start, rays_r)
+    np.testing.assert_array_equal(fitted_r, fitted)
+    np.testing.assert_allclose(out, out_r, atol=1e-9)
+
+
+def test_left_obs_model_geometry_is_mirrored(hand, left):
+    from common.obs_model import ObservationModel, _behind_palm
+
+    om_l, om_r = ObservationModel(left, kernel="numpy"), ObservationModel(hand, kernel="numpy")
+    angles = _random_fingers(hand, 50, 8)
+    finger = np.tile(np.arange(5), 10)
+    flat = angles.reshape(-1, 5, 4)[np.arange(50) // 5, finger]
+    np.testing.assert_allclose(om_l.finger_points(finger, flat), om_r.finger_points(finger, flat) @ M3,
+                               atol=1e-12)
+    cam = np.array([[0.03, 0.2, -0.4], [0.05, -0.1, 0.5]])  # palmar (thumb side), dorsal
+    pts = finger_points_root(angles, hand)[..., POINT_RING, :].reshape(-1, 3)
+    hidden_r = _behind_palm(cam, pts, hand)
+    np.testing.assert_array_equal(_behind_palm(cam @ M3, pts @ M3, left), hidden_r)
+    assert 0 < hidden_r.mean() < 1  # the check above compares something
