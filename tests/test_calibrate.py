@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from common.geometry import invert_transform
-from common.hand_model import hand_from_dict, load_hand_model
+from common.hand_model import hand_from_dict, load_default_hand, load_hand_model
 from common.rig import default_sim_rig_path, load_rig
 from services.calibrate import cli
 from services.calibrate.board import (
@@ -184,6 +184,28 @@ def test_cli_hand_sim_t2(tmp_path, capsys):
     assert np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())) < 1.0
     assert np.linalg.norm(E[:3, 3]) < 0.001
     assert "T2 (marker 0 -> root)" in capsys.readouterr().out
+
+
+def test_cli_hand_sim_t2_left_hand(tmp_path, capsys):
+    """`--hand left`: T2 of the left glove's dorsal marker (id 2 by default), measured in the
+    left hand's own root frame and written back in the file's right-hand convention."""
+    out = tmp_path / "left.toml"
+    argv = ["hand", "--hand", "left", "--sim", "--frames", "10", "--seed", "2", "--out", str(out)]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "T2 (marker 2 -> root)" in text
+    got, ref = load_hand_model(out), load_default_hand("left")
+    assert (got.side, got.hand_id, sorted(got.palm_markers)) == ("left", "left", [2, 3])
+    E = invert_transform(ref.marker(2).marker2root) @ got.marker(2).marker2root
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())) < 1.0
+    assert np.linalg.norm(E[:3, 3]) < 0.001
+    np.testing.assert_allclose(got.base2root, ref.base2root, atol=1e-12)
+    raw = tomllib.loads(out.read_text())
+    dorsal = next(m for m in raw["palm_marker"] if m["id"] == 2)
+    # file convention: the right hand's dorsal marker rotation (0, 0, -pi/2), within the fit's error
+    assert np.allclose(dorsal["marker2root_rotvec_rad"], [0, 0, -np.pi / 2], atol=0.02)
+    assert cli.main(["hand", "--hand", "left", "--sim", "--marker-id", "0", "--out", str(out)]) == 2
+    assert "ids [2, 3]" in capsys.readouterr().err
 
 
 def test_cli_glove_trains_classifier(tmp_path, capsys):

@@ -2,7 +2,8 @@
 
 T2 (marker2root of a palm marker) from frames in which a second ArUco marker (the root
 marker, DICT_4X4_50, default id 10) sits at the hand root on a fixture, its frame aligned
-with the root frame (x towards the middle finger, y towards the thumb, z dorsal) and its
+with the root frame (x towards the middle finger, z dorsal, y = z x x: towards the thumb of a right
+hand, away from the thumb of a left one) and its
 centre at `--root-offset-mm` in the root frame: per frame both poses by solvePnP
 (IPPE_SQUARE), marker2root = (rootmarker2cam rootmarker2root^-1)^-1 marker2cam, averaged
 over frames (rotation mean, median translation) with a per-frame spread report.
@@ -27,7 +28,7 @@ from tqdm import tqdm
 
 from common.camera import CameraModel
 from common.geometry import invert_transform, make_transform, matrix_to_rotvec
-from common.hand_model import HandModel, hand_from_dict, load_hand_model
+from common.hand_model import HandModel, hand_from_dict, load_hand_model, mirror_for_side, resolve_hand_arg
 from services.calibrate.board import CalibrationError, draw_planar
 from services.cli import non_negative_int, positive_float, positive_int
 
@@ -257,18 +258,22 @@ def simulate_t2_frames(hand: HandModel, cam: CameraModel, marker_id: int, root_i
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--hand", type=Path, help="hand model TOML to start from (default: the shipped hand)")
+    p.add_argument("--hand", type=resolve_hand_arg,
+                   help="hand model TOML to start from, or 'right' / 'left' for the shipped hands "
+                        "(default: the shipped right hand)")
     p.add_argument("--out", type=Path, required=True, help="hand model TOML to write")
     p.add_argument("--length-mm", type=float, help="measured hand length (wrist crease to middle fingertip)")
     p.add_argument("--images", type=Path, help="frames with the palm marker and the root marker")
     p.add_argument("--rig", type=Path, help="rig file with the camera's intrinsics")
     p.add_argument("--cam", default=None, help="camera id in --rig (default: the first)")
-    p.add_argument("--marker-id", type=non_negative_int, default=0,
-                   help="palm marker to calibrate (DICT_4X4_50)")
+    p.add_argument("--marker-id", type=non_negative_int, default=None,
+                   help="palm marker to calibrate (DICT_4X4_50; default: the hand's dorsal marker, "
+                        "0 on the shipped right hand, 2 on the left)")
     p.add_argument("--root-marker-id", type=non_negative_int, default=DEFAULT_ROOT_MARKER_ID,
                    help="the root marker: a printed DICT_4X4_50 marker (`handtrack-calibrate print markers`) "
                         "on a fixture the hand lies on, its axes along the root frame's (x towards the "
-                        "middle finger, y towards the thumb, face up = dorsal); see docs/glove.md (default: "
+                        "middle finger, y towards the thumb of a right hand / away from the thumb of a left "
+                        "one, face up = dorsal); see docs/glove.md (default: "
                         f"{DEFAULT_ROOT_MARKER_ID})")
     p.add_argument("--root-marker-mm", type=positive_float, default=30.0,
                    help="root marker side, black square, measured on the print (default: 30)")
@@ -300,6 +305,9 @@ def run(args) -> int:
     if args.images is not None or args.sim:
         rig = load_rig(args.rig or default_sim_rig_path())
         cam = rig.cameras[args.cam or rig.reference_camera_id]
+        if args.marker_id is None:
+            dorsal = sorted(i for i, m in hand.palm_markers.items() if m.face == "dorsal")
+            args.marker_id = (dorsal or sorted(hand.palm_markers))[0]
         if args.marker_id not in hand.palm_markers:
             raise CalibrationError(f"--marker-id {args.marker_id} is not a palm marker of the hand model "
                                    f"(ids {sorted(hand.palm_markers)})")
@@ -328,10 +336,11 @@ def run(args) -> int:
             err_deg = np.degrees(np.linalg.norm(matrix_to_rotvec(E[:3, :3])))
             print(f"  vs the hand model's T2: {err_deg:.3f} deg, "
                   f"{np.linalg.norm(E[:3, 3]) * 1000:.2f} mm")
+        T2_file = mirror_for_side(hand.side, T2, both_sides=True)  # a left hand's file: right-hand numbers
         for m in data["palm_marker"]:
             if int(m["id"]) == args.marker_id:
-                m["marker2root_translation_m"] = [float(x) for x in T2[:3, 3]]
-                m["marker2root_rotvec_rad"] = [float(x) for x in matrix_to_rotvec(T2[:3, :3])]
+                m["marker2root_translation_m"] = [float(x) for x in T2_file[:3, 3]]
+                m["marker2root_rotvec_rad"] = [float(x) for x in matrix_to_rotvec(T2_file[:3, :3])]
         notes.append(f"T2 of marker {args.marker_id} from {stats['frames_used']} frames")
     if len(notes) == 1:
         raise CalibrationError("nothing to do: give --length-mm and/or --images / --sim")
