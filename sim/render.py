@@ -31,6 +31,13 @@ region), `link_label(f, k)` = 2 + 3 f + k for link k (0 proximal .. 2 distal) of
 the tip ball the distal link's), `ring_label(f)` = 100 + f, `marker_label(m)` = 200 + m
 (the printed face including its white margin; ids 0..55).
 
+Several gloves in one image (`render_hands`): one painter's pass over the primitives of all
+hands (so they occlude each other as solids do), each hand with its own HandModel, pose and
+GloveAppearance; hand k's labels are its one-hand labels + k * HAND_LABEL_STRIDE (1000), so
+hand 0's are unchanged (`label_hand`, `label_part`, `hand_labels` split them), and
+`RenderResult.hands[k]` holds hand k's truth (rings, pose, marker ids). A single hand renders
+exactly as `render` (the same pixels and labels).
+
 Deterministic given (pose, camera, background, appearance, rng seed). Sensor noise is a
 window of a fixed pool of Gaussian samples (2 H x 2 W x 3) at an offset drawn from `rng`:
 i.i.d. within a frame, ~0.3 ms instead of ~5 ms for fresh samples, but frames are shifted
@@ -57,6 +64,7 @@ LABEL_PALM = 1
 LABEL_LINK_BASE = 2
 LABEL_RING_BASE = 100
 LABEL_MARKER_BASE = 200
+HAND_LABEL_STRIDE = 1000  # hand k's labels (render_hands) = its one-hand labels + k * this
 
 _SHIFT = 4  # fixed-point bits for cv2 polygon fills
 _ONE = 1 << _SHIFT
@@ -77,6 +85,26 @@ def ring_label(finger: int) -> int:
 
 def marker_label(marker_id: int) -> int:
     return LABEL_MARKER_BASE + marker_id
+
+
+def label_hand(labels: np.ndarray) -> np.ndarray:
+    """Per-pixel hand index of a render_hands labels image: -1 background, else k (int)."""
+    labels = np.asarray(labels)
+    return np.where(labels == LABEL_BACKGROUND, -1, labels // HAND_LABEL_STRIDE).astype(np.int64)
+
+
+def label_part(labels: np.ndarray) -> np.ndarray:
+    """The one-hand label (LABEL_PALM, link_label, ring_label, marker_label) of every pixel of
+    a render_hands labels image, whichever hand it belongs to."""
+    return np.asarray(labels) % HAND_LABEL_STRIDE
+
+
+def hand_labels(labels: np.ndarray, hand_index: int) -> np.ndarray:
+    """Hand `hand_index`'s pixels as one-hand labels (every other pixel LABEL_BACKGROUND), so
+    one-hand consumers (ring masks, blob_truth, glove masks) work on any hand of a render."""
+    labels = np.asarray(labels)
+    mine = (labels != LABEL_BACKGROUND) & (labels // HAND_LABEL_STRIDE == hand_index)
+    return np.where(mine, labels - hand_index * HAND_LABEL_STRIDE, LABEL_BACKGROUND).astype(labels.dtype)
 
 
 @dataclass(frozen=True)
@@ -112,6 +140,20 @@ class GloveAppearance:
 
 
 @dataclass
+class HandRenderTruth:
+    """One hand's ground truth in a render (render_hands: one per hand, in the given order)."""
+
+    hand_index: int  # its labels are the one-hand labels + hand_index * HAND_LABEL_STRIDE
+    hand_id: str
+    side: str
+    pose_world: np.ndarray  # (26,) the pose rendered, in the hand's own convention
+    marker_ids: tuple[int, ...]  # its palm markers in the marker dicts of the RenderResult
+    ring_centers_px: np.ndarray  # (5, 2) projected ring marker centres (NaN behind camera)
+    ring_visible_px: np.ndarray  # (5,) int, labelled pixels of each ring after occlusion (by any hand)
+    ring_centroid_px: np.ndarray  # (5, 2) centroid of those pixels, NaN if none
+
+
+@dataclass
 class RenderResult:
     """One rendered frame and its ground truth. Pixel coordinates are OpenCV's (centre of
     the top-left pixel at (0, 0))."""
@@ -126,16 +168,18 @@ class RenderResult:
     ring_visible_px: np.ndarray  # (5,) int, labelled pixels of each ring after occlusion
     ring_centroid_px: np.ndarray  # (5, 2) centroid of those pixels, NaN if none
     info: dict = field(default_factory=dict)  # marker_range_m {id: m}; sim.scene adds blur, exposure, ...
+    hands: list[HandRenderTruth] = field(default_factory=list)  # per hand; [0] is the fields above
 
     @property
     def hand_mask(self) -> np.ndarray:
-        """(H, W) bool: any part of the hand (glove, rings, markers)."""
+        """(H, W) bool: any part of the hand (of any hand of render_hands: glove, rings, markers)."""
         return self.labels != LABEL_BACKGROUND
 
     @property
     def glove_mask(self) -> np.ndarray:
-        """(H, W) bool: glove fabric only (palm and links, not rings or markers)."""
-        return (self.labels > LABEL_BACKGROUND) & (self.labels < LABEL_RING_BASE)
+        """(H, W) bool: glove fabric only (palm and links, not rings or markers; of any hand)."""
+        part = label_part(self.labels)
+        return (part > LABEL_BACKGROUND) & (part < LABEL_RING_BASE)
 
 
 # ----------------------------------------------------------------------------- background
@@ -242,6 +286,10 @@ class Scene:
                appearance: GloveAppearance | None = None, rng: np.random.Generator | int | None = None,
                noise_sigma: float = 2.0) -> RenderResult:
         return render(pose_world, cam, hand, self.background(cam), appearance, rng, noise_sigma)
+
+    def render_hands(self, poses_world, cam: CameraModel, hands, appearances=None,
+                     rng: np.random.Generator | int | None = None, noise_sigma: float = 2.0) -> RenderResult:
+        return render_hands(poses_world, cam, hands, self.background(cam), appearances, rng, noise_sigma)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -421,6 +469,7 @@ class _MarkerDraw:
     alpha: np.ndarray  # (h, w) float32 coverage
     face_px: np.ndarray  # (4, 2) projected outer corners of the margin
     host: int  # palm face index, -1 if standalone
+    hand: int = 0  # index of the hand it is printed on (render_hands)
 
 
 def _prepare_marker(marker_id: int, marker2cam: np.ndarray, side_m: float, cam: CameraModel,
@@ -488,7 +537,7 @@ def _composite_marker(image: np.ndarray, labels: np.ndarray, md: _MarkerDraw,
     blended = roi.astype(np.float32) * (1.0 - a3) + md.colour[..., None] * a3
     roi[:] = np.clip(blended + 0.5, 0, 255).astype(np.uint8)
     lab = labels[md.y0:md.y0 + h, md.x0:md.x0 + w]
-    lab[a >= 0.5] = marker_label(md.marker_id)
+    lab[a >= 0.5] = marker_label(md.marker_id) + md.hand * HAND_LABEL_STRIDE
 
 
 # ----------------------------------------------------------------------------- render
@@ -548,16 +597,13 @@ def render(
     `background` is (H, W, 3) uint8 BGR of the camera's size (not modified). `rng` (a
     Generator or a seed; None = seed 0) drives the sensor noise only.
     """
-    pose_world = np.asarray(pose_world, dtype=float)
-    if pose_world.shape != (26,):
-        raise ValueError(f"pose_world: expected shape (26,), got {pose_world.shape}")
-    if cam.cam2world is None:
-        raise ValueError(f"camera {cam.cam_id!r} has no extrinsics (cam2world)")
-    H_px, W_px = cam.height_px, cam.width_px
-    if background.shape != (H_px, W_px, 3) or background.dtype != np.uint8:
-        raise ValueError(f"background: expected ({H_px}, {W_px}, 3) uint8, got {background.shape} "
-                         f"{background.dtype}")
-    app = appearance if appearance is not None else GloveAppearance.from_hand(hand)
+    return render_hands([pose_world], cam, [hand], background, [appearance], rng, noise_sigma)
+
+
+def _hand_primitives(h: int, pose_world: np.ndarray, cam: CameraModel, hand: HandModel,
+                     app: GloveAppearance, prims: list, markers: dict) -> dict:
+    """Append hand `h`'s primitives to `prims` and its markers' truth to `markers` (by id);
+    returns the hand's per-capsule drawing arrays."""
     ring_rgb = app.ring_colors_rgb or tuple(tuple(int(c) for c in rgb) for rgb in hand.ring_colors_rgb)
     if len(ring_rgb) != N_FINGERS:
         raise ValueError(f"appearance.ring_colors_rgb: expected 5 colours, got {len(ring_rgb)}")
@@ -565,6 +611,9 @@ def render(
     for mid in marker_ids:
         if not 0 <= marker_label(mid) <= 255:
             raise ValueError(f"marker id {mid}: the labels buffer holds ids 0..{255 - LABEL_MARKER_BASE}")
+        if mid in markers["hand"]:
+            raise ValueError(f"marker id {mid} is printed on two hands ({markers['hand'][mid]} and {h})")
+    offset = h * HAND_LABEL_STRIDE
 
     t_m, rotvec, _ = split_pose(pose_world)
     root2world = pose_to_transform(rotvec, t_m)
@@ -580,9 +629,6 @@ def render(
     def glove_shade(lit):
         return (1.0 - s) + 2.0 * s * lit
 
-    # Primitives: (depth, order, kind, payload); drawn in decreasing depth.
-    prims: list[tuple[float, int, str, object]] = []
-
     # -- capsules (fingers, metacarpals, ring bands)
     caps = _finger_capsules(points_cam, hand, app, root2cam)
     outline3d, lit_layers = _capsule_outlines(caps, light_cam)
@@ -594,13 +640,14 @@ def render(
         if adjacent:
             depth_caps[i] = max(float(depth_caps[i]), float(depth_caps[list(adjacent)].max())) + 1e-6
     for i in np.flatnonzero(ok):
-        prims.append((float(depth_caps[i]), len(prims), "capsule", i))
+        prims.append((float(depth_caps[i]), len(prims), "capsule", (h, i)))
 
     # -- palm box faces, back-face culled, split into cells
     lo, hi = palm_box_root(hand)
     cam_in_root = -R_rc.T @ root2cam[:3, 3]
     faces = _box_faces(lo, hi)
     visible_faces = []
+    cells_px = []
     for fi, (n, o, u, v) in enumerate(faces):
         centre = o + 0.5 * (u + v)
         if np.dot(n, cam_in_root - centre) <= 0:
@@ -623,57 +670,110 @@ def render(
                                                              axis=(1, 2))
         depths = np.linalg.norm(cc.mean(axis=1), axis=-1).tolist()
         for k in np.flatnonzero(good).tolist():
-            prims.append((depths[k], len(prims), "cell", (fi, colour, cpx[k])))
+            prims.append((depths[k], len(prims), "cell", (h, fi, colour, cpx[k])))
+            cells_px.append(cpx[k])
 
     # -- palm markers
-    marker_corners: dict[int, np.ndarray] = {}
-    marker_facing: dict[int, bool] = {}
-    marker_angle: dict[int, float] = {}
-    marker_range: dict[int, float] = {}  # camera centre to marker centre (m)
-    marker_face_px: dict[int, np.ndarray] = {}
-    marker_draws: dict[int, _MarkerDraw] = {}
     for mid in marker_ids:
         pm = hand.marker(mid)
         m2c = root2cam @ pm.marker2root
         h2 = pm.side_m / 2
         local = np.array([[-h2, h2, 0], [h2, h2, 0], [h2, -h2, 0], [-h2, -h2, 0]])
         corners_cam = local @ m2c[:3, :3].T + m2c[:3, 3]
-        marker_corners[mid] = cam.project(corners_cam)
+        markers["hand"][mid] = h
+        markers["corners"][mid] = cam.project(corners_cam)
         normal = m2c[:3, 2]
         cos_view = float(np.dot(normal, -m2c[:3, 3]) / np.linalg.norm(m2c[:3, 3]))
-        marker_angle[mid] = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
-        marker_range[mid] = float(np.linalg.norm(m2c[:3, 3]))
+        markers["angle"][mid] = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
+        markers["range"][mid] = float(np.linalg.norm(m2c[:3, 3]))
         facing = bool(cos_view > 0 and np.all(corners_cam[:, 2] > _NEAR_M))
-        marker_facing[mid] = facing
+        markers["facing"][mid] = facing
         if not facing:
             continue
         lit = max(0.0, float(np.dot(normal, light_cam)))
         md = _prepare_marker(mid, m2c, pm.side_m, cam, app, 0.55 + 0.45 * lit)
         if md is None:
             continue
-        marker_face_px[mid] = md.face_px
+        md.hand = h
+        markers["face_px"][mid] = md.face_px
         # Host: the palm face the marker lies on (same normal, in its plane).
         z_root, o_root = pm.marker2root[:3, 2], pm.marker2root[:3, 3]
         for fi, (n, o, _u, _v) in enumerate(faces):
             if np.dot(n, z_root) > 0.99 and abs(np.dot(o_root - o, n)) < 1e-3:
                 md.host = fi
                 break
-        marker_draws[mid] = md
+        if md.host >= 0:
+            markers["hosted"].setdefault((h, md.host), []).append(md)
         if md.host < 0 or md.host not in visible_faces:
             prims.append((float(np.linalg.norm(m2c[:3, 3])), len(prims), "marker", md))
-    host_markers: dict[int, list[_MarkerDraw]] = {}
-    for md in marker_draws.values():
-        if md.host >= 0:
-            host_markers.setdefault(md.host, []).append(md)
+
+    cap_base = np.array([_bgr(ring_rgb[r]) if r >= 0 else glove for r in caps.ring])
+    cap_factor = np.where(caps.ring[:, None] >= 0, 0.55 + 0.45 * lit_layers, glove_shade(lit_layers))
+    return {
+        "fx": _to_fixed(np.where(ok[:, None, None, None], outline_px, 0.0)),
+        "colour": np.clip(cap_base[:, None, :] * cap_factor[..., None], 0, 255).tolist(),
+        "label": (caps.label + offset).tolist(),
+        "lo": np.nan_to_num(outline_px[:, 0].min(axis=1)),  # (n, 2) outline bounding boxes
+        "hi": np.nan_to_num(outline_px[:, 0].max(axis=1)),
+        "extent": [outline_px[ok, 0].reshape(-1, 2)] + cells_px,
+        "ring_centers": cam.project(points_cam[:, POINT_RING]),
+        "marker_ids": marker_ids,
+        "min_visible": app.marker_min_visible_fraction,
+    }
+
+
+def render_hands(
+    poses_world,
+    cam: CameraModel,
+    hands,
+    background: np.ndarray,
+    appearances=None,
+    rng: np.random.Generator | int | None = None,
+    noise_sigma: float = 2.0,
+) -> RenderResult:
+    """Render several gloves in one image: hand k (`hands[k]`, a HandModel) in pose
+    `poses_world[k]` (26,) with look `appearances[k]` (None or a None entry: the hand's own,
+    `GloveAppearance.from_hand`). One painter's pass over the capsules, palm cells and
+    markers of all hands gives their mutual occlusion. The hands' palm-marker ids must differ.
+
+    Labels: hand k's pixels carry its one-hand label + k * HAND_LABEL_STRIDE (`label_hand`,
+    `label_part` split them), so hand 0's are the one-hand labels. The RenderResult's
+    ring_* fields are hand 0's; `hands[k]` (HandRenderTruth) has every hand's; the marker
+    dicts cover every hand's markers (ids are unique over the hands). With one hand the
+    output equals `render`'s exactly.
+    """
+    poses = [np.asarray(p, dtype=float) for p in poses_world]
+    hands = list(hands)
+    if not hands or len(poses) != len(hands):
+        raise ValueError(f"render_hands: expected one pose per hand, got {len(poses)} poses for "
+                         f"{len(hands)} hands")
+    apps = [None] * len(hands) if appearances is None else list(appearances)
+    if len(apps) != len(hands):
+        raise ValueError(f"render_hands: expected one appearance per hand, got {len(apps)}")
+    if len(hands) * HAND_LABEL_STRIDE > np.iinfo(np.int16).max:
+        raise ValueError(f"render_hands: at most {np.iinfo(np.int16).max // HAND_LABEL_STRIDE} hands")
+    for pose in poses:
+        if pose.shape != (26,):
+            raise ValueError(f"pose_world: expected shape (26,), got {pose.shape}")
+    if cam.cam2world is None:
+        raise ValueError(f"camera {cam.cam_id!r} has no extrinsics (cam2world)")
+    H_px, W_px = cam.height_px, cam.width_px
+    if background.shape != (H_px, W_px, 3) or background.dtype != np.uint8:
+        raise ValueError(f"background: expected ({H_px}, {W_px}, 3) uint8, got {background.shape} "
+                         f"{background.dtype}")
+
+    # Primitives: (depth, order, kind, payload); drawn in decreasing depth.
+    prims: list[tuple[float, int, str, object]] = []
+    markers: dict = {k: {} for k in ("hand", "corners", "angle", "range", "facing", "face_px", "hosted")}
+    per_hand = []
+    for h, (pose, hand, app) in enumerate(zip(poses, hands, apps, strict=True)):
+        app = app if app is not None else GloveAppearance.from_hand(hand)
+        per_hand.append(_hand_primitives(h, pose, cam, hand, app, prims, markers))
+    host_markers: dict[tuple[int, int], list[_MarkerDraw]] = markers["hosted"]
 
     # -- draw far to near
     image = background.copy()
-    labels = np.zeros((H_px, W_px), np.uint8)
-    cap_fx = _to_fixed(np.where(ok[:, None, None, None], outline_px, 0.0))
-    cap_base = np.array([_bgr(ring_rgb[r]) if r >= 0 else glove for r in caps.ring])
-    cap_factor = np.where(caps.ring[:, None] >= 0, 0.55 + 0.45 * lit_layers, glove_shade(lit_layers))
-    cap_colour = np.clip(cap_base[:, None, :] * cap_factor[..., None], 0, 255).tolist()
-    cap_label = caps.label.tolist()
+    labels = np.zeros((H_px, W_px), np.uint8 if len(hands) == 1 else np.int16)
     n_layers = len(_LAYERS)
     prims.sort(key=lambda p: (-p[0], p[1]))
     pending: list[tuple[_MarkerDraw, list[np.ndarray]]] = []  # host cells drawn consecutively
@@ -683,31 +783,31 @@ def render(
             _composite_marker(image, labels, md, cells)
         pending.clear()
 
-    cap_lo = np.nan_to_num(outline_px[:, 0].min(axis=1))  # (n, 2) outline bounding boxes
-    cap_hi = np.nan_to_num(outline_px[:, 0].max(axis=1))
-
     def covers_pending(lo_px, hi_px) -> bool:
         return any(_box_overlaps(md, lo_px, hi_px) for md, _cells in pending)
 
     for _depth, _order, kind, payload in prims:
         if kind == "capsule":
-            i = payload
-            if pending and covers_pending(cap_lo[i], cap_hi[i]):
+            h, i = payload
+            ph = per_hand[h]
+            if pending and covers_pending(ph["lo"][i], ph["hi"][i]):
                 flush()
+            cap_fx, colour = ph["fx"][i], ph["colour"][i]
             for layer in range(n_layers):
-                hull = cv2.convexHull(cap_fx[i, layer])
-                cv2.fillConvexPoly(image, hull, cap_colour[i][layer], cv2.LINE_AA, _SHIFT)
+                hull = cv2.convexHull(cap_fx[layer])
+                cv2.fillConvexPoly(image, hull, colour[layer], cv2.LINE_AA, _SHIFT)
                 if layer == 0:
-                    cv2.fillConvexPoly(labels, hull, cap_label[i], cv2.LINE_8, _SHIFT)
+                    cv2.fillConvexPoly(labels, hull, ph["label"][i], cv2.LINE_8, _SHIFT)
         elif kind == "cell":
-            fi, colour, cpx = payload
+            h, fi, colour, cpx = payload
             lo_px, hi_px = cpx.min(axis=0), cpx.max(axis=0)
-            hosted = [md for md in host_markers.get(fi, ()) if _box_overlaps(md, lo_px, hi_px)]
-            if pending and pending[0][0].host != fi and covers_pending(lo_px, hi_px):
+            hosted = [md for md in host_markers.get((h, fi), ()) if _box_overlaps(md, lo_px, hi_px)]
+            first = pending[0][0] if pending else None
+            if first is not None and (first.hand, first.host) != (h, fi) and covers_pending(lo_px, hi_px):
                 flush()
             pts = _to_fixed(cpx)
             cv2.fillConvexPoly(image, pts, colour, cv2.LINE_AA, _SHIFT)
-            cv2.fillConvexPoly(labels, pts, LABEL_PALM, cv2.LINE_8, _SHIFT)
+            cv2.fillConvexPoly(labels, pts, LABEL_PALM + h * HAND_LABEL_STRIDE, cv2.LINE_8, _SHIFT)
             for md in hosted:  # composited once per run of consecutive host cells
                 for entry in pending:
                     if entry[0] is md:
@@ -720,9 +820,9 @@ def render(
             _composite_marker(image, labels, payload, None)
     flush()
 
-    # -- ground truth from the final labels, inside the hand's bounding box
-    extent = [outline_px[ok, 0].reshape(-1, 2)] + [p[3][2] for p in prims if p[2] == "cell"]
-    extent = np.concatenate(extent) if len(extent) > 1 or len(extent[0]) else np.zeros((0, 2))
+    # -- ground truth from the final labels, inside the hands' bounding box
+    extent = [e for ph in per_hand for e in ph["extent"]]
+    extent = np.concatenate(extent) if extent else np.zeros((0, 2))
     if len(extent):
         bx0 = int(np.clip(np.floor(extent[:, 0].min()) - 2, 0, W_px))
         by0 = int(np.clip(np.floor(extent[:, 1].min()) - 2, 0, H_px))
@@ -734,53 +834,60 @@ def render(
 
     marker_visible: dict[int, bool] = {}
     marker_fraction: dict[int, float] = {}
-    for mid in marker_ids:
-        frac = 0.0
-        if mid in marker_face_px:
-            area = abs(float(cv2.contourArea(marker_face_px[mid].astype(np.float32))))
-            if area > 0:
-                frac = min(float(np.count_nonzero(roi_labels == marker_label(mid))) / area, 1.0)
-        c = marker_corners[mid]
-        corners_seen = bool(np.all(np.isfinite(c)) and np.all((c >= 1) & (c <= (W_px - 2, H_px - 2))))
-        if corners_seen:  # the 3x3 pixels around each corner (inside the white margin) unoccluded
-            for x, y in np.round(c).astype(int):
-                if not np.all(labels[y - 1:y + 2, x - 1:x + 2] == marker_label(mid)):
-                    corners_seen = False
-                    break
-        marker_fraction[mid] = frac
-        marker_visible[mid] = (marker_facing[mid] and corners_seen
-                               and frac >= app.marker_min_visible_fraction)
+    for h, ph in enumerate(per_hand):
+        for mid in ph["marker_ids"]:
+            lab = marker_label(mid) + h * HAND_LABEL_STRIDE
+            frac = 0.0
+            if mid in markers["face_px"]:
+                area = abs(float(cv2.contourArea(markers["face_px"][mid].astype(np.float32))))
+                if area > 0:
+                    frac = min(float(np.count_nonzero(roi_labels == lab)) / area, 1.0)
+            c = markers["corners"][mid]
+            corners_seen = bool(np.all(np.isfinite(c)) and np.all((c >= 1) & (c <= (W_px - 2, H_px - 2))))
+            if corners_seen:  # the 3x3 pixels around each corner (inside the white margin) unoccluded
+                for x, y in np.round(c).astype(int):
+                    if not np.all(labels[y - 1:y + 2, x - 1:x + 2] == lab):
+                        corners_seen = False
+                        break
+            marker_fraction[mid] = frac
+            marker_visible[mid] = (markers["facing"][mid] and corners_seen and frac >= ph["min_visible"])
 
-    ring_centers = cam.project(points_cam[:, POINT_RING])
-    ring_px = np.zeros(N_FINGERS, dtype=np.int64)
-    ring_centroid = np.full((N_FINGERS, 2), np.nan)
-    ring_mask = (roi_labels >= LABEL_RING_BASE) & (roi_labels < LABEL_RING_BASE + N_FINGERS)
-    if np.any(ring_mask):
-        ys, xs = np.nonzero(ring_mask)
-        vals = roi_labels[ys, xs].astype(np.int64) - LABEL_RING_BASE
-        ring_px[:] = np.bincount(vals, minlength=N_FINGERS)
-        sx = np.bincount(vals, weights=xs, minlength=N_FINGERS)
-        sy = np.bincount(vals, weights=ys, minlength=N_FINGERS)
-        seen = ring_px > 0
-        ring_centroid[seen, 0] = sx[seen] / ring_px[seen] + bx0
-        ring_centroid[seen, 1] = sy[seen] / ring_px[seen] + by0
+    truths = []
+    for h, (hand, ph) in enumerate(zip(hands, per_hand, strict=True)):
+        ring_px = np.zeros(N_FINGERS, dtype=np.int64)
+        ring_centroid = np.full((N_FINGERS, 2), np.nan)
+        base = LABEL_RING_BASE + h * HAND_LABEL_STRIDE
+        ring_mask = (roi_labels >= base) & (roi_labels < base + N_FINGERS)
+        if np.any(ring_mask):
+            ys, xs = np.nonzero(ring_mask)
+            vals = roi_labels[ys, xs].astype(np.int64) - base
+            ring_px[:] = np.bincount(vals, minlength=N_FINGERS)
+            sx = np.bincount(vals, weights=xs, minlength=N_FINGERS)
+            sy = np.bincount(vals, weights=ys, minlength=N_FINGERS)
+            seen = ring_px > 0
+            ring_centroid[seen, 0] = sx[seen] / ring_px[seen] + bx0
+            ring_centroid[seen, 1] = sy[seen] / ring_px[seen] + by0
+        truths.append(HandRenderTruth(h, hand.hand_id, hand.side, poses[h].copy(), tuple(ph["marker_ids"]),
+                                      ph["ring_centers"], ring_px, ring_centroid))
 
     # -- sensor noise
     if noise_sigma > 0:
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng or 0)
         image = _add_noise(image, float(noise_sigma), gen)
 
+    t0 = truths[0]
     return RenderResult(
         image_bgr=image,
         labels=labels.astype(np.int16),
-        marker_corners_px=marker_corners,
+        marker_corners_px=markers["corners"],
         marker_visible=marker_visible,
         marker_visible_fraction=marker_fraction,
-        marker_view_angle_deg=marker_angle,
-        ring_centers_px=ring_centers,
-        ring_visible_px=ring_px,
-        ring_centroid_px=ring_centroid,
-        info={"marker_range_m": marker_range},
+        marker_view_angle_deg=markers["angle"],
+        ring_centers_px=t0.ring_centers_px,
+        ring_visible_px=t0.ring_visible_px,
+        ring_centroid_px=t0.ring_centroid_px,
+        info={"marker_range_m": markers["range"]},
+        hands=truths,
     )
 
 
@@ -808,7 +915,8 @@ def jpeg_roundtrip(image: np.ndarray, quality: int = 90) -> np.ndarray:
 
 
 __all__ = [
-    "LABEL_BACKGROUND", "LABEL_MARKER_BASE", "LABEL_PALM", "LABEL_RING_BASE", "GloveAppearance",
-    "RenderResult", "Scene", "background_seed", "decode_jpeg", "encode_jpeg", "jpeg_roundtrip",
-    "link_label", "make_background", "marker_label", "palm_box_root", "render", "ring_label",
+    "HAND_LABEL_STRIDE", "LABEL_BACKGROUND", "LABEL_MARKER_BASE", "LABEL_PALM", "LABEL_RING_BASE",
+    "GloveAppearance", "HandRenderTruth", "RenderResult", "Scene", "background_seed", "decode_jpeg",
+    "encode_jpeg", "hand_labels", "jpeg_roundtrip", "label_hand", "label_part", "link_label",
+    "make_background", "marker_label", "palm_box_root", "render", "render_hands", "ring_label",
 ]
