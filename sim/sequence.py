@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common.camera import CameraModel
-from common.hand_model import N_FINGERS, HandModel
+from common.hand_model import N_FINGERS, HandModel, check_hands
 from common.rig import Rig
 from sim.motion import GloveMotion
 
@@ -63,8 +63,10 @@ class EvalFrame:
     cam: CameraModel
     distance_m: float
     render: object  # RenderResult
-    hand: HandModel | None = None  # the hand rendered (a randomised scene's scaled hand)
+    hand: HandModel | None = None  # the hand rendered (a randomised scene's scaled hand); hands[0]
     scene_seed: int | None = None  # the randomised scene's seed, None for the default scene
+    hands: tuple[HandModel, ...] = ()  # render_hands_sequence: every hand rendered, in truth order
+    poses_world: np.ndarray | None = None  # render_hands_sequence: (n_hands, 26) root2world poses
 
 
 def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
@@ -110,6 +112,68 @@ def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
             rng = np.random.default_rng([seed, i, k])
             res = R.render(pose, c, hand, background, appearance, rng=rng, noise_sigma=noise_sigma)
             yield EvalFrame(i, t_ns, c, d, res, hand)
+
+
+TWO_HAND_DISTANCE_RANGE_M = (0.45, 0.8)  # two hands side by side need a wider view than one
+
+
+def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str = "independent",
+                          distance_range_m=None, noise_sigma: float = 2.0, t0_ns: int = 0,
+                          config=None) -> Iterator[EvalFrame]:
+    """The dollied evaluation sequence with several gloves in one image (default scene).
+
+    render_hands_sequence(hands, seed, n_frames, rig, motion="independent",
+                          distance_range_m=None, noise_sigma=2.0, t0_ns=0, config=None)
+        -> Iterator[EvalFrame], one per (frame, camera) in rig order, as `render_sequence`.
+
+    hands: [right, left] HandModels in either order (one right and one left; e.g.
+      `[load_default_hand("right"), load_default_hand("left")]`); their order is the truth's order.
+      A single hand ([hand]) is the one-hand motion (`GloveMotion(hand, seed)`).
+    motion: a `sim.motion.TWO_HAND_MOTIONS` kind ("independent", "clap", "crossing", "grasp")
+      of `TwoHandMotion(right, left, seed, motion, config)` (`config`: a TwoHandConfig).
+    distance_range_m: the dolly's range (default TWO_HAND_DISTANCE_RANGE_M, 0.45..0.8 m: both
+      hands in view); backgrounds `Scene(seed)`, noise per (seed, frame, camera) as render_sequence.
+
+    Per frame: `EvalFrame.hands` (the HandModels), `EvalFrame.poses_world` (n_hands, 26),
+    `EvalFrame.hand` = hands[0], and `EvalFrame.render` a RenderResult of `render_hands`: per
+    hand `render.hands[k]` (HandRenderTruth: hand_id, side, pose_world, marker_ids,
+    ring_centers_px (5, 2), ring_visible_px (5,) after occlusion by either hand,
+    ring_centroid_px (5, 2)); labels of hand k = one-hand labels + k * HAND_LABEL_STRIDE
+    (`sim.render.hand_labels(labels, k)` gives hand k's as one-hand labels, e.g. for blob_truth).
+    """
+    from sim import render as R
+    from sim.motion import TwoHandMotion
+
+    hands = tuple(hands)
+    check_hands(hands)
+    if len(hands) == 1:
+        mo = GloveMotion(hands[0], seed=seed)
+
+        def poses_at(t_ns):
+            return mo.pose(t_ns)[None]
+    else:
+        sides = [h.side for h in hands]
+        if sorted(sides) != ["left", "right"]:
+            raise ValueError(f"render_hands_sequence: expected a right and a left hand, got sides {sides}")
+        r, l_ = sides.index("right"), sides.index("left")
+        two = TwoHandMotion(hands[r], hands[l_], seed=seed, kind=motion, config=config)
+
+        def poses_at(t_ns):
+            p = two.poses(t_ns)
+            return p[[0 if h.side == "right" else 1 for h in hands]]
+    distance_range_m = TWO_HAND_DISTANCE_RANGE_M if distance_range_m is None else distance_range_m
+    scene_ = R.Scene(seed=seed)
+    appearances = [R.GloveAppearance.from_hand(h) for h in hands]
+    for i in range(n_frames):
+        t_ns = t0_ns + i * FRAME_STEP_NS
+        poses = poses_at(t_ns)
+        for k, cam in enumerate(rig.cameras.values()):
+            d = eval_distance_m(i, k, distance_range_m)
+            c = dolly_camera(cam, d)
+            rng = np.random.default_rng([seed, i, k])
+            res = R.render_hands(poses, c, hands, scene_.background(cam), appearances, rng=rng,
+                                 noise_sigma=noise_sigma)
+            yield EvalFrame(i, t_ns, c, d, res, hands[0], hands=hands, poses_world=poses.copy())
 
 
 def _render_randomised(hand: HandModel, seed: int, n_frames: int, rig: Rig, distance_range_m,
