@@ -82,6 +82,13 @@ class SimSource:
     separately render the same hand at the same `t_capture_ns`; with `phase_ms`, `rate_ppm`
     or `jitter_ms` the camera runs free, like a real webcam. Every frame is rendered at the
     instant it is stamped with (the truth at `t_capture_ns`).
+
+    Several gloves: `hands=[right, left]` (one right and one left HandModel, ids and marker
+    ids unique, `check_hands`) renders both in every image with `TwoHandMotion(right, left,
+    seed, two_hand_motion)`; `hand` is then ignored for rendering and `self.hand` is hands[0].
+    Every capture's truth has "pose_world" (the first hand's (26,) pose) and "hands": one
+    {"hand_id", "side", "pose_world"} dict per hand, in the order given (one entry without
+    `hands`), for the agent to publish per-hand reference poses.
     """
 
     kind = "sim"
@@ -89,12 +96,30 @@ class SimSource:
     def __init__(self, cam: CameraModel, hand: HandModel, seed: int = 0, fps: float = 30.0,
                  ideal: bool = False, noise_sigma: float = 2.0, duration_s: float | None = None,
                  prerender_frames: int = 0, phase_ms: float = 0.0, rate_ppm: float = 0.0,
-                 jitter_ms: float = 0.0):
+                 jitter_ms: float = 0.0, hands=None, two_hand_motion: str = "independent"):
         if cam.cam2world is None:
             raise SourceError(f"--source sim needs extrinsics (cam2world) for {cam.cam_id} in the rig file")
+        self.hands: tuple[HandModel, ...] = (hand,) if not hands else tuple(hands)
+        hand = self.hands[0]
         self.cam, self.hand, self.fps, self.ideal = cam, hand, fps, ideal
         self.seed, self.noise_sigma, self.duration_s = seed, noise_sigma, duration_s
         self.motion = GloveMotion(hand, seed=seed)
+        self.two_hand_motion = None
+        if len(self.hands) > 1:
+            from common.hand_model import check_hands
+            from sim.motion import TwoHandMotion
+
+            try:
+                check_hands(self.hands)
+                sides = [h.side for h in self.hands]
+                if sorted(sides) != ["left", "right"]:
+                    raise ValueError(f"expected a right and a left hand, got sides {sides}")
+                by_side = {h.side: h for h in self.hands}
+                self.two_hand_motion = TwoHandMotion(by_side["right"], by_side["left"], seed=seed,
+                                                     kind=two_hand_motion)
+            except ValueError as e:
+                raise SourceError(f"--source sim with several hands: {e}") from None
+            self._order = [0 if h.side == "right" else 1 for h in self.hands]
         self.clock = FreeRunClock(fps, phase_ms, rate_ppm, jitter_ms,
                                   seed=zlib.crc32(f"{seed}/{cam.cam_id}/clock".encode()))
         self.skipped = 0  # slots not rendered because the agent fell behind
@@ -105,16 +130,17 @@ class SimSource:
             self._background = render.make_background(cam.width_px, cam.height_px,
                                                       seed=zlib.crc32(f"{seed}/{cam.cam_id}".encode()))
             self._appearance = render.GloveAppearance.from_hand(hand)
+            self._appearances = [render.GloveAppearance.from_hand(h) for h in self.hands]
         # Render ahead: `prerender_frames` consecutive frames of the motion rendered at start,
         # then played on real time (the latency benchmark, the demo), so the renderer's cost
         # stays out of the pipeline's. Each published frame keeps its own truth (its pose).
-        self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # (image, pose_world)
+        self._cache: list[tuple[np.ndarray, dict]] = []  # (image, truth)
         if prerender_frames > 0 and not ideal:
             period_ns = int(round(1e9 / fps))
             t0 = segment_start_ns(self.motion, "open", PRERENDER_START_NS)  # the same frames every run
             for k in range(prerender_frames):
                 cap = self.capture(t0 + k * period_ns)
-                self._cache.append((cap.image_bgr, cap.truth["pose_world"]))
+                self._cache.append((cap.image_bgr, {key: cap.truth[key] for key in ("pose_world", "hands")}))
 
     @property
     def prerendered(self) -> bool:
@@ -123,14 +149,26 @@ class SimSource:
     def close(self) -> None:
         pass
 
+    def poses_world(self, t_ns: int) -> np.ndarray:
+        """(n_hands, 26) root2world of every hand at `t_ns`, in `self.hands` order."""
+        if self.two_hand_motion is None:
+            return self.motion.pose(t_ns)[None]
+        return self.two_hand_motion.poses(t_ns)[self._order]
+
     def capture(self, t_ns: int) -> Capture:
-        pose = self.motion.pose(t_ns)
-        truth = {"pose_world": pose}
+        poses = self.poses_world(t_ns)
+        truth = {"pose_world": poses[0],
+                 "hands": [{"hand_id": h.hand_id, "side": h.side, "pose_world": p}
+                           for h, p in zip(self.hands, poses, strict=True)]}
         if self.ideal:
             return Capture(t_ns, None, truth)
         rng = np.random.default_rng([self.seed, t_ns % (1 << 62), zlib.crc32(self.cam.cam_id.encode())])
-        result = self._render.render(pose, self.cam, self.hand, self._background, self._appearance,
-                                     rng=rng, noise_sigma=self.noise_sigma)
+        if len(self.hands) == 1:
+            result = self._render.render(poses[0], self.cam, self.hand, self._background, self._appearance,
+                                         rng=rng, noise_sigma=self.noise_sigma)
+        else:
+            result = self._render.render_hands(poses, self.cam, self.hands, self._background,
+                                               self._appearances, rng=rng, noise_sigma=self.noise_sigma)
         truth["render"] = result
         return Capture(t_ns, result.image_bgr, truth)
 
@@ -151,8 +189,8 @@ class SimSource:
                 k = now_k
                 t_ns = clock.slot_time_ns(k)
             if self._cache:
-                image, pose = self._cache[prerender_index(k, len(self._cache))]
-                yield Capture(t_ns, image, {"pose_world": pose, "prerendered": True}, skipped_before=skipped)
+                image, truth = self._cache[prerender_index(k, len(self._cache))]
+                yield Capture(t_ns, image, {**truth, "prerendered": True}, skipped_before=skipped)
             else:
                 cap = self.capture(t_ns)
                 cap.skipped_before = skipped
