@@ -221,3 +221,33 @@ def test_sim_source_with_two_gloves():
     assert [h["hand_id"] for h in single.truth["hands"]] == ["right"]
     with pytest.raises(SourceError, match="hand_id"):
         SimSource(cam, RIGHT, hands=[RIGHT, RIGHT])
+
+
+def test_left_obs_model_scores_the_rendered_left_glove_best():
+    """The observation model of the left hand, on a render of the left glove (its rings as tip
+    features, its glove as the silhouette), scores the true finger angles above perturbed ones."""
+    from common.obs_model import CameraEvidence, ObservationModel
+    from common.observation import CameraObservation
+
+    cam = _front_camera()
+    pose = mirror_pose_world(_pose(-0.05, 0.0, "relaxed"))
+    res = R.render(pose, cam, LEFT, _grey(), noise_sigma=0)
+    seen = res.ring_visible_px > 20
+    assert seen.sum() >= 4
+    obs = CameraObservation(cam.cam_id, 0, {}, res.ring_centroid_px[seen], np.eye(5)[seen],
+                            res.ring_visible_px[seen].astype(float),
+                            roi_xywh_px=(0, 0, cam.width_px, cam.height_px),
+                            hand_mask=res.hand_mask.astype(np.uint8))
+    root2cam = cam.world2cam @ forward_kinematics(pose, LEFT).root2parent
+    ev = CameraEvidence.build(cam, root2cam, obs)
+    model = ObservationModel(LEFT, kernel="numpy")
+    truth = pose[6:].reshape(5, 4)
+    fingers = np.flatnonzero(seen)
+    for delta in (np.array([0.15, 0, 0, 0]), np.array([0, 0.2, 0, 0]), np.array([0, 0, 0.3, 0.2])):
+        angles = np.concatenate([truth[fingers], LEFT.clip_fingers(truth + delta)[fingers]])
+        total, _ = model.score(np.r_[fingers, fingers], angles, [ev])
+        assert np.all(total[:len(fingers)] > total[len(fingers):]), delta
+    # the right hand's model in the same root pose puts the fingers on the wrong side
+    wrong, _ = ObservationModel(RIGHT, kernel="numpy").score(fingers, truth[fingers], [ev])
+    right_side, _ = model.score(fingers, truth[fingers], [ev])
+    assert np.sum(wrong) < np.sum(right_side)
