@@ -204,26 +204,39 @@ def render_scenes(hand: HandModel, seeds, frames_per_scene: int, rig: Rig,
 
 def blob_truth(dbg, labels: np.ndarray) -> np.ndarray:
     """(n_blobs,) true class of each candidate blob of `dbg` (FeatureDebug): f when most of
-    its pixels are labelled ring_label(f), else 5 (clutter)."""
-    from sim.render import LABEL_RING_BASE
+    its pixels are labelled ring_label(f), else 5 (clutter). On a render_hands labels image
+    only hand 0's rings count (blob_hand_truth tells every hand's apart)."""
+    return blob_hand_truth(dbg, labels, n_hands=1)[0]
+
+
+def blob_hand_truth(dbg, labels: np.ndarray, n_hands: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate blob of `dbg`: its true finger class (as blob_truth: f, or 5 = clutter)
+    and the hand it belongs to (hand index k of render_hands, -1 for clutter): the ring label
+    (of any of the first `n_hands` hands) most of its pixels carry, if more than half do."""
+    from sim.render import HAND_LABEL_STRIDE, LABEL_RING_BASE
 
     clutter_class = N_FINGERS  # the ring classifier's clutter class follows the fingers
 
     n = len(dbg.blob_areas_px)
     out = np.full(n, clutter_class, np.int32)
+    hand_of = np.full(n, -1, np.int32)
     if n == 0:
-        return out
+        return out, hand_of
     x0, y0, w, h = dbg.roi0_xywh_px
     lab = labels[y0:y0 + h, x0:x0 + w]
     bl = dbg.blob_labels_roi0
     ys, xs = np.nonzero(bl)
     b = bl[ys, xs] - 1
-    truth = lab[ys, xs].astype(np.int64) - LABEL_RING_BASE
-    truth = np.where((truth >= 0) & (truth < N_FINGERS), truth, N_FINGERS)  # N_FINGERS = other
-    counts = np.zeros((n, N_FINGERS + 1), np.int64)
+    v = lab[ys, xs].astype(np.int64)
+    hand_k, part = v // HAND_LABEL_STRIDE, v % HAND_LABEL_STRIDE - LABEL_RING_BASE
+    is_ring = (part >= 0) & (part < N_FINGERS) & (hand_k < n_hands) & (v > 0)
+    n_cls = n_hands * N_FINGERS  # class index k * 5 + f; n_cls = other
+    truth = np.where(is_ring, hand_k * N_FINGERS + part, n_cls)
+    counts = np.zeros((n, n_cls + 1), np.int64)
     np.add.at(counts, (b, truth), 1)
     total = counts.sum(axis=1)
-    best = np.argmax(counts[:, :N_FINGERS], axis=1)
+    best = np.argmax(counts[:, :n_cls], axis=1)
     major = counts[np.arange(n), best] * 2 > total
-    out[major] = best[major]
-    return out
+    out[major] = best[major] % N_FINGERS
+    hand_of[major] = best[major] // N_FINGERS
+    return out, hand_of

@@ -367,6 +367,7 @@ def test_resolve_hand_arg_words_and_paths(tmp_path):
     assert resolve_hand_arg("left").name == "default_left_hand.toml"
     assert resolve_hand_arg(tmp_path / "x.toml") == tmp_path / "x.toml"
     assert load_hand_model("left").hand_id == "left"
+    assert load_hand_model(Path("left")).side == "left"  # argparse type=Path values too
     assert load_hand_model(None).hand_id == "right"
     with pytest.raises(ValueError, match="side"):
         default_hand_path("middle")

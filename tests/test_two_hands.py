@@ -251,3 +251,35 @@ def test_left_obs_model_scores_the_rendered_left_glove_best():
     wrong, _ = ObservationModel(RIGHT, kernel="numpy").score(fingers, truth[fingers], [ev])
     right_side, _ = model.score(fingers, truth[fingers], [ev])
     assert np.sum(wrong) < np.sum(right_side)
+
+
+def test_blob_hand_truth_tells_the_hands_rings_apart():
+    """Blobs on either glove's rings get their finger and hand; blob_truth keeps hand 0's only."""
+    from types import SimpleNamespace
+
+    import cv2
+
+    from sim.sequence import blob_hand_truth, blob_truth
+
+    cam = _front_camera()
+    res = R.render_hands([_pose(0.1, 0.0, "spread"), mirror_pose_world(_pose(0.1, 0.0, "spread"))], cam,
+                         [RIGHT, LEFT], _grey(), noise_sigma=0)
+    part = R.label_part(res.labels)
+    rings = ((part >= R.LABEL_RING_BASE) & (part < R.LABEL_RING_BASE + 5)).astype(np.uint8)
+    n, blobs = cv2.connectedComponents(rings)
+    clutter = np.zeros_like(blobs)
+    clutter[5:15, 5:15] = n  # one blob on the background
+    blobs = np.where(clutter > 0, clutter, blobs)
+    dbg = SimpleNamespace(blob_areas_px=np.zeros(n), roi0_xywh_px=(0, 0, cam.width_px, cam.height_px),
+                          blob_labels_roi0=blobs)
+    cls, hand_of = blob_hand_truth(dbg, res.labels)
+    who = R.label_hand(res.labels)
+    for b in range(1, n):
+        pix = blobs == b
+        if pix.sum() < 5:
+            continue
+        assert hand_of[b - 1] == np.bincount(who[pix]).argmax()
+        assert cls[b - 1] == np.bincount(part[pix] - R.LABEL_RING_BASE).argmax()
+    assert (cls[-1], hand_of[-1]) == (5, -1)
+    assert set(hand_of[:-1].tolist()) == {0, 1}
+    np.testing.assert_array_equal(blob_truth(dbg, res.labels), np.where(hand_of == 0, cls, 5))
