@@ -602,11 +602,34 @@ class RandomisedScene:
                rng: np.random.Generator | int | None = None) -> R.RenderResult:
         """Render pose `pose_world` (of `self.hand`) seen by `cam` at `t_ns` (the occluder's
         and the frame's motion blur); `rng` (Generator or seed) drives the per-frame noise."""
-        p = self.params
-        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng or 0)
         res = R.render(pose_world, cam, self.hand, self.background(cam), self.appearance, None,
                        noise_sigma=0.0)
-        gain, tex = self._maps(cam)
+        return self._finish(res, [pose_world], cam, t_ns, rng)
+
+    def scene_hand(self, base: HandModel) -> HandModel:
+        """Another glove of this scene (e.g. the left one): `base` scaled as `self.hand` is."""
+        return self.params.hand(base)
+
+    def appearance_for(self, hand: HandModel) -> R.GloveAppearance:
+        """The scene's glove look (fabric, ring print, light) for `hand`'s rings and markers."""
+        return dataclasses.replace(self.appearance, marker_ids=tuple(sorted(hand.palm_markers)))
+
+    def render_hands(self, poses_world, cam: CameraModel, hands, t_ns: int = 0,
+                     rng: np.random.Generator | int | None = None) -> R.RenderResult:
+        """Several gloves (`hands`: scene hands, e.g. [self.hand, self.scene_hand(left)]) in
+        poses `poses_world` (n, 26), with the scene's look and camera: `sim.render.render_hands`
+        then this scene's lighting, occluder, fabric, blur, noise and JPEG (per-hand truth in
+        `RenderResult.hands`, updated for the occluder)."""
+        hands = list(hands)
+        res = R.render_hands(poses_world, cam, hands, self.background(cam),
+                             [self.appearance if h is self.hand else self.appearance_for(h) for h in hands],
+                             None, noise_sigma=0.0)
+        return self._finish(res, list(poses_world), cam, t_ns, rng)
+
+    def _finish(self, res: R.RenderResult, poses_world, cam: CameraModel, t_ns: int,
+                rng: np.random.Generator | int | None) -> R.RenderResult:
+        p = self.params
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng or 0)
         img, labels = res.image_bgr, res.labels
         H, W = labels.shape
         occ = self._occluder_mask(cam, t_ns)
@@ -614,10 +637,18 @@ class RandomisedScene:
         if occ is not None:
             img[occ] = _bgr(p.occluder_rgb)
             _occlude_truth(res, occ, cam)
+        gain, tex = self._maps(cam)
         lin = srgb_to_linear(img)
         hand = labels != R.LABEL_BACKGROUND
-        glove = hand & (labels < R.LABEL_RING_BASE)
-        if glove.any():
+        many = len(poses_world) > 1
+        for k, pose_world in enumerate(poses_world):
+            # the fabric texture moves with each hand (offset by its root's pixel)
+            if many:
+                glove = hand & (R.label_hand(labels) == k) & (R.label_part(labels) < R.LABEL_RING_BASE)
+            else:
+                glove = hand & (labels < R.LABEL_RING_BASE)
+            if not glove.any():
+                continue
             root_px = cam.project(cam.world_to_cam(np.asarray(pose_world[:3], float)[None]))[0]
             oy = int(np.clip(H - (np.nan_to_num(root_px[1]) % H), 0, H))
             ox = int(np.clip(W - (np.nan_to_num(root_px[0]) % W), 0, W))
@@ -661,10 +692,11 @@ class RandomisedScene:
 
 
 def _occlude_truth(res: R.RenderResult, occ: np.ndarray, cam: CameraModel) -> None:
-    """Update the ground truth of `res` for an occluder covering `occ` (in front of the hand)."""
+    """Update the ground truth of `res` for an occluder covering `occ` (in front of the hands)."""
     labels = res.labels
+    marker_hand = {mid: t.hand_index for t in res.hands for mid in t.marker_ids}
     for mid in list(res.marker_visible):
-        lab = R.marker_label(mid)
+        lab = R.marker_label(mid) + marker_hand.get(mid, 0) * R.HAND_LABEL_STRIDE
         before = int(np.count_nonzero(labels == lab))
         hidden = int(np.count_nonzero((labels == lab) & occ))
         if before and hidden:
@@ -679,19 +711,24 @@ def _occlude_truth(res: R.RenderResult, occ: np.ndarray, cam: CameraModel) -> No
             if res.marker_visible_fraction[mid] < R.GloveAppearance().marker_min_visible_fraction:
                 res.marker_visible[mid] = False
     labels[occ] = R.LABEL_BACKGROUND
-    ring = (labels >= R.LABEL_RING_BASE) & (labels < R.LABEL_RING_BASE + N_FINGERS)
-    res.ring_visible_px[:] = 0
-    res.ring_centroid_px[:] = np.nan
-    if ring.any():
-        ys, xs = np.nonzero(ring)
-        vals = labels[ys, xs].astype(np.int64) - R.LABEL_RING_BASE
-        n = np.bincount(vals, minlength=N_FINGERS)
-        sx = np.bincount(vals, weights=xs, minlength=N_FINGERS)
-        sy = np.bincount(vals, weights=ys, minlength=N_FINGERS)
-        res.ring_visible_px[:] = n
-        seen = n > 0
-        res.ring_centroid_px[seen, 0] = sx[seen] / n[seen]
-        res.ring_centroid_px[seen, 1] = sy[seen] / n[seen]
+    truths = res.hands or [None]
+    for k, t in enumerate(truths):
+        base = R.LABEL_RING_BASE + k * R.HAND_LABEL_STRIDE
+        ring = (labels >= base) & (labels < base + N_FINGERS)
+        visible = res.ring_visible_px if t is None else t.ring_visible_px
+        centroid = res.ring_centroid_px if t is None else t.ring_centroid_px
+        visible[:] = 0  # hand 0's arrays are also the RenderResult's ring_* fields
+        centroid[:] = np.nan
+        if ring.any():
+            ys, xs = np.nonzero(ring)
+            vals = labels[ys, xs].astype(np.int64) - base
+            n = np.bincount(vals, minlength=N_FINGERS)
+            sx = np.bincount(vals, weights=xs, minlength=N_FINGERS)
+            sy = np.bincount(vals, weights=ys, minlength=N_FINGERS)
+            visible[:] = n
+            seen = n > 0
+            centroid[seen, 0] = sx[seen] / n[seen]
+            centroid[seen, 1] = sy[seen] / n[seen]
 
 
 def make_scene(scene: str, seed: int, hand: HandModel | None = None):

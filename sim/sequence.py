@@ -119,11 +119,12 @@ TWO_HAND_DISTANCE_RANGE_M = (0.45, 0.8)  # two hands side by side need a wider v
 
 def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str = "independent",
                           distance_range_m=None, noise_sigma: float = 2.0, t0_ns: int = 0,
-                          config=None) -> Iterator[EvalFrame]:
-    """The dollied evaluation sequence with several gloves in one image (default scene).
+                          config=None, scene: str = "default") -> Iterator[EvalFrame]:
+    """The dollied evaluation sequence with several gloves in one image.
 
     render_hands_sequence(hands, seed, n_frames, rig, motion="independent",
-                          distance_range_m=None, noise_sigma=2.0, t0_ns=0, config=None)
+                          distance_range_m=None, noise_sigma=2.0, t0_ns=0, config=None,
+                          scene="default")
         -> Iterator[EvalFrame], one per (frame, camera) in rig order, as `render_sequence`.
 
     hands: [right, left] HandModels in either order (one right and one left; e.g.
@@ -133,6 +134,10 @@ def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str
       of `TwoHandMotion(right, left, seed, motion, config)` (`config`: a TwoHandConfig).
     distance_range_m: the dolly's range (default TWO_HAND_DISTANCE_RANGE_M, 0.45..0.8 m: both
       hands in view); backgrounds `Scene(seed)`, noise per (seed, frame, camera) as render_sequence.
+    scene="randomised": the randomised scene `seed` (sim.scene) with every glove scaled to its
+      hand length (`EvalFrame.hands` are those scaled hands), its look, lighting, occluder and
+      camera model; the two-hand motion about the scene's motion centre, the same dolly range
+      (not the scene's: it is for one hand); `noise_sigma` does not apply.
 
     Per frame: `EvalFrame.hands` (the HandModels), `EvalFrame.poses_world` (n_hands, 26),
     `EvalFrame.hand` = hands[0], and `EvalFrame.render` a RenderResult of `render_hands`: per
@@ -143,11 +148,24 @@ def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str
     """
     from sim import render as R
     from sim.motion import TwoHandMotion
+    from sim.scene import RandomisedScene
 
     hands = tuple(hands)
     check_hands(hands)
+    if scene not in ("default", "randomised"):
+        raise ValueError(f"scene: expected 'default' or 'randomised', got {scene!r}")
+    sc = None
+    centre = (0.0, 0.0, 0.0)
+    if scene == "randomised":
+        sc = RandomisedScene(int(seed), hands[0])
+        hands = (sc.hand,) + tuple(sc.scene_hand(h) for h in hands[1:])
+        centre = sc.params.motion_config().centre_world_m
+        if config is None:
+            from sim.motion import TwoHandConfig
+
+            config = TwoHandConfig(centre_world_m=centre)
     if len(hands) == 1:
-        mo = GloveMotion(hands[0], seed=seed)
+        mo = GloveMotion(hands[0], seed=seed) if sc is None else sc.motion
 
         def poses_at(t_ns):
             return mo.pose(t_ns)[None]
@@ -169,11 +187,14 @@ def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str
         poses = poses_at(t_ns)
         for k, cam in enumerate(rig.cameras.values()):
             d = eval_distance_m(i, k, distance_range_m)
-            c = dolly_camera(cam, d)
-            rng = np.random.default_rng([seed, i, k])
-            res = R.render_hands(poses, c, hands, scene_.background(cam), appearances, rng=rng,
-                                 noise_sigma=noise_sigma)
-            yield EvalFrame(i, t_ns, c, d, res, hands[0], hands=hands, poses_world=poses.copy())
+            c = dolly_camera(cam, d, centre)
+            if sc is not None:
+                res = sc.render_hands(poses, c, hands, t_ns, np.random.default_rng([seed, i, k, 0x5C]))
+            else:
+                res = R.render_hands(poses, c, hands, scene_.background(cam), appearances,
+                                     rng=np.random.default_rng([seed, i, k]), noise_sigma=noise_sigma)
+            yield EvalFrame(i, t_ns, c, d, res, hands[0], sc.seed if sc is not None else None,
+                            hands=hands, poses_world=poses.copy())
 
 
 def _render_randomised(hand: HandModel, seed: int, n_frames: int, rig: Rig, distance_range_m,

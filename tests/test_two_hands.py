@@ -283,3 +283,24 @@ def test_blob_hand_truth_tells_the_hands_rings_apart():
     assert (cls[-1], hand_of[-1]) == (5, -1)
     assert set(hand_of[:-1].tolist()) == {0, 1}
     np.testing.assert_array_equal(blob_truth(dbg, res.labels), np.where(hand_of == 0, cls, 5))
+
+
+def test_randomised_scene_with_two_gloves():
+    """A randomised scene renders both gloves (scaled to the scene's hand length) with its own
+    look; the per-hand ring truth matches the labels, also after the scene's occluder."""
+    from sim.scene import RandomisedScene, draw_scene
+    from sim.sequence import render_hands_sequence
+
+    seed = next(s for s in range(3001, 3100) if draw_scene(s).occluder)
+    rig = load_rig(default_sim_rig_path())
+    frames = list(render_hands_sequence([RIGHT, LEFT], seed, 1, rig, motion="clap", scene="randomised"))
+    sc = RandomisedScene(seed, RIGHT)
+    assert [h.hand_length_m for h in frames[0].hands] == [sc.hand.hand_length_m] * 2
+    assert frames[0].hands[1].side == "left" and frames[0].scene_seed == seed
+    for ef in frames:
+        assert ef.render.image_bgr.shape == (480, 640, 3) and "blur_sigma_px" in ef.render.info
+        for k, t in enumerate(ef.render.hands):
+            lab = R.hand_labels(ef.render.labels, k)
+            for f in range(5):
+                assert t.ring_visible_px[f] == np.count_nonzero(lab == R.ring_label(f))
+        assert {0, 1} <= set(np.unique(R.label_hand(ef.render.labels)).tolist())
