@@ -237,8 +237,10 @@ class TwoHandMotion:
     kinds (TWO_HAND_MOTIONS), each deterministic in (seed, time):
     - "independent": two library motions (GloveMotion with seeds derived from `seed`), the
       left one mirrored through the world plane x = 0, roots `separation_m` apart;
-    - "clap": the palms facing each other (opened by `clap_dorsal_yaw_rad` towards the cameras)
-      close until their little-finger edges meet and open again; fingers open to relaxed;
+    - "clap": the palms facing each other (opened by `clap_dorsal_yaw_rad` towards the cameras,
+      so each sim camera sees one dorsal marker nearly face-on) close until their little-finger
+      edges meet and open again; fingers open to relaxed; the open thumbs cross in front of the
+      palms (they pass through each other: the renderer draws solids, no collision);
     - "crossing": the hands pass each other in front of the cameras, the right hand nearer, so
       each hides the other in turn; postures from two library motions;
     - "grasp": the left hand held out flat towards +x, the right hand in front of its fingers,
