@@ -268,6 +268,21 @@ def load_default_hand(side: str = "right") -> HandModel:
     return load_hand_model(default_hand_path(side))
 
 
+def load_hands(values) -> list[HandModel]:
+    """The hands of a rig from `--hand` values (paths or the words of resolve_hand_arg; "both"
+    = the shipped right and left hands; None or [] = the default right hand), checked with
+    check_hands."""
+    values = list(values or [None])
+    out: list[HandModel] = []
+    for v in values:
+        if v is not None and str(v) == "both":
+            out += [load_default_hand("right"), load_default_hand("left")]
+        else:
+            out.append(load_hand_model(v))
+    check_hands(out)
+    return out
+
+
 def check_hands(hands) -> None:
     """Raise ConfigError if two hands of one rig share a hand_id or a palm-marker id."""
     ids: dict[str, HandModel] = {}
@@ -310,6 +325,6 @@ def split_pose(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 __all__ = [
     "ConfigError", "DOF_NAMES", "FINGERS", "HandModel", "JOINT_DOF_NAMES", "MIRROR_Y", "N_DOF",
     "PalmMarker", "SIDES", "check_hands", "default_hand_path", "finger_slice", "hand_from_dict",
-    "joint_names", "load_default_hand", "load_hand_model", "mirror_for_side", "open_hand_pose",
-    "resolve_hand_arg", "split_pose",
+    "joint_names", "load_default_hand", "load_hand_model", "load_hands", "mirror_for_side",
+    "open_hand_pose", "resolve_hand_arg", "split_pose",
 ]

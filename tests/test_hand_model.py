@@ -23,6 +23,7 @@ from common.hand_model import (
     hand_from_dict,
     load_default_hand,
     load_hand_model,
+    load_hands,
     open_hand_pose,
     resolve_hand_arg,
     split_pose,
@@ -386,6 +387,14 @@ def test_hand_model_refuses_an_unknown_side(hand):
 
     with pytest.raises(ValueError, match="side"):
         dataclasses.replace(hand, side="up")
+
+
+def test_load_hands_words_and_checks(tmp_path):
+    assert [h.hand_id for h in load_hands(None)] == ["right"]
+    assert [h.hand_id for h in load_hands(["both"])] == ["right", "left"]
+    assert [h.side for h in load_hands(["left", DEFAULT_TOML])] == ["left", "right"]
+    with pytest.raises(ConfigError, match="hand_id"):
+        load_hands(["right", "both"])
 
 
 def test_check_hands_accepts_the_two_default_gloves(hand):
