@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common.camera import CameraModel
-from common.hand_model import N_FINGERS, HandModel
+from common.hand_model import N_FINGERS, HandModel, check_hands
 from common.rig import Rig
 from sim.motion import GloveMotion
 
@@ -63,8 +63,10 @@ class EvalFrame:
     cam: CameraModel
     distance_m: float
     render: object  # RenderResult
-    hand: HandModel | None = None  # the hand rendered (a randomised scene's scaled hand)
+    hand: HandModel | None = None  # the hand rendered (a randomised scene's scaled hand); hands[0]
     scene_seed: int | None = None  # the randomised scene's seed, None for the default scene
+    hands: tuple[HandModel, ...] = ()  # render_hands_sequence: every hand rendered, in truth order
+    poses_world: np.ndarray | None = None  # render_hands_sequence: (n_hands, 26) root2world poses
 
 
 def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
@@ -112,6 +114,89 @@ def render_sequence(hand: HandModel, seed: int, n_frames: int, rig: Rig,
             yield EvalFrame(i, t_ns, c, d, res, hand)
 
 
+TWO_HAND_DISTANCE_RANGE_M = (0.45, 0.8)  # two hands side by side need a wider view than one
+
+
+def render_hands_sequence(hands, seed: int, n_frames: int, rig: Rig, motion: str = "independent",
+                          distance_range_m=None, noise_sigma: float = 2.0, t0_ns: int = 0,
+                          config=None, scene: str = "default") -> Iterator[EvalFrame]:
+    """The dollied evaluation sequence with several gloves in one image.
+
+    render_hands_sequence(hands, seed, n_frames, rig, motion="independent",
+                          distance_range_m=None, noise_sigma=2.0, t0_ns=0, config=None,
+                          scene="default")
+        -> Iterator[EvalFrame], one per (frame, camera) in rig order, as `render_sequence`.
+
+    hands: [right, left] HandModels in either order (one right and one left; e.g.
+      `[load_default_hand("right"), load_default_hand("left")]`); their order is the truth's order.
+      A single hand ([hand]) is the one-hand motion (`GloveMotion(hand, seed)`).
+    motion: a `sim.motion.TWO_HAND_MOTIONS` kind ("independent", "clap", "crossing", "grasp")
+      of `TwoHandMotion(right, left, seed, motion, config)` (`config`: a TwoHandConfig).
+    distance_range_m: the dolly's range (default TWO_HAND_DISTANCE_RANGE_M, 0.45..0.8 m: both
+      hands in view); backgrounds `Scene(seed)`, noise per (seed, frame, camera) as render_sequence.
+    scene="randomised": the randomised scene `seed` (sim.scene) with every glove scaled to its
+      hand length (`EvalFrame.hands` are those scaled hands), its look, lighting, occluder and
+      camera model; the two-hand motion about the scene's motion centre, the same dolly range
+      (not the scene's: it is for one hand); `noise_sigma` does not apply.
+
+    Per frame: `EvalFrame.hands` (the HandModels), `EvalFrame.poses_world` (n_hands, 26),
+    `EvalFrame.hand` = hands[0], and `EvalFrame.render` a RenderResult of `render_hands`: per
+    hand `render.hands[k]` (HandRenderTruth: hand_id, side, pose_world, marker_ids,
+    ring_centers_px (5, 2), ring_visible_px (5,) after occlusion by either hand,
+    ring_centroid_px (5, 2)); labels of hand k = one-hand labels + k * HAND_LABEL_STRIDE
+    (`sim.render.hand_labels(labels, k)` gives hand k's as one-hand labels, e.g. for blob_truth).
+    """
+    from sim import render as R
+    from sim.motion import TwoHandMotion
+    from sim.scene import RandomisedScene
+
+    hands = tuple(hands)
+    check_hands(hands)
+    if scene not in ("default", "randomised"):
+        raise ValueError(f"scene: expected 'default' or 'randomised', got {scene!r}")
+    sc = None
+    centre = (0.0, 0.0, 0.0)
+    if scene == "randomised":
+        sc = RandomisedScene(int(seed), hands[0])
+        hands = (sc.hand,) + tuple(sc.scene_hand(h) for h in hands[1:])
+        centre = sc.params.motion_config().centre_world_m
+        if config is None:
+            from sim.motion import TwoHandConfig
+
+            config = TwoHandConfig(centre_world_m=centre)
+    if len(hands) == 1:
+        mo = GloveMotion(hands[0], seed=seed) if sc is None else sc.motion
+
+        def poses_at(t_ns):
+            return mo.pose(t_ns)[None]
+    else:
+        sides = [h.side for h in hands]
+        if sorted(sides) != ["left", "right"]:
+            raise ValueError(f"render_hands_sequence: expected a right and a left hand, got sides {sides}")
+        r, l_ = sides.index("right"), sides.index("left")
+        two = TwoHandMotion(hands[r], hands[l_], seed=seed, kind=motion, config=config)
+
+        def poses_at(t_ns):
+            p = two.poses(t_ns)
+            return p[[0 if h.side == "right" else 1 for h in hands]]
+    distance_range_m = TWO_HAND_DISTANCE_RANGE_M if distance_range_m is None else distance_range_m
+    scene_ = R.Scene(seed=seed)
+    appearances = [R.GloveAppearance.from_hand(h) for h in hands]
+    for i in range(n_frames):
+        t_ns = t0_ns + i * FRAME_STEP_NS
+        poses = poses_at(t_ns)
+        for k, cam in enumerate(rig.cameras.values()):
+            d = eval_distance_m(i, k, distance_range_m)
+            c = dolly_camera(cam, d, centre)
+            if sc is not None:
+                res = sc.render_hands(poses, c, hands, t_ns, np.random.default_rng([seed, i, k, 0x5C]))
+            else:
+                res = R.render_hands(poses, c, hands, scene_.background(cam), appearances,
+                                     rng=np.random.default_rng([seed, i, k]), noise_sigma=noise_sigma)
+            yield EvalFrame(i, t_ns, c, d, res, hands[0], sc.seed if sc is not None else None,
+                            hands=hands, poses_world=poses.copy())
+
+
 def _render_randomised(hand: HandModel, seed: int, n_frames: int, rig: Rig, distance_range_m,
                        t0_ns: int) -> Iterator[EvalFrame]:
     from sim.scene import RandomisedScene
@@ -140,26 +225,39 @@ def render_scenes(hand: HandModel, seeds, frames_per_scene: int, rig: Rig,
 
 def blob_truth(dbg, labels: np.ndarray) -> np.ndarray:
     """(n_blobs,) true class of each candidate blob of `dbg` (FeatureDebug): f when most of
-    its pixels are labelled ring_label(f), else 5 (clutter)."""
-    from sim.render import LABEL_RING_BASE
+    its pixels are labelled ring_label(f), else 5 (clutter). On a render_hands labels image
+    only hand 0's rings count (blob_hand_truth tells every hand's apart)."""
+    return blob_hand_truth(dbg, labels, n_hands=1)[0]
+
+
+def blob_hand_truth(dbg, labels: np.ndarray, n_hands: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate blob of `dbg`: its true finger class (as blob_truth: f, or 5 = clutter)
+    and the hand it belongs to (hand index k of render_hands, -1 for clutter): the ring label
+    (of any of the first `n_hands` hands) most of its pixels carry, if more than half do."""
+    from sim.render import HAND_LABEL_STRIDE, LABEL_RING_BASE
 
     clutter_class = N_FINGERS  # the ring classifier's clutter class follows the fingers
 
     n = len(dbg.blob_areas_px)
     out = np.full(n, clutter_class, np.int32)
+    hand_of = np.full(n, -1, np.int32)
     if n == 0:
-        return out
+        return out, hand_of
     x0, y0, w, h = dbg.roi0_xywh_px
     lab = labels[y0:y0 + h, x0:x0 + w]
     bl = dbg.blob_labels_roi0
     ys, xs = np.nonzero(bl)
     b = bl[ys, xs] - 1
-    truth = lab[ys, xs].astype(np.int64) - LABEL_RING_BASE
-    truth = np.where((truth >= 0) & (truth < N_FINGERS), truth, N_FINGERS)  # N_FINGERS = other
-    counts = np.zeros((n, N_FINGERS + 1), np.int64)
+    v = lab[ys, xs].astype(np.int64)
+    hand_k, part = v // HAND_LABEL_STRIDE, v % HAND_LABEL_STRIDE - LABEL_RING_BASE
+    is_ring = (part >= 0) & (part < N_FINGERS) & (hand_k < n_hands) & (v > 0)
+    n_cls = n_hands * N_FINGERS  # class index k * 5 + f; n_cls = other
+    truth = np.where(is_ring, hand_k * N_FINGERS + part, n_cls)
+    counts = np.zeros((n, n_cls + 1), np.int64)
     np.add.at(counts, (b, truth), 1)
     total = counts.sum(axis=1)
-    best = np.argmax(counts[:, :N_FINGERS], axis=1)
+    best = np.argmax(counts[:, :n_cls], axis=1)
     major = counts[np.arange(n), best] * 2 > total
-    out[major] = best[major]
-    return out
+    out[major] = best[major] % N_FINGERS
+    hand_of[major] = best[major] // N_FINGERS
+    return out, hand_of
