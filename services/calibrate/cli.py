@@ -631,7 +631,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="least time between captured frames (0.2)")
     pw.add_argument("--min-samples-per-class", type=positive_int, default=MIN_SAMPLES_PER_CLASS, metavar="N",
                     help=f"glove: training blobs a finger needs ({MIN_SAMPLES_PER_CLASS})")
-    pw.add_argument("--track-s", type=positive_float, default=20.0, help="length of the first run (20 s)")
+    pw.add_argument("--track-s", type=positive_float, default=20.0,
+                    help="length of the first run: --track-s x --track-fps frame sets (20 s)")
+    pw.add_argument("--track-fps", type=positive_float, default=10.0,
+                    help="--sim: frame rate of the simulated cameras in the first run (10)")
+    pw.add_argument("--startup-timeout-s", type=positive_float, default=120.0,
+                    help="longest wait for fusion-service and the agents to start (120)")
     pw.add_argument("--redo", action="append", choices=STEPS, help="repeat this step even if done")
     pw.add_argument("--until", choices=STEPS, help="stop after this step")
     _add_board_args(pw)

@@ -20,6 +20,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -31,7 +32,8 @@ from services.calibrate.board import BoardSpec, CalibrationError
 
 STEPS = ("print", "intrinsics", "extrinsics", "hand", "glove", "track")
 RIG_NAME = "setup"
-MIN_TRACKED = 0.5  # share of frame sets a first run must track (type2 bars: see docs/real-rig.md)
+MIN_CONTINUITY = 0.5  # share of frame sets a first run must not lose (a gross-failure gate; the type2 bar
+# is 0.99 on the simulator: docs/real-rig.md)
 
 
 class Wizard:
@@ -73,6 +75,13 @@ class Wizard:
         return subprocess.Popen([sys.executable, "-m", "services.camera_agent.agent", "--id", cam_id,
                                  "--source", source, *self._common(), "--connect",
                                  f"tcp/127.0.0.1:{self.port}", *extra], stdout=log, stderr=log)
+
+    def _sim_world(self) -> Path:
+        """--sim: the rig the simulator renders (the truth); the calibrated rig.toml only ever
+        goes to the solvers and to fusion, as on hardware."""
+        from common.rig import default_sim_rig_path
+
+        return default_sim_rig_path()
 
     def _stop(self, procs: list[subprocess.Popen]) -> None:
         from services.lifecycle import stop_processes
@@ -158,7 +167,7 @@ class Wizard:
                     cv2.imwrite(str(root / cid / f"view{i:03d}.png"), im)
         return {c: str(root / c) for c in self.cameras}
 
-    def _sim_world(self) -> None:
+    def _sim_reference_pose(self) -> None:
         from common.camera import CameraModel
         from common.rig import Rig, default_sim_rig_path, rig_to_toml
 
@@ -175,7 +184,7 @@ class Wizard:
         self._confirm("Start with the board in view of two cameras.")
         sim = self._sim_extrinsic_sources() if "sim" in self.cameras.values() else {}
         if sim:  # the world of the simulated glove: the reference camera keeps its sim pose
-            self._sim_world()
+            self._sim_reference_pose()
         start = f"{time.time() + 2.0:.3f}"  # sim folders: played in step
         agents = [self._agent(c, sim[c], "--calibration", "--fps", "4", "--loop", "--start-at", start)
                   if c in sim else self._agent(c, s, "--calibration", "--rig", str(self.rig_path))
@@ -192,15 +201,32 @@ class Wizard:
                 for c, m in rig.cameras.items() if c != rig.reference_camera_id]
         self._done("extrinsics", "baselines " + ", ".join(base) + " (quality gates passed)")
 
-    def _capture(self, cam_id: str, source: str, folder: Path, n: int, agent_flags: list[str]) -> None:
+    def _capture(self, cam_id: str, source: str, folder: Path, n: int, agent_flags: list[str],
+                 every_s: float | None = None) -> None:
         from services.calibrate.live import capture_frames
 
         agent = self._agent(cam_id, source, *agent_flags)
         try:
             capture_frames(loopback_config(listen_port=self.port), RIG_NAME, cam_id, n, folder,
-                           every_s=self.args.capture_every_s)
+                           every_s=self.args.capture_every_s if every_s is None else every_s)
         finally:
             self._stop([agent])
+
+    def _sim_hand_source(self, cam_id: str) -> str:
+        """--sim: frames of the T2 fixture (palm marker and root marker) seen by the true camera,
+        with the shipped hand's T2, for a calibration agent to play."""
+        from common.hand_model import load_hand_model
+        from services.calibrate.hand import DEFAULT_ROOT_MARKER_ID, simulate_t2_frames
+
+        folder = self.dir / "sim" / f"hand-{cam_id}"
+        if not folder.exists():
+            folder.mkdir(parents=True)
+            cam = load_rig(self._sim_world()).cameras[cam_id]
+            frames = simulate_t2_frames(load_hand_model(), cam, 0, DEFAULT_ROOT_MARKER_ID, 0.030, np.eye(4),
+                                        self.args.hand_frames, seed=0)
+            for i, im in enumerate(frames):
+                cv2.imwrite(str(folder / f"view{i:03d}.png"), im)
+        return str(folder)
 
     def step_hand(self) -> None:
         out = self.dir / "hand.toml"
@@ -208,16 +234,18 @@ class Wizard:
         if self.args.hand_length_mm:
             argv += ["--length-mm", f"{self.args.hand_length_mm:g}"]
         cam_id, source = next(iter(self.cameras.items()))
-        if source == "sim":
-            argv += ["--sim"]  # the simulator renders the root-marker fixture itself
+        self._say("hand: put the glove on the T2 fixture (the root marker, docs/glove.md) in view of "
+                  f"{cam_id}; the wizard captures {self.args.hand_frames} frames")
+        self._confirm("Hand on the fixture.")
+        folder = self.dir / "hand_frames"
+        if source == "sim":  # the fixture's frames played by a camera agent, captured as from a camera
+            self._capture(cam_id, self._sim_hand_source(cam_id), folder, self.args.hand_frames,
+                          ["--calibration", "--rig", str(self.rig_path), "--fps", "10", "--loop"],
+                          every_s=0.1)
         else:
-            self._say("hand: put the glove on the T2 fixture (the root marker, docs/glove.md) in view of "
-                      f"{cam_id}; the wizard captures {self.args.hand_frames} frames")
-            self._confirm("Hand on the fixture.")
-            folder = self.dir / "hand_frames"
             self._capture(cam_id, source, folder, self.args.hand_frames,
                           ["--calibration", "--rig", str(self.rig_path)])
-            argv += ["--images", str(folder), "--cam", cam_id]
+        argv += ["--images", str(folder), "--cam", cam_id]
         self._calibrate(argv)
         self._done("hand", f"{out.name} written")
 
@@ -227,8 +255,8 @@ class Wizard:
         self._say(f"glove: move the gloved hand in view of {cam_id} (palm marker visible, fingers spread and "
                   f"bending); the wizard captures {self.args.glove_frames} frames")
         self._confirm("Glove in view.")
-        self._capture(cam_id, source, frames, self.args.glove_frames,
-                      ["--calibration", "--rig", str(self.rig_path)])
+        world = self._sim_world() if source == "sim" else self.rig_path  # sim: rendered by the true camera
+        self._capture(cam_id, source, frames, self.args.glove_frames, ["--calibration", "--rig", str(world)])
         labels = self.dir / "labels"
         self._calibrate(["label", "--images", str(frames), "--out", str(labels)])
         self._confirm(f"Review {labels / 'review'}; fix {labels / 'labels.json'} and delete wrong masks.")
@@ -241,69 +269,38 @@ class Wizard:
         self._done("glove", f"{gc.name} and {rc.name} written")
 
     def step_track(self) -> None:
-        from common import keys
-        from common.messages import MessageError, decode
-        from common.transport import open_session, sample_payload, subscribe_callback
-
         self._say(f"track: a first type2 run of {self.args.track_s:g} s; move the hand in the working volume")
         self._confirm("Hand in view of the cameras.")
-        models = ["--rig", str(self.rig_path), "--hand", str(self.dir / "hand.toml"),
-                  "--glove-colour", str(self.dir / "glove_colour.json"),
+        models = ["--glove-colour", str(self.dir / "glove_colour.json"),
                   "--ring-classifier", str(self.dir / "ring_classifier.yml.gz")]
-        poses, refs = [], {}
-
-        def on_pose(sample):
-            try:
-                poses.append(decode(sample_payload(sample), "pose"))
-            except MessageError:
-                pass
-
-        def on_ref(sample):
-            try:
-                m = decode(sample_payload(sample), "reference_pose")
-                refs[m.t_capture_ns] = m
-            except MessageError:
-                pass
-
-        # Fusion listens; the agents and this observer connect to it (peers do not forward).
-        log = open(self.dir / "fusion.log", "a")  # noqa: SIM115
-        procs = [subprocess.Popen([sys.executable, "-m", "services.fusion.service", "--mode", "type2",
-                                   "--rig", str(self.rig_path), "--hand", str(self.dir / "hand.toml"),
-                                   *self._common(), "--listen", f"tcp/127.0.0.1:{self.port}"],
-                                  stdout=log, stderr=log)]
-        time.sleep(1.0)  # its listener up before the others connect
-        with open_session(loopback_config(connect_ports=[self.port])) as session:
-            subs = [subscribe_callback(session, keys.fusion_pose(RIG_NAME), on_pose),
-                    subscribe_callback(session, keys.reference_pose(RIG_NAME), on_ref)]
-            procs += [self._agent(c, s, *models, *(["--fps", "10"] if s == "sim" else []))
-                      for c, s in self.cameras.items()]
-            try:
-                time.sleep(self.args.track_s)
-            finally:
-                self._stop(procs)
-                for s in subs:
-                    s.undeclare()
-        if not poses:
-            raise CalibrationError("no pose from fusion-service (see fusion.log and agent-*.log in "
-                                   f"{self.dir})")
-        tracked = float(np.mean([p.status == "tracking" for p in poses]))
-        check = f"{len(poses)} poses, {100 * tracked:.0f} % tracked"
-        errs = [np.linalg.norm(p.root_position_m - _ref_root(refs[p.t_capture_ns]))
-                for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
-        from common.hand_model import JOINT_DOF_NAMES
-
-        joint = [np.abs(np.array([p.joints_rad[n] for n in JOINT_DOF_NAMES])
-                        - np.asarray(refs[p.t_capture_ns].pose)[6:])
-                 for p in poses if p.t_capture_ns in refs and p.status == "tracking"]
-        joint_med = float(np.median(np.concatenate(joint))) if joint else None
-        if errs:
-            check += (f", root error median {np.median(errs) * 1000:.1f} mm, joint error median "
-                      f"{joint_med:.3f} rad (sim truth)")
-        self.state["track"] = {"poses": len(poses), "tracked": tracked,
-                               "root_error_median_mm": float(np.median(errs) * 1000) if errs else None,
-                               "joint_error_median_rad": joint_med}
-        if tracked < MIN_TRACKED:
-            raise CalibrationError(f"first run: {check}, under {100 * MIN_TRACKED:.0f} %: see "
+        fps = self.args.track_fps
+        n_poses = max(int(round(self.args.track_s * fps)), 4)
+        agents = {}
+        for c, s in self.cameras.items():
+            # --sim: the true rig and glove render, ahead (the renderer's cost stays out of the run);
+            # the frames play forwards then backwards, so n_poses = 2 n - 2 plays each twice
+            # whichever frame the wall clock starts at.
+            if s == "sim":
+                agents[c] = (s, ["--rig", str(self._sim_world()), *models, "--fps", f"{fps:g}",
+                                 "--prerender-frames", str(n_poses // 2 + 1)])
+            else:
+                agents[c] = (s, ["--rig", str(self.rig_path), "--hand", str(self.dir / "hand.toml"), *models])
+        run = track_run(self.dir, self.port, agents, ["--rig", str(self.rig_path), "--hand",
+                                                      str(self.dir / "hand.toml")], n_poses,
+                        self.args.startup_timeout_s)
+        fig = run.figures(n_poses)
+        check = (f"{fig['poses']} poses from the first tracked one ({fig['warmup_poses']} before it), "
+                 f"continuity {fig['continuity']:.3f}, {100 * fig['tracking_share']:.0f} % tracked")
+        if fig["root_pos_median_mm"] is not None:
+            check += (f", root error median {fig['root_pos_median_mm']:.1f} mm / "
+                      f"{fig['root_rot_median_deg']:.2f} deg, finger joint error median "
+                      f"{fig['finger_dof_median_abs_rad']:.3f} rad (sim truth)")
+        # ("tracked" and "root_error_median_mm": the names of earlier setup.json files)
+        self.state["track"] = fig | {"tracked": fig["tracking_share"],
+                                     "root_error_median_mm": fig["root_pos_median_mm"]}
+        self.state_path.write_text(json.dumps(self.state, indent=1))
+        if fig["continuity"] < MIN_CONTINUITY:
+            raise CalibrationError(f"first run: {check}; continuity under {MIN_CONTINUITY:g}: see "
                                    "docs/real-rig.md 'When tracking is poor'")
         self._done("track", check)
 
@@ -326,3 +323,126 @@ class Wizard:
 
 def _ref_root(msg) -> np.ndarray:
     return np.asarray(msg.pose, float)[:3]  # the pose vector starts with the root translation (m)
+
+
+@dataclass
+class TrackRun:
+    """What a tracking run received: fusion's poses from its first one on, and the truths."""
+
+    poses: list = field(default_factory=list)  # PoseMsg, in arrival order
+    refs: dict = field(default_factory=dict)  # t_capture_ns -> (26,) true pose (sim only)
+
+    @property
+    def warmup(self) -> int:
+        """Poses before the first tracked one (the hand not found yet; all of them if never)."""
+        return next((i for i, p in enumerate(self.poses) if p.status == "tracking"), len(self.poses))
+
+    def figures(self, n_poses: int | None = None) -> dict:
+        """Continuity (share of frame sets with a tracked or predicted hand) and tracking share,
+        as `handtrack-eval fusion` defines them, over `n_poses` poses from the first tracked
+        one (the evaluation's sequence starts on the open hand in view, so its first frame
+        tracks; here the warm-up before it is counted apart); on the simulator the errors
+        against the truth on the tracked poses (common.metrics)."""
+        from common.hand_model import load_hand_model
+        from common.metrics import finger_dof_errors, root_errors
+
+        w = self.warmup
+        window = self.poses[w:] if n_poses is None else self.poses[w:w + n_poses]
+        status = [p.status for p in window]
+        out = {"poses": len(status), "warmup_poses": w,
+               "continuity": float(np.mean([s != "lost" for s in status])) if status else 0.0,
+               "tracking_share": float(np.mean([s == "tracking" for s in status])) if status else 0.0,
+               "both_cameras_share": (float(np.mean([len(p.cameras_used) >= 2 for p in window]))
+                                      if status else 0.0),
+               "root_pos_median_mm": None, "root_rot_median_deg": None, "finger_dof_median_abs_rad": None,
+               "finger_dof_rmse_rad": None, "poses_with_truth": 0}
+        pairs = [(p.to_pose_vector(), self.refs[p.t_capture_ns]) for p in window
+                 if p.status == "tracking" and p.t_capture_ns in self.refs]
+        if pairs:
+            est, ref = (np.array(x) for x in zip(*pairs, strict=True))
+            f = finger_dof_errors(est, ref, load_hand_model())
+            out |= {k: v for k, v in root_errors(est, ref).items() if k in out}
+            out["finger_dof_median_abs_rad"] = f["finger_dof_median_abs_rad"]
+            out["finger_dof_rmse_rad"] = f["finger_dof_rmse_rad"]
+            out["poses_with_truth"] = len(pairs)
+        return out
+
+
+def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]], fusion_flags: list[str],
+              n_poses: int, startup_timeout_s: float = 120.0) -> TrackRun:
+    """A type2 run, as `make demo` runs one: a Zenoh router here on `port`, fusion-service and
+    the camera agents (cam_id -> (source, flags)) its clients. The agents start once fusion
+    publishes its status; the run ends `n_poses` poses after fusion's first tracked one
+    (however long this machine takes to start them; `startup_timeout_s` bounds each wait)."""
+    import threading
+
+    import zenoh
+
+    from common import keys
+    from common.messages import MessageError, decode
+    from common.transport import open_session, sample_payload, subscribe_callback
+    from services.lifecycle import stop_processes
+
+    run = TrackRun()
+    lock = threading.Lock()
+    status_seen, first_pose, tracked, enough = (threading.Event() for _ in range(4))
+
+    def on_sample(sample) -> None:
+        try:
+            msg = decode(sample_payload(sample))
+        except MessageError:
+            return
+        key = str(sample.key_expr)
+        with lock:
+            if key.endswith("/fusion/status"):
+                status_seen.set()
+            elif key.endswith("/fusion/pose") and not enough.is_set():
+                run.poses.append(msg)
+                first_pose.set()
+                if msg.status == "tracking":
+                    tracked.set()
+                if tracked.is_set() and len(run.poses) - run.warmup >= n_poses:
+                    enough.set()
+            elif key.endswith("/reference/pose"):
+                run.refs[msg.t_capture_ns] = np.asarray(msg.pose, float)
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    zargs = ["--rig-name", RIG_NAME, "--zenoh-mode", "client", "--connect", f"tcp/127.0.0.1:{port}",
+             "--no-multicast-scouting"]
+    procs: dict[str, subprocess.Popen] = {}
+
+    def spawn(name: str, argv: list[str]) -> None:
+        log = open(log_dir / f"{name}.log", "a")  # noqa: SIM115 (the process owns it)
+        procs[name] = subprocess.Popen([sys.executable, "-m", *argv, *zargs], stdout=log, stderr=log)
+
+    def wait(event: threading.Event, what: str) -> None:
+        deadline = time.monotonic() + startup_timeout_s
+        while not event.wait(0.2):
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                raise CalibrationError(f"{dead[0]} exited (code {procs[dead[0]].returncode}) while {what}; "
+                                       f"see {log_dir / (dead[0] + '.log')}")
+            if time.monotonic() > deadline:
+                raise CalibrationError(f"no {what} within {startup_timeout_s:g} s (a busy machine? raise "
+                                       f"--startup-timeout-s); see fusion.log and agent-*.log in {log_dir}")
+
+    with open_session(conf) as router:
+        subs = [subscribe_callback(router, k, on_sample) for k in
+                (keys.fusion_status(RIG_NAME), keys.fusion_pose(RIG_NAME), keys.reference_pose(RIG_NAME))]
+        try:
+            spawn("fusion", ["services.fusion.service", "--mode", "type2", *fusion_flags])
+            wait(status_seen, "fusion status (fusion-service starting)")
+            for cam_id, (source, flags) in agents.items():
+                spawn(f"agent-{cam_id}", ["services.camera_agent.agent", "--id", cam_id, "--source", source,
+                                          *flags])
+            wait(first_pose, "first pose (camera agents starting)")
+            wait(tracked, "tracked pose (the palm marker not found by any camera?)")
+            wait(enough, f"{n_poses} poses")
+        finally:
+            stop_processes(list(procs.values()))
+            for sub in subs:
+                sub.undeclare()
+    return run
