@@ -626,6 +626,9 @@ def build_parser() -> argparse.ArgumentParser:
     pw.add_argument("--views", type=positive_int, default=30, help="board views per calibration (30)")
     pw.add_argument("--hand-length-mm", type=positive_float, help="hand length, wrist crease to middle tip")
     pw.add_argument("--hand-frames", type=positive_int, default=20, help="frames on the T2 fixture (20)")
+    pw.add_argument("--root-offset-mm", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                    help="the root marker's centre in the root frame, measured on the T2 fixture "
+                         "(docs/glove.md; default: 0 0 0)")
     pw.add_argument("--glove-frames", type=positive_int, default=300, help="glove frames to label (300)")
     pw.add_argument("--capture-every-s", type=positive_float, default=0.2,
                     help="least time between captured frames (0.2)")
@@ -633,8 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"glove: training blobs a finger needs ({MIN_SAMPLES_PER_CLASS})")
     pw.add_argument("--track-s", type=positive_float, default=20.0,
                     help="length of the first run: --track-s x --track-fps frame sets (20 s)")
-    pw.add_argument("--track-fps", type=positive_float, default=10.0,
-                    help="--sim: frame rate of the simulated cameras in the first run (10)")
+    pw.add_argument("--track-fps", type=positive_float, default=None,
+                    help="frame rate of the first run: the run is --track-s x --track-fps frame sets; "
+                         "your cameras' rate (default 30), or the simulated cameras' (--sim: 10)")
     pw.add_argument("--startup-timeout-s", type=positive_float, default=120.0,
                     help="longest wait for fusion-service and the agents to start (120)")
     pw.add_argument("--redo", action="append", choices=STEPS, help="repeat this step even if done")

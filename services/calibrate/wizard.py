@@ -222,7 +222,9 @@ class Wizard:
         if not folder.exists():
             folder.mkdir(parents=True)
             cam = load_rig(self._sim_world()).cameras[cam_id]
-            frames = simulate_t2_frames(load_hand_model(), cam, 0, DEFAULT_ROOT_MARKER_ID, 0.030, np.eye(4),
+            rm2root = np.eye(4)
+            rm2root[:3, 3] = np.asarray(self.args.root_offset_mm) / 1000.0
+            frames = simulate_t2_frames(load_hand_model(), cam, 0, DEFAULT_ROOT_MARKER_ID, 0.030, rm2root,
                                         self.args.hand_frames, seed=0)
             for i, im in enumerate(frames):
                 cv2.imwrite(str(folder / f"view{i:03d}.png"), im)
@@ -230,7 +232,8 @@ class Wizard:
 
     def step_hand(self) -> None:
         out = self.dir / "hand.toml"
-        argv = ["hand", "--out", str(out), "--rig", str(self.rig_path)]
+        argv = ["hand", "--out", str(out), "--rig", str(self.rig_path), "--root-offset-mm",
+                *(f"{x:g}" for x in self.args.root_offset_mm)]
         if self.args.hand_length_mm:
             argv += ["--length-mm", f"{self.args.hand_length_mm:g}"]
         cam_id, source = next(iter(self.cameras.items()))
@@ -273,7 +276,7 @@ class Wizard:
         self._confirm("Hand in view of the cameras.")
         models = ["--glove-colour", str(self.dir / "glove_colour.json"),
                   "--ring-classifier", str(self.dir / "ring_classifier.yml.gz")]
-        fps = self.args.track_fps
+        fps = self.args.track_fps or (10.0 if "sim" in self.cameras.values() else 30.0)
         n_poses = max(int(round(self.args.track_s * fps)), 4)
         agents = {}
         for c, s in self.cameras.items():
