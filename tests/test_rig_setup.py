@@ -210,11 +210,24 @@ def test_wizard_needs_cameras(tmp_path, capsys):
     assert "--camera ID=SOURCE" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 2 min: HANDTRACK_SETUP_E2E=1")
+@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 3 min: HANDTRACK_SETUP_E2E=1")
 def test_wizard_end_to_end_on_the_simulator(tmp_path):
+    """The full-length path (docs/real-rig.md's figures); tests/test_rig_path.py runs a short one
+    in `make test`."""
     d = tmp_path / "rig"
     assert cli.main(["wizard", "--sim", "--yes", "--dir", str(d), "--views", "20", "--glove-frames", "200",
                      "--capture-every-s", "0.1", "--min-samples-per-class", "5", "--track-s", "15"]) == 0
     state = json.loads((d / "setup.json").read_text())
     assert list(state["done"]) == ["print", "intrinsics", "extrinsics", "hand", "glove", "track"]
-    assert state["track"]["tracked"] >= 0.5 and state["track"]["root_error_median_mm"] < 10
+    got = load_rig(d / "rig.toml")
+    for cid, cam in SIM_RIG.cameras.items():  # issue 7's bars
+        g = got.cameras[cid]
+        assert abs(g.fx / cam.fx - 1) < 0.005 and abs(g.fy / cam.fy - 1) < 0.005, (cid, g.fx, g.fy)
+        assert abs(g.cx - cam.cx) < 2.0 and abs(g.cy - cam.cy) < 2.0, (cid, g.cx, g.cy)
+        E = invert_transform(cam.cam2world) @ g.cam2world
+        assert np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())) < 0.2, cid
+        assert np.linalg.norm(E[:3, 3]) * 1000 < 2.0, cid
+    track = state["track"]  # the type2 bars (issue 4)
+    assert track["poses"] == 150 and track["continuity"] >= 0.99, track
+    assert track["finger_dof_median_abs_rad"] <= 0.10, track
+    assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
