@@ -62,16 +62,19 @@ def test_intrinsics_from_agents_without_intrinsics_meet_issue7_bars(rig_dir):
         assert abs(g.fx / cam.fx - 1) < 0.005 and abs(g.fy / cam.fy - 1) < 0.005, (cid, g.fx, g.fy)
         assert abs(g.cx - cam.cx) < 2.0 and abs(g.cy - cam.cy) < 2.0, (cid, g.cx, g.cy)
     log = (rig_dir / "agent-cam0.log").read_text()
-    assert "no intrinsics yet" in log  # the first agent ran in calibration mode without a rig
+    # the first agent ran in calibration mode without a rig (issue 17's chicken-and-egg)
+    assert "calibration mode: frames only" in log and "no intrinsics yet" in log
 
 
-def test_live_extrinsics_meet_issue7_bars(rig_dir):
+def test_live_extrinsics_from_two_synchronised_agents_meet_issue7_bars(rig_dir):
     got = load_rig(rig_dir / "rig.toml")
     for cid, cam in TRUTH.cameras.items():
         E = invert_transform(cam.cam2world) @ got.cameras[cid].cam2world
         ang_deg = np.degrees(rotation_angle_rad(E[:3, :3], np.eye(3)))
         dt_mm = np.linalg.norm(E[:3, 3]) * 1000
         assert ang_deg < 0.2 and dt_mm < 2.0, (cid, ang_deg, dt_mm)
+        # the views kept as DIR/<cam_id>/<view>.png, the layout `extrinsics --images` re-solves
+        assert len(list((rig_dir / "extrinsic_views" / cid).glob("*.png"))) == 12, cid
 
 
 def test_hand_t2_from_captured_fixture_frames_meets_issue7_bar(rig_dir):
@@ -103,40 +106,3 @@ def test_first_tracking_run_meets_the_type2_bars(rig_dir):
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
     assert track["poses_with_truth"] >= 30, track
 
-
-def test_live_intrinsics_from_a_poor_set_of_views_is_refused_with_the_reason(tmp_path, capsys):
-    """The same command as the guide's, on an agent streaming far, square-on board views."""
-    import subprocess
-    import sys
-
-    from common.transport import find_free_tcp_port
-    from services.calibrate.board import random_intrinsics_views, render_board
-    from services.lifecycle import stop_processes
-    from sim.render import make_background
-
-    cam, spec = TRUTH.cameras["cam0"], BoardSpec()
-    folder = tmp_path / "poor"
-    folder.mkdir()
-    bg = make_background(cam.width_px, cam.height_px, [5, 7])
-    rng = np.random.default_rng(5)
-    for i, v in enumerate(random_intrinsics_views(spec, cam, 10, seed=5, min_visible=0.5, dist_m=(0.75, 0.9),
-                                                  max_tilt_rad=0.12)):
-        image = render_board(spec, cam, v, background=bg, rng=rng).image_bgr
-        cv2.imwrite(str(folder / f"view{i:03d}.png"), image)
-    port = find_free_tcp_port()
-    agent = subprocess.Popen(
-        [sys.executable, "-m", "services.camera_agent.agent", "--id", "cam0", "--source", str(folder),
-         "--calibration", "--fps", "10", "--loop", "--rig-name", "poor", "--connect", f"tcp/127.0.0.1:{port}",
-         "--no-multicast-scouting", "--log-level", "WARNING"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    out = tmp_path / "rig.toml"
-    try:
-        rc = cli.main(["intrinsics", "--live", "--id", "cam0", "--views", "8", "--timeout-s", "120", "--out",
-                       str(out), "--rig-name", "poor", "--listen", f"tcp/127.0.0.1:{port}",
-                       "--no-multicast-scouting"])
-    finally:
-        stop_processes([agent])
-    captured = capsys.readouterr()
-    assert rc == 2 and not out.exists()
-    assert "calibration refused" in captured.err and "tilt the board" in captured.err, captured.err
-    assert "REFUSED" in captured.out and "coverage of the image" in captured.out

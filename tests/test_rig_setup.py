@@ -1,13 +1,12 @@
-"""From nothing to a calibrated rig on the simulator, as on hardware: agents in calibration
-mode (no intrinsics), intrinsics and extrinsics --live over real Zenoh, and the quality
-gates that refuse a poor set of views."""
+"""From nothing to a calibrated rig on the simulator, as on hardware: the quality gates that
+refuse a poor set of views, the live commands' errors, `label`, the wizard's resume, and the
+full-length wizard run (HANDTRACK_SETUP_E2E=1). The short run of the whole path, with live
+intrinsics and extrinsics from agents over real Zenoh, is tests/test_rig_path.py."""
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 
 import cv2
@@ -17,14 +16,12 @@ from scipy.spatial.transform import Rotation
 
 from common.camera import CameraModel
 from common.geometry import invert_transform
-from common.rig import Rig, default_sim_rig_path, load_rig, rig_to_toml
+from common.rig import default_sim_rig_path, load_rig, rig_to_toml
 from common.transport import find_free_tcp_port
 from services.calibrate import cli
 from services.calibrate.board import BoardSpec, random_intrinsics_views, render_board
 from services.calibrate.intrinsics import calibrate_intrinsics, detect_all
 from services.calibrate.quality import intrinsics_quality
-from services.calibrate.sim import extrinsic_board_poses, render_extrinsic_views
-from services.lifecycle import stop_processes
 from sim.render import make_background
 
 SIM_RIG = load_rig(default_sim_rig_path())
@@ -40,14 +37,6 @@ def _board_folder(folder, cam: CameraModel, n: int, seed: int, **view_kw) -> lis
     for i, im in enumerate(images):
         cv2.imwrite(str(folder / f"view{i:03d}.png"), im)
     return images
-
-
-def _agent(cam_id: str, source, port: int, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.camera_agent.agent", "--id", cam_id, "--source", str(source),
-         "--calibration", "--loop", "--rig-name", "setup", "--connect", f"tcp/127.0.0.1:{port}",
-         "--no-multicast-scouting", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _zenoh(port: int) -> list[str]:
@@ -92,42 +81,6 @@ def test_implausible_distortion_is_refused():
     res.camera = CameraModel("cam0", 640, 480, res.camera.K, bad)
     q = intrinsics_quality(res, dets, size, spec)
     assert not q.ok and any("k3 = -1.660" in f for f in q.failures)
-
-
-def test_extrinsics_live_from_two_synchronised_agents(tmp_path):
-    spec = BoardSpec()
-    truth = SIM_RIG
-    poses = extrinsic_board_poses(truth, spec, 16, seed=4)
-    views = render_extrinsic_views(truth, spec, poses, seed=4, progress=False)
-    for cid, ims in views.items():
-        (tmp_path / cid).mkdir()
-        for i, im in enumerate(ims):
-            cv2.imwrite(str(tmp_path / cid / f"view{i:03d}.png"), im)
-    ref = truth.reference_camera_id
-    intr = Rig(truth.name, {c: CameraModel(c, m.width_px, m.height_px, m.K, m.dist,
-                                           m.cam2world if c == ref else None)
-                            for c, m in truth.cameras.items()})
-    rig_in = tmp_path / "intrinsics.toml"
-    rig_in.write_text(rig_to_toml(intr))
-    port = find_free_tcp_port()
-    start = f"{time.time() + 2.0:.3f}"  # both play their folders in step: view k at start + k / fps
-    agents = [_agent(c, tmp_path / c, port, "--fps", "4", "--start-at", start, "--log-level", "WARNING")
-              for c in truth.camera_ids]
-    out = tmp_path / "rig.toml"
-    try:
-        rc = cli.main(["extrinsics", "--live", "--rig", str(rig_in), "--views", "12", "--timeout-s", "60",
-                       "--save-images", str(tmp_path / "saved"), "--out", str(out), *_zenoh(port)])
-    finally:
-        stop_processes(agents)
-    assert rc == 0
-    got = load_rig(out)
-    for cid in truth.camera_ids:
-        E = invert_transform(truth.cameras[cid].cam2world) @ got.cameras[cid].cam2world
-        ang = np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec()))
-        dt_mm = np.linalg.norm(got.cameras[cid].cam2world[:3, 3] - truth.cameras[cid].cam2world[:3, 3]) * 1000
-        assert ang < 0.2 and dt_mm < 2.0, (cid, ang, dt_mm)  # issue 7's bars: 0.2 deg, 2 mm
-    saved = sorted(p.name for p in (tmp_path / "saved" / "cam1").iterdir())
-    assert len(saved) == 12  # the DIR/<cam_id>/<view>.png layout `extrinsics --images` reads
 
 
 def test_extrinsics_live_without_agents_fails_fast(tmp_path, capsys):

@@ -3,7 +3,7 @@
 Steps, in order, each with its check; everything lands in one folder (`--dir`):
   print       board.pdf, markers.pdf                       (print at 100 %, measure the bar)
   intrinsics  rig.toml, one camera at a time               (the quality gates of `intrinsics`)
-  extrinsics  rig.toml with every camera's pose            (per-camera error, views, baselines)
+  extrinsics  rig.toml with every camera's pose, extrinsic_views/ (per-camera error, views, baselines)
   hand        hand.toml (T2 from root-marker frames; --hand-length-mm scales the hand)
   glove       glove_frames/, labels/ (proposals to review), glove_colour.json, ring_classifier.yml.gz
   track       a first type2 run: share of frame sets tracked (and, on the sim, the root error)
@@ -191,8 +191,8 @@ class Wizard:
                   for c, s in self.cameras.items()]
         try:
             self._calibrate(["extrinsics", "--live", "--rig", str(self.rig_path), "--views",
-                             str(self.args.views), "--out", str(self.rig_path), *self._board_flags(),
-                             *self._zenoh_flags()])
+                             str(self.args.views), "--out", str(self.rig_path), "--save-images",
+                             str(self.dir / "extrinsic_views"), *self._board_flags(), *self._zenoh_flags()])
         finally:
             self._stop(agents)
         rig = load_rig(self.rig_path)
