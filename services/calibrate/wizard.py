@@ -6,12 +6,14 @@ Steps, in order, each with its check; everything lands in one folder (`--dir`):
   extrinsics  rig.toml with every camera's pose, extrinsic_views/ (per-camera error, views, baselines)
   hand        hand.toml (T2 from root-marker frames; --hand-length-mm scales the hand)
   glove       glove_frames/, labels/ (proposals to review), glove_colour.json, ring_classifier.yml.gz
-  track       a first type2 run: share of frame sets tracked (and, on the sim, the root error)
+  track       a first type2 run: continuity and tracking share (and, on the sim, the errors)
 `setup.json` records the steps done; a rerun resumes at the first step not done (`--redo
 STEP` repeats one). The wizard runs its own camera agents (calibration mode, then tracking
 mode) on a private loopback Zenoh port, so nothing else on the network is involved.
-`--sim` replaces the cameras by the simulator: rendered board views played by the agents for
-the calibration steps, the simulated glove for the glove and tracking steps.
+`--sim` replaces the cameras by the simulator: rendered board views and T2-fixture frames
+played by the agents for the calibration steps, the simulated glove for the glove and tracking
+steps. The simulator renders from the shipped rig and hand (the truth); the calibrated files
+go only to the solvers and to fusion, as on hardware, so their errors show in the figures.
 """
 
 from __future__ import annotations
@@ -281,8 +283,8 @@ class Wizard:
         agents = {}
         for c, s in self.cameras.items():
             # --sim: the true rig and glove render, ahead (the renderer's cost stays out of the run);
-            # the frames play forwards then backwards, so n_poses = 2 n - 2 plays each twice
-            # whichever frame the wall clock starts at.
+            # P frames play forwards then backwards, and a run of 2 P - 2 frame sets sees each
+            # twice whichever frame the wall clock starts at.
             if s == "sim":
                 agents[c] = (s, ["--rig", str(self._sim_world()), *models, "--fps", f"{fps:g}",
                                  "--prerender-frames", str(n_poses // 2 + 1)])
@@ -322,10 +324,6 @@ class Wizard:
                  if (self.dir / n).exists()]
         print(f"\nrig files in {self.dir}: {', '.join(files) or 'none yet'}")
         return 0
-
-
-def _ref_root(msg) -> np.ndarray:
-    return np.asarray(msg.pose, float)[:3]  # the pose vector starts with the root translation (m)
 
 
 @dataclass
