@@ -640,7 +640,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="frame rate of the first run: the run is --track-s x --track-fps frame sets; "
                          "your cameras' rate (default 30), or the simulated cameras' (--sim: 10)")
     pw.add_argument("--startup-timeout-s", type=positive_float, default=120.0,
-                    help="longest wait for fusion-service and the agents to start (120)")
+                    help="longest wait for an agent's first frame, and for fusion-service and the agents "
+                         "of the first run to start (120)")
     pw.add_argument("--redo", action="append", choices=STEPS, help="repeat this step even if done")
     pw.add_argument("--until", choices=STEPS, help="stop after this step")
     _add_board_args(pw)

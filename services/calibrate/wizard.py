@@ -98,6 +98,11 @@ class Wizard:
             raise CalibrationError(f"step failed: handtrack-calibrate {' '.join(argv[:1])} (see above); "
                                    "fix it and run the wizard again to resume here")
 
+    def _live_waits(self, collect_s: float) -> list[str]:
+        """The agent was just started: its first frame may take up to --startup-timeout-s."""
+        start_s = self.args.startup_timeout_s
+        return ["--no-frames-s", f"{start_s:g}", "--timeout-s", f"{start_s + collect_s:g}"]
+
     def _board_flags(self) -> list[str]:
         s = self.spec
         return ["--board", f"{s.squares_x}x{s.squares_y}", "--square-mm", f"{s.square_m * 1000:g}",
@@ -146,7 +151,8 @@ class Wizard:
             agent = self._agent(cam_id, src, "--calibration", *extra)
             try:
                 self._calibrate(["intrinsics", "--live", "--id", cam_id, "--views", str(self.args.views),
-                                 "--out", str(self.rig_path), *self._board_flags(), *self._zenoh_flags()])
+                                 "--out", str(self.rig_path), *self._live_waits(120.0), *self._board_flags(),
+                                 *self._zenoh_flags()])
             finally:
                 self._stop([agent])
             c = load_rig(self.rig_path).cameras[cam_id]
@@ -194,7 +200,8 @@ class Wizard:
         try:
             self._calibrate(["extrinsics", "--live", "--rig", str(self.rig_path), "--views",
                              str(self.args.views), "--out", str(self.rig_path), "--save-images",
-                             str(self.dir / "extrinsic_views"), *self._board_flags(), *self._zenoh_flags()])
+                             str(self.dir / "extrinsic_views"), *self._live_waits(180.0),
+                             *self._board_flags(), *self._zenoh_flags()])
         finally:
             self._stop(agents)
         rig = load_rig(self.rig_path)
@@ -209,8 +216,10 @@ class Wizard:
 
         agent = self._agent(cam_id, source, *agent_flags)
         try:
+            start_s = self.args.startup_timeout_s
             capture_frames(loopback_config(listen_port=self.port), RIG_NAME, cam_id, n, folder,
-                           every_s=self.args.capture_every_s if every_s is None else every_s)
+                           every_s=self.args.capture_every_s if every_s is None else every_s,
+                           no_frames_s=start_s, timeout_s=start_s + 120.0)
         finally:
             self._stop([agent])
 
