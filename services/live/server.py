@@ -3,7 +3,8 @@
 Subscribes to handtrack/<rig>/** like the recorder and serves, through Foxglove's own SDK
 (`foxglove-sdk`, protocol `foxglove.websocket.v1`), the same topics, schemas and log times
 as the recorder's Foxglove view (services/recorder/view.py): images with annotations,
-calibration, /tf, the 3-D skeleton, joint plots, diagnostics and fusion status. The shipped
+calibration, /tf, the 3-D skeleton, joint plots, diagnostics and fusion status, for every
+hand of the rig (a further hand's topics end in /<hand_id>). The shipped
 layout (deploy/foxglove/handtrack-layout.json) therefore opens both the connection and a
 recording.
 
@@ -31,7 +32,7 @@ import zenoh
 
 from common import keys
 from common.config import ConfigError
-from common.hand_model import HandModel, load_hand_model
+from common.hand_model import HandModel
 from common.keys import KeyKind
 from common.messages import MessageError, decode
 from common.transport import (
@@ -44,7 +45,7 @@ from common.transport import (
     zenoh_config_from_args,
 )
 from services.lifecycle import stop_on_signals
-from services.recorder.view import FoxgloveView, Output, encode, schema_of
+from services.recorder.view import HAND_HELP, FoxgloveView, HandModels, Output, encode, schema_of
 
 log = logging.getLogger("live")
 
@@ -119,7 +120,7 @@ class _Listener:
 class LiveServer:
     """The Foxglove WebSocket server of one rig. `start(session)`, later `stop()`."""
 
-    def __init__(self, config: LiveConfig, hand: HandModel | None = None):
+    def __init__(self, config: LiveConfig, hand: HandModel | HandModels | None = None):
         self.config = config
         self.key_expr = keys.rig_all(config.rig)
         self.context = foxglove.Context()
@@ -127,7 +128,7 @@ class LiveServer:
         self.server = foxglove.start_server(
             name=f"handtrack {config.rig}", host=config.host, port=config.port, context=self.context,
             server_listener=self._listener, message_backlog_size=config.backlog)
-        self.view = FoxgloveView(hand or load_hand_model(),
+        self.view = FoxgloveView(hand if hand is not None else HandModels(),
                                  annotation_hold_ns=int(config.annotation_hold_s * 1e9),
                                  match_tolerance_ns=int(config.match_tolerance_s * 1e9),
                                  defer_annotations=True)
@@ -227,16 +228,20 @@ class LiveServer:
 
     def _handle(self, key: str, payload: bytes, t_recv_ns: int) -> None:
         try:
-            kind = keys.parse_key(key).kind
+            parsed = keys.parse_key(key)
+            kind = parsed.kind
             if kind not in MSG_TYPE_BY_KIND or kind is KeyKind.ALIVE_CAM:
                 raise ValueError("not a stream key")
             msg = decode(payload, MSG_TYPE_BY_KIND[kind])
+            hand_id = getattr(msg, "hand_id", None)
+            if parsed.hand_id is not None and hand_id not in (None, parsed.hand_id):
+                raise ValueError(f"hand_id {hand_id!r} on the key of hand {parsed.hand_id!r}")
         except (ValueError, MessageError) as exc:
             self.invalid += 1
             if self._error_log.log_due(f"invalid|{key}") is not None:
                 log.warning("not shown: invalid sample on %s: %s [%d invalid]", key, exc, self.invalid)
             return
-        self._publish(self.view.on_message(msg, t_recv_ns))
+        self._publish(self.view.on_message(msg, t_recv_ns, parsed.hand_id))
 
     def _channel(self, out: Output) -> foxglove.Channel:
         ch = self._channels.get(out.topic)
@@ -284,9 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the network, without authentication (a warning is logged)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"TCP port ({DEFAULT_PORT}; 0: any free port)")
-    p.add_argument("--hand", type=Path, default=None, metavar="FILE",
-                   help="hand-model file for the skeleton and the projected model "
-                        "(default: the shipped hand)")
+    p.add_argument("--hand", type=Path, action="append", default=None, metavar="FILE", help=HAND_HELP)
     p.add_argument("--queue-size", type=int, default=256, metavar="N",
                    help="conversion queue bound in messages (256); beyond, samples are dropped and counted")
     p.add_argument("--backlog", type=int, default=256, metavar="N",
@@ -308,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         zconf = zenoh_config_from_args(args)
-        hand = load_hand_model(args.hand)
+        hand = HandModels.load(args.hand)
     except (ConfigError, ValueError, OSError) as exc:
         print(f"handtrack-live: error: {exc}", file=sys.stderr)
         return 2

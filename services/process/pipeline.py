@@ -231,7 +231,7 @@ class OfflineRecording:
                         getattr(msg, "t_publish_ns", t_log_ns), 0 if seq is None else seq)
         self.recorded += 1
         self.by_topic[key] = self.by_topic.get(key, 0) + 1
-        self._outputs(self.view.on_message(msg, t_log_ns))
+        self._outputs(self.view.on_message(msg, t_log_ns, keys.parse_key(key).hand_id))
 
     def _outputs(self, outputs) -> None:
         for out in outputs:

@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any
 
 from common.config import ConfigError
-from common.hand_model import load_hand_model
 from common.transport import TransportError, add_zenoh_args, open_session, zenoh_config_from_args
 from services.cli import ArgumentParser, console_main, non_negative_float, positive_float, positive_int
 from services.lifecycle import stop_on_signals
@@ -38,6 +37,7 @@ from services.recorder.mcapio import (
 )
 from services.recorder.recorder import Recorder, RecorderConfig, summary_line
 from services.recorder.replay import ReplayOptions, replay
+from services.recorder.view import HAND_HELP, HandModels
 
 log = logging.getLogger("recorder")
 
@@ -51,8 +51,9 @@ Each valid message is written twice: raw, exactly the msgpack bytes received (me
 encoding `msgpack`, topic = the Zenoh key, for `recorder replay` and re-processing), and as
 a Foxglove view (protobuf foxglove.* schemas and JSON channels with a JSON schema:
 /<cam>/image, /<cam>/annotations, /<cam>/calibration, /hand/skeleton, /tf, /hand/joints,
-/hand/errors, /fusion/status, ...). Samples that are not valid handtrack messages are not
-written; they are counted as `invalid` (by key and reason). Zenoh callbacks only enqueue:
+/hand/errors, /fusion/status, ...; a further hand's topics end in /<hand_id>). Samples
+that are not valid handtrack messages are not written; they are counted as `invalid` (by
+key and reason). Zenoh callbacks only enqueue:
 when the write queue is full (a disk too slow) samples are dropped and counted by key.
 The counters are logged on exit and stored in the file (/recorder/stats about once a
 second, and a handtrack.recorder metadata record), so `recorder info` shows them.
@@ -121,9 +122,8 @@ def build_record_parser() -> argparse.ArgumentParser:
     v = p.add_argument_group("Foxglove view")
     v.add_argument("--raw-only", action="store_true",
                    help="write only the raw msgpack streams (no Foxglove view; least CPU)")
-    v.add_argument("--hand", type=Path, default=None, metavar="FILE",
-                   help="hand-model file for the skeleton and the projected model "
-                        "(default: the shipped hand)")
+    v.add_argument("--hand", type=Path, action="append", default=None, metavar="FILE",
+                   help=HAND_HELP)
     v.add_argument("--annotation-hold-ms", type=_non_negative_float, default=500.0, metavar="MS",
                    help="a frame's annotations wait up to this long for the fused pose of its capture time "
                         "(500)")
@@ -174,7 +174,8 @@ def build_info_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog="recorder info", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_wrap("Summarise a recording: every topic with its encoding, schema, message count and "
-                    "rate (- for fewer than 5 messages or under 1 s); duration; and the recorder's own "
+                    "rate (- for fewer than 5 messages or under 1 s); duration; the hands (each per-hand key "
+                    "with the hand_id and side its messages say); and the recorder's own "
                     "counters (received, recorded, dropped because "
                     "the write queue was full, invalid samples, seq gaps). An unfinished (killed) or corrupt "
                     "file is an error (exit 1) that says how to recover it."),
@@ -220,7 +221,7 @@ def _error(cmd: str, text: str) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     try:
         zconf = zenoh_config_from_args(args)
-        hand = None if args.raw_only else load_hand_model(args.hand)
+        hand = None if args.raw_only else HandModels.load(args.hand)
     except (ConfigError, ValueError, OSError) as exc:
         _error("record", str(exc))
         return EXIT_USAGE
@@ -322,6 +323,15 @@ def format_info(info: dict[str, Any]) -> str:
         rate = "-" if c["rate_hz"] is None else f"{c['rate_hz']:.2f}"
         lines.append(f"  {c['topic']:<{width}}  {c['message_encoding']:<9} {c['schema']:<30} "
                      f"{c['count']:>9} {rate:>8}")
+    if info.get("hands"):
+        lines.append("")
+        lines.append(f"  hands: {len(info['hands'])}")
+        for h in info["hands"]:
+            key = "bare key (first hand)" if h["key_hand_id"] is None else f"key .../{h['key_hand_id']}"
+            said = ", ".join(f"{f} {h[f]}" for f in ("hand_id", "side") if h[f] is not None) or \
+                "no hand_id / side (a one-hand producer)"
+            streams = ", ".join(f"{k} {n}" for k, n in sorted(h["streams"].items()))
+            lines.append(f"    {key}: {said}; {streams}")
     stats = info["recorder_stats"]
     lines.append("")
     if stats is None:

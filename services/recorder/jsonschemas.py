@@ -179,6 +179,12 @@ RECORDER_STATS = _schema(
         "invalid_by_reason": _map_of({"type": "integer", "minimum": 0}, "count per drop reason"),
         "seq_gaps_by_topic": _map_of({"type": "integer", "minimum": 0},
                                      "samples missing from a stream's seq (lost before the recorder)"),
+        "hands_by_topic": _map_of(_object({
+            "key_hand_id": {"type": ["string", "null"],
+                            "description": "the key's /<hand_id> chunk (null: the bare key, the first hand)"},
+            "hand_id": {"type": ["string", "null"], "description": "the messages' hand_id (null: not said)"},
+            "side": {"type": ["string", "null"], "description": "right / left (null: not said)"},
+        }, "one hand's stream"), "every per-hand stream seen (pose, reference, gesture), by key"),
     },
 )
 

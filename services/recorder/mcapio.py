@@ -505,6 +505,7 @@ def inspect_file(path: str | Path, verify: bool = True) -> dict[str, Any]:
                     t0, t1 = _utc_text(ci.message_start_time), _utc_text(ci.message_end_time)
                     corrupt.append(f"chunk at offset {ci.chunk_start_offset} ({n} messages, {t0} .. {t1}): "
                                    f"{type(exc).__name__}: {exc}")
+        hands = _hands(reader, channels)
         header = reader.get_header()
         start, end = stats.message_start_time, stats.message_end_time
         return {
@@ -516,10 +517,42 @@ def inspect_file(path: str | Path, verify: bool = True) -> dict[str, Any]:
             "duration_s": (end - start) / 1e9 if stats.message_count else 0.0,
             "recorder_stats": recorder_stats, "recorder_stats_source": stats_source,
             "recovered": RECOVERY_METADATA in metadata, "verified": verify, "corrupt_chunks": corrupt,
-            "corrupt_messages": corrupt_messages,
+            "corrupt_messages": corrupt_messages, "hands": hands,
         }
     finally:
         f.close()
+
+
+def _hands(reader: SeekingReader, channels: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The hands of a recording, from its raw per-hand channels (docs/protocol.md, "Hands"):
+    one entry per key hand (the bare key first, then each `/<hand_id>` chunk) with the
+    hand_id and side its first pose or reference message says, and its streams' counts."""
+    from common.keys import HAND_KINDS, KeyKind, parse_key
+    from common.messages import decode
+
+    by_hand: dict[str | None, dict[str, Any]] = {}
+    for c in channels:
+        if c["message_encoding"] != MSGPACK:
+            continue
+        try:
+            parsed = parse_key(c["topic"])
+        except ValueError:
+            continue
+        if parsed.kind not in HAND_KINDS:
+            continue
+        hand = by_hand.setdefault(parsed.hand_id, {"key_hand_id": parsed.hand_id, "hand_id": None,
+                                                   "side": None, "streams": {}})
+        hand["streams"][parsed.kind.value] = hand["streams"].get(parsed.kind.value, 0) + c["count"]
+        if parsed.kind in (KeyKind.FUSION_POSE, KeyKind.REFERENCE_POSE) and hand["side"] is None:
+            try:
+                for _, _, message in reader.iter_messages(topics=[c["topic"]]):
+                    msg = decode(message.data)
+                    hand["hand_id"] = hand["hand_id"] or getattr(msg, "hand_id", None)
+                    hand["side"] = getattr(msg, "side", None)
+                    break
+            except Exception:  # not a message, or a corrupt chunk (zstd, CRC): `verify` reports that
+                pass
+    return [by_hand[k] for k in sorted(by_hand, key=lambda k: (k is not None, k or ""))]
 
 
 def _utc_text(t_ns: int) -> str:

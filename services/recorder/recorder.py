@@ -37,12 +37,12 @@ from typing import Any
 import zenoh
 
 from common import keys
-from common.hand_model import HandModel, load_hand_model
+from common.hand_model import HandModel
 from common.keys import parse_stream_key
 from common.messages import MAX_CAMERAS, FeaturesMsg, FrameMsg, MessageError, Reason, ReferencePoseMsg, decode
 from common.transport import MSG_TYPE_BY_KIND, DropCounter, subscribe_alive
 from services.recorder.mcapio import STATS_METADATA, STATS_TOPIC, McapSink, stats_to_metadata
-from services.recorder.view import CaptureClock, FoxgloveView, Output
+from services.recorder.view import CaptureClock, FoxgloveView, HandModels, Output
 
 log = logging.getLogger("recorder")
 
@@ -53,6 +53,7 @@ UNKNOWN_KEY = Reason.UNKNOWN_KEY.value  # a key under handtrack/<rig>/ that is n
 UNKNOWN_KEYS_TOPIC = "(unknown keys)"
 OTHER_KEYS_TOPIC = "(other keys)"
 MAX_TOPICS = 256
+MAX_HAND_KEYS = 64  # per-hand keys remembered for the stats (4 streams x 16 hands; a rig has 1-2)
 ALIVE_TOPIC = "/recorder/alive"
 _STOP = object()
 _LOG_INTERVAL_S = 5.0
@@ -80,7 +81,7 @@ class RecorderConfig:
 class Recorder:
     """Records every stream of one rig. `start(session)`, later `stop()`; or drive `enqueue` directly."""
 
-    def __init__(self, config: RecorderConfig, hand: HandModel | None = None):
+    def __init__(self, config: RecorderConfig, hand: HandModel | HandModels | None = None):
         config.out = Path(config.out)
         self.config = config
         self.key_expr = keys.rig_all(config.rig)
@@ -99,6 +100,7 @@ class Recorder:
         self.seq_gaps: Counter[str] = Counter()
         self._last_seq: dict[str, int] = {}
         self._cameras: set[str] = set()  # at most MAX_CAMERAS: every per-key table is bounded by it
+        self.hands: dict[str, dict[str, str | None]] = {}  # per-hand key -> key_hand_id, hand_id, side
         self.recorded = 0
         self.view_errors = 0
         self.failed: BaseException | None = None
@@ -117,7 +119,8 @@ class Recorder:
         # (kind, args, t_recv_ns): records whose log time waits for the capture clock
         self._held: list[tuple[str, tuple, int]] = []
         self.view = None if config.raw_only else FoxgloveView(
-            hand or load_hand_model(), annotation_hold_ns=int(config.annotation_hold_s * 1e9),
+            hand if hand is not None else HandModels(),
+            annotation_hold_ns=int(config.annotation_hold_s * 1e9),
             match_tolerance_ns=int(config.match_tolerance_s * 1e9), clock=self.clock)
         self._subs: list[Any] = []
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
@@ -307,9 +310,10 @@ class Recorder:
                                          {"key": key, "cam_id": cam_id, "alive": alive}), t_ns)
             return
         _, key, payload, t_recv = item
-        msg = self._decode(key, payload, t_recv)
-        if msg is None:
+        decoded = self._decode(key, payload, t_recv)
+        if decoded is None:
             return
+        msg, key_hand_id = decoded
         seq = getattr(msg, "seq", None)
         t_capture = getattr(msg, "t_capture_ns", None)
         if t_capture is not None and not self.clock.known:
@@ -327,7 +331,7 @@ class Recorder:
             self._last_seq[key] = seq
         if self.view is not None:
             try:
-                outputs = self.view.on_message(msg, t_recv)
+                outputs = self.view.on_message(msg, t_recv, key_hand_id)
             except Exception as exc:  # a view bug must not lose the raw stream
                 self.view_errors += 1
                 if self._invalid_log.log_due("view_error") is not None:
@@ -365,7 +369,9 @@ class Recorder:
             self._write_record(kind, args, t_recv if t is None else t)
 
     def _decode(self, key: str, payload: bytes, t_recv_ns: int):
-        """The message, or None (counted): the same checks as every consumer (common.transport)."""
+        """(message, the key's /<hand_id> chunk or None), or None (counted): the same checks as
+        every consumer (common.transport), and a hand's message on another hand's key is a
+        key_mismatch (docs/protocol.md, "Hands")."""
         try:
             parsed = parse_stream_key(key)
         except ValueError as exc:
@@ -381,9 +387,26 @@ class Recorder:
         except MessageError as exc:
             self._count_invalid(key, exc.reason.value, exc.detail)
             return None
+        hand_id = getattr(msg, "hand_id", None)
+        if parsed.hand_id is not None and hand_id is not None and hand_id != parsed.hand_id:
+            self._count_invalid(key, Reason.KEY_MISMATCH.value,
+                                f"hand_id {hand_id!r} on the key of hand {parsed.hand_id!r}")
+            return None
         if parsed.cam_id is not None:
             self._cameras.add(parsed.cam_id)
-        return msg
+        if parsed.kind in keys.HAND_KINDS:
+            self._note_hand(key, parsed.hand_id, msg)
+        return msg, parsed.hand_id
+
+    def _note_hand(self, key: str, key_hand_id: str | None, msg) -> None:
+        """Remember each per-hand key's hand (hand_id, side) for the stats and `recorder info`."""
+        if key not in self.hands and len(self.hands) >= MAX_HAND_KEYS:
+            return
+        seen = self.hands.setdefault(key, {"key_hand_id": key_hand_id, "hand_id": None, "side": None})
+        for f in ("hand_id", "side"):
+            value = getattr(msg, f, None)
+            if value is not None:
+                seen[f] = value
 
     def _count_invalid(self, key: str, reason: str, detail: str) -> None:
         key = self._label(self.invalid_by_topic, key)
@@ -420,6 +443,7 @@ class Recorder:
             "invalid_by_topic": dict(sorted(self.invalid_by_topic.items())),
             "invalid_by_reason": dict(sorted(self.invalid_by_reason.items())),
             "seq_gaps_by_topic": dict(sorted(self.seq_gaps.items())),
+            "hands_by_topic": {k: dict(v) for k, v in sorted(self.hands.items())},
         }
 
 

@@ -20,6 +20,18 @@ Topics (`<cam>` is a camera id):
   /gesture/event       JSON handtrack.GestureEvent     log time = t_capture_ns of the completing pose
   /gesture/marker      foxglove.SceneUpdate        the gesture's name above the hand for 1 s
 
+Several hands (docs/protocol.md, "Hands"): the hand on the bare key (the rig's first or only
+hand) has the topics, entities and frames above, so a one-hand rig and an older recording
+look as they always did; a further hand, on a key ending in `/<hand_id>`, has the same
+ones with `/<hand_id>` appended: entities "fused/<hand_id>" and "reference/<hand_id>" on
+/hand/skeleton (so one 3D panel shows every hand), frames hand/<hand_id> and
+hand_reference/<hand_id> on /tf, /hand/joints/<hand_id>, /hand/reference/joints/<hand_id>,
+/hand/errors/<hand_id>, /fusion/diagnostics/<hand_id>, /gesture/state/<hand_id>,
+/gesture/event/<hand_id>, the marker entity "gesture/<hand_id>". Each hand has its own
+colours (HAND_PALETTES, by order of appearance) and is drawn with its own hand model
+(`HandModels`: the --hand file of its hand_id, else of its side, else the shipped hand of its
+side); every hand's model is projected into every camera's annotations.
+
 The annotations of a frame wait (at most `annotation_hold_ns`) for the fused pose of the
 same capture time, which fusion publishes after the features; they are then written
 with that frame's t_capture_ns, so image and annotations line up in Foxglove.
@@ -47,9 +59,13 @@ offline processor rely on. Building the view costs the live server about 11 % of
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections import OrderedDict, deque
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -76,7 +92,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from common.camera import CameraModel
 from common.geometry import matrix_to_quat_xyzw, rotation_angle_rad
-from common.hand_model import FINGERS, JOINT_DOF_NAMES, HandModel
+from common.hand_model import FINGERS, JOINT_DOF_NAMES, HandModel, load_hand_model
 from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_RING, POINT_TIP, forward_kinematics
 from common.messages import (
     CameraInfoMsg,
@@ -90,6 +106,8 @@ from common.messages import (
     StatusMsg,
 )
 from services.recorder.jsonschemas import SCHEMAS
+
+log = logging.getLogger("view")
 
 WORLD = "world"
 HAND_FRAME = "hand"
@@ -116,6 +134,20 @@ FUSED_COLORS: dict[str, RGBA] = {
     "lost": (0.55, 0.55, 0.55, 1.0),  # grey: stale
 }
 REFERENCE_COLOR: RGBA = (1.00, 0.45, 0.00, 1.0)  # orange
+# (fused colours by status, reference colour) per hand, by order of appearance (the bare-key
+# hand always the first); beyond the list they repeat. Hues far from each other and from the
+# marker yellow, so two hands' skeletons and projections are told apart at a glance.
+HAND_PALETTES: tuple[tuple[dict[str, RGBA], RGBA], ...] = (
+    (FUSED_COLORS, REFERENCE_COLOR),
+    ({"tracking": (0.30, 1.00, 0.35, 1.0),  # green
+      "predicted": (0.65, 0.90, 0.55, 1.0),  # pale green
+      "lost": (0.45, 0.45, 0.45, 1.0)},
+     (1.00, 0.30, 0.70, 1.0)),  # pink
+    ({"tracking": (0.85, 0.35, 1.00, 1.0),  # violet
+      "predicted": (0.80, 0.65, 1.00, 1.0),
+      "lost": (0.50, 0.50, 0.50, 1.0)},
+     (0.95, 0.80, 0.45, 1.0)),  # sand
+)
 MARKER_COLOR: RGBA = (1.00, 1.00, 0.20, 1.0)
 ROI_COLOR: RGBA = (0.75, 0.75, 0.75, 0.8)
 UNDECIDED_COLOR: RGBA = (1.0, 1.0, 1.0, 1.0)
@@ -124,13 +156,105 @@ JOINT_SPHERE_M = 0.010
 RING_SPHERE_M = 0.014
 BONE_THICKNESS_M = 0.004
 MIN_CIRCLE_DIAMETER_PX = 8.0
+STATUS_LINE_PX = 18.0  # one "fused: tracking" line per hand, at the 14 px font
 # A frame without a fused pose of its own shows the latest earlier pose, if at most this old.
 MAX_POSE_AGE_NS = 1_000_000_000
+# Hands the view keeps state for: a rig has two (or a few); the cap bounds what a peer inventing
+# per-hand keys can make the recorder and the live server hold (further ones are not drawn).
+MAX_HANDS = 8
 
 
 def cam_topic(cam_id: str, what: str) -> str:
     """`/<cam_id>/<what>`: image, annotations, calibration, diagnostics."""
     return f"/{cam_id}/{what}"
+
+
+def hand_name(base: str, key_hand_id: str | None) -> str:
+    """A per-hand topic, entity or frame: `base` for the bare-key hand, else `base/<hand_id>`."""
+    return base if key_hand_id is None else f"{base}/{key_hand_id}"
+
+
+HAND_HELP = ("hand-model file for the skeletons and the projected models; once per hand of a "
+             "multi-hand rig. Each hand is drawn with the file of its hand_id, else the first of "
+             "its side, else the shipped hand of its side (a hand that says no side: the first "
+             "file, else the shipped right hand)")
+SHIPPED_HANDS = {"right": "default_hand.toml", "left": "default_left_hand.toml"}
+
+
+def shipped_hand(side: str) -> HandModel:
+    """The shipped default hand model of `side` (common/data). ValueError if there is none."""
+    name = SHIPPED_HANDS.get(side)
+    if name is None:
+        raise ValueError(f"side: expected one of {sorted(SHIPPED_HANDS)}, got {side!r}")
+    if side == "right":
+        return load_hand_model()
+    ref = resources.files("common") / "data" / name
+    if not ref.is_file():
+        raise ValueError(f"no shipped {side} hand model (common/data/{name})")
+    with resources.as_file(ref) as p:
+        return load_hand_model(p)
+
+
+class HandModels:
+    """The hand model that draws each hand: given hand files (`--hand`, any number) and the
+    shipped defaults.
+
+    A pose of hand `hand_id` (the message's, else its key's `/<hand_id>` chunk) with `side`
+    (the message's, None when not said) is drawn with, in this order:
+    1. the given model whose `hand_id` is `hand_id` (and whose side is not another one);
+    2. when `side` is not said (older producers, a one-hand rig): the first given model, else
+       the shipped right hand: exactly as before hands had ids;
+    3. the first given model of `side`;
+    4. the shipped hand of `side` (common/data/default_hand.toml, default_left_hand.toml).
+    A side with no model at all (no shipped one either) falls back to rule 2, logged once.
+    """
+
+    def __init__(self, hands: HandModel | Sequence[HandModel] = ()):
+        self.given: list[HandModel] = [hands] if isinstance(hands, HandModel) else list(hands)
+        self._shipped: dict[str, HandModel | None] = {}
+        self._chosen: dict[tuple[str | None, str | None], HandModel] = {}
+
+    @classmethod
+    def load(cls, paths: Sequence[str | Path] | None) -> HandModels:
+        """Models from hand files (ConfigError / OSError as load_hand_model); none: shipped only."""
+        return cls([load_hand_model(p) for p in paths or ()])
+
+    @property
+    def first(self) -> HandModel:
+        """The model of a hand that says nothing about itself (rule 2)."""
+        if self.given:
+            return self.given[0]
+        return self._shipped_of("right") or load_hand_model()
+
+    def _shipped_of(self, side: str) -> HandModel | None:
+        if side not in self._shipped:
+            try:
+                self._shipped[side] = shipped_hand(side)
+            except (ValueError, OSError) as exc:
+                log.warning("cannot load the shipped %s hand (%s): drawing %s hands with %r", side, exc,
+                            side, self.first.name)
+                self._shipped[side] = None
+        return self._shipped[side]
+
+    def model_for(self, hand_id: str | None, side: str | None) -> HandModel:
+        key = (hand_id, side)
+        model = self._chosen.get(key)
+        if model is None:
+            model = self._choose(hand_id, side)
+            self._chosen[key] = model
+        return model
+
+    def _choose(self, hand_id: str | None, side: str | None) -> HandModel:
+        if hand_id is not None:
+            for m in self.given:
+                if getattr(m, "hand_id", None) == hand_id and side in (None, m.side):
+                    return m
+        if side is None:
+            return self.first
+        for m in self.given:
+            if m.side == side:
+                return m
+        return self._shipped_of(side) or self.first
 
 
 @dataclass(frozen=True)
@@ -228,6 +352,9 @@ class HandState:
     root2frame: np.ndarray  # (4, 4)
     points_m: np.ndarray  # (5, 5, 3) fingers x POINT_* in frame_id
     status: str  # tracking / predicted / lost, "reference" for the reference
+    hand: HandModel | None = field(default=None, compare=False)  # the model of the FK
+    hand_id: str | None = None  # the message's hand_id, else its key's /<hand_id> chunk
+    side: str | None = None  # the message's side, None when not said
 
     def skeleton_points(self) -> np.ndarray:
         """(21, 3): the root, then per finger its base, J1, J2 and tip (the skeleton's vertices)."""
@@ -248,6 +375,11 @@ def _color(rgba: RGBA) -> Color:
 def _finger_rgba(hand: HandModel, index: int, alpha: float = 1.0) -> RGBA:
     r, g, b = (float(c) / 255.0 for c in hand.ring_colors_rgb[index])
     return (r, g, b, alpha)
+
+
+def _label(what: str, state: HandState) -> str:
+    """"fused" / "reference", with the hand's id when it has one ("fused left")."""
+    return what if state.hand_id is None else f"{what} {state.hand_id}"
 
 
 def _vec3(p: np.ndarray) -> dict[str, float]:
@@ -295,22 +427,41 @@ def _transform(parent: str, child: str, T: np.ndarray, t_ns: int) -> FrameTransf
     return tr
 
 
-def hand_state(pose: PoseMsg | ReferencePoseMsg, hand: HandModel) -> HandState:
+def hand_state(pose: PoseMsg | ReferencePoseMsg, hand: HandModel,
+               key_hand_id: str | None = None) -> HandState:
     if isinstance(pose, PoseMsg):
         vec, status = pose.to_pose_vector(), pose.status.value
     else:
         vec, status = np.asarray(pose.pose, float), "reference"
     fk = forward_kinematics(vec, hand)
-    return HandState(pose.t_capture_ns, pose.frame_id, vec, fk.root2parent, fk.points_m, status)
+    hand_id = pose.hand_id if pose.hand_id is not None else key_hand_id
+    return HandState(pose.t_capture_ns, pose.frame_id, vec, fk.root2parent, fk.points_m, status, hand,
+                     hand_id, pose.side)
+
+
+@dataclass
+class _Hand:
+    """What the view keeps of one hand: one per key (the bare key, or one `/<hand_id>` chunk)."""
+
+    key_hand_id: str | None
+    fused_colors: dict[str, RGBA]
+    reference_color: RGBA
+    fused: deque[HandState]
+    references: deque[HandState]
+    unmatched_poses: deque[HandState]  # fused poses whose reference may still come
+
+    def name(self, base: str) -> str:
+        return hand_name(base, self.key_hand_id)
 
 
 class FoxgloveView:
     """Stateful converter: remembers calibrations, recent poses and frames awaiting their pose."""
 
-    def __init__(self, hand: HandModel, *, annotation_hold_ns: int = 500_000_000,
-                 match_tolerance_ns: int = 1_000_000, history: int = 256, clock: CaptureClock | None = None,
-                 defer_annotations: bool = False):
-        self.hand = hand
+    def __init__(self, hand: HandModel | HandModels | Sequence[HandModel], *,
+                 annotation_hold_ns: int = 500_000_000, match_tolerance_ns: int = 1_000_000,
+                 history: int = 256, clock: CaptureClock | None = None, defer_annotations: bool = False):
+        self.models = hand if isinstance(hand, HandModels) else HandModels(hand)
+        self.hand = self.models.first  # fingertip classes' colours; a hand that says nothing of itself
         # True: a pose's outputs come first and the annotations it completes at the next poll()
         # (the live server: the pose reaches viewers before the model is projected into images)
         self.defer_annotations = defer_annotations
@@ -320,17 +471,46 @@ class FoxgloveView:
         self._untimed: deque[tuple[str, int, dict[str, Any], str]] = deque(maxlen=history)
         self.annotation_hold_ns = int(annotation_hold_ns)
         self.match_tolerance_ns = int(match_tolerance_ns)
+        self.history = int(history)
         self.infos: dict[str, CameraInfoMsg] = {}
         self.cams: dict[str, CameraModel] = {}
-        self.fused: deque[HandState] = deque(maxlen=history)
-        self.references: deque[HandState] = deque(maxlen=history)
-        self._unmatched_poses: deque[HandState] = deque(maxlen=history)
+        self.hands: dict[str | None, _Hand] = {}  # by key_hand_id (None: bare key), in order of appearance
+        self.hands_over_cap = 0  # messages of a hand beyond MAX_HANDS: not drawn
         # (cam_id, seq, t_capture_ns) -> (features, t_recv_ns): annotations waiting for their pose
         self._pending: OrderedDict[tuple[str, int, int], tuple[FeaturesMsg, int]] = OrderedDict()
-        self._dof_range = hand.dof_range_rad
+
+    @property
+    def fused(self) -> deque[HandState]:
+        """Recent fused poses of the bare-key hand (the rig's first or only hand)."""
+        return self._hand_of(None).fused  # type: ignore[union-attr]
+
+    @property
+    def references(self) -> deque[HandState]:
+        """Recent reference poses of the bare-key hand."""
+        return self._hand_of(None).references  # type: ignore[union-attr]
+
+    def _hand_of(self, key_hand_id: str | None) -> _Hand | None:
+        """The hand of a key (created at its first message); None beyond MAX_HANDS hands."""
+        h = self.hands.get(key_hand_id)
+        if h is None:
+            if len(self.hands) >= MAX_HANDS:
+                self.hands_over_cap += 1
+                if self.hands_over_cap == 1 or self.hands_over_cap % 1000 == 0:
+                    log.warning("more than %d hands: hand %r not drawn [%d messages]", MAX_HANDS, key_hand_id,
+                                self.hands_over_cap)
+                return None
+            # the bare-key hand has the first palette; further hands the next ones, in order of appearance
+            index = 0 if key_hand_id is None else 1 + sum(k is not None for k in self.hands)
+            colors, ref = HAND_PALETTES[index % len(HAND_PALETTES)]
+            n = self.history
+            h = _Hand(key_hand_id, colors, ref, deque(maxlen=n), deque(maxlen=n), deque(maxlen=n))
+            self.hands[key_hand_id] = h
+        return h
 
     # -- entry points -------------------------------------------------------------------------
-    def on_message(self, msg: Message, t_recv_ns: int) -> list[Output]:
+    def on_message(self, msg: Message, t_recv_ns: int, key_hand_id: str | None = None) -> list[Output]:
+        """The outputs of one message; `key_hand_id`: the `/<hand_id>` chunk of its key (None on
+        the bare key), which names the hand's topics (the message's own hand_id labels it)."""
         if isinstance(msg, (FrameMsg, FeaturesMsg, ReferencePoseMsg)) or \
                 (isinstance(msg, PoseMsg) and not self.clock.known):
             self.clock.observe(msg.t_capture_ns, t_recv_ns)
@@ -347,14 +527,18 @@ class FoxgloveView:
             t = self.clock.map(t_recv_ns)
             if t is not None:  # else at the camera's first timed message (_catch_up)
                 out.extend(self.static_outputs(t, only_cam=msg.cam_id))
-        elif isinstance(msg, PoseMsg):
-            out.extend(self._on_pose(msg))
-        elif isinstance(msg, ReferencePoseMsg):
-            out.extend(self._on_reference(msg))
-        elif isinstance(msg, GestureStateMsg):
-            out.append(self._gesture_state(msg))
-        elif isinstance(msg, GestureEventMsg):
-            out.extend(self._gesture_event(msg))
+        elif isinstance(msg, (PoseMsg, ReferencePoseMsg, GestureStateMsg, GestureEventMsg)):
+            hand = self._hand_of(key_hand_id)
+            if hand is None:
+                pass
+            elif isinstance(msg, PoseMsg):
+                out.extend(self._on_pose(msg, hand))
+            elif isinstance(msg, ReferencePoseMsg):
+                out.extend(self._on_reference(msg, hand))
+            elif isinstance(msg, GestureStateMsg):
+                out.append(self._gesture_state(msg, hand))
+            else:
+                out.extend(self._gesture_event(msg, hand))
         elif isinstance(msg, StatusMsg):
             self._untimed.append((FUSION_STATUS_TOPIC, t_recv_ns, {
                 "t_publish_ns": msg.t_publish_ns, "service": msg.service, "counters": dict(msg.counters),
@@ -486,9 +670,10 @@ class FoxgloveView:
         if visible.any():
             ann = PointsAnnotation(timestamp=_ts(t_ns), type=PointsAnnotation.POINTS,
                                    outline_color=_color(rgba), thickness=thickness * 3)
+            model = state.hand or self.hand
             for f in np.flatnonzero(visible):
                 ann.points.append(Point2(x=float(tips[f, 0]), y=float(tips[f, 1])))
-                ann.outline_colors.append(_color(_finger_rgba(self.hand, int(f))))
+                ann.outline_colors.append(_color(_finger_rgba(model, int(f))))
             out.append(ann)
         return out
 
@@ -527,17 +712,23 @@ class FoxgloveView:
             roi.points.extend([Point2(x=x, y=y), Point2(x=x + w, y=y), Point2(x=x + w, y=y + h),
                                Point2(x=x, y=y + h)])
             ann.points.append(roi)
-        reference = self._pose_for(self.references, t, newest_only_before=False)
-        if reference is not None:
-            ann.points.extend(self._model_annotations(reference, feat.cam_id, t, REFERENCE_COLOR, 1.5))
-        fused = self._pose_for(self.fused, t, newest_only_before=True)
-        if fused is not None:
-            ann.points.extend(self._model_annotations(fused, feat.cam_id, t, FUSED_COLORS[fused.status], 2.5))
-            label = fused.status if fused.t_capture_ns == t else \
-                f"{fused.status} ({(t - fused.t_capture_ns) / 1e6:.0f} ms old)"
-            ann.texts.append(TextAnnotation(
-                timestamp=ts, position=Point2(x=8.0, y=20.0), text=f"fused: {label}", font_size=14.0,
-                text_color=_color(FUSED_COLORS[fused.status]), background_color=_color(TEXT_BACKGROUND)))
+        line = 0
+        for hand in self.hands.values():
+            reference = self._pose_for(hand.references, t, newest_only_before=False)
+            if reference is not None:
+                ann.points.extend(self._model_annotations(reference, feat.cam_id, t, hand.reference_color,
+                                                          1.5))
+            fused = self._pose_for(hand.fused, t, newest_only_before=True)
+            if fused is not None:
+                rgba = hand.fused_colors[fused.status]
+                ann.points.extend(self._model_annotations(fused, feat.cam_id, t, rgba, 2.5))
+                label = fused.status if fused.t_capture_ns == t else \
+                    f"{fused.status} ({(t - fused.t_capture_ns) / 1e6:.0f} ms old)"
+                ann.texts.append(TextAnnotation(
+                    timestamp=ts, position=Point2(x=8.0, y=20.0 + STATUS_LINE_PX * line),
+                    text=f"{_label('fused', fused)}: {label}", font_size=14.0, text_color=_color(rgba),
+                    background_color=_color(TEXT_BACKGROUND)))
+                line += 1
         return Output(cam_topic(feat.cam_id, "annotations"), t, ann)
 
     def _release_annotations(self, up_to_ns: int) -> list[Output]:
@@ -551,6 +742,8 @@ class FoxgloveView:
         entity = SceneEntity(timestamp=ts, frame_id=state.frame_id, id=entity_id)
         entity.metadata.extend([KeyValuePair(key="status", value=state.status),
                                 KeyValuePair(key="t_capture_ns", value=str(state.t_capture_ns))])
+        entity.metadata.extend(KeyValuePair(key=k, value=v) for k, v in
+                               (("hand_id", state.hand_id), ("side", state.side)) if v is not None)
         line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=BONE_THICKNESS_M, color=_color(rgba))
         line.pose.orientation.w = 1.0
         line.points.extend(Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
@@ -563,7 +756,7 @@ class FoxgloveView:
             s.size.x = s.size.y = s.size.z = JOINT_SPHERE_M
             entity.spheres.append(s)
         for f in range(5):
-            s = SpherePrimitive(color=_color(_finger_rgba(self.hand, f)))
+            s = SpherePrimitive(color=_color(_finger_rgba(state.hand or self.hand, f)))
             s.pose.position.x, s.pose.position.y, s.pose.position.z = (float(v) for v in
                                                                          state.points_m[f, POINT_RING])
             s.pose.orientation.w = 1.0
@@ -579,44 +772,58 @@ class FoxgloveView:
     def _root_json(self, state: HandState) -> dict[str, Any]:
         return {"root_position_m": _vec3(state.pose[0:3]), "root_rotvec_rad": _vec3(state.pose[3:6])}
 
-    def _on_pose(self, msg: PoseMsg) -> list[Output]:
-        state = hand_state(msg, self.hand)
-        self.fused.append(state)
+    def _state(self, msg: PoseMsg | ReferencePoseMsg, hand: _Hand) -> HandState:
+        hand_id = msg.hand_id if msg.hand_id is not None else hand.key_hand_id
+        return hand_state(msg, self.models.model_for(hand_id, msg.side), hand.key_hand_id)
+
+    def _on_pose(self, msg: PoseMsg, hand: _Hand) -> list[Output]:
+        state = self._state(msg, hand)
+        hand.fused.append(state)
         t = msg.t_capture_ns
         q = msg.root_quat_xyzw
         out = [
-            Output(SKELETON_TOPIC, t, self._skeleton(state, "fused", FUSED_COLORS[state.status],
-                                                     f"fused ({state.status})")),
-            Output(TF_TOPIC, t, FrameTransforms(transforms=[_transform(msg.frame_id, HAND_FRAME,
-                                                                       state.root2frame, t)])),
-            Output(JOINTS_TOPIC, t, {
+            Output(SKELETON_TOPIC, t, self._skeleton(state, hand.name("fused"),
+                                                     hand.fused_colors[state.status],
+                                                     f"{_label('fused', state)} ({state.status})")),
+            Output(TF_TOPIC, t, FrameTransforms(transforms=[
+                _transform(msg.frame_id, hand.name(HAND_FRAME), state.root2frame, t)])),
+            Output(hand.name(JOINTS_TOPIC), t, {
                 "t_capture_ns": t, "seq": msg.seq, "status": state.status, "mode": msg.mode.value,
                 "frame_id": msg.frame_id, **self._root_json(state),
                 "root_quat_xyzw": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
                 "joints_rad": _joints_map(state.pose[6:])}, "handtrack.HandJoints"),
-            Output(FUSION_DIAGNOSTICS_TOPIC, t, {
+            Output(hand.name(FUSION_DIAGNOSTICS_TOPIC), t, {
                 "t_capture_ns": t, "seq": msg.seq, "status": state.status,
                 "latency_ms": (msg.t_publish_ns - t) / 1e6, "hypotheses": msg.hypotheses,
                 "log_score": msg.log_score, "n_cameras": len(msg.cameras_used),
                 "cameras_used": list(msg.cameras_used), "timings_ms": dict(msg.timings_ms)},
                 "handtrack.FusionDiagnostics"),
         ]
-        reference = self._pose_for(self.references, t, newest_only_before=False)
+        reference = self._pose_for(hand.references, t, newest_only_before=False)
         if reference is not None:
-            out.append(self._errors(state, reference))
+            out.append(self._errors(state, reference, hand))
         else:
-            self._unmatched_poses.append(state)
+            hand.unmatched_poses.append(state)
+        ready = self._poses_up_to_ns()
         if self.defer_annotations:
-            self._ready_up_to_ns = max(t, self._ready_up_to_ns or t)
+            self._ready_up_to_ns = max(ready, self._ready_up_to_ns or ready)
         else:
-            out.extend(self._release_annotations(t))
+            out.extend(self._release_annotations(ready))
         return out
 
+    def _poses_up_to_ns(self) -> int:
+        """Capture time up to which every current hand's pose has come: the frames up to it can
+        be annotated. A hand silent for MAX_POSE_AGE_NS behind the newest pose does not hold
+        them back (its frames show its latest pose, as with one hand)."""
+        latest = [h.fused[-1].t_capture_ns for h in self.hands.values() if h.fused]
+        newest = max(latest)
+        return min(t for t in latest if t >= newest - MAX_POSE_AGE_NS)
+
     @staticmethod
-    def _gesture_state(msg: GestureStateMsg) -> Output:
+    def _gesture_state(msg: GestureStateMsg, hand: _Hand) -> Output:
         from services.gesture.recogniser import POSTURE_NAMES
 
-        return Output(GESTURE_STATE_TOPIC, msg.t_capture_ns, {
+        return Output(hand.name(GESTURE_STATE_TOPIC), msg.t_capture_ns, {
             "t_capture_ns": msg.t_capture_ns, "pose_seq": msg.pose_seq, "posture": msg.posture,
             "posture_index": POSTURE_NAMES.index(msg.posture) if msg.posture in POSTURE_NAMES else -1,
             "confidence": msg.confidence, "count": msg.count,
@@ -624,17 +831,17 @@ class FoxgloveView:
             "moving": msg.moving},
             "handtrack.GestureState")
 
-    def _gesture_event(self, msg: GestureEventMsg) -> list[Output]:
+    def _gesture_event(self, msg: GestureEventMsg, hand: _Hand) -> list[Output]:
         t = msg.t_capture_ns
-        event = Output(GESTURE_EVENT_TOPIC, t, {
+        event = Output(hand.name(GESTURE_EVENT_TOPIC), t, {
             "t_capture_ns": t, "seq": msg.seq, "name": msg.name, "t_start_ns": msg.t_start_ns,
             "t_end_ns": msg.t_end_ns, "duration_s": (msg.t_end_ns - msg.t_start_ns) / 1e9,
             "confidence": msg.confidence, "distance": msg.distance, "n_poses": msg.n_poses,
             "first_pose_seq": msg.first_pose_seq, "last_pose_seq": msg.last_pose_seq},
             "handtrack.GestureEvent")
-        state = self._pose_for(self.fused, t, newest_only_before=True)
+        state = self._pose_for(hand.fused, t, newest_only_before=True)
         frame = state.frame_id if state is not None else WORLD
-        entity = SceneEntity(timestamp=_ts(t), frame_id=frame, id="gesture",
+        entity = SceneEntity(timestamp=_ts(t), frame_id=frame, id=hand.name("gesture"),
                              lifetime=Duration(seconds=GESTURE_MARKER_NS // 10**9,
                                                nanos=GESTURE_MARKER_NS % 10**9))
         text = TextPrimitive(text=f"{msg.name} ({msg.confidence:.2f})", billboard=True, font_size=18.0,
@@ -647,32 +854,33 @@ class FoxgloveView:
         entity.texts.append(text)
         return [event, Output(GESTURE_MARKER_TOPIC, t, SceneUpdate(entities=[entity]))]
 
-    def _on_reference(self, msg: ReferencePoseMsg) -> list[Output]:
-        state = hand_state(msg, self.hand)
-        self.references.append(state)
+    def _on_reference(self, msg: ReferencePoseMsg, hand: _Hand) -> list[Output]:
+        state = self._state(msg, hand)
+        hand.references.append(state)
         t = msg.t_capture_ns
         out = [
-            Output(SKELETON_TOPIC, t, self._skeleton(state, "reference", REFERENCE_COLOR, "reference")),
-            Output(TF_TOPIC, t, FrameTransforms(transforms=[_transform(msg.frame_id, REFERENCE_FRAME,
-                                                                       state.root2frame, t)])),
-            Output(REFERENCE_JOINTS_TOPIC, t, {
+            Output(SKELETON_TOPIC, t, self._skeleton(state, hand.name("reference"), hand.reference_color,
+                                                     _label("reference", state))),
+            Output(TF_TOPIC, t, FrameTransforms(transforms=[
+                _transform(msg.frame_id, hand.name(REFERENCE_FRAME), state.root2frame, t)])),
+            Output(hand.name(REFERENCE_JOINTS_TOPIC), t, {
                 "t_capture_ns": t, "frame_id": msg.frame_id, "source": msg.source, **self._root_json(state),
                 "joints_rad": _joints_map(state.pose[6:])}, "handtrack.ReferenceJoints"),
         ]
         tol = self.match_tolerance_ns
-        keep: deque[HandState] = deque(maxlen=self._unmatched_poses.maxlen)
-        for pose in self._unmatched_poses:
+        keep: deque[HandState] = deque(maxlen=hand.unmatched_poses.maxlen)
+        for pose in hand.unmatched_poses:
             if abs(pose.t_capture_ns - t) <= tol:
-                out.append(self._errors(pose, state))
+                out.append(self._errors(pose, state, hand))
             elif pose.t_capture_ns > t - tol:
                 keep.append(pose)  # its reference may still come; older ones never will
-        self._unmatched_poses = keep
+        hand.unmatched_poses = keep
         return out
 
-    def _errors(self, fused: HandState, reference: HandState) -> Output:
+    def _errors(self, fused: HandState, reference: HandState, hand: _Hand) -> Output:
         d = fused.pose[6:] - reference.pose[6:]
         d = (d + math.pi) % (2 * math.pi) - math.pi
-        norm = np.abs(d) / self._dof_range
+        norm = np.abs(d) / (fused.hand or self.hand).dof_range_rad
         rot_err = pos_err = None
         if fused.frame_id == reference.frame_id:
             a, b = np.eye(4), np.eye(4)
@@ -682,7 +890,7 @@ class FoxgloveView:
             Ta, Tb = a @ fused.root2frame, b @ reference.root2frame
             rot_err = float(rotation_angle_rad(Ta[:3, :3], Tb[:3, :3]))
             pos_err = float(np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]))
-        return Output(ERRORS_TOPIC, fused.t_capture_ns, {
+        return Output(hand.name(ERRORS_TOPIC), fused.t_capture_ns, {
             "t_capture_ns": fused.t_capture_ns, "reference_t_capture_ns": reference.t_capture_ns,
             "status": fused.status, "joint_error_rad": _joints_map(d),
             "joint_abs_error_normalized": _joints_map(norm),
@@ -692,5 +900,6 @@ class FoxgloveView:
             "root_rotation_error_rad": rot_err, "root_position_error_m": pos_err}, "handtrack.PoseErrors")
 
 
-__all__ = ["CaptureClock", "FoxgloveView", "HandState", "Output", "SchemaInfo", "calibration_message",
-           "cam_topic", "encode", "hand_state", "schema_of"]
+__all__ = ["CaptureClock", "FoxgloveView", "HandModels", "HandState", "Output", "SchemaInfo",
+           "calibration_message", "cam_topic", "encode", "hand_name", "hand_state", "schema_of",
+           "shipped_hand"]

@@ -1,0 +1,345 @@
+"""Two hands through the recorder, its Foxglove view, `recorder info`, replay and handtrack-live.
+
+Real Zenoh sessions on loopback carry pose and reference messages of two hands (the first
+on the bare keys, the second on keys ending in its hand_id, docs/protocol.md "Hands") with
+camera info and features of a synthetic 2-camera rig; an in-process Recorder writes a real
+MCAP file, read back with the schemas stored in it; the recording is replayed into a
+subscriber of every hand's key; a LiveServer is watched by a Foxglove WebSocket client.
+The second hand is drawn with its own hand model (here a smaller right hand, chosen by its
+hand_id), so its skeleton differs from what the first hand's model would give.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from importlib import resources
+
+import numpy as np
+import pytest
+import zenoh
+from foxglove_ws import FoxgloveClient
+from mcap_checks import decode_protobuf, read_messages, validate_json
+
+from common import keys
+from common.config import load_toml
+from common.hand_model import HandModel, hand_from_dict
+from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_TIP, forward_kinematics
+from common.messages import PoseMsg, ReferencePoseMsg, decode
+from common.transport import (
+    QOS_BY_KIND,
+    QoS,
+    declare_publisher,
+    find_free_tcp_port,
+    loopback_config,
+    open_session,
+)
+from services.live.server import LiveConfig, LiveServer
+from services.recorder import cli
+from services.recorder.mcapio import MSGPACK, inspect_file
+from services.recorder.recorder import Recorder, RecorderConfig
+from services.recorder.replay import ReplayOptions, replay
+from services.recorder.synthetic import SyntheticRig
+from services.recorder.view import HAND_PALETTES, FoxgloveView, HandModels
+
+RIG = "hands"
+SECOND = "second"  # the second hand's hand_id and key chunk
+STEPS = 20
+FPS = 30
+
+
+def _default_hand_data() -> dict:
+    with resources.as_file(resources.files("common") / "data" / "default_hand.toml") as p:
+        return load_toml(p)
+
+
+def _with_hand_id(model: HandModel, hand_id: str) -> HandModel:
+    """`model` with a hand_id (a hand file's `hand_id`, when the hand model has that field)."""
+    if "hand_id" in HandModel.__dataclass_fields__:
+        from dataclasses import replace
+        return replace(model, hand_id=hand_id)
+    object.__setattr__(model, "hand_id", hand_id)
+    return model
+
+
+def second_hand() -> HandModel:
+    """A smaller right hand with palm markers 2 and 3: the other glove of the rig."""
+    data = _default_hand_data()
+    for f in data["finger"].values():
+        f["link_lengths_m"] = [0.8 * x for x in f["link_lengths_m"]]
+    for i, m in enumerate(data["palm_marker"]):
+        m["id"] = 2 + i
+    data["name"] = "second"
+    return _with_hand_id(hand_from_dict(data, "<second hand>"), SECOND)
+
+
+def poses_at(rig: SyntheticRig, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """The two hands' 26-vectors at step i: the second one 12 cm beside the first, bent differently."""
+    first = rig.pose_at(i / FPS)
+    second = rig.pose_at(i / FPS + 0.7)
+    second[1] += 0.12
+    return first, second
+
+
+def messages_at(rig: SyntheticRig, i: int, t_ns: int) -> list[tuple[str, object]]:
+    """(key, message): both hands' reference and fused pose of capture instant t_ns."""
+    out = []
+    for n, (hand_id, pose) in enumerate(zip(("first", SECOND), poses_at(rig, i), strict=True)):
+        key_hand = None if n == 0 else SECOND
+        out.append((keys.reference_pose(RIG, key_hand),
+                    ReferencePoseMsg(t_ns, t_ns + 500_000, "world", pose, "synthetic", hand_id, "right")))
+        fused = pose.copy()
+        fused[6:] += 0.01 * (n + 1)
+        out.append((keys.fusion_pose(RIG, key_hand), PoseMsg.from_pose_vector(
+            fused, t_capture_ns=t_ns, t_publish_ns=t_ns + 20_000_000, mode="type2", frame_id="world", seq=i,
+            status="tracking", cameras_used=("cam0", "cam1"), hand_id=hand_id, side="right")))
+    return out
+
+
+def skeleton_points(pose: np.ndarray, hand: HandModel) -> np.ndarray:
+    fk = forward_kinematics(pose, hand)
+    chain = fk.points_m[:, [POINT_BASE, POINT_J1, POINT_J2, POINT_TIP], :].reshape(20, 3)
+    return np.concatenate([fk.root2parent[None, :3, 3], chain])
+
+
+class Pub:
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.pubs: dict[str, object] = {}
+        self.sent: dict[str, list[bytes]] = {}
+
+    def put(self, key: str, msg) -> None:
+        if key not in self.pubs:
+            live = QOS_BY_KIND[keys.parse_key(key).kind]  # BLOCK: no sample lost in a burst
+            self.pubs[key] = declare_publisher(self.session, key, QoS(zenoh.CongestionControl.BLOCK,
+                                                                      live.priority, live.express))
+        payload = msg.encode()
+        self.pubs[key].put_payload(payload)
+        self.sent.setdefault(key, []).append(payload)
+
+
+def publish(pub: Pub, rig: SyntheticRig, *, features: bool) -> list[int]:
+    """STEPS instants of both hands (and the cameras' info and features); their t_capture_ns."""
+    t0 = time.time_ns()
+    for cam in rig.cams:
+        pub.put(keys.cam_info(RIG, cam.cam_id), rig.info(cam, t0))
+    times = []
+    for i in range(STEPS):
+        t = t0 + int(i * 1e9 / FPS)
+        times.append(t)
+        if features:
+            for cam in rig.cams:
+                pub.put(keys.cam_features(RIG, cam.cam_id), rig.features(cam, poses_at(rig, i)[0], i, t))
+        for key, msg in messages_at(rig, i, t):
+            pub.put(key, msg)
+        time.sleep(1 / FPS / 3)  # 3x real time: a burst the recorder takes, in a short test
+    return times
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hands") / "hands.mcap"
+    port = find_free_tcp_port()
+    rig = SyntheticRig()
+    models = HandModels([rig.hand, second_hand()])
+    with open_session(loopback_config(listen_port=port)) as zs, \
+            open_session(loopback_config(connect_ports=[port])) as zp:
+        rec = Recorder(RecorderConfig(out=out, rig=RIG, fsync=False), models)
+        rec.start(zs)
+        pub = Pub(zp)
+        probe = declare_publisher(zp, keys.fusion_status(RIG))
+        assert probe.wait_matching(10)
+        probe.close()
+        times = publish(pub, rig, features=True)
+        # a first-hand message on the second hand's key: not that hand's stream
+        bad = messages_at(rig, 0, times[-1] + 10**8)[1][1]
+        zp.put(keys.fusion_pose(RIG, SECOND), bad.encode())
+        deadline = time.monotonic() + 10
+        n_sent = sum(map(len, pub.sent.values())) + 1
+        while rec.received < n_sent and time.monotonic() < deadline:
+            time.sleep(0.02)
+        stats = rec.stop()
+    return out, pub.sent, times, models, stats
+
+
+def test_every_hand_key_is_recorded_raw_byte_for_byte(recording):
+    out, sent, _, _, stats = recording
+    raw: dict[str, list[bytes]] = {}
+    for _, channel, message in read_messages(out):
+        if channel.message_encoding == MSGPACK:
+            raw.setdefault(channel.topic, []).append(message.data)
+    for key in (keys.fusion_pose(RIG), keys.fusion_pose(RIG, SECOND), keys.reference_pose(RIG),
+                keys.reference_pose(RIG, SECOND)):
+        assert raw[key] == sent[key], key
+    assert stats["invalid_by_reason"] == {"key_mismatch": 1}
+    assert stats["invalid_by_topic"] == {keys.fusion_pose(RIG, SECOND): 1}
+    assert stats["hands_by_topic"][keys.fusion_pose(RIG, SECOND)] == {
+        "key_hand_id": SECOND, "hand_id": SECOND, "side": "right"}
+    assert stats["hands_by_topic"][keys.fusion_pose(RIG)] == {"key_hand_id": None, "hand_id": "first",
+                                                             "side": "right"}
+
+
+def test_each_hand_has_its_skeleton_drawn_with_its_own_model(recording):
+    out, sent, times, models, _ = recording
+    messages = read_messages(out)
+    decoded = decode_protobuf(messages)
+    entities: dict[str, list] = {}
+    for _, upd in decoded["/hand/skeleton"]:
+        for e in upd.entities:
+            entities.setdefault(e.id, []).append(e)
+    assert set(entities) == {"fused", "reference", f"fused/{SECOND}", f"reference/{SECOND}"}
+    for entity_id, key, model in (("fused", keys.fusion_pose(RIG), models.given[0]),
+                                  (f"fused/{SECOND}", keys.fusion_pose(RIG, SECOND), models.given[1]),
+                                  (f"reference/{SECOND}", keys.reference_pose(RIG, SECOND), models.given[1])):
+        got = entities[entity_id]
+        assert len(got) == STEPS
+        msgs = [decode(p) for p in sent[key]]
+        for e, msg in zip(got, msgs, strict=True):
+            pose = msg.to_pose_vector() if isinstance(msg, PoseMsg) else np.asarray(msg.pose)
+            centres = np.array([[s.pose.position.x, s.pose.position.y, s.pose.position.z]
+                                for s in e.spheres[:21]])
+            assert centres == pytest.approx(skeleton_points(pose, model), abs=1e-9)
+        meta = {kv.key: kv.value for kv in got[0].metadata}
+        assert meta["side"] == "right" and meta["hand_id"] == ("first" if entity_id == "fused" else SECOND)
+    # the second hand's model is not the first's: its fingers are 20 % shorter
+    pose2 = decode(sent[keys.fusion_pose(RIG, SECOND)][5]).to_pose_vector()
+    assert not np.allclose(skeleton_points(pose2, models.given[0]), skeleton_points(pose2, models.given[1]),
+                           atol=5e-3)
+    # told apart by colour: each hand's fused and reference colours are its own
+    colours = {eid: (es[0].lines[0].color.r, es[0].lines[0].color.g, es[0].lines[0].color.b)
+               for eid, es in entities.items()}
+    assert len(set(colours.values())) == 4
+    assert colours[f"fused/{SECOND}"] == pytest.approx(HAND_PALETTES[1][0]["tracking"][:3])
+    # /tf: each hand's root in its own frame
+    children = {tr.child_frame_id for _, m in decoded["/tf"] for tr in m.transforms}
+    assert {"hand", "hand_reference", f"hand/{SECOND}", f"hand_reference/{SECOND}"} <= children
+    # every camera image shows both hands' fused and reference models (4 bone line lists)
+    for cam in ("cam0", "cam1"):
+        anns = decoded[f"/{cam}/annotations"]
+        assert len(anns) == STEPS
+        for _, ann in anns[1:]:
+            lines = [p for p in ann.points if p.type == p.LINE_LIST]
+            assert len(lines) == 4
+            texts = {t.text for t in ann.texts if t.text.startswith("fused")}
+            assert texts == {"fused first: tracking", f"fused {SECOND}: tracking"}
+
+
+def test_each_hand_has_its_joint_plots_errors_and_diagnostics(recording):
+    out, sent, _, _, _ = recording
+    docs = validate_json(read_messages(out))
+    for key_hand, key in ((None, keys.fusion_pose(RIG)), (SECOND, keys.fusion_pose(RIG, SECOND))):
+        suffix = "" if key_hand is None else f"/{key_hand}"
+        joints = docs[f"/hand/joints{suffix}"]
+        assert len(joints) == STEPS
+        for d, p in zip(joints, sent[key], strict=True):
+            assert d["joints_rad"] == pytest.approx(decode(p).joints_rad)
+        assert len(docs[f"/hand/reference/joints{suffix}"]) == STEPS
+        assert len(docs[f"/fusion/diagnostics{suffix}"]) == STEPS
+        errors = docs[f"/hand/errors{suffix}"]
+        assert len(errors) == STEPS  # each hand's pose matched its own reference
+        offset = 0.01 if key_hand is None else 0.02  # messages_at's fused = reference + this
+        assert [e["mean_abs_joint_error_rad"] for e in errors] == pytest.approx([offset] * STEPS, abs=1e-6)
+
+
+def test_info_lists_both_hands(recording, capsys):
+    out = recording[0]
+    info = inspect_file(out)
+    assert [(h["key_hand_id"], h["hand_id"], h["side"]) for h in info["hands"]] == [
+        (None, "first", "right"), (SECOND, SECOND, "right")]
+    assert info["hands"][1]["streams"] == {"fusion_pose": STEPS, "reference_pose": STEPS}
+    assert cli.main(["info", str(out), "--no-verify"]) == 0
+    text = capsys.readouterr().out
+    assert "hands: 2" in text
+    assert (f"key .../{SECOND}: hand_id {SECOND}, side right; fusion_pose {STEPS}, "
+            f"reference_pose {STEPS}") in text
+
+
+def test_replay_republishes_every_hand_key_as_recorded(recording):
+    out, sent, *_ = recording
+    port = find_free_tcp_port()
+    got: dict[str, list[bytes]] = {}
+    lock = threading.Lock()
+
+    def on(sample):
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append(sample.payload.to_bytes())
+
+    with open_session(loopback_config(listen_port=port)) as zs, \
+            open_session(loopback_config(connect_ports=[port])) as zp:
+        subs = [zs.declare_subscriber(keys.fusion_pose_all(RIG), on),
+                zs.declare_subscriber(keys.reference_pose_all(RIG), on)]
+        n = replay(out, zp, ReplayOptions(rate=0.0, include_fusion=True, progress=False, wait_s=5.0))
+        assert n > 4 * STEPS
+        deadline = time.monotonic() + 5
+        while sum(map(len, got.values())) < 4 * STEPS and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for s in subs:
+            s.undeclare()
+    for key in (keys.fusion_pose(RIG), keys.fusion_pose(RIG, SECOND), keys.reference_pose(RIG),
+                keys.reference_pose(RIG, SECOND)):
+        assert got[key] == sent[key], key
+
+
+def test_live_view_serves_both_skeletons():
+    port = find_free_tcp_port()
+    rig = SyntheticRig()
+    server = LiveServer(LiveConfig(rig=RIG, port=0), HandModels([rig.hand, second_hand()]))
+    try:
+        client = FoxgloveClient(f"ws://127.0.0.1:{server.port}")
+        with open_session(loopback_config(listen_port=port)) as zs, \
+                open_session(loopback_config(connect_ports=[port])) as zp:
+            server.start(zs)
+            pub = Pub(zp)
+            probe = declare_publisher(zp, keys.fusion_status(RIG))
+            assert probe.wait_matching(10)
+            probe.close()
+            # first a pose of each hand so the channels are advertised, then the subscribed run
+            for key, msg in messages_at(rig, 0, time.time_ns()):
+                pub.put(key, msg)
+            wanted = ["/hand/skeleton", "/hand/joints", f"/hand/joints/{SECOND}", f"/hand/errors/{SECOND}"]
+            assert client.wait_topics(wanted, timeout_s=10), sorted(client.channels)
+            client.subscribe(wanted)
+            time.sleep(0.3)
+            publish(pub, rig, features=False)
+            deadline = time.monotonic() + 10
+            while len(client.messages(f"/hand/joints/{SECOND}")) < STEPS and time.monotonic() < deadline:
+                time.sleep(0.05)
+        ids = {e.id for r in client.messages("/hand/skeleton") for e in client.decode(r).entities}
+        assert ids == {"fused", "reference", f"fused/{SECOND}", f"reference/{SECOND}"}
+        second = [client.decode(r) for r in client.messages(f"/hand/joints/{SECOND}")]
+        sent = [decode(p) for p in pub.sent[keys.fusion_pose(RIG, SECOND)]][-STEPS:]
+        assert len(second) >= STEPS
+        for d, m in zip(second[-STEPS:], sent, strict=True):
+            assert d["joints_rad"] == pytest.approx(m.joints_rad)
+        first = [client.decode(r) for r in client.messages("/hand/joints")]
+        last = decode(pub.sent[keys.fusion_pose(RIG)][-1])
+        assert first[-1]["joints_rad"] == pytest.approx(last.joints_rad)
+        client.close()
+    finally:
+        server.stop()
+
+
+def test_a_one_hand_stream_keeps_todays_names_and_colours():
+    """No hand_id, no side, the bare key: the view of an older recording, unchanged."""
+    rig = SyntheticRig()
+    view = FoxgloveView(rig.hand)
+    t = 1_000_000_000
+    outs = view.on_message(rig.reference(rig.pose_at(0.0), t), t) + \
+        view.on_message(rig.fused(rig.pose_at(0.0), 0, t), t)
+    topics = {o.topic for o in outs}
+    assert topics == {"/hand/skeleton", "/tf", "/hand/reference/joints", "/hand/joints",
+                      "/fusion/diagnostics", "/hand/errors"}
+    labels = {e.id: e.texts[0].text for o in outs if o.topic == "/hand/skeleton" for e in o.message.entities}
+    assert labels == {"fused": "fused (tracking)", "reference": "reference"}
+    assert view.fused[-1].hand is rig.hand
+
+
+def test_hand_models_choose_by_hand_id_then_side_then_the_first():
+    right = SyntheticRig().hand
+    second = second_hand()
+    models = HandModels([right, second])
+    assert models.model_for(SECOND, "right") is second
+    assert models.model_for(SECOND, None) is second
+    assert models.model_for("other", "right") is right  # the first given of its side
+    assert models.model_for(None, None) is right
+    assert HandModels().model_for(None, None).name == right.name  # nothing given: the shipped hand
