@@ -5,8 +5,10 @@ on the bare keys, the second on keys ending in its hand_id, docs/protocol.md "Ha
 camera info and features of a synthetic 2-camera rig; an in-process Recorder writes a real
 MCAP file, read back with the schemas stored in it; the recording is replayed into a
 subscriber of every hand's key; a LiveServer is watched by a Foxglove WebSocket client.
-The second hand is drawn with its own hand model (here a smaller right hand, chosen by its
-hand_id), so its skeleton differs from what the first hand's model would give.
+The first hand is a right hand (hand_id "right"), the second a left one (hand_id and key
+chunk "left", side "left"): with no --hand given, each is drawn with the shipped hand of its
+side, so the left skeleton is the mirrored one; choosing models by hand_id is checked with
+a smaller right hand.
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ from foxglove_ws import FoxgloveClient
 from mcap_checks import decode_protobuf, read_messages, validate_json
 
 from common import keys
-from common.config import load_toml
-from common.hand_model import HandModel, hand_from_dict
+from common.config import ConfigError, load_toml
+from common.hand_model import HandModel, hand_from_dict, load_default_hand
 from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_TIP, forward_kinematics
 from common.messages import PoseMsg, ReferencePoseMsg, decode
 from common.transport import (
@@ -43,7 +45,7 @@ from services.recorder.synthetic import SyntheticRig
 from services.recorder.view import HAND_PALETTES, FoxgloveView, HandModels
 
 RIG = "hands"
-SECOND = "second"  # the second hand's hand_id and key chunk
+SECOND = "left"  # the second hand's hand_id, key chunk and side
 STEPS = 20
 FPS = 30
 
@@ -53,24 +55,15 @@ def _default_hand_data() -> dict:
         return load_toml(p)
 
 
-def _with_hand_id(model: HandModel, hand_id: str) -> HandModel:
-    """`model` with a hand_id (a hand file's `hand_id`, when the hand model has that field)."""
-    if "hand_id" in HandModel.__dataclass_fields__:
-        from dataclasses import replace
-        return replace(model, hand_id=hand_id)
-    object.__setattr__(model, "hand_id", hand_id)
-    return model
-
-
-def second_hand() -> HandModel:
-    """A smaller right hand with palm markers 2 and 3: the other glove of the rig."""
+def small_hand(hand_id: str = "small") -> HandModel:
+    """A smaller right hand with palm markers 4 and 5, hand_id `hand_id`."""
     data = _default_hand_data()
     for f in data["finger"].values():
         f["link_lengths_m"] = [0.8 * x for x in f["link_lengths_m"]]
     for i, m in enumerate(data["palm_marker"]):
-        m["id"] = 2 + i
-    data["name"] = "second"
-    return _with_hand_id(hand_from_dict(data, "<second hand>"), SECOND)
+        m["id"] = 4 + i
+    data["name"], data["hand_id"] = "small", hand_id
+    return hand_from_dict(data, "<small hand>")
 
 
 def poses_at(rig: SyntheticRig, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -84,15 +77,15 @@ def poses_at(rig: SyntheticRig, i: int) -> tuple[np.ndarray, np.ndarray]:
 def messages_at(rig: SyntheticRig, i: int, t_ns: int) -> list[tuple[str, object]]:
     """(key, message): both hands' reference and fused pose of capture instant t_ns."""
     out = []
-    for n, (hand_id, pose) in enumerate(zip(("first", SECOND), poses_at(rig, i), strict=True)):
+    for n, (hand_id, pose) in enumerate(zip(("right", SECOND), poses_at(rig, i), strict=True)):
         key_hand = None if n == 0 else SECOND
         out.append((keys.reference_pose(RIG, key_hand),
-                    ReferencePoseMsg(t_ns, t_ns + 500_000, "world", pose, "synthetic", hand_id, "right")))
+                    ReferencePoseMsg(t_ns, t_ns + 500_000, "world", pose, "synthetic", hand_id, hand_id)))
         fused = pose.copy()
         fused[6:] += 0.01 * (n + 1)
         out.append((keys.fusion_pose(RIG, key_hand), PoseMsg.from_pose_vector(
             fused, t_capture_ns=t_ns, t_publish_ns=t_ns + 20_000_000, mode="type2", frame_id="world", seq=i,
-            status="tracking", cameras_used=("cam0", "cam1"), hand_id=hand_id, side="right")))
+            status="tracking", cameras_used=("cam0", "cam1"), hand_id=hand_id, side=hand_id)))
     return out
 
 
@@ -100,6 +93,11 @@ def skeleton_points(pose: np.ndarray, hand: HandModel) -> np.ndarray:
     fk = forward_kinematics(pose, hand)
     chain = fk.points_m[:, [POINT_BASE, POINT_J1, POINT_J2, POINT_TIP], :].reshape(20, 3)
     return np.concatenate([fk.root2parent[None, :3, 3], chain])
+
+
+def sphere_centres(entity) -> np.ndarray:
+    """(21, 3): the joint spheres of a skeleton entity (the 5 ring spheres follow them)."""
+    return np.array([[s.pose.position.x, s.pose.position.y, s.pose.position.z] for s in entity.spheres[:21]])
 
 
 class Pub:
@@ -141,7 +139,7 @@ def recording(tmp_path_factory):
     out = tmp_path_factory.mktemp("hands") / "hands.mcap"
     port = find_free_tcp_port()
     rig = SyntheticRig()
-    models = HandModels([rig.hand, second_hand()])
+    models = HandModels()  # no --hand: the shipped hand of each side
     with open_session(loopback_config(listen_port=port)) as zs, \
             open_session(loopback_config(connect_ports=[port])) as zp:
         rec = Recorder(RecorderConfig(out=out, rig=RIG, fsync=False), models)
@@ -174,13 +172,14 @@ def test_every_hand_key_is_recorded_raw_byte_for_byte(recording):
     assert stats["invalid_by_reason"] == {"key_mismatch": 1}
     assert stats["invalid_by_topic"] == {keys.fusion_pose(RIG, SECOND): 1}
     assert stats["hands_by_topic"][keys.fusion_pose(RIG, SECOND)] == {
-        "key_hand_id": SECOND, "hand_id": SECOND, "side": "right"}
-    assert stats["hands_by_topic"][keys.fusion_pose(RIG)] == {"key_hand_id": None, "hand_id": "first",
+        "key_hand_id": SECOND, "hand_id": SECOND, "side": "left"}
+    assert stats["hands_by_topic"][keys.fusion_pose(RIG)] == {"key_hand_id": None, "hand_id": "right",
                                                              "side": "right"}
 
 
 def test_each_hand_has_its_skeleton_drawn_with_its_own_model(recording):
-    out, sent, times, models, _ = recording
+    out, sent, times, _, _ = recording
+    right, left = load_default_hand("right"), load_default_hand("left")
     messages = read_messages(out)
     decoded = decode_protobuf(messages)
     entities: dict[str, list] = {}
@@ -188,23 +187,26 @@ def test_each_hand_has_its_skeleton_drawn_with_its_own_model(recording):
         for e in upd.entities:
             entities.setdefault(e.id, []).append(e)
     assert set(entities) == {"fused", "reference", f"fused/{SECOND}", f"reference/{SECOND}"}
-    for entity_id, key, model in (("fused", keys.fusion_pose(RIG), models.given[0]),
-                                  (f"fused/{SECOND}", keys.fusion_pose(RIG, SECOND), models.given[1]),
-                                  (f"reference/{SECOND}", keys.reference_pose(RIG, SECOND), models.given[1])):
+    for entity_id, key, model in (("fused", keys.fusion_pose(RIG), right),
+                                  (f"fused/{SECOND}", keys.fusion_pose(RIG, SECOND), left),
+                                  (f"reference/{SECOND}", keys.reference_pose(RIG, SECOND), left)):
         got = entities[entity_id]
         assert len(got) == STEPS
         msgs = [decode(p) for p in sent[key]]
         for e, msg in zip(got, msgs, strict=True):
             pose = msg.to_pose_vector() if isinstance(msg, PoseMsg) else np.asarray(msg.pose)
-            centres = np.array([[s.pose.position.x, s.pose.position.y, s.pose.position.z]
-                                for s in e.spheres[:21]])
+            centres = sphere_centres(e)
             assert centres == pytest.approx(skeleton_points(pose, model), abs=1e-9)
         meta = {kv.key: kv.value for kv in got[0].metadata}
-        assert meta["side"] == "right" and meta["hand_id"] == ("first" if entity_id == "fused" else SECOND)
-    # the second hand's model is not the first's: its fingers are 20 % shorter
+        side = "right" if entity_id == "fused" else "left"
+        assert meta["side"] == side and meta["hand_id"] == side
+    # the left skeleton is the mirror image of what the right model gives for the same angles:
+    # in the root frame, y changes sign (docs/hand-model.md)
     pose2 = decode(sent[keys.fusion_pose(RIG, SECOND)][5]).to_pose_vector()
-    assert not np.allclose(skeleton_points(pose2, models.given[0]), skeleton_points(pose2, models.given[1]),
-                           atol=5e-3)
+    pose2[:6] = 0.0
+    mirrored = skeleton_points(pose2, right) * [1.0, -1.0, 1.0]
+    assert skeleton_points(pose2, left) == pytest.approx(mirrored, abs=1e-9)
+    assert not np.allclose(skeleton_points(pose2, left), skeleton_points(pose2, right), atol=5e-3)
     # told apart by colour: each hand's fused and reference colours are its own
     colours = {eid: (es[0].lines[0].color.r, es[0].lines[0].color.g, es[0].lines[0].color.b)
                for eid, es in entities.items()}
@@ -221,7 +223,7 @@ def test_each_hand_has_its_skeleton_drawn_with_its_own_model(recording):
             lines = [p for p in ann.points if p.type == p.LINE_LIST]
             assert len(lines) == 4
             texts = {t.text for t in ann.texts if t.text.startswith("fused")}
-            assert texts == {"fused first: tracking", f"fused {SECOND}: tracking"}
+            assert texts == {"fused right: tracking", f"fused {SECOND}: tracking"}
 
 
 def test_each_hand_has_its_joint_plots_errors_and_diagnostics(recording):
@@ -245,12 +247,12 @@ def test_info_lists_both_hands(recording, capsys):
     out = recording[0]
     info = inspect_file(out)
     assert [(h["key_hand_id"], h["hand_id"], h["side"]) for h in info["hands"]] == [
-        (None, "first", "right"), (SECOND, SECOND, "right")]
+        (None, "right", "right"), (SECOND, SECOND, "left")]
     assert info["hands"][1]["streams"] == {"fusion_pose": STEPS, "reference_pose": STEPS}
     assert cli.main(["info", str(out), "--no-verify"]) == 0
     text = capsys.readouterr().out
     assert "hands: 2" in text
-    assert (f"key .../{SECOND}: hand_id {SECOND}, side right; fusion_pose {STEPS}, "
+    assert (f"key .../{SECOND}: hand_id {SECOND}, side left; fusion_pose {STEPS}, "
             f"reference_pose {STEPS}") in text
 
 
@@ -283,7 +285,7 @@ def test_replay_republishes_every_hand_key_as_recorded(recording):
 def test_live_view_serves_both_skeletons():
     port = find_free_tcp_port()
     rig = SyntheticRig()
-    server = LiveServer(LiveConfig(rig=RIG, port=0), HandModels([rig.hand, second_hand()]))
+    server = LiveServer(LiveConfig(rig=RIG, port=0), HandModels.load(["right", "left"]))
     try:
         client = FoxgloveClient(f"ws://127.0.0.1:{server.port}")
         with open_session(loopback_config(listen_port=port)) as zs, \
@@ -334,12 +336,34 @@ def test_a_one_hand_stream_keeps_todays_names_and_colours():
     assert view.fused[-1].hand is rig.hand
 
 
-def test_hand_models_choose_by_hand_id_then_side_then_the_first():
+def test_hand_models_choose_by_hand_id_then_side_then_the_shipped_hand():
     right = SyntheticRig().hand
-    second = second_hand()
-    models = HandModels([right, second])
-    assert models.model_for(SECOND, "right") is second
-    assert models.model_for(SECOND, None) is second
+    small = small_hand()
+    models = HandModels([right, small])
+    assert models.model_for("small", "right") is small
+    assert models.model_for("small", None) is small
     assert models.model_for("other", "right") is right  # the first given of its side
-    assert models.model_for(None, None) is right
+    assert models.model_for(None, None) is right  # says nothing: the first given
+    left = models.model_for("left", "left")  # none given of that side: the shipped one
+    assert left.side == "left" and sorted(left.palm_markers) == [2, 3]
+    assert models.model_for("small", "left") is left  # hand_id of another side: by side
     assert HandModels().model_for(None, None).name == right.name  # nothing given: the shipped hand
+    assert HandModels.load(["right", "left"]).model_for("left", "left").side == "left"
+    with pytest.raises(ConfigError, match="hand_id"):
+        HandModels.load(["left", "left"])
+
+
+def test_a_view_draws_each_hand_with_the_model_of_its_hand_id():
+    rig = SyntheticRig()
+    small = small_hand()
+    view = FoxgloveView(HandModels([rig.hand, small]))
+    t = 1_000_000_000
+    pose = rig.pose_at(0.3)
+    msg = PoseMsg.from_pose_vector(pose, t_capture_ns=t, t_publish_ns=t, mode="type2", frame_id="world",
+                                   seq=0, status="tracking", hand_id="small", side="right")
+    outs = view.on_message(msg, t, "small")
+    (entity,) = next(o for o in outs if o.topic == "/hand/skeleton").message.entities
+    assert entity.id == "fused/small"
+    centres = sphere_centres(entity)
+    assert centres == pytest.approx(skeleton_points(pose, small), abs=1e-9)
+    assert not np.allclose(centres, skeleton_points(pose, rig.hand), atol=5e-3)

@@ -24,7 +24,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import foxglove
@@ -289,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the network, without authentication (a warning is logged)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"TCP port ({DEFAULT_PORT}; 0: any free port)")
-    p.add_argument("--hand", type=Path, action="append", default=None, metavar="FILE", help=HAND_HELP)
+    p.add_argument("--hand", action="append", default=None, metavar="FILE", help=HAND_HELP)
     p.add_argument("--queue-size", type=int, default=256, metavar="N",
                    help="conversion queue bound in messages (256); beyond, samples are dropped and counted")
     p.add_argument("--backlog", type=int, default=256, metavar="N",

@@ -122,7 +122,7 @@ def build_record_parser() -> argparse.ArgumentParser:
     v = p.add_argument_group("Foxglove view")
     v.add_argument("--raw-only", action="store_true",
                    help="write only the raw msgpack streams (no Foxglove view; least CPU)")
-    v.add_argument("--hand", type=Path, action="append", default=None, metavar="FILE",
+    v.add_argument("--hand", action="append", default=None, metavar="FILE",
                    help=HAND_HELP)
     v.add_argument("--annotation-hold-ms", type=_non_negative_float, default=500.0, metavar="MS",
                    help="a frame's annotations wait up to this long for the fused pose of its capture time "

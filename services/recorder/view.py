@@ -64,7 +64,6 @@ import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +91,15 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from common.camera import CameraModel
 from common.geometry import matrix_to_quat_xyzw, rotation_angle_rad
-from common.hand_model import FINGERS, JOINT_DOF_NAMES, HandModel, load_hand_model
+from common.hand_model import (
+    FINGERS,
+    JOINT_DOF_NAMES,
+    SIDES,
+    HandModel,
+    check_hands,
+    load_default_hand,
+    load_hand_model,
+)
 from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_RING, POINT_TIP, forward_kinematics
 from common.messages import (
     CameraInfoMsg,
@@ -174,27 +181,10 @@ def hand_name(base: str, key_hand_id: str | None) -> str:
     return base if key_hand_id is None else f"{base}/{key_hand_id}"
 
 
-HAND_HELP = ("hand-model file for the skeletons and the projected models; once per hand of a "
-             "multi-hand rig. Each hand is drawn with the file of its hand_id, else the first of "
-             "its side, else the shipped hand of its side (a hand that says no side: the first "
-             "file, else the shipped right hand)")
-SHIPPED_HANDS = {"right": "default_hand.toml", "left": "default_left_hand.toml"}
-
-
-def shipped_hand(side: str) -> HandModel:
-    """The shipped default hand model of `side` (common/data). ValueError if there is none."""
-    name = SHIPPED_HANDS.get(side)
-    if name is None:
-        raise ValueError(f"side: expected one of {sorted(SHIPPED_HANDS)}, got {side!r}")
-    if side == "right":
-        return load_hand_model()
-    ref = resources.files("common") / "data" / name
-    if not ref.is_file():
-        raise ValueError(f"no shipped {side} hand model (common/data/{name})")
-    with resources.as_file(ref) as p:
-        return load_hand_model(p)
-
-
+HAND_HELP = ("hand-model file (or right / left: the shipped hands) for the skeletons and the "
+             "projected models; once per hand of a multi-hand rig. Each hand is drawn with the "
+             "file of its hand_id, else the first of its side, else the shipped hand of its side "
+             "(a hand that says no side: the first file, else the shipped right hand)")
 class HandModels:
     """The hand model that draws each hand: given hand files (`--hand`, any number) and the
     shipped defaults.
@@ -206,34 +196,30 @@ class HandModels:
        the shipped right hand: exactly as before hands had ids;
     3. the first given model of `side`;
     4. the shipped hand of `side` (common/data/default_hand.toml, default_left_hand.toml).
-    A side with no model at all (no shipped one either) falls back to rule 2, logged once.
+    The default hand file's hand_id is its side, so a pose of hand "left" finds `--hand left`.
     """
 
     def __init__(self, hands: HandModel | Sequence[HandModel] = ()):
         self.given: list[HandModel] = [hands] if isinstance(hands, HandModel) else list(hands)
-        self._shipped: dict[str, HandModel | None] = {}
+        self._shipped: dict[str, HandModel] = {}
         self._chosen: dict[tuple[str | None, str | None], HandModel] = {}
 
     @classmethod
     def load(cls, paths: Sequence[str | Path] | None) -> HandModels:
-        """Models from hand files (ConfigError / OSError as load_hand_model); none: shipped only."""
-        return cls([load_hand_model(p) for p in paths or ()])
+        """Models from `--hand` values (files, or "right" / "left" for the shipped hands;
+        ConfigError / OSError as load_hand_model, and for two hands of one hand_id or marker id)."""
+        hands = [load_hand_model(p) for p in paths or ()]
+        check_hands(hands)
+        return cls(hands)
 
     @property
     def first(self) -> HandModel:
         """The model of a hand that says nothing about itself (rule 2)."""
-        if self.given:
-            return self.given[0]
-        return self._shipped_of("right") or load_hand_model()
+        return self.given[0] if self.given else self._shipped_of("right")
 
-    def _shipped_of(self, side: str) -> HandModel | None:
+    def _shipped_of(self, side: str) -> HandModel:
         if side not in self._shipped:
-            try:
-                self._shipped[side] = shipped_hand(side)
-            except (ValueError, OSError) as exc:
-                log.warning("cannot load the shipped %s hand (%s): drawing %s hands with %r", side, exc,
-                            side, self.first.name)
-                self._shipped[side] = None
+            self._shipped[side] = load_default_hand(side)
         return self._shipped[side]
 
     def model_for(self, hand_id: str | None, side: str | None) -> HandModel:
@@ -247,14 +233,16 @@ class HandModels:
     def _choose(self, hand_id: str | None, side: str | None) -> HandModel:
         if hand_id is not None:
             for m in self.given:
-                if getattr(m, "hand_id", None) == hand_id and side in (None, m.side):
+                if m.hand_id == hand_id and side in (None, m.side):
                     return m
         if side is None:
             return self.first
         for m in self.given:
             if m.side == side:
                 return m
-        return self._shipped_of(side) or self.first
+        if side not in SIDES:  # (the codec admits only SIDES)
+            return self.first
+        return self._shipped_of(side)
 
 
 @dataclass(frozen=True)
@@ -901,5 +889,4 @@ class FoxgloveView:
 
 
 __all__ = ["CaptureClock", "FoxgloveView", "HandModels", "HandState", "Output", "SchemaInfo",
-           "calibration_message", "cam_topic", "encode", "hand_name", "hand_state", "schema_of",
-           "shipped_hand"]
+           "calibration_message", "cam_topic", "encode", "hand_name", "hand_state", "schema_of"]
