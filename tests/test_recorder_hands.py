@@ -13,14 +13,17 @@ a smaller right hand.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 from foxglove_ws import FoxgloveClient
+from mcap.reader import make_reader
 from mcap_checks import decode_protobuf, read_messages, validate_json
 
 from common import keys
@@ -367,3 +370,43 @@ def test_a_view_draws_each_hand_with_the_model_of_its_hand_id():
     centres = sphere_centres(entity)
     assert centres == pytest.approx(skeleton_points(pose, small), abs=1e-9)
     assert not np.allclose(centres, skeleton_points(pose, rig.hand), atol=5e-3)
+
+
+def test_the_two_hand_layout_shows_topics_and_fields_the_recorder_writes(recording):
+    layout_dir = Path(__file__).resolve().parents[1] / "deploy" / "foxglove"
+    one = json.loads((layout_dir / "handtrack-layout.json").read_text())["configById"]
+    layout = json.loads((layout_dir / "handtrack-layout-two-hands.json").read_text())
+    panels = layout["configById"]
+    with open(recording[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    written = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+    # the one-hand layout's panels are all there, showing the same topics (the first hand's)
+    assert set(one) < set(panels)
+    for k in one:
+        assert panels[k].get("topicPath") == one[k].get("topicPath")
+        paths = {p["value"] for p in panels[k].get("paths", [])}
+        assert paths >= {p["value"] for p in one[k].get("paths", [])}
+    assert {f"frame:hand/{SECOND}", f"frame:hand_reference/{SECOND}"} <= set(panels["3D!hand"]["transforms"])
+    plotted = [p["value"] for k, v in panels.items() if k.startswith("Plot!") for p in v["paths"]]
+    per_hand = [p for p in plotted if f"/{SECOND}." in p]
+    assert {p.split(".")[0] for p in per_hand} == {
+        f"{t}/{SECOND}" for t in ("/hand/joints", "/hand/reference/joints", "/hand/errors",
+                                  "/fusion/diagnostics", "/gesture/state", "/gesture/event")}
+    for path in per_hand:  # every plotted field of the second hand exists in its topic's JSON schema
+        topic, *fields = path.split(".")
+        if topic.startswith("/gesture/"):  # no gesture-service here; same schema as the first hand's
+            continue
+        node = json.loads(written[topic].data)
+        for name in fields:
+            node = node["properties"][name]
+        assert "number" in node["type"] or node["type"] == "integer", path
+    raw = {v["topicPath"] for k, v in panels.items() if k.startswith("RawMessages!")}
+    assert {f"/gesture/state/{SECOND}", f"/gesture/event/{SECOND}"} <= raw
+    placed, stack = set(), [layout["layout"]]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, str):
+            placed.add(node)
+        else:
+            stack.extend([node["first"], node["second"]])
+    assert placed == set(panels)
