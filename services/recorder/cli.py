@@ -140,8 +140,10 @@ def build_replay_parser() -> argparse.ArgumentParser:
         prog="recorder replay", formatter_class=argparse.RawDescriptionHelpFormatter,
         description=_wrap("Publish the raw streams of a recording (its msgpack channels) to their original "
                     "Zenoh keys, in recorded order, with the recorded timing divided by --rate, so a fusion "
-                    "service can re-process it. Fusion's own outputs (fusion/pose, fusion/status) are not "
-                    "replayed unless --include-fusion. Prints progress on stderr."),
+                    "service can re-process it; every hand's keys of a multi-hand rig as recorded "
+                    "(reference/pose/<hand_id>, ...). Fusion's and gesture-service's outputs (fusion/pose "
+                    "and fusion/pose/<hand_id>, fusion/status, gesture/...) are not replayed unless "
+                    "--include-fusion. Prints progress on stderr."),
         epilog="--rig-name NAME republishes under handtrack/NAME/... instead of the recorded rig. "
                "Default: the recorded keys' rig; if nothing subscribes to it but a subscriber of rig "
                "'default' exists (a fusion-service started without --rig-name), that rig, said in one "
@@ -156,8 +158,8 @@ def build_replay_parser() -> argparse.ArgumentParser:
                    help="replay only raw streams matching these Zenoh key expressions, "
                         "e.g. 'handtrack/*/cam/*/features' (default: all)")
     p.add_argument("--include-fusion", action="store_true",
-                   help="also replay fusion/pose and fusion/status (default: left out, so a running fusion "
-                        "re-processes the recording)")
+                   help="also replay fusion/pose (every hand's), fusion/status and gesture-service's "
+                        "gesture/... (default: left out, so a running fusion re-processes the recording)")
     p.add_argument("--congestion", choices=["block", "drop"], default="block",
                    help="Zenoh congestion control of the replay publishers: block (default; slow down rather "
                         "than lose samples) or drop (as live cameras do)")

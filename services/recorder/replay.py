@@ -2,8 +2,9 @@
 
 Only the raw channels (message encoding `msgpack`, topic = the Zenoh key) are replayed,
 byte for byte, in log-time order (the capture clock, see recorder.py), with their recorded
-spacing divided by `rate` (0: as fast as possible). Fusion's own outputs
-(`fusion/pose`, `fusion/status`) are left out unless asked for, so a fusion service
+spacing divided by `rate` (0: as fast as possible); a multi-hand rig's per-hand keys
+(`reference/pose/<hand_id>`, ...) as recorded. Fusion's own outputs (`fusion/pose` of
+every hand, `fusion/status`) and gesture-service's are left out unless asked for, so a fusion service
 listening on the same rig re-processes the recording instead of seeing the old poses.
 Publishers keep each stream's priority; congestion control is BLOCK by default (a replay
 is not a live camera: better to slow down than to lose samples), DROP on request.
