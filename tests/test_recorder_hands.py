@@ -30,7 +30,7 @@ from common import keys
 from common.config import ConfigError, load_toml
 from common.hand_model import HandModel, hand_from_dict, load_default_hand
 from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_TIP, forward_kinematics
-from common.messages import PoseMsg, ReferencePoseMsg, decode
+from common.messages import GestureEventMsg, GestureStateMsg, PoseMsg, ReferencePoseMsg, decode
 from common.transport import (
     QOS_BY_KIND,
     QoS,
@@ -89,6 +89,14 @@ def messages_at(rig: SyntheticRig, i: int, t_ns: int) -> list[tuple[str, object]
         out.append((keys.fusion_pose(RIG, key_hand), PoseMsg.from_pose_vector(
             fused, t_capture_ns=t_ns, t_publish_ns=t_ns + 20_000_000, mode="type2", frame_id="world", seq=i,
             status="tracking", cameras_used=("cam0", "cam1"), hand_id=hand_id, side=hand_id)))
+        posture = ("fist", "open")[n]  # each hand its own posture
+        out.append((keys.gesture_state(RIG, key_hand), GestureStateMsg(
+            t_ns, t_ns + 25_000_000, i, posture, 0.9, 0 if n == 0 else 5, (float(n),) * 5, 0.1, False,
+            hand_id)))
+        if i == STEPS // 2:
+            out.append((keys.gesture_event(RIG, key_hand), GestureEventMsg(
+                t_ns, t_ns + 25_000_000, 0, ("wave", "swipe_left")[n], t_ns - 300_000_000, t_ns, 0.8, 0.3, 10,
+                i - 9, i, hand_id)))
     return out
 
 
@@ -251,12 +259,13 @@ def test_info_lists_both_hands(recording, capsys):
     info = inspect_file(out)
     assert [(h["key_hand_id"], h["hand_id"], h["side"]) for h in info["hands"]] == [
         (None, "right", "right"), (SECOND, SECOND, "left")]
-    assert info["hands"][1]["streams"] == {"fusion_pose": STEPS, "reference_pose": STEPS}
+    assert info["hands"][1]["streams"] == {"fusion_pose": STEPS, "reference_pose": STEPS,
+                                           "gesture_state": STEPS, "gesture_event": 1}
     assert cli.main(["info", str(out), "--no-verify"]) == 0
     text = capsys.readouterr().out
     assert "hands: 2" in text
-    assert (f"key .../{SECOND}: hand_id {SECOND}, side left; fusion_pose {STEPS}, "
-            f"reference_pose {STEPS}") in text
+    assert (f"key .../{SECOND}: hand_id {SECOND}, side left; fusion_pose {STEPS}, gesture_event 1, "
+            f"gesture_state {STEPS}, reference_pose {STEPS}") in text
 
 
 def test_replay_republishes_every_hand_key_as_recorded(recording):
@@ -410,3 +419,16 @@ def test_the_two_hand_layout_shows_topics_and_fields_the_recorder_writes(recordi
         else:
             stack.extend([node["first"], node["second"]])
     assert placed == set(panels)
+
+
+def test_each_hand_has_its_gesture_state_events_and_marker(recording):
+    out = recording[0]
+    messages = read_messages(out)
+    docs = validate_json(messages)
+    for suffix, posture, name in (("", "fist", "wave"), (f"/{SECOND}", "open", "swipe_left")):
+        states = docs[f"/gesture/state{suffix}"]
+        assert len(states) == STEPS and {d["posture"] for d in states} == {posture}
+        assert [e["name"] for e in docs[f"/gesture/event{suffix}"]] == [name]
+    markers = [e for _, upd in decode_protobuf(messages)["/gesture/marker"] for e in upd.entities]
+    assert {e.id: e.texts[0].text.split()[0] for e in markers} == {"gesture": "wave",
+                                                                  f"gesture/{SECOND}": "swipe_left"}
