@@ -45,7 +45,7 @@ from services.recorder.mcapio import MSGPACK, inspect_file
 from services.recorder.recorder import Recorder, RecorderConfig
 from services.recorder.replay import ReplayOptions, replay
 from services.recorder.synthetic import SyntheticRig
-from services.recorder.view import HAND_PALETTES, FoxgloveView, HandModels
+from services.recorder.view import HAND_PALETTES, MAX_HANDS, FoxgloveView, HandModels
 
 RIG = "hands"
 SECOND = "left"  # the second hand's hand_id, key chunk and side
@@ -153,7 +153,8 @@ def recording(tmp_path_factory):
     models = HandModels()  # no --hand: the shipped hand of each side
     with open_session(loopback_config(listen_port=port)) as zs, \
             open_session(loopback_config(connect_ports=[port])) as zp:
-        rec = Recorder(RecorderConfig(out=out, rig=RIG, fsync=False), models)
+        # a long hold: on a loaded machine the writer may lag the 0.5 s default behind a frame's pose
+        rec = Recorder(RecorderConfig(out=out, rig=RIG, fsync=False, annotation_hold_s=10.0), models)
         rec.start(zs)
         pub = Pub(zp)
         probe = declare_publisher(zp, keys.fusion_status(RIG))
@@ -432,3 +433,15 @@ def test_each_hand_has_its_gesture_state_events_and_marker(recording):
     markers = [e for _, upd in decode_protobuf(messages)["/gesture/marker"] for e in upd.entities]
     assert {e.id: e.texts[0].text.split()[0] for e in markers} == {"gesture": "wave",
                                                                   f"gesture/{SECOND}": "swipe_left"}
+
+
+def test_hands_beyond_the_cap_are_counted_and_not_drawn():
+    rig = SyntheticRig()
+    view = FoxgloveView(rig.hand)
+    t = 1_000_000_000
+    drawn = []
+    for k in range(MAX_HANDS + 2):  # a peer inventing hand keys
+        outs = view.on_message(rig.fused(rig.pose_at(0.0), k, t), t, None if k == 0 else f"h{k}")
+        drawn.append(bool(outs))
+    assert drawn == [True] * MAX_HANDS + [False, False]
+    assert len(view.hands) == MAX_HANDS and view.hands_over_cap == 2

@@ -185,6 +185,11 @@ HAND_HELP = ("hand-model file (or right / left: the shipped hands) for the skele
              "projected models; once per hand of a multi-hand rig. Each hand is drawn with the "
              "file of its hand_id, else the first of its side, else the shipped hand of its side "
              "(a hand that says no side: the first file, else the shipped right hand)")
+# (hand_id, side) pairs whose choice is remembered: hand_id comes from the messages, so the
+# cache is bounded; beyond it the (cheap) choice is made again for each message.
+MAX_CHOICES = 64
+
+
 class HandModels:
     """The hand model that draws each hand: given hand files (`--hand`, any number) and the
     shipped defaults.
@@ -227,7 +232,8 @@ class HandModels:
         model = self._chosen.get(key)
         if model is None:
             model = self._choose(hand_id, side)
-            self._chosen[key] = model
+            if len(self._chosen) < MAX_CHOICES:
+                self._chosen[key] = model
         return model
 
     def _choose(self, hand_id: str | None, side: str | None) -> HandModel:
