@@ -4,9 +4,9 @@ Subscribes to handtrack/<rig>/** like the recorder and serves, through Foxglove'
 (`foxglove-sdk`, protocol `foxglove.websocket.v1`), the same topics, schemas and log times
 as the recorder's Foxglove view (services/recorder/view.py): images with annotations,
 calibration, /tf, the 3-D skeleton, joint plots, diagnostics and fusion status, for every
-hand of the rig (a further hand's topics end in /<hand_id>). The shipped
-layout (deploy/foxglove/handtrack-layout.json) therefore opens both the connection and a
-recording.
+hand of the rig (a further hand's topics end in /<hand_id>). The shipped layouts
+(deploy/foxglove/handtrack-layout.json, handtrack-layout-two-hands.json) therefore open
+both the connection and a recording.
 
 Never stalls the pipeline: Zenoh callbacks only enqueue on a bounded queue (full: the
 sample is dropped and counted); one worker thread decodes, builds the view and logs it to
