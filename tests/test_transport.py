@@ -94,7 +94,8 @@ def test_parse_key_recognises_every_kind() -> None:
 
 @pytest.mark.parametrize("key", [
     "handtrack/r/cam/*/frame", "handtrack/r/**", "handtrack/r/cam/c0/depth", "other/r/fusion/pose",
-    "handtrack/r/fusion/pose/left/extra", "handtrack/r/fusion/status/left", "handtrack/r/alive/cam/c/0", "handtrack//fusion/pose", "handtrack/r",
+    "handtrack/r/fusion/pose/left/extra", "handtrack/r/fusion/status/left", "handtrack/r/alive/cam/c/0",
+    "handtrack//fusion/pose", "handtrack/r",
     "handtrack/r$/fusion/pose",
 ])
 def test_parse_key_rejects_other_keys(key: str) -> None:
