@@ -158,6 +158,15 @@ class FeatureConfig:
     reread_min_contrast: float = 10.0  # grey levels between quiet zone and border
     reread_max_border_errors: int = 2  # of the 20 border cells
     reread_max_bit_errors: int = 1  # of 16 (DICT_4X4_50 corrects 1)
+    # ... or read by correlation: the 36 cell means and 24 quiet-zone samples against the
+    # hand's codes in 4 rotations (black border, white zone); a blurred isolated cell misses
+    # the half-way threshold but keeps its sign. Accepted at correlation >= this with the
+    # best code and this much ahead of the next (randomised validation 2000-2019: rejected
+    # quads within 2.5 px of a true marker vs > 6 px from any, 0.7 / 0.1 keep 207 of 341
+    # against 14 of 12079 before the corner-fit check; found given visible 0.65 -> 0.75,
+    # no detection > 3 px off; 0.8: 0.71, 0.6: 0.77; 0: off)
+    reread_min_corr: float = 0.7
+    reread_corr_margin: float = 0.1
     # quad scales tried (the white margin's outline -> the border: 1 / (1 + 2 margin / side)
     # for margins of 0.1..0.2 side)
     reread_shrink: tuple[float, ...] = (0.83, 0.79, 0.75, 0.71)
@@ -636,6 +645,13 @@ class FeatureExtractor:
         quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
                                 np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
         self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
+        # correlation templates: 6 x 6 cells (border black, bits) then the 24 quiet samples
+        # (white), centred and of unit norm
+        grid = np.zeros((len(codes), 6, 6))
+        grid[:, 1:5, 1:5] = self._reread_codes.reshape(-1, 4, 4)
+        tpl = np.concatenate([grid.reshape(len(codes), 36), np.ones((len(codes), 24))], axis=1)
+        tpl -= tpl.mean(axis=1, keepdims=True)
+        self._reread_templates = tpl / np.linalg.norm(tpl, axis=1, keepdims=True)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -770,8 +786,10 @@ class FeatureExtractor:
         median and the white quiet zone's (samples `reread_quiet_offset_cells` outside the
         border); a quad with more than `reread_max_border_errors` light border cells is
         not a marker; the 4 x 4 bits must be within `reread_max_bit_errors` of one of the
-        hand's ids in some rotation, and of only one. Returns {id: (1, 4, 2) corners} in
-        ArUco's order."""
+        hand's ids in some rotation, and of only one -- or, for blur that keeps an isolated
+        cell from the half-way level, the cells and quiet-zone samples must correlate with one
+        code and rotation by `reread_min_corr`, `reread_corr_margin` ahead of the next.
+        Returns {id: (1, 4, 2) corners} in ArUco's order."""
         cfg = self.config
         quads = np.asarray([r.reshape(4, 2) for r in rejected], np.float64)
         d = quads[:, _NEXT] - quads
@@ -803,9 +821,22 @@ class FeatureExtractor:
         dist = (bits != self._reread_codes[None]).sum(axis=2)  # (m, ids x 4 rotations)
         best = dist.argmin(axis=1)
         n_close = (dist <= cfg.reread_max_bit_errors).sum(axis=1)
+        accept = good & (n_close == 1)
+        score = dist[np.arange(len(best)), best].astype(np.float64)
+        if cfg.reread_min_corr > 0:
+            x = np.concatenate([cells.reshape(len(quads), 36), v[:, nc:]], axis=1)
+            x = x - x.mean(axis=1, keepdims=True)
+            r = (x @ self._reread_templates.T) / np.maximum(np.linalg.norm(x, axis=1), 1e-9)[:, None]
+            top = np.sort(r, axis=1)
+            by_corr = ((quiet - dark) >= cfg.reread_min_contrast) & ~accept
+            by_corr &= top[:, -1] >= cfg.reread_min_corr
+            by_corr &= top[:, -1] - top[:, -2] >= cfg.reread_corr_margin
+            best = np.where(by_corr, r.argmax(axis=1), best)
+            score = np.where(by_corr, 2.0 - top[:, -1], score)  # after every bit reading
+            accept |= by_corr
         out: dict[int, np.ndarray] = {}
-        order = np.argsort(dist[np.arange(len(best)), best], kind="stable")  # best readings first
-        for i in order[(good & (n_close == 1))[order]]:
+        order = np.argsort(score, kind="stable")  # best readings first
+        for i in order[accept[order]]:
             mid, k = self._reread_ids[best[i] // 4], int(best[i] % 4)
             if mid in have or mid in out:
                 continue
