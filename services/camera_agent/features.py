@@ -228,6 +228,14 @@ class FeatureConfig:
     # of the default hand no hand pixel is further than 5.9 (99 %: 5.7)
     hand_reach_rel: float = 7.0
     roi_margin_px: int = 8  # hand ROI = segment bounding box + this (edge search band)
+    # no marker, but this camera saw one at most this many frames ago: the hand is the
+    # largest glove candidate (camera's colour model) within `hold_reach_rel` x the last
+    # marker's longest side of where it was, and the last marker's area is the normaliser
+    # (a larger dark thing elsewhere is not taken for the hand; 0: off)
+    # (randomised validation 2000-2019, 10 frames at 10 Hz per scene: 10 frames gave ring
+    # recall 0.299 -> 0.311, precision 0.733 -> 0.761; default scene unchanged)
+    hold_frames: int = 10
+    hold_reach_rel: float = 7.0
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
     fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
     # no marker: palm-marker area estimated from the glove area (median ratio on renders 0.061,
@@ -285,7 +293,7 @@ class FeatureDebug:
 
     timings_ms: dict[str, float] = field(default_factory=dict)
     candidate_boxes_xywh_px: list[tuple[int, int, int, int]] = field(default_factory=list)
-    marker_source: str = "none"  # "marker" | "glove_estimate" | "none"
+    marker_source: str = "none"  # "marker" | "held" (last marker's place) | "glove_estimate" | "none"
     marker_area_px: float = float("nan")  # normaliser of the blob attributes
     closing_iterations: int = 0
     roi0_xywh_px: tuple[int, int, int, int] | None = None
@@ -659,6 +667,8 @@ class FeatureExtractor:
         self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
         # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
         self._track: dict[str, tuple[list[int] | None, int]] = {}
+        # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
+        self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
@@ -672,6 +682,7 @@ class FeatureExtractor:
         """Forget the per-camera colour models (a new session, another glove or room)."""
         self._colour_memory.clear()
         self._track.clear()
+        self._last_seen.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -932,7 +943,21 @@ class FeatureExtractor:
                 bx0, by0 = min(bx0, x * s), min(by0, y * s)
                 bx1, by1 = max(bx1, (x + w) * s), max(by1, (y + h) * s)
             dbg.marker_source = "marker"
+            self._last_seen[cam_id] = (mc, side_px, marker_area, 0)
+            held_area = False
         else:
+            held = self._last_seen.get(cam_id)
+            if held is not None:
+                held = (*held[:3], held[3] + 1)
+                self._last_seen[cam_id] = held
+                if held[3] > cfg.hold_frames:
+                    held = None
+            if held is not None and len(cand):  # candidates near where the marker was
+                r = cfg.hold_reach_rel * held[1]
+                st = stats_s[cand].astype(np.float64) * s
+                near = ((st[:, 0] <= held[0][0] + r) & (st[:, 0] + st[:, 2] >= held[0][0] - r)
+                        & (st[:, 1] <= held[0][1] + r) & (st[:, 1] + st[:, 3] >= held[0][1] - r))
+                cand = cand[near]
             if len(cand) == 0:
                 return empty, dbg
             best = int(cand[0])
@@ -941,9 +966,13 @@ class FeatureExtractor:
                 return empty, dbg
             x, y, w, h = (int(v) for v in stats_s[best, :4])
             bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s  # multiples of s
-            marker_area = max(cfg.marker_area_per_glove_px * area, 16.0)
+            # the last marker's area where the colour model is the marker's (randomised
+            # validation: precision 0.73 -> 0.76); the configured glove keeps the glove estimate
+            # the shipped classifier was trained with (default scene: held, recall 0.971 -> 0.968)
+            held_area = held is not None and colour is not None
+            marker_area = held[2] if held_area else max(cfg.marker_area_per_glove_px * area, 16.0)
             side_px = math.sqrt(marker_area)
-            dbg.marker_source = "glove_estimate"
+            dbg.marker_source = "glove_estimate" if held is None else "held"
         grow = cfg.tip_margin_rel * side_px + cfg.roi_margin_px
         x0 = int(max(math.floor(bx0 - grow), 0))
         y0 = int(max(math.floor(by0 - grow), 0))
@@ -1007,7 +1036,7 @@ class FeatureExtractor:
         tm["segment"] = (t3 - t2) * 1e3
         dbg.glove_roi0 = glove_hand
         dbg.hand_region_roi0 = region
-        if not markers:  # refine the normaliser with the glove actually in the segment
+        if not markers and not held_area:  # refine the normaliser with the glove actually in the segment
             marker_area = max(cfg.marker_area_per_glove_px * float(cv2.countNonZero(glove_hand)), 16.0)
             dbg.marker_area_px = marker_area
 
