@@ -115,8 +115,22 @@ def test_colour_memory_serves_a_frame_without_marker(hand, frame):
     _obs, remembered = ex.extract(hidden, cam.cam_id, 1)
     ex.reset()
     _obs, forgotten = ex.extract(hidden, cam.cam_id, 2)
-    assert remembered.marker_source == "glove_estimate"
+    assert remembered.marker_source == "held"  # near where the marker was a frame ago
     assert glove_iou(remembered) > 0.6 > glove_iou(forgotten), (glove_iou(remembered), glove_iou(forgotten))
+
+    # a larger thing in the glove's colour out of the hand's reach: the held hand is kept
+    glove_bgr = np.median(img[res.glove_mask], axis=0).astype(np.uint8)
+    h = hidden.shape[0]
+    gap = np.full((h, 400, 3), 128, np.uint8)  # further than the reach from the marker
+    patch = np.broadcast_to(glove_bgr, (h, 300, 3))
+    decoy = np.ascontiguousarray(np.concatenate([hidden, gap, patch], axis=1))
+    assert patch.shape[0] * patch.shape[1] > 2 * res.glove_mask.sum()
+    for hold, better in ((FeatureConfig().hold_frames, True), (0, False)):
+        ex = FeatureExtractor(hand, None, replace(FeatureConfig(), hold_frames=hold))
+        ex.extract(img, cam.cam_id, 0)
+        _obs, dbg = ex.extract(decoy, cam.cam_id, 1)
+        on_hand = dbg.roi0_xywh_px is not None and dbg.roi0_xywh_px[0] < hidden.shape[1]
+        assert (on_hand and glove_iou(dbg) > 0.6) == better, (hold, dbg.roi0_xywh_px)
 
 
 def test_small_blurred_marker_is_read_again_and_sized_by_its_quiet_zone(hand):
