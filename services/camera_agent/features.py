@@ -194,8 +194,10 @@ class FeatureConfig:
     glove_band_s_margin: float = 12.0  # S range widened by this
     # the configured ranges are kept while this share of the palm band is in them (default
     # scene seed 7: 5th percentile 0.91, 3 of 600 frames below 0.6, none below 0.3;
-    # randomised validation scenes 2000-2005: 95th percentile 0.08)
-    glove_band_fit_frac: float = 0.3
+    # randomised validation scenes 2000-2005: 95th percentile 0.08). 0.3 kept the configured
+    # ranges on black gloves with a blue cast (randomised validation 2000-2019: 39 marker
+    # frames, rings found 14 of 109); 0.6: ring recall 0.31 -> 0.35 there, default unchanged
+    glove_band_fit_frac: float = 0.6
     glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
     glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
     # -- corners from the quiet zone's centre line (`refine_corners_band`)
