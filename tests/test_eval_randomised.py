@@ -54,6 +54,9 @@ def test_detector_randomised_cli(tmp_path, capsys):
     assert r["n_images"] == 2 * 2 * 3
     assert sum(c["n_images"] for c in r["per_camera"].values()) == r["n_images"]
     assert sum(c["n_rings_visible"] for c in r["per_camera"].values()) == r["n_rings_visible"]
+    split = r["ring_recall_by_frame"]  # frames with a visible marker and without partition the rings
+    assert split["marker_visible"]["n"] + split["no_marker_visible"]["n"] == r["n_rings_visible"]
+    assert split["marker_found"]["n"] <= r["n_rings_visible"]
     assert "cam2: marker found given visible" in capsys.readouterr().out
 
 

@@ -27,6 +27,10 @@ Scores (`evaluate_detector`):
   on them / visible rings. A detection is "on ring f" when most of its blob's pixels carry
   `ring_label(f)` in the renderer's labels buffer (the same rule labels the training data).
   `ring_recall_by_visible_px`: the same per size of the ring's visible part (pixels).
+  `ring_recall_by_frame`: the same over the frames where a palm marker was detected
+  (`marker_found`), where one is visible in the truth (`marker_visible`), and where none
+  is (`no_marker_visible`: palm turned away or covered; the rings there can only be found
+  without the marker, from the camera's colour model and where it last saw the marker).
 - `ring_precision`: detections on a ring / detections.
 - `ring_class_accuracy`: detections on ring f whose most probable class is f / detections
   on a ring.
@@ -135,6 +139,10 @@ class DetectorScores:
         self.n_markers_visible = self.n_markers_detected = self.n_marker_extra = 0
         self.n_markers_resolvable = self.n_markers_resolvable_detected = 0
         self.n_rings_visible = self.n_rings_found = 0
+        # the same split by frame: a palm marker detected / one visible (truth) / none visible
+        self.n_rings_visible_marker_found = self.n_rings_found_marker_found = 0
+        self.n_rings_visible_marker_visible = self.n_rings_found_marker_visible = 0
+        self.n_rings_visible_no_marker_visible = self.n_rings_found_no_marker_visible = 0
         self.ring_bin_visible = np.zeros(len(RING_SIZE_BINS_PX), np.int64)
         self.ring_bin_found = np.zeros(len(RING_SIZE_BINS_PX), np.int64)
         self.n_det = self.n_det_on_ring = self.n_correct = self.n_dup = 0
@@ -204,6 +212,16 @@ class DetectorScores:
                 self.n_correct += int(pr == tr)
                 self.confusion[tr, pr] += 1
         self.n_rings_found += int((found & visible).sum())
+        n_vis, n_found = int(visible.sum()), int((found & visible).sum())
+        if any(m in obs.markers for m in marker_ids):
+            self.n_rings_visible_marker_found += n_vis
+            self.n_rings_found_marker_found += n_found
+        if any(v for m, v in res.marker_visible.items() if m in marker_ids):
+            self.n_rings_visible_marker_visible += n_vis
+            self.n_rings_found_marker_visible += n_found
+        else:
+            self.n_rings_visible_no_marker_visible += n_vis
+            self.n_rings_found_no_marker_visible += n_found
         bins = np.searchsorted(RING_SIZE_BINS_PX, res.ring_visible_px, side="right") - 1
         ok = visible & (bins >= 0)
         np.add.at(self.ring_bin_visible, bins[ok], 1)
@@ -249,6 +267,16 @@ class DetectorScores:
                     {"recall": ratio(int(self.ring_bin_found[k]), int(self.ring_bin_visible[k])),
                      "n": int(self.ring_bin_visible[k])}
                 for k, lo in enumerate(RING_SIZE_BINS_PX)},
+            "ring_recall_by_frame": {
+                "marker_found": {"recall": ratio(self.n_rings_found_marker_found,
+                                                 self.n_rings_visible_marker_found),
+                                 "n": self.n_rings_visible_marker_found},
+                "marker_visible": {"recall": ratio(self.n_rings_found_marker_visible,
+                                                   self.n_rings_visible_marker_visible),
+                                   "n": self.n_rings_visible_marker_visible},
+                "no_marker_visible": {"recall": ratio(self.n_rings_found_no_marker_visible,
+                                                      self.n_rings_visible_no_marker_visible),
+                                      "n": self.n_rings_visible_no_marker_visible}},
             "ring_precision": ratio(self.n_det_on_ring, self.n_det),
             "ring_class_accuracy": ratio(self.n_correct, self.n_det_on_ring),
             "n_images": self.n_images,
@@ -274,7 +302,7 @@ class DetectorScores:
 
 
 PER_CAMERA_KEYS = ("marker_found_given_visible", "marker_side_scale_error", "marker_range_scale_error",
-                   "corner_rms_px_all",
+                   "corner_rms_px_all", "ring_recall_by_frame",
                    "marker_detection_rate", "ring_recall", "ring_precision", "ring_class_accuracy",
                    "n_images", "n_markers_visible", "n_markers_visible_ge_min_side", "n_rings_visible",
                    "hand_mask_iou_median")
