@@ -126,6 +126,15 @@ class FeatureConfig:
     # a camera that saw no marker in its last frame searches the whole frame only every this
     # many frames (the cost of a palm turned away; 1: every frame)
     frame_search_every: int = 2
+    # the candidate boxes of the marker search in the camera's remembered colour model
+    # (`colour_memory`) when it has one, so they hold the glove there too (randomised
+    # validation: found given visible 0.750 -> 0.763 on 2000-2019, 0.871 both on 2020-2039)
+    memory_candidates: bool = True
+    # threshold windows tried on the whole frame (2: the second only if the first finds none;
+    # randomised validation 2000-2019: 1 window found 0.72 against 0.75, and searching every
+    # frame with 1 window 0.75: the cost of a second window buys as much as searching twice
+    # as often)
+    frame_windows: int = 2
     # threshold windows tried in the tracked box (randomised validation: 1 finds as many as 2)
     track_windows: int = 1
     # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
@@ -721,7 +730,7 @@ class FeatureExtractor:
                 return found, rough
         if (cfg.marker_search == "frame" or cam_id is None or track is None
                 or track[1] + 1 >= cfg.frame_search_every):
-            found, rough = self._search(image, [[0, 0, W, H]], self._detectors)
+            found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows])
             self._note_markers(cam_id, found, W, H)
             return found, rough
         self._track[cam_id] = (None, track[1] + 1)
@@ -820,7 +829,16 @@ class FeatureExtractor:
         pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
         img = Hs @ pts.T  # (m, 3, P)
         xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
-        v = cv2.remap(grey.astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
+        # only the samples' bounding box as float (a whole VGA frame's conversion cost more
+        # than the reading); the same values, the crop keeps 2 px around every sample
+        lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
+        hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
+        cx0, cy0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        cx1, cy1 = min(int(hi[0]), grey.shape[1]), min(int(hi[1]), grey.shape[0])
+        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+            cx0, cy0, cx1, cy1 = 0, 0, grey.shape[1], grey.shape[0]
+        xy = xy - np.array([cx0, cy0], np.float32)
+        v = cv2.remap(grey[cy0:cy1, cx0:cx1].astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_REPLICATE)
         nc = self._reread_cells.shape[0]
         cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
@@ -883,7 +901,11 @@ class FeatureExtractor:
         t0 = time.perf_counter()
         H, W = image_bgr.shape[:2]
         s = cfg.coarse_scale
-        lab_s, stats_s, cand = self._candidates(image_bgr)
+        remembered = self._colour_memory.get(cam_id) if cfg.memory_candidates and cfg.colour_memory else None
+        if remembered is not None:  # the marker search's boxes in this camera's glove colour
+            lab_s, stats_s, cand = self._candidates(image_bgr, remembered[0], *remembered[1][2:])
+        else:
+            lab_s, stats_s, cand = self._candidates(image_bgr)
         boxes = self._boxes(image_bgr, lab_s, stats_s, cand)
         dbg.candidate_boxes_xywh_px = [(b[0], b[1], b[2] - b[0], b[3] - b[1]) for b in boxes]
         t1 = time.perf_counter()
@@ -911,7 +933,7 @@ class FeatureExtractor:
         lo, hi, clo, chi = self._lo, self._hi, self._coarse_lo, self._coarse_hi
         if colour is not None:
             lut, (lo, hi, clo, chi) = colour
-            if not markers:  # the candidates again, in this camera's glove colour
+            if not markers and colour is not remembered:  # candidates in this camera's glove colour
                 lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
