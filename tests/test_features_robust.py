@@ -168,3 +168,19 @@ def test_frames_on_the_marker_colour_model_use_the_adapted_classifier(hand, fram
     pred = np.argmax(obs.tip_probs, axis=1)
     assert len(set(truth[truth < 5].tolist())) >= 3  # rings kept
     assert np.all(pred[truth < 5] == truth[truth < 5])  # and classified right
+
+
+def test_blurred_marker_is_read_by_correlation(hand):
+    """A ~18 px marker blurred by sigma 1.5 px: its isolated bit cells stay below the
+    half-way level (the bit reading of the rejected quads fails), but the cells still
+    correlate with the marker's code; the corners come out within 0.5 px."""
+    rig = load_rig(default_rig_path())
+    cam = dolly_camera(rig.cameras["cam0"], 1.0)
+    pose = facing_pose(cam.cam2world[:3, 3], POSTURES["spread"])
+    res = R.Scene(seed=5).render(pose, cam, hand, rng=3)
+    img = perturb(res.image_bgr, res.labels, Perturbation(blur_sigma_px=1.5), np.random.default_rng(0))
+    bits_only = replace(FeatureConfig(), reread_min_corr=0.0)
+    assert 0 not in FeatureExtractor(hand, None, bits_only).detect_markers(img)[0]
+    found = FeatureExtractor(hand, None).detect_markers(img)[0]
+    assert 0 in found
+    assert np.abs(found[0] - res.marker_corners_px[0]).max() < 0.5
