@@ -10,9 +10,11 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    candidate box; if none of the hand's markers is there (another glove colour, other
    light: the glove candidates fail), around where this camera last saw one (its reach
    box), else on the whole frame at most every `frame_search_every` frames, with a second
-   threshold window. ArUco's rejected quads are read again (`_reread`: cell means
-   thresholded between the border and the quiet zone, also shrunk to where the border is
-   when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
+   threshold window (the candidate boxes come from the camera's remembered colour model
+   when it has one). ArUco's rejected quads are read again (`_reread`: cell means
+   thresholded between the border and the quiet zone, or correlated with the hand's codes
+   when blur keeps isolated cells from the half-way level; also shrunk to where the border
+   is when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
    (`refine_corners_ls`): the outer contour of the black border is cut at its four
    corners, each side is fitted by least squares to many sub-pixel grey-level edge points
    along it, and adjacent sides are intersected; where the quiet zone's centre line
@@ -32,7 +34,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    the 3x3-blurred image (sensor noise spreads the dark glove's hue), grown by hysteresis
    into wide-range pixels next to it -- with the marker face (black border + white quiet
    zone, which interrupts the glove) filled in. Without a marker, the largest
-   glove-coloured candidate of plausible size is taken (or no hand is reported).
+   glove-coloured candidate of plausible size is taken -- within the hand's reach of where
+   this camera last saw its marker, if that was at most `hold_frames` frames ago -- or no
+   hand is reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The
@@ -50,7 +54,7 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
 
 Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor keeps
 per camera id only where it last saw a marker and the last marker-confirmed colour model
-(`reset()` forgets both); `detect_markers` alone is stateless.
+(`reset()` forgets them); `detect_markers` alone is stateless.
 """
 
 from __future__ import annotations
