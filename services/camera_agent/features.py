@@ -10,9 +10,11 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    candidate box; if none of the hand's markers is there (another glove colour, other
    light: the glove candidates fail), around where this camera last saw one (its reach
    box), else on the whole frame at most every `frame_search_every` frames, with a second
-   threshold window. ArUco's rejected quads are read again (`_reread`: cell means
-   thresholded between the border and the quiet zone, also shrunk to where the border is
-   when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
+   threshold window (the candidate boxes come from the camera's remembered colour model
+   when it has one). ArUco's rejected quads are read again (`_reread`: cell means
+   thresholded between the border and the quiet zone, or correlated with the hand's codes
+   when blur keeps isolated cells from the half-way level; also shrunk to where the border
+   is when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
    (`refine_corners_ls`): the outer contour of the black border is cut at its four
    corners, each side is fitted by least squares to many sub-pixel grey-level edge points
    along it, and adjacent sides are intersected; where the quiet zone's centre line
@@ -32,7 +34,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    the 3x3-blurred image (sensor noise spreads the dark glove's hue), grown by hysteresis
    into wide-range pixels next to it -- with the marker face (black border + white quiet
    zone, which interrupts the glove) filled in. Without a marker, the largest
-   glove-coloured candidate of plausible size is taken (or no hand is reported).
+   glove-coloured candidate of plausible size is taken -- within the hand's reach of where
+   this camera last saw its marker, if that was at most `hold_frames` frames ago -- or no
+   hand is reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The
@@ -50,7 +54,7 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
 
 Pixel coordinates are OpenCV's (centre of the top-left pixel at (0, 0)). The extractor keeps
 per camera id only where it last saw a marker and the last marker-confirmed colour model
-(`reset()` forgets both); `detect_markers` alone is stateless.
+(`reset()` forgets them); `detect_markers` alone is stateless.
 """
 
 from __future__ import annotations
@@ -126,6 +130,15 @@ class FeatureConfig:
     # a camera that saw no marker in its last frame searches the whole frame only every this
     # many frames (the cost of a palm turned away; 1: every frame)
     frame_search_every: int = 2
+    # the candidate boxes of the marker search in the camera's remembered colour model
+    # (`colour_memory`) when it has one, so they hold the glove there too (randomised
+    # validation: found given visible 0.750 -> 0.763 on 2000-2019, 0.871 both on 2020-2039)
+    memory_candidates: bool = True
+    # threshold windows tried on the whole frame (2: the second only if the first finds none;
+    # randomised validation 2000-2019: 1 window found 0.72 against 0.75, and searching every
+    # frame with 1 window 0.75: the cost of a second window buys as much as searching twice
+    # as often)
+    frame_windows: int = 2
     # threshold windows tried in the tracked box (randomised validation: 1 finds as many as 2)
     track_windows: int = 1
     # corner fit on linearised intensities (sRGB decoded): a blurred edge's half-light point
@@ -158,6 +171,15 @@ class FeatureConfig:
     reread_min_contrast: float = 10.0  # grey levels between quiet zone and border
     reread_max_border_errors: int = 2  # of the 20 border cells
     reread_max_bit_errors: int = 1  # of 16 (DICT_4X4_50 corrects 1)
+    # ... or read by correlation: the 36 cell means and 24 quiet-zone samples against the
+    # hand's codes in 4 rotations (black border, white zone); a blurred isolated cell misses
+    # the half-way threshold but keeps its sign. Accepted at correlation >= this with the
+    # best code and this much ahead of the next (randomised validation 2000-2019: rejected
+    # quads within 2.5 px of a true marker vs > 6 px from any, 0.7 / 0.1 keep 207 of 341
+    # against 14 of 12079 before the corner-fit check; found given visible 0.65 -> 0.75,
+    # no detection > 3 px off; 0.8: 0.71, 0.6: 0.77; 0: off)
+    reread_min_corr: float = 0.7
+    reread_corr_margin: float = 0.1
     # quad scales tried (the white margin's outline -> the border: 1 / (1 + 2 margin / side)
     # for margins of 0.1..0.2 side)
     reread_shrink: tuple[float, ...] = (0.83, 0.79, 0.75, 0.71)
@@ -185,8 +207,10 @@ class FeatureConfig:
     glove_band_s_margin: float = 12.0  # S range widened by this
     # the configured ranges are kept while this share of the palm band is in them (default
     # scene seed 7: 5th percentile 0.91, 3 of 600 frames below 0.6, none below 0.3;
-    # randomised validation scenes 2000-2005: 95th percentile 0.08)
-    glove_band_fit_frac: float = 0.3
+    # randomised validation scenes 2000-2005: 95th percentile 0.08). 0.3 kept the configured
+    # ranges on black gloves with a blue cast (randomised validation 2000-2019: 39 marker
+    # frames, rings found 14 of 109); 0.6: ring recall 0.31 -> 0.35 there, default unchanged
+    glove_band_fit_frac: float = 0.6
     glove_neutral_max_s: float = 40.0  # median S below this: near-neutral glove, hue left open
     glove_coarse_margin_hsv: tuple[tuple[int, int, int], tuple[int, int, int]] = ((14, 22, 4), (14, 36, 5))
     # -- corners from the quiet zone's centre line (`refine_corners_band`)
@@ -219,6 +243,14 @@ class FeatureConfig:
     # of the default hand no hand pixel is further than 5.9 (99 %: 5.7)
     hand_reach_rel: float = 7.0
     roi_margin_px: int = 8  # hand ROI = segment bounding box + this (edge search band)
+    # no marker, but this camera saw one at most this many frames ago: the hand is the
+    # largest glove candidate (camera's colour model) within `hold_reach_rel` x the last
+    # marker's longest side of where it was, and the last marker's area is the normaliser
+    # (a larger dark thing elsewhere is not taken for the hand; 0: off)
+    # (randomised validation 2000-2019, 10 frames at 10 Hz per scene: 10 frames gave ring
+    # recall 0.299 -> 0.311, precision 0.733 -> 0.761; default scene unchanged)
+    hold_frames: int = 10
+    hold_reach_rel: float = 7.0
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
     fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
     # no marker: palm-marker area estimated from the glove area (median ratio on renders 0.061,
@@ -276,7 +308,7 @@ class FeatureDebug:
 
     timings_ms: dict[str, float] = field(default_factory=dict)
     candidate_boxes_xywh_px: list[tuple[int, int, int, int]] = field(default_factory=list)
-    marker_source: str = "none"  # "marker" | "glove_estimate" | "none"
+    marker_source: str = "none"  # "marker" | "held" (last marker's place) | "glove_estimate" | "none"
     marker_area_px: float = float("nan")  # normaliser of the blob attributes
     closing_iterations: int = 0
     roi0_xywh_px: tuple[int, int, int, int] | None = None
@@ -636,6 +668,13 @@ class FeatureExtractor:
         quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
                                 np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
         self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
+        # correlation templates: 6 x 6 cells (border black, bits) then the 24 quiet samples
+        # (white), centred and of unit norm
+        grid = np.zeros((len(codes), 6, 6))
+        grid[:, 1:5, 1:5] = self._reread_codes.reshape(-1, 4, 4)
+        tpl = np.concatenate([grid.reshape(len(codes), 36), np.ones((len(codes), 24))], axis=1)
+        tpl -= tpl.mean(axis=1, keepdims=True)
+        self._reread_templates = tpl / np.linalg.norm(tpl, axis=1, keepdims=True)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -643,6 +682,8 @@ class FeatureExtractor:
         self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
         # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
         self._track: dict[str, tuple[list[int] | None, int]] = {}
+        # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
+        self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
@@ -656,6 +697,7 @@ class FeatureExtractor:
         """Forget the per-camera colour models (a new session, another glove or room)."""
         self._colour_memory.clear()
         self._track.clear()
+        self._last_seen.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -692,7 +734,7 @@ class FeatureExtractor:
                 return found, rough
         if (cfg.marker_search == "frame" or cam_id is None or track is None
                 or track[1] + 1 >= cfg.frame_search_every):
-            found, rough = self._search(image, [[0, 0, W, H]], self._detectors)
+            found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows])
             self._note_markers(cam_id, found, W, H)
             return found, rough
         self._track[cam_id] = (None, track[1] + 1)
@@ -770,8 +812,10 @@ class FeatureExtractor:
         median and the white quiet zone's (samples `reread_quiet_offset_cells` outside the
         border); a quad with more than `reread_max_border_errors` light border cells is
         not a marker; the 4 x 4 bits must be within `reread_max_bit_errors` of one of the
-        hand's ids in some rotation, and of only one. Returns {id: (1, 4, 2) corners} in
-        ArUco's order."""
+        hand's ids in some rotation, and of only one -- or, for blur that keeps an isolated
+        cell from the half-way level, the cells and quiet-zone samples must correlate with one
+        code and rotation by `reread_min_corr`, `reread_corr_margin` ahead of the next.
+        Returns {id: (1, 4, 2) corners} in ArUco's order."""
         cfg = self.config
         quads = np.asarray([r.reshape(4, 2) for r in rejected], np.float64)
         d = quads[:, _NEXT] - quads
@@ -789,7 +833,16 @@ class FeatureExtractor:
         pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
         img = Hs @ pts.T  # (m, 3, P)
         xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
-        v = cv2.remap(grey.astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
+        # only the samples' bounding box as float (a whole VGA frame's conversion cost more
+        # than the reading); the same values, the crop keeps 2 px around every sample
+        lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
+        hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
+        cx0, cy0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+        cx1, cy1 = min(int(hi[0]), grey.shape[1]), min(int(hi[1]), grey.shape[0])
+        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+            cx0, cy0, cx1, cy1 = 0, 0, grey.shape[1], grey.shape[0]
+        xy = xy - np.array([cx0, cy0], np.float32)
+        v = cv2.remap(grey[cy0:cy1, cx0:cx1].astype(np.float32), xy[..., 0], xy[..., 1], cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_REPLICATE)
         nc = self._reread_cells.shape[0]
         cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
@@ -803,9 +856,22 @@ class FeatureExtractor:
         dist = (bits != self._reread_codes[None]).sum(axis=2)  # (m, ids x 4 rotations)
         best = dist.argmin(axis=1)
         n_close = (dist <= cfg.reread_max_bit_errors).sum(axis=1)
+        accept = good & (n_close == 1)
+        score = dist[np.arange(len(best)), best].astype(np.float64)
+        if cfg.reread_min_corr > 0:
+            x = np.concatenate([cells.reshape(len(quads), 36), v[:, nc:]], axis=1)
+            x = x - x.mean(axis=1, keepdims=True)
+            r = (x @ self._reread_templates.T) / np.maximum(np.linalg.norm(x, axis=1), 1e-9)[:, None]
+            top = np.sort(r, axis=1)
+            by_corr = ((quiet - dark) >= cfg.reread_min_contrast) & ~accept
+            by_corr &= top[:, -1] >= cfg.reread_min_corr
+            by_corr &= top[:, -1] - top[:, -2] >= cfg.reread_corr_margin
+            best = np.where(by_corr, r.argmax(axis=1), best)
+            score = np.where(by_corr, 2.0 - top[:, -1], score)  # after every bit reading
+            accept |= by_corr
         out: dict[int, np.ndarray] = {}
-        order = np.argsort(dist[np.arange(len(best)), best], kind="stable")  # best readings first
-        for i in order[(good & (n_close == 1))[order]]:
+        order = np.argsort(score, kind="stable")  # best readings first
+        for i in order[accept[order]]:
             mid, k = self._reread_ids[best[i] // 4], int(best[i] % 4)
             if mid in have or mid in out:
                 continue
@@ -839,7 +905,11 @@ class FeatureExtractor:
         t0 = time.perf_counter()
         H, W = image_bgr.shape[:2]
         s = cfg.coarse_scale
-        lab_s, stats_s, cand = self._candidates(image_bgr)
+        remembered = self._colour_memory.get(cam_id) if cfg.memory_candidates and cfg.colour_memory else None
+        if remembered is not None:  # the marker search's boxes in this camera's glove colour
+            lab_s, stats_s, cand = self._candidates(image_bgr, remembered[0], *remembered[1][2:])
+        else:
+            lab_s, stats_s, cand = self._candidates(image_bgr)
         boxes = self._boxes(image_bgr, lab_s, stats_s, cand)
         dbg.candidate_boxes_xywh_px = [(b[0], b[1], b[2] - b[0], b[3] - b[1]) for b in boxes]
         t1 = time.perf_counter()
@@ -867,7 +937,7 @@ class FeatureExtractor:
         lo, hi, clo, chi = self._lo, self._hi, self._coarse_lo, self._coarse_hi
         if colour is not None:
             lut, (lo, hi, clo, chi) = colour
-            if not markers:  # the candidates again, in this camera's glove colour
+            if not markers and colour is not remembered:  # candidates in this camera's glove colour
                 lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
@@ -901,7 +971,21 @@ class FeatureExtractor:
                 bx0, by0 = min(bx0, x * s), min(by0, y * s)
                 bx1, by1 = max(bx1, (x + w) * s), max(by1, (y + h) * s)
             dbg.marker_source = "marker"
+            self._last_seen[cam_id] = (mc, side_px, marker_area, 0)
+            held_area = False
         else:
+            held = self._last_seen.get(cam_id)
+            if held is not None:
+                held = (*held[:3], held[3] + 1)
+                self._last_seen[cam_id] = held
+                if held[3] > cfg.hold_frames:
+                    held = None
+            if held is not None and len(cand):  # candidates near where the marker was
+                r = cfg.hold_reach_rel * held[1]
+                st = stats_s[cand].astype(np.float64) * s
+                near = ((st[:, 0] <= held[0][0] + r) & (st[:, 0] + st[:, 2] >= held[0][0] - r)
+                        & (st[:, 1] <= held[0][1] + r) & (st[:, 1] + st[:, 3] >= held[0][1] - r))
+                cand = cand[near]
             if len(cand) == 0:
                 return empty, dbg
             best = int(cand[0])
@@ -910,9 +994,13 @@ class FeatureExtractor:
                 return empty, dbg
             x, y, w, h = (int(v) for v in stats_s[best, :4])
             bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s  # multiples of s
-            marker_area = max(cfg.marker_area_per_glove_px * area, 16.0)
+            # the last marker's area where the colour model is the marker's (randomised
+            # validation: precision 0.73 -> 0.76); the configured glove keeps the glove estimate
+            # the shipped classifier was trained with (default scene: held, recall 0.971 -> 0.968)
+            held_area = held is not None and colour is not None
+            marker_area = held[2] if held_area else max(cfg.marker_area_per_glove_px * area, 16.0)
             side_px = math.sqrt(marker_area)
-            dbg.marker_source = "glove_estimate"
+            dbg.marker_source = "glove_estimate" if held is None else "held"
         grow = cfg.tip_margin_rel * side_px + cfg.roi_margin_px
         x0 = int(max(math.floor(bx0 - grow), 0))
         y0 = int(max(math.floor(by0 - grow), 0))
@@ -976,7 +1064,7 @@ class FeatureExtractor:
         tm["segment"] = (t3 - t2) * 1e3
         dbg.glove_roi0 = glove_hand
         dbg.hand_region_roi0 = region
-        if not markers:  # refine the normaliser with the glove actually in the segment
+        if not markers and not held_area:  # refine the normaliser with the glove actually in the segment
             marker_area = max(cfg.marker_area_per_glove_px * float(cv2.countNonZero(glove_hand)), 16.0)
             dbg.marker_area_px = marker_area
 
