@@ -442,6 +442,27 @@ class ObservationModel:
             out["edge"] = raw[:, 3]
         return out
 
+    def _hidden_by_others(self, cameras: list[CameraEvidence], pts_root: np.ndarray) -> np.ndarray:
+        """(H,) rings the tip term counts as shown (in the image, not behind their own palm)
+        that another hand hides (`obs.occluder`): their eq-12 q is taken back (issue 19)."""
+        ring = pts_root[:, POINT_RING]  # (H, 3)
+        count = np.zeros(len(ring))
+        for ev in cameras:
+            if ev.obs.occluder is None:
+                continue
+            R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
+            occ = ev.obs.occluder
+            far = np.flatnonzero(ring @ R[2] + t[2] > occ.min_depth_m)  # only these can be behind it
+            if not len(far):
+                continue
+            ring_cam = ring[far] @ R.T + t
+            px = ev.cam.project(ring_cam)
+            hit = np.flatnonzero(occ.hides(px, ring_cam[:, 2]))
+            if len(hit):
+                count[far[hit]] += ev.cam.in_image(px[hit]) & ~_behind_palm((-R.T @ t)[None], ring[far[hit]],
+                                                                            self.hand)[0]
+        return count
+
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
               prediction: Prediction | None = None, prior: PosturePrior | None = None,
               points_root: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -462,6 +483,8 @@ class ObservationModel:
                     for ev in st.evidence])
             for name, value in self._score_stack(st, finger, st_pts).items():
                 terms[name] = terms.get(name, 0.0) + value
+        if cfg.occlusion_aware_tip and any(ev.obs.occluder is not None for ev in cameras):
+            terms["tip"] = terms.get("tip", 0.0) - np.log(cfg.tip_q) * self._hidden_by_others(cameras, pts)
         if prediction is not None and len(prediction.periods_s):
             sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s
             mu = prediction.postures_rad[:, finger]  # (K, H, 4)

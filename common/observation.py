@@ -27,6 +27,9 @@ class CameraObservation:
     hand_mask: np.ndarray | None = None  # (h, w) uint8 0/1 inside the ROI
     edges: np.ndarray | None = None  # (h, w) uint8 0/1 inside the ROI
     ideal: bool = False
+    # Other hands of the rig seen by this camera (common.occluders.OccluderRaster), set by a
+    # multi-hand fusion for the hand it scores; None: no other hand.
+    occluder: object | None = None
 
     @property
     def n_tips(self) -> int:

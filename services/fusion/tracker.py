@@ -457,10 +457,12 @@ class Tracker:
                                   self.model.config.weight_prior, targets)[0]
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation],
-             cameras: dict[str, CameraModel], t_capture_ns_by_cam: dict[str, int] | None = None
-             ) -> TrackResult:
+             cameras: dict[str, CameraModel], t_capture_ns_by_cam: dict[str, int] | None = None,
+             route_tips=None) -> TrackResult:
         """One frame set at `t_ns` (the reference camera's stamp; the pose is reported there).
-        `t_capture_ns_by_cam`: each camera's own stamp, when the cameras run free."""
+        `t_capture_ns_by_cam`: each camera's own stamp, when the cameras run free.
+        `route_tips(observations, root2cam, cameras) -> observations`: a multi-hand rig keeps
+        this hand's fingertip candidates once its root is known (services/fusion/hands.py)."""
         cfg = self.config
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -504,6 +506,8 @@ class Tracker:
                 root2cam = dict(self._root2cam_prev)
         else:
             self._t_marker_ns = t_ns
+        if route_tips is not None:
+            observations = route_tips(observations, root2cam, cameras)
         # 2. Finger hypotheses from every camera that has a root pose.
         t1 = time.perf_counter()
         seen = [cid for cid in sorted(root2cam) if cid in observations and observations[cid].n_tips]

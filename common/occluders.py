@@ -1,0 +1,133 @@
+"""Other hands as occluders (issue 19): one hand's projected model hides the rings of another.
+
+When fusion scores hand A on a camera, every other hand B of the rig (its estimate of this
+frame, or its last one) is drawn into a coarse depth raster of that camera: B's palm box and
+its 15 finger links as capsules, painted far to near so each raster pixel keeps the depth of
+the nearest part of B. A ring of A that projects onto B and lies behind it is hidden: the
+observation model's occlusion-aware tip term then does not charge it as a missed feature
+(ObservationModel.score, `CameraObservation.occluder`). Pure math and OpenCV drawing, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.camera import CameraModel
+from common.hand_model import HandModel
+from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_TIP, finger_points_root
+
+# Raster at 1/4 of the image (160 x 120 for VGA): a finger link (8-10 mm wide) at the sim
+# rig's 0.6 m is about 13 px wide, 3 raster pixels, so no link falls between raster pixels.
+OCCLUDER_SCALE = 4
+# A ring this far behind the nearest surface of the other hand at its pixel is hidden: the
+# primitives are painted at their mean depth, and a link's radius is 7-10 mm.
+DEPTH_MARGIN_M = 0.01
+_LINKS = ((POINT_BASE, POINT_J1), (POINT_J1, POINT_J2), (POINT_J2, POINT_TIP))
+
+
+@dataclass(frozen=True)
+class OccluderRaster:
+    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none."""
+
+    depth_m: np.ndarray  # (h, w) float32
+    scale: int = OCCLUDER_SCALE
+    min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
+
+    def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
+        """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
+        NaN or out-of-raster pixels are never hidden."""
+        h, w = self.depth_m.shape
+        with np.errstate(invalid="ignore"):
+            ix = np.floor((px[..., 0] + 0.5) / self.scale)
+            iy = np.floor((px[..., 1] + 0.5) / self.scale)
+            ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        d = self.depth_m[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
+        with np.errstate(invalid="ignore"):
+            return ok & (z_m > d + margin_m)
+
+    def merged(self, other: OccluderRaster) -> OccluderRaster:
+        """The nearer of two rasters of the same camera (several other hands)."""
+        return OccluderRaster(np.minimum(self.depth_m, other.depth_m), self.scale,
+                              min(self.min_depth_m, other.min_depth_m))
+
+
+@dataclass(frozen=True)
+class HandProjection:
+    """One hand's primitives projected into one camera: its image box, and its raster once
+    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn)."""
+
+    box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
+    q: np.ndarray  # (38, 2) int32 raster coordinates: palm box corners, link starts, link ends
+    z_m: np.ndarray  # (16,) painted depth: palm, then 15 links
+    ok: np.ndarray  # (16,) bool: in front of the camera and projectable
+    width: np.ndarray  # (15,) link widths in raster pixels
+    shape: tuple[int, int]
+    scale: int
+    _raster: list = field(default_factory=list)
+
+    def overlaps(self, box_px: tuple[float, float, float, float], margin_px: float = 0.0) -> bool:
+        a, b = self.box_px, box_px
+        return (a[0] <= b[2] + margin_px and b[0] <= a[2] + margin_px and a[1] <= b[3] + margin_px
+                and b[1] <= a[3] + margin_px)
+
+    def raster(self) -> OccluderRaster:
+        if not self._raster:
+            depth = np.full(self.shape, np.inf, np.float32)
+            q, z = self.q, self.z_m
+            for k in np.argsort(-z):  # far first: near ones win
+                if not self.ok[k]:
+                    continue
+                if k == 0:
+                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
+                else:
+                    a, b = q[7 + k], q[22 + k]
+                    cv2.line(depth, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), float(z[k]),
+                             int(self.width[k - 1]))
+            near = self.z_m[self.ok]
+            self._raster.append(OccluderRaster(depth, self.scale, float(near.min()) if len(near) else np.inf))
+        return self._raster[0]
+
+
+def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
+                 cam: CameraModel, scale: int = OCCLUDER_SCALE) -> HandProjection:
+    """One hand (root2cam (4, 4), fingers (5, 4)) projected into `cam` for its raster."""
+    R, t = root2cam[:3, :3], root2cam[:3, 3]
+    pts = finger_points_root(np.asarray(finger_angles_rad, float), hand) @ R.T + t  # (5, 5, 3)
+    a = pts[:, [i for i, _ in _LINKS]].reshape(15, 3)
+    b = pts[:, [j for _, j in _LINKS]].reshape(15, 3)
+    lo, hi = hand.palm_box_root
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    box = corners @ R.T + t  # (8, 3)
+    px = cam.project(np.concatenate([box, a, b]))  # (38, 2)
+    z = np.concatenate([[box[:, 2].mean()], 0.5 * (a[:, 2] + b[:, 2])])
+    ok = np.concatenate([[np.all(box[:, 2] > 0)], (a[:, 2] > 0) & (b[:, 2] > 0)])
+    with np.errstate(invalid="ignore"):
+        fine = np.abs(px) < 1e5 * scale  # NaN compares False: not drawn
+    ok &= np.concatenate([[np.all(fine[:8])], np.all(fine[8:23], axis=1) & np.all(fine[23:], axis=1)])
+    width_px = 2 * cam.fx * hand.link_radii_m.reshape(15) / np.maximum(z[1:], 1e-6)
+    used = np.concatenate([np.repeat(ok[:1], 8), ok[1:], ok[1:]])
+    if used.any():
+        pad = float(width_px.max())
+        box_px = (float(px[used, 0].min()) - pad, float(px[used, 1].min()) - pad,
+                  float(px[used, 0].max()) + pad, float(px[used, 1].max()) + pad)
+    else:
+        box_px = (np.inf, np.inf, -np.inf, -np.inf)
+    q = np.round(np.nan_to_num(px / scale)).astype(np.int32)
+    width = np.maximum(1, np.round(width_px / scale)).astype(int)
+    shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
+    return HandProjection(box_px, q, z, ok, width, shape, scale)
+
+
+def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
+                  cam: CameraModel, scale: int = OCCLUDER_SCALE) -> OccluderRaster:
+    """The depth raster of one hand (root2cam (4, 4), fingers (5, 4)) seen by `cam`."""
+    return project_hand(hand, root2cam, finger_angles_rad, cam, scale).raster()
+
+
+
+
+__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
+           "project_hand"]

@@ -1,0 +1,165 @@
+"""`handtrack-eval fusion --hands both`: two hands in one rig, tracked at once (issue 19).
+
+The sequence: two gloves in front of the default 2-camera rig, each with its own motion
+(sim.motion.GloveMotion, its own seed, side by side: the first hand's workspace centred
+HAND_OFFSET_M to one side of the default, the second's to the other, so their sways bring
+them within a few centimetres of each other), and each camera's features of both hands
+merged into one features message per frame, as an agent of a two-glove rig publishes them.
+Features: projected from the two hands' forward kinematics (the `phase1` generator, 0.3 px
+noise, no occlusion between the hands), fused in type2 with both cameras.
+
+Figures per hand: the same hand tracked alone on its own features (the one-hand figure),
+then both hands tracked at once on the merged features: finger DOF median, tracking share,
+frames with the hands swapped (a hand's root nearer the other hand's true root than its
+own), fusion CPU time per frame set of one hand alone and of both.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from common.config import load_toml
+from common.hand_model import HandModel, hand_from_dict
+from common.metrics import finger_dof_errors, root_errors
+from common.obs_model import ObservationModel, PosturePrior
+from common.observation import CameraObservation, ideal_observation
+from common.rig import Rig
+from services.eval.fusion_eval import SEQUENCE_START_NS, _progress
+from services.fusion.hands import MultiHandTracker
+from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig, TrackResult
+from sim.motion import GloveMotion, MotionConfig, segment_start_ns
+
+HAND_OFFSET_M = 0.08  # along world x: hand roots 16 cm apart at rest, 4 cm at the sways' extremes
+IDEAL_NOISE_PX = 0.3  # as the phase1 condition
+
+
+def second_hand(hand: HandModel, hand_id: str = "second", marker_ids: tuple[int, int] = (2, 3)) -> HandModel:
+    """A copy of `hand` with its own id and palm-marker ids (a second glove of the same hand
+    file, until a rig has a left hand): fusion does not care about the side."""
+    if not hand.source_path:
+        raise ValueError("second_hand needs a hand loaded from a file")
+    data = load_toml(hand.source_path)
+    data["name"] = hand_id
+    if "hand_id" in data:
+        data["hand_id"] = hand_id
+    for m, mid in zip(data["palm_marker"], marker_ids, strict=False):
+        m["id"] = int(mid)
+    return hand_from_dict(data, hand.source_path)
+
+
+def merge_observations(parts: list[CameraObservation]) -> CameraObservation:
+    """One camera's features of several gloves as one observation (markers and candidates
+    together, as the agent publishes them)."""
+    first = parts[0]
+    markers: dict[int, np.ndarray] = {}
+    for p in parts:
+        markers.update(p.markers)
+    return replace(first, markers=markers,
+                   tip_centers_px=np.concatenate([p.tip_centers_px for p in parts]),
+                   tip_probs=np.concatenate([p.tip_probs for p in parts]),
+                   tip_areas_px=np.concatenate([p.tip_areas_px for p in parts]))
+
+
+def two_hand_poses(hands: list[HandModel], seed: int, frames: int, fps: float = 30.0,
+                   offset_m: float = HAND_OFFSET_M) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Times (N,) and each hand's reference poses (N, 26): hand k's motion has seed
+    `seed + k`, its workspace at x = -offset (first hand) / +offset (second hand)."""
+    motions = [GloveMotion(h, seed=seed + k, config=MotionConfig(
+        centre_world_m=((-1) ** (k + 1) * offset_m, 0.0, 0.0))) for k, h in enumerate(hands)]
+    period_ns = int(round(1e9 / fps))
+    t0 = segment_start_ns(motions[0], "open", SEQUENCE_START_NS)
+    t_ns = t0 + period_ns * np.arange(frames, dtype=np.int64)
+    return t_ns, [m.pose(t_ns) for m in motions]
+
+
+def _run(trackers: MultiHandTracker, t_ns, features, cams, progress: bool, desc: str):
+    results, times = [], []
+    for k in _progress(range(len(t_ns)), progress, desc):
+        obs = {cid: features[cid][k] for cid in cams}
+        t0 = time.thread_time()  # CPU time: the figures do not depend on the machine's other load
+        results.append(trackers.step(int(t_ns[k]), obs, cams))
+        times.append((time.thread_time() - t0) * 1e3)
+    return results, times
+
+
+def _hand_figures(results: list[TrackResult], truth: np.ndarray, other_truth: np.ndarray | None,
+                  hand: HandModel) -> dict:
+    tracked = [k for k, r in enumerate(results) if r.status != Status.LOST]
+    est = np.array([results[k].pose for k in tracked]).reshape(-1, 26)
+    ref = truth[tracked].reshape(-1, 26)
+    out = {"finger_dof_median_abs_rad": finger_dof_errors(est, ref, hand)["finger_dof_median_abs_rad"]}
+    out.update(root_errors(est, ref))
+    out["tracking_share"] = float(np.mean([r.status == Status.TRACKING for r in results]))
+    if other_truth is not None:
+        own = np.linalg.norm(est[:, 0:3] - ref[:, 0:3], axis=1)
+        other = np.linalg.norm(est[:, 0:3] - other_truth[tracked, 0:3], axis=1)
+        out["swapped_frames"] = int(np.count_nonzero(other < own))
+    return out
+
+
+def _tracker(hand: HandModel, prior, ref_cam: str) -> Tracker:
+    return Tracker(hand, ObservationModel(hand, prior=prior),
+                   TrackerConfig(mode=Mode.TYPE2, reference_cam=ref_cam))
+
+
+def evaluate_hands(hands: list[HandModel], rig: Rig, prior: PosturePrior | None, frames: int = 600,
+                   seed: int = 7, progress: bool = True) -> dict:
+    """Per-hand figures alone and together (module docstring)."""
+    if len(hands) != 2:
+        raise ValueError(f"expected two hands, got {len(hands)}")
+    ids = MultiHandTracker(hands, [_tracker(h, prior, rig.reference_camera_id) for h in hands]).ids
+    t_ns, truths = two_hand_poses(hands, seed, frames)
+    rng = np.random.default_rng([seed, 99])
+    cams = dict(rig.cameras)
+    own = {hid: {cid: [ideal_observation(p, cam, h, int(t), IDEAL_NOISE_PX, rng)
+                       for t, p in zip(t_ns, truth, strict=True)] for cid, cam in cams.items()}
+           for hid, h, truth in zip(ids, hands, truths, strict=True)}
+    merged = {cid: [merge_observations([own[hid][cid][k] for hid in ids]) for k in range(frames)]
+              for cid in cams}
+    gc.freeze()
+    report: dict = {"sequence": {"seed": seed, "frames": frames, "fps": 30.0, "rig": rig.name,
+                                 "features": f"projected, {IDEAL_NOISE_PX} px noise", "mode": "type2",
+                                 "hand_offset_m": HAND_OFFSET_M, "hands": ids},
+                    "hands": {}}
+    alone_ms = []
+    for i, (hid, h) in enumerate(zip(ids, hands, strict=True)):
+        single = MultiHandTracker([h], [_tracker(h, prior, rig.reference_camera_id)])
+        res, ms = _run(single, t_ns, own[hid], cams, progress, f"{hid} alone")
+        alone_ms.append(ms)
+        alone = _hand_figures([r[0] for r in res], truths[i], None, h)
+        report["hands"][hid] = {"side": h.side, "alone": alone}
+        report["hands"][hid]["alone"]["fusion_ms_p50"] = float(np.median(ms))
+    both = MultiHandTracker(hands, [_tracker(h, prior, rig.reference_camera_id) for h in hands])
+    res, both_ms = _run(both, t_ns, merged, cams, progress, "both hands")
+    for i, (hid, h) in enumerate(zip(ids, hands, strict=True)):
+        r = _hand_figures([x[i] for x in res], truths[i], truths[1 - i], h)
+        r["finger_median_ratio"] = r["finger_dof_median_abs_rad"] / report["hands"][hid]["alone"][
+            "finger_dof_median_abs_rad"]
+        report["hands"][hid]["both"] = r
+    one_p50 = float(np.median(alone_ms[0]))
+    report["fusion_ms_p50_one_hand"] = one_p50
+    report["fusion_ms_p50_two_hands"] = float(np.median(both_ms))
+    report["fusion_time_ratio"] = report["fusion_ms_p50_two_hands"] / one_p50
+    return report
+
+
+def print_report(report: dict) -> None:
+    rows = [("hand", "finger med alone / both (rad)", "ratio", "tracking", "swapped", "root pos (mm)")]
+    for hid, r in report["hands"].items():
+        a, b = r["alone"], r["both"]
+        med = f"{a['finger_dof_median_abs_rad']:.4f} / {b['finger_dof_median_abs_rad']:.4f}"
+        rows.append((f"{hid} ({r['side']})", med, f"{b['finger_median_ratio']:.2f}",
+                     f"{b['tracking_share']:.3f}", str(b["swapped_frames"]),
+                     f"{b['root_pos_median_mm']:.1f}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    for row in rows:
+        print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)))
+    print(f"fusion p50: one hand {report['fusion_ms_p50_one_hand']:.1f} ms, two hands "
+          f"{report['fusion_ms_p50_two_hands']:.1f} ms ({report['fusion_time_ratio']:.2f}x)")
+
+
+__all__ = ["evaluate_hands", "merge_observations", "print_report", "second_hand", "two_hand_poses"]

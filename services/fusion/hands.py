@@ -1,0 +1,204 @@
+"""Several hands in one rig (issue 19): one tracker per hand, features routed to their hand.
+
+- **Markers** go to the hand whose hand file has their id (ids are unique across the rig's
+  hands, `check_hands`).
+- **Fingertip candidates** are shared: each camera's candidates are offered to every hand.
+  Once a hand's root is known this frame (its markers, or its prediction), a candidate is
+  that hand's for finger f when it lies in the projection of finger f's *reach sphere* (the
+  sphere around the finger's MCP / CMC base that holds every ring position the joint limits
+  allow, plus REACH_MARGIN_M); its class probability for the hand's other fingers, whose
+  reach it is outside, is set to 0, and a candidate with none left is not the hand's. A
+  candidate in the reach of both hands goes to both, scored by each hand's own model: when
+  two rings of the same colour fall in one finger's reach, the finger's hypotheses are
+  generated from both and the observation model (tip, silhouette, edge, prediction and
+  prior terms) chooses; nothing forbids both hands from explaining one candidate.
+- **Occlusion across hands**: when hand A is scored on a camera, every other hand B (its
+  estimate of this frame if B was tracked before A in this frame set, else B's last one) is
+  drawn into a depth raster (common/occluders.py) and A's rings hidden behind it are not
+  charged as missed by the tip term.
+- **Cost**: each hand runs its own tracker once per frame set on the candidates of its reach,
+  and each hand's raster is drawn once per camera and frame set, so the cost grows linearly.
+
+Pure computation and state (no transport), like the tracker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from common.camera import CameraModel
+from common.hand_model import HandModel
+from common.keys import id_problem
+from common.observation import CameraObservation
+from common.occluders import HandProjection, OccluderRaster, project_hand
+from services.fusion.tracker import Status, Tracker, TrackResult
+
+# Added to each finger's reach: the root estimate's error (a few mm on rendered type2) and
+# the ring blob centre's offset from the ring's axis point (up to the ring radius, ~9 mm).
+REACH_MARGIN_M = 0.015
+# Another hand is drawn as an occluder of a camera only when its image box comes this close
+# to the scored hand's box of the last frame set (a hand moves < 20 px per frame at 30 fps
+# in the evaluation sequences); a hand with no box yet (lost) sees every other hand.
+OCCLUDER_BOX_MARGIN_PX = 40.0
+
+
+def hand_id_of(hand: HandModel) -> str:
+    """The hand's id: the hand file's `hand_id`, else its name if that is an id, else its side."""
+    value = getattr(hand, "hand_id", None)
+    if value:
+        return str(value)
+    return hand.name if id_problem(hand.name) is None else hand.side
+
+
+def check_hands(hands: list[HandModel]) -> list[str]:
+    """The hands' ids; ValueError if two hands share an id or a palm-marker id."""
+    try:
+        from common.hand_model import check_hands as check_model  # the hand model's own check
+    except ImportError:
+        check_model = None
+    if check_model is not None:
+        check_model(hands)
+    ids = [hand_id_of(h) for h in hands]
+    for i, hid in enumerate(ids):
+        if hid in ids[:i]:
+            first = hands[ids.index(hid)].source_path or "default"
+            raise ValueError(f"two hands have the id {hid!r} ({first} and "
+                             f"{hands[i].source_path or 'default'}); "
+                             "give each hand file its own hand_id")
+    owner: dict[int, str] = {}
+    for hid, h in zip(ids, hands, strict=True):
+        for mid in h.palm_markers:
+            if mid in owner:
+                raise ValueError(f"palm marker id {mid} is on hand {owner[mid]!r} and on hand {hid!r}; each "
+                                 "glove's markers need their own ids")
+            owner[mid] = hid
+    return ids
+
+
+def reach_spheres(hand: HandModel, margin_m: float = REACH_MARGIN_M) -> tuple[np.ndarray, np.ndarray]:
+    """Per finger, the centre (5, 3) (its base joint, root frame) and radius (5,) (m) of the
+    sphere that holds every ring position: the base-to-ring chain fully stretched, plus margin."""
+    centres = hand.base2root[:, :3, 3]
+    radii = hand.link_lengths_m[:, 0] + hand.link_lengths_m[:, 1] + hand.ring_offsets_m + margin_m
+    return centres, radii
+
+
+def projected_reach(centres_root: np.ndarray, radii_m: np.ndarray, root2cam: np.ndarray,
+                    cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Discs (centre (5, 2) px, radius (5,) px) that contain the spheres' projections; inf
+    radius where a sphere reaches the camera's plane. Bound: a point c + d, |d| <= r, projects
+    within f r (1 + |c_xy| / c_z) / (c_z - r) of c's projection (distortion: in the margin)."""
+    c = centres_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (5, 3) camera frame
+    z = c[:, 2]
+    near = z - radii_m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius_px = cam.fx * radii_m * (1.0 + np.linalg.norm(c[:, :2], axis=1) / z) / near
+    radius_px = np.where(near > 1e-3, radius_px, np.inf)
+    centre_px = cam.project(np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
+    return centre_px, radius_px
+
+
+def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.ndarray,
+               root2cam: np.ndarray, cam: CameraModel) -> CameraObservation:
+    """The candidates of `obs` that belong to the hand at `root2cam` (module docstring), with
+    their class probabilities of the fingers whose reach they are outside set to 0."""
+    if obs.n_tips == 0:
+        return obs
+    centre_px, radius_px = projected_reach(centres_root, radii_m, root2cam, cam)
+    d2 = np.sum((obs.tip_centers_px[:, None, :] - centre_px[None]) ** 2, axis=-1)  # (n, 5)
+    inside = d2 <= np.square(radius_px)[None]
+    probs = np.where(inside, obs.tip_probs, 0.0)
+    keep = np.any(probs > 0.0, axis=1)
+    return replace(obs, tip_centers_px=obs.tip_centers_px[keep], tip_probs=probs[keep],
+                   tip_areas_px=obs.tip_areas_px[keep])
+
+
+def markers_of(obs: CameraObservation, marker_ids: frozenset[int]) -> CameraObservation:
+    """`obs` with the palm markers of one hand only."""
+    if all(m in marker_ids for m in obs.markers):
+        return obs
+    return replace(obs, markers={m: c for m, c in obs.markers.items() if m in marker_ids})
+
+
+class MultiHandTracker:
+    """One `Tracker` per hand; `step` tracks every hand on one frame set (in hand order)."""
+
+    def __init__(self, hands: list[HandModel], trackers: list[Tracker]):
+        if not hands or len(hands) != len(trackers):
+            raise ValueError(f"expected one tracker per hand, got {len(hands)} hands and "
+                             f"{len(trackers)} trackers")
+        self.ids = check_hands(hands)
+        self.hands, self.trackers = list(hands), list(trackers)
+        self._marker_ids = [frozenset(h.palm_markers) for h in hands]
+        self._reach = [reach_spheres(h) for h in hands]
+        # Per hand, its projection per camera from its latest estimate (for the other hands).
+        self._proj: list[dict[str, HandProjection]] = [{} for _ in hands]
+        self.counters = [{"poses": 0, "tracking": 0, "predicted": 0, "lost": 0} for _ in hands]
+        self.last_status: list[Status | None] = [None] * len(hands)
+
+    def __len__(self) -> int:
+        return len(self.hands)
+
+    def forget_camera(self, cam_id: str) -> None:
+        for tracker, proj in zip(self.trackers, self._proj, strict=True):
+            tracker.forget_camera(cam_id)
+            proj.pop(cam_id, None)
+
+    def _router(self, i: int):
+        centres, radii = self._reach[i]
+
+        def route(observations, root2cam, cameras):
+            return {cid: route_tips(o, centres, radii, root2cam[cid], cameras[cid]) if cid in root2cam else o
+                    for cid, o in observations.items()}
+        return route
+
+    def _occluders(self, i: int, cam_ids) -> dict[str, OccluderRaster]:
+        """The other hands' rasters per camera, where they come near hand i's last image box."""
+        out: dict[str, OccluderRaster] = {}
+        own = self._proj[i]
+        for j, proj in enumerate(self._proj):
+            if j == i:
+                continue
+            for cid in cam_ids:
+                p = proj.get(cid)
+                if p is None or (cid in own and not p.overlaps(own[cid].box_px, OCCLUDER_BOX_MARGIN_PX)):
+                    continue
+                r = p.raster()
+                out[cid] = r if cid not in out else out[cid].merged(r)
+        return out
+
+    def _project(self, i: int, res: TrackResult, cameras: dict[str, CameraModel]) -> None:
+        if res.status == Status.LOST or not res.root2cam:
+            self._proj[i] = {}
+            return
+        fingers = res.pose[6:].reshape(5, 4)
+        self._proj[i] = {cid: project_hand(self.hands[i], T, fingers, cameras[cid])
+                         for cid, T in res.root2cam.items() if cid in cameras}
+
+    def step(self, t_ns: int, observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
+             t_capture_ns_by_cam: dict[str, int] | None = None) -> list[TrackResult]:
+        """Every hand on one frame set: one TrackResult per hand, in hand order. One hand: its
+        tracker's own step, unchanged."""
+        if len(self.hands) == 1:
+            results = [self.trackers[0].step(t_ns, observations, cameras, t_capture_ns_by_cam)]
+        else:
+            results = []
+            for i, tracker in enumerate(self.trackers):
+                occ = self._occluders(i, observations)
+                obs_i = {cid: replace(markers_of(o, self._marker_ids[i]), occluder=occ.get(cid))
+                         for cid, o in observations.items()}
+                res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._router(i))
+                self._project(i, res, cameras)
+                results.append(res)
+        for i, res in enumerate(results):
+            c = self.counters[i]
+            c[res.status.value] += 1
+            c["poses"] += 1
+            self.last_status[i] = res.status
+        return results
+
+
+__all__ = ["MultiHandTracker", "REACH_MARGIN_M", "check_hands", "hand_id_of", "markers_of",
+           "projected_reach", "reach_spheres", "route_tips"]
