@@ -5,6 +5,7 @@
     handtrack-eval detector --json detector.json                # feature-extraction accuracy
     handtrack-eval detector --scene randomised --rig common/data/sim-3cam.toml
     handtrack-eval fusion --scene randomised --conditions type2  # on randomised test scenes
+    handtrack-eval fusion --hands both                          # right and left hands at once
     handtrack-eval fit-prior --out prior.json                   # canonical posture prior
 """
 
@@ -110,6 +111,8 @@ def _cmd_fusion(args) -> int:
     from services.eval.fusion_eval import evaluate_fusion
 
     _check_json_out(args.json)
+    if args.hands == "both":
+        return _cmd_fusion_hands(args)
     hand = load_hand_model(args.hand)
     rig = load_rig(args.rig or default_sim_rig_path())
     prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
@@ -130,6 +133,28 @@ def _cmd_fusion(args) -> int:
         _print_per_camera(report)
     if args.markdown:
         print(markdown_table(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_fusion_hands(args) -> int:
+    from common.hand_model import check_hands, load_default_hand
+    from services.eval.hands_eval import evaluate_hands, print_report
+
+    if args.scene != "default" or args.conditions != ["exact", "phase1", "single", "type1", "type2"]:
+        raise UsageError("--hands both runs its own condition (type2 on projected features of both hands, "
+                         "default scene): drop --scene / --conditions")
+    if args.hand:
+        raise UsageError("--hands both tracks the shipped right and left hands: drop --hand")
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    check_hands(hands)
+    rig = load_rig(args.rig or default_sim_rig_path())
+    prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
+    report = evaluate_hands(hands, rig, prior, frames=args.frames, seed=7 if args.seed is None else args.seed,
+                            progress=not args.quiet)
+    print_report(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
         print(f"wrote {args.json}")
@@ -218,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rig file (default: the shipped 2-camera sim rig; common/data/sim-3cam.toml has 3)")
     f.add_argument("--hand", type=Path, default=None,
                    help="hand-model file (randomised: the base hand each scene scales)")
+    f.add_argument("--hands", choices=["one", "both"], default="one",
+                   help="both: the shipped right and left hands at once (type2, 2 cameras, features "
+                        "projected from both hands), per-hand figures alone and together: finger DOF "
+                        "median, tracking share, frames with the hands swapped, fusion CPU time (one)")
     f.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
     f.add_argument("--no-prior", action="store_true", help="score without the canonical posture prior")
     f.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")

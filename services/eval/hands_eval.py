@@ -38,14 +38,12 @@ IDEAL_NOISE_PX = 0.3  # as the phase1 condition
 
 
 def second_hand(hand: HandModel, hand_id: str = "second", marker_ids: tuple[int, int] = (2, 3)) -> HandModel:
-    """A copy of `hand` with its own id and palm-marker ids (a second glove of the same hand
-    file, until a rig has a left hand): fusion does not care about the side."""
+    """A copy of `hand` with its own id and palm-marker ids (a second glove of the same side:
+    fusion does not care about the side)."""
     if not hand.source_path:
         raise ValueError("second_hand needs a hand loaded from a file")
     data = load_toml(hand.source_path)
-    data["name"] = hand_id
-    if "hand_id" in data:
-        data["hand_id"] = hand_id
+    data["name"] = data["hand_id"] = hand_id
     for m, mid in zip(data["palm_marker"], marker_ids, strict=False):
         m["id"] = int(mid)
     return hand_from_dict(data, hand.source_path)

@@ -30,7 +30,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
-from common.keys import id_problem
+from common.hand_model import check_hands as check_hand_models
 from common.observation import CameraObservation
 from common.occluders import HandProjection, OccluderRaster, project_hand
 from services.fusion.tracker import Status, Tracker, TrackResult
@@ -45,36 +45,14 @@ OCCLUDER_BOX_MARGIN_PX = 40.0
 
 
 def hand_id_of(hand: HandModel) -> str:
-    """The hand's id: the hand file's `hand_id`, else its name if that is an id, else its side."""
-    value = getattr(hand, "hand_id", None)
-    if value:
-        return str(value)
-    return hand.name if id_problem(hand.name) is None else hand.side
+    """The hand's id in the rig (its hand file's `hand_id`, by default its side)."""
+    return hand.hand_id
 
 
 def check_hands(hands: list[HandModel]) -> list[str]:
-    """The hands' ids; ValueError if two hands share an id or a palm-marker id."""
-    try:
-        from common.hand_model import check_hands as check_model  # the hand model's own check
-    except ImportError:
-        check_model = None
-    if check_model is not None:
-        check_model(hands)
-    ids = [hand_id_of(h) for h in hands]
-    for i, hid in enumerate(ids):
-        if hid in ids[:i]:
-            first = hands[ids.index(hid)].source_path or "default"
-            raise ValueError(f"two hands have the id {hid!r} ({first} and "
-                             f"{hands[i].source_path or 'default'}); "
-                             "give each hand file its own hand_id")
-    owner: dict[int, str] = {}
-    for hid, h in zip(ids, hands, strict=True):
-        for mid in h.palm_markers:
-            if mid in owner:
-                raise ValueError(f"palm marker id {mid} is on hand {owner[mid]!r} and on hand {hid!r}; each "
-                                 "glove's markers need their own ids")
-            owner[mid] = hid
-    return ids
+    """The hands' ids; ConfigError (a ValueError) if two hands share an id or a palm-marker id."""
+    check_hand_models(hands)
+    return [hand_id_of(h) for h in hands]
 
 
 def reach_spheres(hand: HandModel, margin_m: float = REACH_MARGIN_M) -> tuple[np.ndarray, np.ndarray]:

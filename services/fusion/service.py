@@ -10,6 +10,10 @@ size, stamps, then the fields); frame-set sync, hypotheses and the observation m
 the fusion thread. Fusion knows at most 64 cameras (docs/protocol.md, "Consumers"); a sample
 of a camera beyond that is dropped as too_many_cameras. Output: handtrack/<rig>/fusion/pose
 and .../fusion/status, with drops counted as drop.<stream>.<reason>.
+
+Several hands (`--hand right --hand left`, one hand file per glove): one tracker per hand
+(services/fusion/hands.py); the first hand's pose on .../fusion/pose, each further hand's on
+.../fusion/pose/<hand_id> (docs/protocol.md, "Hands").
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import numpy as np
 from common import keys
 from common.camera import CameraModel
 from common.config import ConfigError
-from common.hand_model import load_hand_model
+from common.hand_model import check_hands, load_hand_model
 from common.messages import (
     DEFAULT_MAX_FUTURE_NS,
     MAX_CAMERAS,
@@ -51,6 +55,7 @@ from common.transport import (
     zenoh_config_from_args,
 )
 from services.cli import ArgumentParser, console_main, log_level, non_negative_float, positive_float
+from services.fusion.hands import MultiHandTracker
 from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
 from services.lifecycle import stop_on_signals
 
@@ -80,11 +85,18 @@ def observation_from_msg(msg: FeaturesMsg) -> CameraObservation:
 
 
 class FusionService:
-    def __init__(self, tracker: Tracker, mode: Mode, rig_name: str, sync: FrameSetSync,
+    def __init__(self, tracker: Tracker | MultiHandTracker, mode: Mode, rig_name: str, sync: FrameSetSync,
                  rig_cameras: dict[str, CameraModel] | None = None, status_period_s: float = 1.0,
                  auto_tolerance: bool = False, reference_cam: str | None = None,
                  max_future_ns: int = DEFAULT_MAX_FUTURE_NS, max_cameras: int = MAX_CAMERAS):
+        # One hand (a Tracker) or several (a MultiHandTracker); self.tracker is the first hand's.
+        self.hands = tracker if isinstance(tracker, MultiHandTracker) else MultiHandTracker(
+            [tracker.hand], [tracker])
+        tracker = self.hands.trackers[0]
         self.tracker, self.mode, self.rig_name, self.sync = tracker, mode, rig_name, sync
+        # A one-hand rig of a right hand publishes poses as before (no hand_id / side fields).
+        self._tag_hands = len(self.hands) > 1 or self.hands.hands[0].side != "right"
+        self._hand_seq = [0] * len(self.hands)
         self.rig_cameras = rig_cameras or {}
         if len(self.rig_cameras) > max_cameras:
             raise ValueError(f"the rig has {len(self.rig_cameras)} cameras; fusion takes at most "
@@ -253,7 +265,13 @@ class FusionService:
             log.warning(text, *args)
 
     def process(self, frame_set) -> PoseMsg | None:
-        """One frame set -> one pose message (None when the mode's needs are not met)."""
+        """One frame set -> the first hand's pose message (None when the mode's needs are not met)."""
+        msgs = self.process_all(frame_set)
+        return msgs[0] if msgs else None
+
+    def process_all(self, frame_set) -> list[PoseMsg]:
+        """One frame set -> one pose message per hand, in hand order ([] when the mode's needs
+        are not met)."""
         cams = self.cameras()
         usable = {cid: cams[cid] for cid in frame_set.items if cid in cams}
         missing_info = sorted(set(frame_set.items) - set(usable))
@@ -268,26 +286,34 @@ class FusionService:
                            ", ".join(no_ext))
                 usable = {cid: c for cid, c in usable.items() if c.cam2world is not None}
         if not usable:
-            return None
+            return []
         observations = {cid: observation_from_msg(frame_set.items[cid]) for cid in usable}
         self._watch_pairing(frame_set)
-        result = self.tracker.step(frame_set.t_capture_ns, observations, usable,
-                                   t_capture_ns_by_cam=dict(frame_set.t_capture_ns_by_cam))
-        if result.reference_changed:
-            self.counters["reference_changes"] += 1
-            log.warning("reference camera changed to %s (the previous one has not seen the palm marker "
-                        "for over --max-predict-s): poses are now in %s's frame (frame_id); pass "
-                        "--reference-cam to keep one", result.frame_id, result.frame_id)
+        results = self.hands.step(frame_set.t_capture_ns, observations, usable,
+                                  t_capture_ns_by_cam=dict(frame_set.t_capture_ns_by_cam))
         self.counters["poses"] += 1
-        timings = dict(result.timings_ms)
-        timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
-        return PoseMsg.from_pose_vector(
-            # t_publish >= t_capture even when a camera's clock is ahead of ours (within the skew)
-            result.pose, t_capture_ns=result.t_capture_ns,
-            t_publish_ns=max(time.time_ns(), result.t_capture_ns),
-            mode=self.mode.value, frame_id=result.frame_id, seq=self.counters["poses"],
-            status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
-            log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0, timings_ms=timings)
+        msgs = []
+        for i, result in enumerate(results):
+            hand = self.hands.hands[i]
+            if result.reference_changed:
+                self.counters["reference_changes"] += 1
+                log.warning("reference camera of hand %s changed to %s (the previous one has not seen the "
+                            "palm marker for over --max-predict-s): poses are now in %s's frame (frame_id); "
+                            "pass --reference-cam to keep one", hand.hand_id, result.frame_id,
+                            result.frame_id)
+            self._hand_seq[i] += 1
+            timings = dict(result.timings_ms)
+            timings["sync_wait_ms"] = (frame_set.emitted_ns - frame_set.opened_ns) / 1e6
+            msgs.append(PoseMsg.from_pose_vector(
+                # t_publish >= t_capture even when a camera's clock is ahead of ours (within the skew)
+                result.pose, t_capture_ns=result.t_capture_ns,
+                t_publish_ns=max(time.time_ns(), result.t_capture_ns),
+                mode=self.mode.value, frame_id=result.frame_id, seq=self._hand_seq[i],
+                status=result.status.value, cameras_used=result.cameras_used, hypotheses=result.hypotheses,
+                log_score=float(result.log_score) if np.isfinite(result.log_score) else 0.0,
+                timings_ms=timings, hand_id=hand.hand_id if self._tag_hands else None,
+                side=hand.side if self._tag_hands else None))
+        return msgs
 
     def _watch_pairing(self, frame_set) -> None:
         """Phase, rate and seq offsets of the paired cameras; the tolerance follows the
@@ -324,7 +350,7 @@ class FusionService:
             self.sync.camera_down(c)
         for c in forget:
             self.sync.forget_camera(c)
-            self.tracker.forget_camera(c)
+            self.hands.forget_camera(c)
 
     def status_msg(self) -> StatusMsg:
         cams = self.cameras()
@@ -355,9 +381,21 @@ class FusionService:
         detail.update({f"phase_ms.{c}": round(v, 3) for c, v in sorted(phases.items())})
         detail.update({f"rate_fps.{c}": round(v, 4) for c, v in sorted(rates.items())})
         detail.update({f"seq_offset.{c}": v for c, v in sorted(seq_offsets.items())})
+        detail["hands"] = len(self.hands)
+        mh = self.hands
+        for hand, tracker, hand_counters, last in zip(mh.hands, mh.trackers, mh.counters, mh.last_status,
+                                                      strict=True):
+            prefix = f"hand.{hand.hand_id}."  # docs/protocol.md, status: the per-hand section
+            counters.update({prefix + k: v for k, v in hand_counters.items()})
+            detail[prefix + "side"] = hand.side
+            detail[prefix + "state"] = last.value if last is not None else "waiting"
+            detail[prefix + "reference_cam"] = (tracker.reference_cam or self.sync.reference_cam or ""
+                                                if self.mode != Mode.TYPE2 else "world")
         return StatusMsg(time.time_ns(), "fusion", counters, cam_state, detail)
 
     def run_loop(self, pub_pose, pub_status) -> None:
+        """`pub_pose`: one publisher, or a list of one per hand (in hand order)."""
+        pubs = pub_pose if isinstance(pub_pose, list) else [pub_pose]
         status_due = 0.0
         while not self.stop_event.is_set():
             now_ns = time.monotonic_ns()
@@ -366,13 +404,13 @@ class FusionService:
                 self.counters["frame_sets"] += len(ready)
                 self.counters["skipped_sets"] += len(ready) - 1  # latest frame set wins
                 try:
-                    msg = self.process(ready[-1])
+                    msgs = self.process_all(ready[-1])
                 except Exception:  # a bad frame set must not stop the service
                     self.counters["errors"] += 1
                     log.exception("fusion failed on the frame set at %d", ready[-1].t_capture_ns)
-                    msg = None
-                if msg is not None:
-                    pub_pose.put(msg)
+                    msgs = []
+                for pub, msg in zip(pubs, msgs, strict=False):
+                    pub.put(msg)
             if time.monotonic() >= status_due:
                 self.housekeeping()
                 pub_status.put(self.status_msg())
@@ -385,7 +423,9 @@ class FusionService:
 
     def run(self, session) -> int:
         rig = self.rig_name
-        pub_pose = declare_publisher(session, keys.fusion_pose(rig))
+        # The first hand on the bare key, each further hand on .../fusion/pose/<hand_id>.
+        pub_pose = [declare_publisher(session, keys.fusion_pose(rig, None if i == 0 else h.hand_id))
+                    for i, h in enumerate(self.hands.hands)]
         pub_status = declare_publisher(session, keys.fusion_status(rig))
         subs = [
             subscribe_messages(session, keys.cams_all(rig, "features"), self.on_features,
@@ -395,7 +435,8 @@ class FusionService:
                                MsgType.CAMERA_INFO, self.max_future_ns, admit=self.admit),
         ]
         subs.append(subscribe_alive(session, keys.alive_cams(rig), self.on_alive, history=True))
-        log.info("fusion %s on rig %r: waiting for cameras", self.mode.value, rig)
+        log.info("fusion %s on rig %r, hands %s: waiting for cameras", self.mode.value, rig,
+                 ", ".join(self.hands.ids))
         try:
             self.run_loop(pub_pose, pub_status)
         finally:
@@ -414,8 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "camera; type2: extrinsics known, shared world root pose (default)")
     p.add_argument("--rig", type=Path, default=None,
                    help="rig file; its intrinsics and extrinsics override the cameras' info messages")
-    p.add_argument("--hand", type=Path, default=None,
-                   help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--hand", action="append", default=None, metavar="FILE",
+                   help="hand-model file, or `right` / `left` for the shipped hands (default: right); "
+                        "once per glove to track several hands (their hand_id and palm-marker ids must "
+                        "differ): the first on .../fusion/pose, the others on .../fusion/pose/<hand_id>")
     p.add_argument("--prior", type=Path, default=None,
                    help="canonical posture prior (JSON from `handtrack-eval fit-prior`; default: shipped)")
     p.add_argument("--reference-cam", default=None,
@@ -443,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        hand = load_hand_model(args.hand)
+        hands = [load_hand_model(h) for h in (args.hand or [None])]
+        check_hands(hands)
         prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
         rig_cameras = load_rig(args.rig).cameras if args.rig else {}
         zconf = zenoh_config_from_args(args)
@@ -451,9 +495,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fusion-service: error: {exc}", file=sys.stderr)
         return 2
     mode = Mode(args.mode)
-    tracker = Tracker(hand, ObservationModel(hand, prior=prior),
-                      TrackerConfig(mode=mode, max_predict_s=args.max_predict_s,
-                                    reference_cam=args.reference_cam))
+    config = TrackerConfig(mode=mode, max_predict_s=args.max_predict_s, reference_cam=args.reference_cam)
+    tracker = MultiHandTracker(hands, [Tracker(h, ObservationModel(h, prior=prior), config) for h in hands])
     auto = args.tolerance_ms is None
     tolerance_ms = DEFAULT_TOLERANCE_MS if auto else args.tolerance_ms
     sync = FrameSetSync(tolerance_ns=int(tolerance_ms * 1e6), deadline_ns=int(args.deadline_ms * 1e6),
