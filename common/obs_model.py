@@ -452,10 +452,21 @@ class ObservationModel:
                 continue
             R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
             occ = ev.obs.occluder
-            far = np.flatnonzero(ring @ R[2] + t[2] > occ.min_depth_m)  # only these can be behind it
+            ring_cam = ring @ R.T + t
+            z = ring_cam[:, 2]
+            # Only rings behind the occluder's nearest point and (pinhole, a quarter image of
+            # slack for the lens distortion) inside its image box can be hidden: the rest skip
+            # the projection.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = ev.cam.K[0, 0] * ring_cam[:, 0] / z + ev.cam.K[0, 2]
+                v = ev.cam.K[1, 1] * ring_cam[:, 1] / z + ev.cam.K[1, 2]
+            x0, y0, x1, y1 = occ.box_px
+            sx, sy = 0.25 * ev.cam.width_px, 0.25 * ev.cam.height_px
+            far = np.flatnonzero((z > occ.min_depth_m) & (u > x0 - sx) & (u < x1 + sx) & (v > y0 - sy)
+                                 & (v < y1 + sy))
             if not len(far):
                 continue
-            ring_cam = ring[far] @ R.T + t
+            ring_cam = ring_cam[far]
             px = ev.cam.project(ring_cam)
             hit = np.flatnonzero(occ.hides(px, ring_cam[:, 2]))
             if len(hit):

@@ -17,7 +17,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
-from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_TIP, finger_points_root
+from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_RING, POINT_TIP, finger_points_root
 
 # Raster at 1/4 of the image (160 x 120 for VGA): a finger link (8-10 mm wide) at the sim
 # rig's 0.6 m is about 13 px wide, 3 raster pixels, so no link falls between raster pixels.
@@ -25,7 +25,10 @@ OCCLUDER_SCALE = 4
 # A ring this far behind the nearest surface of the other hand at its pixel is hidden: the
 # primitives are painted at their mean depth, and a link's radius is 7-10 mm.
 DEPTH_MARGIN_M = 0.01
-_LINKS = ((POINT_BASE, POINT_J1), (POINT_J1, POINT_J2), (POINT_J2, POINT_TIP))
+# The 15 links as (start, end) rows of project_hand's points: 8 palm corners, then per finger
+# its base, joint 2, joint 3 and tip.
+_LINK_START = (8 + 4 * np.arange(5)[:, None] + np.array([POINT_BASE, POINT_J1, POINT_J2])).reshape(15)
+_LINK_END = (8 + 4 * np.arange(5)[:, None] + np.array([POINT_J1, POINT_J2, POINT_TIP])).reshape(15)
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,7 @@ class OccluderRaster:
     depth_m: np.ndarray  # (h, w) float32
     scale: int = OCCLUDER_SCALE
     min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
+    box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf)  # x0, y0, x1, y1 drawn
 
     def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
         """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
@@ -50,8 +54,10 @@ class OccluderRaster:
 
     def merged(self, other: OccluderRaster) -> OccluderRaster:
         """The nearer of two rasters of the same camera (several other hands)."""
+        a, b = self.box_px, other.box_px
         return OccluderRaster(np.minimum(self.depth_m, other.depth_m), self.scale,
-                              min(self.min_depth_m, other.min_depth_m))
+                              min(self.min_depth_m, other.min_depth_m),
+                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])))
 
 
 @dataclass(frozen=True)
@@ -60,13 +66,19 @@ class HandProjection:
     drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn)."""
 
     box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
-    q: np.ndarray  # (38, 2) int32 raster coordinates: palm box corners, link starts, link ends
+    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then the finger chains
     z_m: np.ndarray  # (16,) painted depth: palm, then 15 links
     ok: np.ndarray  # (16,) bool: in front of the camera and projectable
     width: np.ndarray  # (15,) link widths in raster pixels
     shape: tuple[int, int]
     scale: int
     _raster: list = field(default_factory=list)
+
+    @property
+    def min_depth_m(self) -> float:
+        """The nearest painted depth (inf if nothing is drawn)."""
+        near = self.z_m[self.ok]
+        return float(near.min()) if len(near) else float("inf")
 
     def overlaps(self, box_px: tuple[float, float, float, float], margin_px: float = 0.0) -> bool:
         a, b = self.box_px, box_px
@@ -83,39 +95,53 @@ class HandProjection:
                 if k == 0:
                     cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
                 else:
-                    a, b = q[7 + k], q[22 + k]
+                    a, b = q[_LINK_START[k - 1]], q[_LINK_END[k - 1]]
                     cv2.line(depth, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), float(z[k]),
                              int(self.width[k - 1]))
-            near = self.z_m[self.ok]
-            self._raster.append(OccluderRaster(depth, self.scale, float(near.min()) if len(near) else np.inf))
+            self._raster.append(OccluderRaster(depth, self.scale, self.min_depth_m, self.box_px))
         return self._raster[0]
+
+
+_CORNERS: dict[int, tuple[HandModel, np.ndarray]] = {}
+
+
+def _palm_corners(hand: HandModel) -> np.ndarray:
+    """(8, 3) corners of the hand's palm box in its root frame (cached per hand model)."""
+    hit = _CORNERS.get(id(hand))
+    if hit is None or hit[0] is not hand:
+        lo, hi = hand.palm_box_root
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        if len(_CORNERS) > 64:
+            _CORNERS.clear()
+        hit = _CORNERS[id(hand)] = (hand, corners)
+    return hit[1]
 
 
 def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
                  cam: CameraModel, scale: int = OCCLUDER_SCALE) -> HandProjection:
     """One hand (root2cam (4, 4), fingers (5, 4)) projected into `cam` for its raster."""
     R, t = root2cam[:3, :3], root2cam[:3, 3]
-    pts = finger_points_root(np.asarray(finger_angles_rad, float), hand) @ R.T + t  # (5, 5, 3)
-    a = pts[:, [i for i, _ in _LINKS]].reshape(15, 3)
-    b = pts[:, [j for _, j in _LINKS]].reshape(15, 3)
-    lo, hi = hand.palm_box_root
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    box = corners @ R.T + t  # (8, 3)
-    px = cam.project(np.concatenate([box, a, b]))  # (38, 2)
-    z = np.concatenate([[box[:, 2].mean()], 0.5 * (a[:, 2] + b[:, 2])])
-    ok = np.concatenate([[np.all(box[:, 2] > 0)], (a[:, 2] > 0) & (b[:, 2] > 0)])
-    with np.errstate(invalid="ignore"):
-        fine = np.abs(px) < 1e5 * scale  # NaN compares False: not drawn
-    ok &= np.concatenate([[np.all(fine[:8])], np.all(fine[8:23], axis=1) & np.all(fine[23:], axis=1)])
-    width_px = 2 * cam.fx * hand.link_radii_m.reshape(15) / np.maximum(z[1:], 1e-6)
-    used = np.concatenate([np.repeat(ok[:1], 8), ok[1:], ok[1:]])
+    chain = finger_points_root(np.asarray(finger_angles_rad, float), hand)[:, :POINT_RING]  # (5, 4, 3)
+    pts = np.concatenate([_palm_corners(hand), chain.reshape(20, 3)]) @ R.T + t  # (28, 3) camera frame
+    px = cam.project(pts)  # NaN behind the camera
+    z_pt = pts[:, 2]
+    fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
+    z = np.empty(16)
+    z[0] = z_pt[:8].mean()
+    z[1:] = 0.5 * (z_pt[_LINK_START] + z_pt[_LINK_END])
+    ok = np.empty(16, bool)
+    ok[0] = fine[:8].all()
+    ok[1:] = fine[_LINK_START] & fine[_LINK_END]
+    width_px = hand.link_radii_m.reshape(15) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
+    used = fine & np.r_[np.repeat(ok[0], 8), np.ones(20, bool)]
     if used.any():
         pad = float(width_px.max())
-        box_px = (float(px[used, 0].min()) - pad, float(px[used, 1].min()) - pad,
-                  float(px[used, 0].max()) + pad, float(px[used, 1].max()) + pad)
+        lo, hi = px[used].min(axis=0) - pad, px[used].max(axis=0) + pad
+        box_px = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
     else:
         box_px = (np.inf, np.inf, -np.inf, -np.inf)
-    q = np.round(np.nan_to_num(px / scale)).astype(np.int32)
+    q = np.round(np.where(fine[:, None], px, 0.0) / scale).astype(np.int32)
     width = np.maximum(1, np.round(width_px / scale)).astype(int)
     shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
     return HandProjection(box_px, q, z, ok, width, shape, scale)

@@ -16,8 +16,11 @@
   estimate of this frame if B was tracked before A in this frame set, else B's last one) is
   drawn into a depth raster (common/occluders.py) and A's rings hidden behind it are not
   charged as missed by the tip term.
+  Another hand is drawn only on the cameras where it can hide part of A: its image box meets
+  A's reach discs of this frame and its nearest part is nearer than A's farthest reach.
 - **Cost**: each hand runs its own tracker once per frame set on the candidates of its reach,
-  and each hand's raster is drawn once per camera and frame set, so the cost grows linearly.
+  and each hand is projected once per camera and frame set (drawn at most once), so the cost
+  grows linearly with the hands.
 
 Pure computation and state (no transport), like the tracker.
 """
@@ -38,10 +41,6 @@ from services.fusion.tracker import Status, Tracker, TrackResult
 # Added to each finger's reach: the root estimate's error (a few mm on rendered type2) and
 # the ring blob centre's offset from the ring's axis point (up to the ring radius, ~9 mm).
 REACH_MARGIN_M = 0.015
-# Another hand is drawn as an occluder of a camera only when its image box comes this close
-# to the scored hand's box of the last frame set (a hand moves < 20 px per frame at 30 fps
-# in the evaluation sequences); a hand with no box yet (lost) sees every other hand.
-OCCLUDER_BOX_MARGIN_PX = 40.0
 
 
 def hand_id_of(hand: HandModel) -> str:
@@ -79,12 +78,14 @@ def projected_reach(centres_root: np.ndarray, radii_m: np.ndarray, root2cam: np.
 
 
 def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.ndarray,
-               root2cam: np.ndarray, cam: CameraModel) -> CameraObservation:
+               root2cam: np.ndarray, cam: CameraModel, reach_px: tuple[np.ndarray, np.ndarray] | None = None
+               ) -> CameraObservation:
     """The candidates of `obs` that belong to the hand at `root2cam` (module docstring), with
-    their class probabilities of the fingers whose reach they are outside set to 0."""
+    their class probabilities of the fingers whose reach they are outside set to 0.
+    `reach_px`: `projected_reach` of the same, if already computed."""
     if obs.n_tips == 0:
         return obs
-    centre_px, radius_px = projected_reach(centres_root, radii_m, root2cam, cam)
+    centre_px, radius_px = reach_px or projected_reach(centres_root, radii_m, root2cam, cam)
     d2 = np.sum((obs.tip_centers_px[:, None, :] - centre_px[None]) ** 2, axis=-1)  # (n, 5)
     inside = d2 <= np.square(radius_px)[None]
     probs = np.where(inside, obs.tip_probs, 0.0)
@@ -125,26 +126,43 @@ class MultiHandTracker:
             proj.pop(cam_id, None)
 
     def _router(self, i: int):
+        """Hand i's hook, run once its root is known: its candidates per camera (route_tips),
+        and the other hands as occluders where they can hide it (`_occluder`)."""
         centres, radii = self._reach[i]
 
         def route(observations, root2cam, cameras):
-            return {cid: route_tips(o, centres, radii, root2cam[cid], cameras[cid]) if cid in root2cam else o
-                    for cid, o in observations.items()}
+            out = {}
+            for cid, o in observations.items():
+                if cid not in root2cam:
+                    out[cid] = o
+                    continue
+                T, cam = root2cam[cid], cameras[cid]
+                reach_px = projected_reach(centres, radii, T, cam)
+                o = route_tips(o, centres, radii, T, cam, reach_px)
+                occ = self._occluder(i, cid, reach_px, float(np.max(centres @ T[2, :3] + T[2, 3] + radii)))
+                out[cid] = o if occ is None else replace(o, occluder=occ)
+            return out
         return route
 
-    def _occluders(self, i: int, cam_ids) -> dict[str, OccluderRaster]:
-        """The other hands' rasters per camera, where they come near hand i's last image box."""
-        out: dict[str, OccluderRaster] = {}
-        own = self._proj[i]
+    def _occluder(self, i: int, cam_id: str, reach_px: tuple[np.ndarray, np.ndarray],
+                  far_m: float) -> OccluderRaster | None:
+        """The other hands' raster on one camera, from those that can hide part of hand i: their
+        image box meets hand i's reach discs this frame (`reach_px`), and their nearest part is
+        nearer than hand i's farthest reach (`far_m`, camera depth)."""
+        centre_px, radius_px = reach_px
+        if not np.all(np.isfinite(radius_px)):
+            box = (-np.inf, -np.inf, np.inf, np.inf)
+        else:
+            lo = (centre_px - radius_px[:, None]).min(axis=0)
+            hi = (centre_px + radius_px[:, None]).max(axis=0)
+            box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+        out = None
         for j, proj in enumerate(self._proj):
-            if j == i:
+            p = proj.get(cam_id) if j != i else None
+            if p is None or not p.overlaps(box) or p.min_depth_m >= far_m:
                 continue
-            for cid in cam_ids:
-                p = proj.get(cid)
-                if p is None or (cid in own and not p.overlaps(own[cid].box_px, OCCLUDER_BOX_MARGIN_PX)):
-                    continue
-                r = p.raster()
-                out[cid] = r if cid not in out else out[cid].merged(r)
+            r = p.raster()
+            out = r if out is None else out.merged(r)
         return out
 
     def _project(self, i: int, res: TrackResult, cameras: dict[str, CameraModel]) -> None:
@@ -164,9 +182,7 @@ class MultiHandTracker:
         else:
             results = []
             for i, tracker in enumerate(self.trackers):
-                occ = self._occluders(i, observations)
-                obs_i = {cid: replace(markers_of(o, self._marker_ids[i]), occluder=occ.get(cid))
-                         for cid, o in observations.items()}
+                obs_i = {cid: markers_of(o, self._marker_ids[i]) for cid, o in observations.items()}
                 res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._router(i))
                 self._project(i, res, cameras)
                 results.append(res)
