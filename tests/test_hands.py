@@ -1,0 +1,223 @@
+"""Several hands in one rig (issue 19): routing of fingertip candidates, occluders, the
+multi-hand tracker, the service's per-hand output, and fusion of two hands over real Zenoh."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from common import keys
+from common.config import ConfigError
+from common.geometry import pose_to_transform
+from common.hand_model import load_default_hand
+from common.messages import decode
+from common.obs_model import CameraEvidence, ObservationModel, ObsModelConfig, load_default_prior
+from common.observation import ideal_observation
+from common.occluders import hand_occluder
+from common.rig import default_sim_rig_path, load_rig
+from common.sync import FrameSet, FrameSetSync
+from common.transport import declare_publisher, find_free_tcp_port, loopback_config, open_session
+from services.camera_agent.agent import observation_to_msg
+from services.eval.hands_eval import merge_observations, second_hand, two_hand_poses
+from services.fusion.hands import MultiHandTracker, check_hands, reach_spheres, route_tips
+from services.fusion.service import FusionService
+from services.fusion.tracker import Mode, Status, Tracker, TrackerConfig
+from services.lifecycle import stop_processes
+
+RIG = "handstest"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    rig = load_rig(default_sim_rig_path())
+    t_ns, truths = two_hand_poses(hands, 7, 40)
+    return hands, rig, t_ns, truths
+
+
+def _tracker(hand, prior, mode=Mode.TYPE2):
+    return Tracker(hand, ObservationModel(hand, prior=prior), TrackerConfig(mode=mode, reference_cam="cam0"))
+
+
+def _root2cam(pose, cam):
+    return cam.world2cam @ pose_to_transform(pose[3:6], pose[0:3])
+
+
+def test_candidates_go_to_the_hand_whose_finger_reaches_them(setup):
+    hands, rig, t_ns, truths = setup
+    cam = rig.cameras["cam0"]
+    k = 0
+    obs = [ideal_observation(truths[i][k], cam, hands[i], int(t_ns[k])) for i in range(2)]
+    merged = merge_observations(obs)
+    for i in range(2):
+        centres, radii = reach_spheres(hands[i])
+        routed = route_tips(merged, centres, radii, _root2cam(truths[i][k], cam), cam)
+        own = obs[i].tip_centers_px
+        # every ring of the hand stays, with its own finger's probability
+        for c, p in zip(own, obs[i].tip_probs, strict=True):
+            j = np.flatnonzero(np.all(routed.tip_centers_px == c, axis=1))
+            assert len(j) == 1 and routed.tip_probs[j[0]] @ p == 1.0
+        # the other hand's rings stay only where a finger of the same colour reaches them
+        assert len(routed.tip_centers_px) < len(merged.tip_centers_px)
+        assert np.all(routed.tip_probs.sum(axis=1) > 0)
+    # a candidate of the index colour at the far corner of the image belongs to neither hand
+    far = replace(merged, tip_centers_px=np.array([[2.0, 2.0]]), tip_probs=np.eye(5)[[1]],
+                  tip_areas_px=np.ones(1))
+    centres, radii = reach_spheres(hands[0])
+    assert route_tips(far, centres, radii, _root2cam(truths[0][0], cam), cam).n_tips == 0
+    # a candidate at the thumb's ring with the little finger's colour loses that class there
+    thumb = obs[0].tip_centers_px[np.argmax(obs[0].tip_probs[:, 0])]
+    little_tip = replace(merged, tip_centers_px=thumb[None], tip_probs=np.array([[0.5, 0, 0, 0, 0.5]]),
+                         tip_areas_px=np.ones(1))
+    routed = route_tips(little_tip, centres, radii, _root2cam(truths[0][0], cam), cam)
+    assert routed.n_tips == 1 and routed.tip_probs[0, 0] == 0.5
+
+
+def test_duplicate_marker_or_hand_ids_are_refused():
+    right = load_default_hand("right")
+    with pytest.raises(ConfigError, match="palm-marker ids unique"):
+        check_hands([right, second_hand(right, "other", (0, 9))])
+    with pytest.raises(ConfigError, match="hand_id"):
+        check_hands([right, second_hand(right, "right", (4, 5))])
+    assert check_hands([right, load_default_hand("left")]) == ["right", "left"]
+
+
+def test_a_hand_in_front_hides_the_rings_behind_it(setup):
+    hands, rig, t_ns, truths = setup
+    cam = rig.cameras["cam0"]
+    hand = hands[0]
+    pose = truths[0][0].copy()
+    # hand B: the same hand 12 cm nearer the camera along the line of sight to hand A's root
+    T_a = _root2cam(pose, cam)
+    T_b = T_a.copy()
+    T_b[:3, 3] *= 1.0 - 0.12 / np.linalg.norm(T_a[:3, 3])
+    raster = hand_occluder(hand, T_b, pose[6:].reshape(5, 4), cam)
+    ring_cam = (np.c_[hand.base2root[:, :3, 3], np.ones(5)] @ T_a.T)[:, :3]  # A's MCPs, behind B's palm
+    assert raster.hides(cam.project(ring_cam), ring_cam[:, 2]).sum() >= 3
+    nearer = ring_cam * 0.7  # the same rays, in front of B
+    assert not raster.hides(cam.project(nearer), nearer[:, 2]).any()
+    # the tip term takes back q for each ring shown but hidden by the other hand
+    model = ObservationModel(hand, ObsModelConfig(occlusion_aware_tip=True), kernel="numpy")
+    obs = ideal_observation(pose, cam, hand, 0)
+    obs = replace(obs, tip_centers_px=np.zeros((0, 2)), tip_probs=np.zeros((0, 5)), tip_areas_px=np.zeros(0))
+    fingers = np.arange(5)
+    angles = pose[6:].reshape(5, 4)
+    plain, _ = model.score(fingers, angles, [CameraEvidence.build(cam, T_a, obs)])
+    hidden, _ = model.score(fingers, angles, [CameraEvidence.build(cam, T_a, replace(obs, occluder=raster))])
+    gain = (hidden - plain) / -np.log(model.config.tip_q)
+    assert np.all(np.isclose(gain, np.round(gain))) and gain.sum() >= 2, gain
+
+
+def test_two_hands_are_tracked_at_once_and_one_hand_is_unchanged(setup):
+    hands, rig, t_ns, truths = setup
+    prior = load_default_prior()
+    cams = dict(rig.cameras)
+    feats = {cid: [merge_observations([ideal_observation(truths[i][k], cam, hands[i], int(t_ns[k]))
+                                       for i in range(2)]) for k in range(len(t_ns))]
+             for cid, cam in cams.items()}
+    multi = MultiHandTracker(hands, [_tracker(h, prior) for h in hands])
+    errs = [[], []]
+    for k in range(len(t_ns)):
+        res = multi.step(int(t_ns[k]), {c: feats[c][k] for c in cams}, cams)
+        for i in range(2):
+            assert res[i].status == Status.TRACKING
+            errs[i].append(np.abs(res[i].pose - truths[i][k]))
+            # never nearer the other hand's root than its own
+            own = np.linalg.norm(res[i].pose[:3] - truths[i][k][:3])
+            assert own < 0.005 and own < np.linalg.norm(res[i].pose[:3] - truths[1 - i][k][:3])
+    for i in range(2):
+        assert np.median(np.array(errs[i])[:, 6:]) < 0.05
+    assert multi.counters[1]["tracking"] == len(t_ns)
+    # one hand: the tracker's own step, bit for bit
+    own = {cid: [ideal_observation(truths[0][k], cam, hands[0], int(t_ns[k])) for k in range(5)]
+           for cid, cam in cams.items()}
+    single, plain = MultiHandTracker([hands[0]], [_tracker(hands[0], prior)]), _tracker(hands[0], prior)
+    for k in range(5):
+        a = single.step(int(t_ns[k]), {c: own[c][k] for c in cams}, cams)[0]
+        b = plain.step(int(t_ns[k]), {c: own[c][k] for c in cams}, cams)
+        assert np.array_equal(a.pose, b.pose)
+
+
+def test_service_publishes_one_pose_per_hand_and_a_status_section(setup):
+    hands, rig, t_ns, truths = setup
+    prior = load_default_prior()
+    multi = MultiHandTracker(hands, [_tracker(h, prior) for h in hands])
+    service = FusionService(multi, Mode.TYPE2, RIG, FrameSetSync(5_000_000, 40_000_000), dict(rig.cameras))
+    for k in range(3):
+        items = {cid: observation_to_msg(merge_observations(
+            [ideal_observation(truths[i][k], cam, hands[i], int(t_ns[k])) for i in range(2)]), k,
+            cam.width_px, cam.height_px, {}) for cid, cam in rig.cameras.items()}
+        fs = FrameSet(int(t_ns[k]), items, {c: int(t_ns[k]) for c in items}, (), True, 0, 0)
+        msgs = service.process_all(fs)
+    assert [(m.hand_id, m.side, m.seq) for m in msgs] == [("right", "right", 3), ("left", "left", 3)]
+    assert np.linalg.norm(msgs[1].to_pose_vector()[:3] - truths[1][2][:3]) < 0.005
+    st = service.status_msg()
+    assert st.detail["hands"] == 2 and st.detail["hand.left.state"] == "tracking"
+    assert st.detail["hand.left.side"] == "left" and st.counters["hand.right.tracking"] == 3
+
+
+def _features_publisher(session, hands, rig, motions_t, stop: threading.Event, fps: float = 15.0):
+    pubs = {cid: declare_publisher(session, keys.cam_features(RIG, cid)) for cid in rig.cameras}
+    seq = 0
+    while not stop.is_set():
+        t = time.time_ns()
+        poses = motions_t(np.array([t], np.int64))
+        for cid, cam in rig.cameras.items():
+            obs = merge_observations([ideal_observation(p[0], cam, h, t)
+                                      for h, p in zip(hands, poses, strict=True)])
+            pubs[cid].put(observation_to_msg(obs, seq, cam.width_px, cam.height_px, {}))
+        seq += 1
+        time.sleep(max(0.0, 1.0 / fps - (time.time_ns() - t) / 1e9))
+
+
+def test_two_hands_over_zenoh():
+    from sim.motion import GloveMotion, MotionConfig
+
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    rig = load_rig(default_sim_rig_path())
+    motions = [GloveMotion(h, seed=7 + k, config=MotionConfig(centre_world_m=((-1) ** (k + 1) * 0.08, 0, 0)))
+               for k, h in enumerate(hands)]
+    port = find_free_tcp_port()
+    fusion = subprocess.Popen([sys.executable, "-m", "services.fusion.service", "--mode", "type2",
+                               "--rig", str(default_sim_rig_path()), "--hand", "right", "--hand", "left",
+                               "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting",
+                               "--rig-name", RIG, "--log-level", "WARNING"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: dict[str, list] = {}
+    lock = threading.Lock()
+
+    def on_pose(sample):
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append(decode(sample.payload.to_bytes()))
+
+    stop = threading.Event()
+    try:
+        time.sleep(1.0)
+        with open_session(loopback_config(connect_ports=[port])) as session:
+            session.declare_subscriber(keys.fusion_pose_all(RIG), on_pose)
+            th = threading.Thread(target=_features_publisher, daemon=True,
+                                  args=(session, hands, rig, lambda t: [m.pose(t) for m in motions], stop))
+            th.start()
+            time.sleep(6.0)
+            stop.set()
+            th.join(timeout=5)
+    finally:
+        stop_processes([fusion])
+    assert fusion.returncode == 0, fusion.stderr.read()[-2000:]
+    bare, left = keys.fusion_pose(RIG), keys.fusion_pose(RIG, "left")
+    assert set(got) == {bare, left}, set(got)
+    expected = ((bare, "right", "right", motions[0]), (left, "left", "left", motions[1]))
+    for key, hand_id, side, motion in expected:
+        msgs = [m for m in got[key] if m.status == "tracking"]
+        assert len(msgs) > 30, (key, len(msgs))
+        assert {(m.hand_id, m.side) for m in got[key]} == {(hand_id, side)}
+        truth = motion.pose(np.array([m.t_capture_ns for m in msgs], np.int64))
+        est = np.array([m.to_pose_vector() for m in msgs])
+        assert np.median(np.linalg.norm(est[:, :3] - truth[:, :3], axis=1)) < 0.005
+        assert np.median(np.abs(est[:, 6:] - truth[:, 6:])) < 0.08
