@@ -221,3 +221,41 @@ def test_two_hands_over_zenoh():
         est = np.array([m.to_pose_vector() for m in msgs])
         assert np.median(np.linalg.norm(est[:, :3] - truth[:, :3], axis=1)) < 0.005
         assert np.median(np.abs(est[:, 6:] - truth[:, 6:])) < 0.08
+
+
+def test_agent_merges_every_gloves_features():
+    from services.camera_agent.multi import merge_features
+
+    a = replace(ideal_observation(np.zeros(26), load_rig(default_sim_rig_path()).cameras["cam0"],
+                                  load_default_hand("right"), 0),
+                markers={0: np.zeros((4, 2))}, tip_centers_px=np.array([[10.0, 10.0], [50.0, 50.0]]),
+                tip_probs=np.eye(5)[[0, 1]], tip_areas_px=np.ones(2), roi_xywh_px=(0, 0, 60, 60),
+                hand_mask=np.ones((60, 60), np.uint8), edges=np.zeros((60, 60), np.uint8))
+    b = replace(a, markers={2: np.ones((4, 2))}, tip_centers_px=np.array([[50.5, 50.0], [200.0, 100.0]]),
+                tip_probs=np.eye(5)[[2, 3]], roi_xywh_px=(100, 40, 120, 80),
+                hand_mask=np.ones((80, 120), np.uint8), edges=np.ones((80, 120), np.uint8))
+    m = merge_features([a, b])
+    assert sorted(m.markers) == [0, 2]
+    assert m.n_tips == 3 and m.tip_probs[1, 1] == 1.0  # the blob both found kept once, the first glove's
+    assert m.roi_xywh_px == (0, 0, 220, 120)
+    assert m.hand_mask.shape == (120, 220) and m.hand_mask.sum() == 60 * 60 + 80 * 120
+    assert m.edges[40:120, 100:220].all() and not m.edges[:40].any()
+
+
+def test_agent_publishes_both_gloves_of_a_rendered_frame():
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.multi import MultiGloveExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.source import SimSource
+
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    rig = load_rig(default_sim_rig_path())
+    clf = RingClassifier.load(default_classifier_path())
+    seen = set()
+    for cid, cam in rig.cameras.items():
+        cap = SimSource(cam, hands[0], seed=7, hands=hands).capture(10**18)
+        extractor = MultiGloveExtractor([FeatureExtractor(h, clf) for h in hands])
+        obs, _ = extractor.extract(cap.image_bgr, cid, 10**18)
+        seen |= set(obs.markers)
+        assert obs.n_tips >= 2 and obs.roi_xywh_px is not None
+    assert seen & {0, 1} and seen & {2, 3}, seen  # each glove's markers, from the cameras that see them

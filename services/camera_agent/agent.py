@@ -7,6 +7,11 @@
 
 Image processing runs here, on the capture machine, so fusion's cost does not grow with
 resolution. See docs/protocol.md for every message.
+
+Several gloves (`--hand right --hand left`, one hand file per glove): the agent decodes every
+glove's markers and fingertips (services/camera_agent/multi.py), a sim source renders every
+glove, and the sim reference publishes each hand's truth (the first hand on reference/pose,
+the others on reference/pose/<hand_id>).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import numpy as np
 from common import keys
 from common.camera import CameraModel
 from common.config import ConfigError
-from common.hand_model import HandModel, load_hand_model
+from common.hand_model import HandModel, check_hands, load_hand_model
 from common.messages import (
     CameraInfoMsg,
     FeaturesMsg,
@@ -46,6 +51,7 @@ from common.transport import (
     open_session,
     zenoh_config_from_args,
 )
+from services.camera_agent.multi import MultiGloveExtractor, merge_features
 from services.camera_agent.sources import (
     DeviceSource,
     ImageFolderSource,
@@ -65,6 +71,7 @@ from services.cli import (
     positive_float,
 )
 from services.lifecycle import stop_on_signals
+from sim.motion import TWO_HAND_MOTIONS
 
 log = logging.getLogger("camera-agent")
 
@@ -88,6 +95,11 @@ class AgentConfig:
     loop: bool = False
     retry_s: float = 2.0
     calibration: bool = False  # frames only: no features, no camera info (no intrinsics yet)
+    hands: tuple[HandModel, ...] = ()  # every glove of the rig (empty: `hand` alone)
+
+    @property
+    def all_hands(self) -> tuple[HandModel, ...]:
+        return self.hands or (self.hand,)
 
 
 def observation_to_msg(obs: CameraObservation, seq: int, width_px: int, height_px: int,
@@ -131,12 +143,21 @@ class CameraAgent:
     def _features(self, capture) -> tuple[CameraObservation, dict[str, float]]:
         t0 = time.perf_counter()
         if capture.image_bgr is None:  # Phase 1: ideal projected features
-            obs = ideal_observation(capture.truth["pose_world"], self.cam, self.config.hand,
-                                    capture.t_capture_ns, self.config.ideal_noise_px, self._rng)
-            obs = _in_image_only(obs, self.cam)
+            parts = [_in_image_only(ideal_observation(pose, self.cam, hand, capture.t_capture_ns,
+                                                      self.config.ideal_noise_px, self._rng), self.cam)
+                     for hand, pose in self._hand_poses(capture)]
+            obs = parts[0] if len(parts) == 1 else merge_features(parts)
         else:
             obs, _ = self.extractor.extract(capture.image_bgr, self.cam.cam_id, capture.t_capture_ns)
         return obs, {"features_ms": (time.perf_counter() - t0) * 1e3}
+
+    def _hand_poses(self, capture) -> list[tuple[HandModel, np.ndarray]]:
+        """(hand, true world pose) of every glove of a sim capture, in the rig's hand order."""
+        hands = self.config.all_hands
+        if len(hands) == 1:
+            return [(hands[0], capture.truth["pose_world"])]
+        by_id = {h["hand_id"]: h["pose_world"] for h in capture.truth["hands"]}
+        return [(h, by_id[h.hand_id]) for h in hands]
 
     def run(self, session) -> int:
         cfg = self.config
@@ -144,7 +165,11 @@ class CameraAgent:
         pub_frame = declare_frame_publisher(session, keys.cam_frame(rig, cfg.cam_id))
         pub_feat = declare_publisher(session, keys.cam_features(rig, cfg.cam_id))
         pub_info = declare_publisher(session, keys.cam_info(rig, cfg.cam_id))
-        pub_ref = declare_publisher(session, keys.reference_pose(rig)) if cfg.publish_reference else None
+        hands = cfg.all_hands
+        # The first hand's reference on the bare key, each further hand's on .../<hand_id>.
+        pub_ref = [declare_publisher(session, keys.reference_pose(rig, None if i == 0 else h.hand_id))
+                   for i, h in enumerate(hands)] if cfg.publish_reference else None
+        tag = len(hands) > 1 or hands[0].side != "right"  # a one-hand right rig: as before
         token = declare_alive_token(session, keys.alive_cam(rig, cfg.cam_id))
         info_due = 0.0
         seq = 0
@@ -181,9 +206,11 @@ class CameraAgent:
                             seq += 1  # a gap, as for a skipped frame: seq stays the source's index
                             continue
                         if pub_ref is not None:
-                            pub_ref.put(ReferencePoseMsg(capture.t_capture_ns,
-                                                         max(time.time_ns(), capture.t_capture_ns), "world",
-                                                         capture.truth["pose_world"], source="sim"))
+                            for pub, (hand, pose) in zip(pub_ref, self._hand_poses(capture), strict=True):
+                                pub.put(ReferencePoseMsg(
+                                    capture.t_capture_ns, max(time.time_ns(), capture.t_capture_ns), "world",
+                                    pose, source="sim", hand_id=hand.hand_id if tag else None,
+                                    side=hand.side if tag else None))
                         # Features first: they are on fusion's latency path, the JPEG is not.
                         pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
                                                         timings))
@@ -262,8 +289,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", type=Path, default=None,
                    help="rig file with this camera's intrinsics (and extrinsics); default for --source sim: "
                         "the shipped two-camera sim rig")
-    p.add_argument("--hand", type=Path, default=None,
-                   help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--hand", action="append", default=None, metavar="FILE",
+                   help="hand-model file, or `right` / `left` for the shipped hands (default: right); once "
+                        "per glove of the rig (their hand_id and palm-marker ids must differ): every glove's "
+                        "features are published, a sim source renders every glove")
+    p.add_argument("--two-hand-motion", choices=TWO_HAND_MOTIONS, default="independent",
+                   help="sim with a right and a left hand: how the two gloves move (independent)")
     p.add_argument("--ring-classifier", type=Path, default=None,
                    help="fingertip ring classifier (from `handtrack-calibrate glove`; default: the shipped "
                         "model, trained on the simulated glove)")
@@ -319,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def open_source(args, cam: CameraModel, hand: HandModel):
+def open_source(args, cam: CameraModel, hand: HandModel | list[HandModel]):
     source = args.source
     fps = args.fps or 30.0
     if args.fps is not None and not (np.isfinite(args.fps) and args.fps > 0):
@@ -331,9 +362,11 @@ def open_source(args, cam: CameraModel, hand: HandModel):
         if start_at is not None:
             raise SourceError("--start-at is for video files and image folders (sim cameras stamp the "
                               "wall clock)")
-        return SimSource(cam, hand, seed=args.seed, fps=fps, ideal=args.ideal,
+        hands = hand if isinstance(hand, (list, tuple)) else [hand]
+        return SimSource(cam, hands[0], seed=args.seed, fps=fps, ideal=args.ideal,
                          duration_s=args.duration_s, prerender_frames=args.prerender_frames,
-                         phase_ms=args.phase_ms, rate_ppm=args.rate_ppm, jitter_ms=args.jitter_ms)
+                         phase_ms=args.phase_ms, rate_ppm=args.rate_ppm, jitter_ms=args.jitter_ms,
+                         hands=hands if len(hands) > 1 else None, two_hand_motion=args.two_hand_motion)
     if args.phase_ms or args.rate_ppm or args.jitter_ms:
         raise SourceError("--phase-ms, --rate-ppm and --jitter-ms are for --source sim")
     start_ns = None
@@ -365,7 +398,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.source is None:
                 raise SourceError("no video device found (/dev/video*); to run without a camera, "
                                   "use the simulated glove: camera-agent --id cam0 --source sim")
-        hand = load_hand_model(args.hand)
+        hands = [load_hand_model(h) for h in (args.hand or [None])]
+        check_hands(hands)
+        hand = hands[0]
         rig_path = args.rig or (default_sim_rig_path() if args.source == "sim" else None)
         rig = load_rig(rig_path) if rig_path else None
         if rig is not None and args.cam_id not in rig.cameras:
@@ -382,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
             cam = CameraModel.from_intrinsics(args.cam_id, w, h, float(w), float(w), w / 2.0, h / 2.0)
             rig = Rig(name=args.rig_name, cameras={args.cam_id: cam})
         cam = rig.cameras[args.cam_id]
-        source = open_source(args, cam, hand)
+        source = open_source(args, cam, hands)
         extractor = None
         if args.calibration and args.ideal:
             raise SourceError("--calibration publishes frames; --ideal has none")
@@ -396,8 +431,11 @@ def main(argv: list[str] | None = None) -> int:
                 from services.camera_agent.features import FeatureConfig
 
                 config = feature_config_with(FeatureConfig(), load_glove_colour(args.glove_colour))
-            extractor = FeatureExtractor(hand, RingClassifier.load(args.ring_classifier
-                                                                   or default_classifier_path()), config)
+            classifier = RingClassifier.load(args.ring_classifier or default_classifier_path())
+            extractor = FeatureExtractor(hand, classifier, config)
+            if len(hands) > 1:
+                extractor = MultiGloveExtractor([extractor] + [FeatureExtractor(h, classifier, config)
+                                                               for h in hands[1:]])
         zconf = zenoh_config_from_args(args)
     except (ConfigError, SourceError, ValueError, OSError) as exc:
         print(f"camera-agent: error: {exc}", file=sys.stderr)
@@ -409,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
                          publish_frames=not args.no_frames, info_period_s=args.info_period_s,
                          publish_reference=publish_reference and not args.calibration,
-                         duration_s=args.duration_s, loop=args.loop, calibration=args.calibration)
+                         duration_s=args.duration_s, loop=args.loop, calibration=args.calibration,
+                         hands=tuple(hands) if len(hands) > 1 else ())
     agent = CameraAgent(config, cam, source, extractor)
     if args.calibration:
         log.info("%s: calibration mode: frames only, no features or camera info%s", args.cam_id,
