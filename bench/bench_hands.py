@@ -1,0 +1,66 @@
+"""Fusion time for one and two hands (issue 19): the two-hand evaluation sequence of
+`handtrack-eval fusion --hands both` (the shipped right and left hands side by side, features
+projected from both with 0.3 px noise, type2 on the 2-camera sim rig), CPU time of the
+calling thread per frame set (time.thread_time), median over FRAMES frame sets.
+
+- `fusion_type2_cpu_ms_p50_one_hand`: the right hand alone on its own features;
+- `fusion_type2_cpu_ms_p50_two_hands`: both hands at once on the merged features
+  (MultiHandTracker: routing, occluders, two trackers);
+- `fusion_two_hands_ratio`: their ratio (issue 19's bar: <= 2.2).
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+
+import numpy as np
+
+from common.hand_model import load_default_hand
+from common.obs_model import ObservationModel, load_default_prior
+from common.observation import ideal_observation
+from common.rig import default_sim_rig_path, load_rig
+from services.eval.hands_eval import IDEAL_NOISE_PX, merge_observations, two_hand_poses
+from services.fusion.hands import MultiHandTracker
+from services.fusion.tracker import Mode, Tracker, TrackerConfig
+
+FRAMES = 200
+SEED = 7
+
+
+def _cpu_p50(multi: MultiHandTracker, t_ns, features, cams) -> float:
+    cpu = []
+    for k in range(len(t_ns)):
+        obs = {cid: features[cid][k] for cid in cams}
+        c0 = time.thread_time()
+        multi.step(int(t_ns[k]), obs, cams)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    return float(np.median(cpu))
+
+
+def bench_hands() -> dict[str, float]:
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    rig = load_rig(default_sim_rig_path())
+    prior = load_default_prior()
+    cams = dict(rig.cameras)
+    t_ns, truths = two_hand_poses(hands, SEED, FRAMES)
+    rng = np.random.default_rng([SEED, 99])
+    own = [{cid: [ideal_observation(p, cam, h, int(t), IDEAL_NOISE_PX, rng)
+                  for t, p in zip(t_ns, truth, strict=True)]
+            for cid, cam in cams.items()} for h, truth in zip(hands, truths, strict=True)]
+    merged = {cid: [merge_observations([own[0][cid][k], own[1][cid][k]]) for k in range(FRAMES)]
+              for cid in cams}
+    gc.collect()
+    gc.freeze()
+
+    config = TrackerConfig(mode=Mode.TYPE2, reference_cam=rig.reference_camera_id)
+
+    def trackers(hs):
+        return MultiHandTracker(hs, [Tracker(h, ObservationModel(h, prior=prior), config) for h in hs])
+
+    _cpu_p50(trackers(hands[:1]), t_ns[:20], own[0], cams)  # warm-up (compiled kernel, caches)
+    one = _cpu_p50(trackers(hands[:1]), t_ns, own[0], cams)
+    two = _cpu_p50(trackers(hands), t_ns, merged, cams)
+    gc.unfreeze()
+    return {"fusion_type2_cpu_ms_p50_one_hand": one, "fusion_type2_cpu_ms_p50_two_hands": two,
+            "fusion_two_hands_ratio": two / one}
