@@ -2,7 +2,7 @@
 
 When fusion scores hand A on a camera, every other hand B of the rig (its estimate of this
 frame, or its last one) is drawn into a coarse depth raster of that camera: B's palm box and
-its 15 finger links as capsules, painted far to near so each raster pixel keeps the depth of
+its fingers as thick polylines, painted far to near so each raster pixel keeps the depth of
 the nearest part of B. A ring of A that projects onto B and lies behind it is hidden: the
 observation model's occlusion-aware tip term then does not charge it as a missed feature
 (ObservationModel.score, `CameraObservation.occluder`). Pure math and OpenCV drawing, no I/O.
@@ -17,7 +17,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
-from common.kinematics import POINT_BASE, POINT_J1, POINT_J2, POINT_RING, POINT_TIP, finger_points_root
+from common.kinematics import POINT_RING, finger_points_root
 
 # Raster at 1/4 of the image (160 x 120 for VGA): a finger link (8-10 mm wide) at the sim
 # rig's 0.6 m is about 13 px wide, 3 raster pixels, so no link falls between raster pixels.
@@ -25,10 +25,6 @@ OCCLUDER_SCALE = 4
 # A ring this far behind the nearest surface of the other hand at its pixel is hidden: the
 # primitives are painted at their mean depth, and a link's radius is 7-10 mm.
 DEPTH_MARGIN_M = 0.01
-# The 15 links as (start, end) rows of project_hand's points: 8 palm corners, then per finger
-# its base, joint 2, joint 3 and tip.
-_LINK_START = (8 + 4 * np.arange(5)[:, None] + np.array([POINT_BASE, POINT_J1, POINT_J2])).reshape(15)
-_LINK_END = (8 + 4 * np.arange(5)[:, None] + np.array([POINT_J1, POINT_J2, POINT_TIP])).reshape(15)
 
 
 @dataclass(frozen=True)
@@ -63,13 +59,15 @@ class OccluderRaster:
 @dataclass(frozen=True)
 class HandProjection:
     """One hand's primitives projected into one camera: its image box, and its raster once
-    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn)."""
+    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn).
+    Primitives: the palm box (its convex hull), and each finger as a 3-link polyline at the
+    finger's mean depth and mean link width (one draw call per finger)."""
 
     box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
-    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then the finger chains
-    z_m: np.ndarray  # (16,) painted depth: palm, then 15 links
-    ok: np.ndarray  # (16,) bool: in front of the camera and projectable
-    width: np.ndarray  # (15,) link widths in raster pixels
+    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
+    z_m: np.ndarray  # (6,) painted depth: palm, then the 5 fingers
+    ok: np.ndarray  # (6,) bool: in front of the camera and projectable
+    width: np.ndarray  # (5,) finger widths in raster pixels
     shape: tuple[int, int]
     scale: int
     _raster: list = field(default_factory=list)
@@ -95,9 +93,7 @@ class HandProjection:
                 if k == 0:
                     cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
                 else:
-                    a, b = q[_LINK_START[k - 1]], q[_LINK_END[k - 1]]
-                    cv2.line(depth, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), float(z[k]),
-                             int(self.width[k - 1]))
+                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, float(z[k]), int(self.width[k - 1]))
             self._raster.append(OccluderRaster(depth, self.scale, self.min_depth_m, self.box_px))
         return self._raster[0]
 
@@ -118,23 +114,31 @@ def _palm_corners(hand: HandModel) -> np.ndarray:
     return hit[1]
 
 
-def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
-                 cam: CameraModel, scale: int = OCCLUDER_SCALE) -> HandProjection:
-    """One hand (root2cam (4, 4), fingers (5, 4)) projected into `cam` for its raster."""
-    R, t = root2cam[:3, :3], root2cam[:3, 3]
+def hand_points_root(hand: HandModel, finger_angles_rad: np.ndarray) -> np.ndarray:
+    """(28, 3) points of a hand's occluder model in its root frame: the 8 palm-box corners,
+    then per finger its base, joint 2, joint 3 and tip."""
     chain = finger_points_root(np.asarray(finger_angles_rad, float), hand)[:, :POINT_RING]  # (5, 4, 3)
-    pts = np.concatenate([_palm_corners(hand), chain.reshape(20, 3)]) @ R.T + t  # (28, 3) camera frame
+    return np.concatenate([_palm_corners(hand), chain.reshape(20, 3)])
+
+
+def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray | None,
+                 cam: CameraModel, scale: int = OCCLUDER_SCALE, points_root: np.ndarray | None = None
+                 ) -> HandProjection:
+    """One hand (root2cam (4, 4), fingers (5, 4), or its `hand_points_root`) projected into `cam`."""
+    if points_root is None:
+        points_root = hand_points_root(hand, finger_angles_rad)
+    pts = points_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (28, 3) camera frame
     px = cam.project(pts)  # NaN behind the camera
     z_pt = pts[:, 2]
     fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
-    z = np.empty(16)
+    z = np.empty(6)
     z[0] = z_pt[:8].mean()
-    z[1:] = 0.5 * (z_pt[_LINK_START] + z_pt[_LINK_END])
-    ok = np.empty(16, bool)
+    z[1:] = z_pt[8:].reshape(5, 4).mean(axis=1)
+    ok = np.empty(6, bool)
     ok[0] = fine[:8].all()
-    ok[1:] = fine[_LINK_START] & fine[_LINK_END]
-    width_px = hand.link_radii_m.reshape(15) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
-    used = fine & np.r_[np.repeat(ok[0], 8), np.ones(20, bool)]
+    ok[1:] = fine[8:].reshape(5, 4).all(axis=1)
+    width_px = hand.link_radii_m.mean(axis=1) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
+    used = fine & np.r_[np.repeat(ok[0], 8), np.repeat(ok[1:], 4)]
     if used.any():
         pad = float(width_px.max())
         lo, hi = px[used].min(axis=0) - pad, px[used].max(axis=0) + pad
@@ -156,4 +160,4 @@ def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.n
 
 
 __all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
-           "project_hand"]
+           "hand_points_root", "project_hand"]

@@ -35,7 +35,7 @@ from common.camera import CameraModel
 from common.hand_model import HandModel
 from common.hand_model import check_hands as check_hand_models
 from common.observation import CameraObservation
-from common.occluders import HandProjection, OccluderRaster, project_hand
+from common.occluders import HandProjection, OccluderRaster, hand_points_root, project_hand
 from services.fusion.tracker import Status, Tracker, TrackResult
 
 # Added to each finger's reach: the root estimate's error (a few mm on rendered type2) and
@@ -169,8 +169,9 @@ class MultiHandTracker:
         if res.status == Status.LOST or not res.root2cam:
             self._proj[i] = {}
             return
-        fingers = res.pose[6:].reshape(5, 4)
-        self._proj[i] = {cid: project_hand(self.hands[i], T, fingers, cameras[cid])
+        hand = self.hands[i]
+        pts = hand_points_root(hand, res.pose[6:].reshape(5, 4))  # forward kinematics once for all cameras
+        self._proj[i] = {cid: project_hand(hand, T, None, cameras[cid], points_root=pts)
                          for cid, T in res.root2cam.items() if cid in cameras}
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
