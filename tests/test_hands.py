@@ -176,6 +176,20 @@ def _features_publisher(session, hands, rig, motions_t, stop: threading.Event, f
         time.sleep(max(0.0, 1.0 / fps - (time.time_ns() - t) / 1e9))
 
 
+def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Until `proc` accepts TCP connections on `port` (a loaded machine imports slowly)."""
+    import socket
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end and proc.poll() is None:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.2)
+    raise AssertionError(f"fusion-service not listening on {port} after {timeout_s} s")
+
+
 def test_two_hands_over_zenoh():
     from sim.motion import GloveMotion, MotionConfig
 
@@ -198,7 +212,7 @@ def test_two_hands_over_zenoh():
 
     stop = threading.Event()
     try:
-        time.sleep(1.0)
+        _wait_listening(port, fusion)
         with open_session(loopback_config(connect_ports=[port])) as session:
             session.declare_subscriber(keys.fusion_pose_all(RIG), on_pose)
             th = threading.Thread(target=_features_publisher, daemon=True,
