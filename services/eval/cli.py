@@ -153,7 +153,7 @@ def _cmd_fusion_hands(args) -> int:
     rig = load_rig(args.rig or default_sim_rig_path())
     prior = None if args.no_prior else (PosturePrior.load(args.prior) if args.prior else load_default_prior())
     report = evaluate_hands(hands, rig, prior, frames=args.frames, seed=7 if args.seed is None else args.seed,
-                            progress=not args.quiet)
+                            progress=not args.quiet, features=args.hand_features, motion=args.two_hand_motion)
     print_report(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
@@ -247,6 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="both: the shipped right and left hands at once (type2, 2 cameras, features "
                         "projected from both hands), per-hand figures alone and together: finger DOF "
                         "median, tracking share, frames with the hands swapped, fusion CPU time (one)")
+    f.add_argument("--hand-features", choices=["projected", "rendered"], default="projected",
+                   help="--hands both: features projected from both hands (0.3 px noise, no occlusion), or "
+                        "both gloves rendered by the sim source and extracted (projected)")
+    f.add_argument("--two-hand-motion", choices=["independent", "clap", "crossing", "grasp"],
+                   default="independent", help="--hands both --hand-features rendered: the two-hand motion "
+                                               "(sim.motion.TwoHandMotion; independent)")
     f.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
     f.add_argument("--no-prior", action="store_true", help="score without the canonical posture prior")
     f.add_argument("--json", type=Path, default=None, help="write the figures as JSON here")

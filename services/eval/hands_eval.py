@@ -75,13 +75,50 @@ def two_hand_poses(hands: list[HandModel], seed: int, frames: int, fps: float = 
 
 
 def _run(trackers: MultiHandTracker, t_ns, features, cams, progress: bool, desc: str):
+    """`features`: cam_id -> per-frame observations, or a list of per-frame {cam_id: obs}."""
     results, times = [], []
     for k in _progress(range(len(t_ns)), progress, desc):
-        obs = {cid: features[cid][k] for cid in cams}
+        obs = features[k] if isinstance(features, list) else {cid: features[cid][k] for cid in cams}
         t0 = time.thread_time()  # CPU time: the figures do not depend on the machine's other load
         results.append(trackers.step(int(t_ns[k]), obs, cams))
         times.append((time.thread_time() - t0) * 1e3)
     return results, times
+
+
+def rendered_frames(hands: list[HandModel], rig: Rig, seed: int, frames: int, motion: str, progress: bool):
+    """The sim source's renders (sim.source.SimSource, the cameras of `rig`, 30 fps: as the
+    one-hand type2 condition) of one hand's own motion or of both gloves in the two-hand
+    `motion`, through one feature extractor per glove and the features message codec:
+    times (N,), per-frame observations, truths (n_hands, N, 26)."""
+    from common.messages import decode
+    from services.camera_agent.agent import observation_to_msg
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.multi import MultiGloveExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from services.fusion.service import observation_from_msg
+    from sim.source import SimSource
+
+    clf = RingClassifier.load(default_classifier_path())
+    t0 = segment_start_ns(GloveMotion(hands[0], seed=seed), "open", SEQUENCE_START_NS)
+    t_ns = t0 + int(round(1e9 / 30.0)) * np.arange(frames, dtype=np.int64)
+    obs: list[dict] = [{} for _ in range(frames)]
+    truths = np.zeros((len(hands), frames, 26))
+    for cid, cam in rig.cameras.items():
+        source = SimSource(cam, hands[0], seed=seed, hands=hands if len(hands) > 1 else None,
+                           two_hand_motion=motion)
+        extractor = MultiGloveExtractor([FeatureExtractor(h, clf) for h in hands])
+        desc = f"render+features {cid} {'+'.join(h.hand_id for h in hands)}"
+        for k in _progress(range(frames), progress, desc):
+            cap = source.capture(int(t_ns[k]))
+            if len(hands) == 1:
+                truths[0, k] = cap.truth["pose_world"]
+            else:
+                by_id = {h["hand_id"]: h["pose_world"] for h in cap.truth["hands"]}
+                truths[:, k] = [by_id[h.hand_id] for h in hands]
+            o, _ = extractor.extract(cap.image_bgr, cid, int(t_ns[k]))
+            msg = decode(observation_to_msg(o, k, cam.width_px, cam.height_px, {}).encode())
+            obs[k][cid] = observation_from_msg(msg)
+    return t_ns, obs, truths
 
 
 def _hand_figures(results: list[TrackResult], truth: np.ndarray, other_truth: np.ndarray | None,
@@ -105,10 +142,17 @@ def _tracker(hand: HandModel, prior, ref_cam: str) -> Tracker:
 
 
 def evaluate_hands(hands: list[HandModel], rig: Rig, prior: PosturePrior | None, frames: int = 600,
-                   seed: int = 7, progress: bool = True) -> dict:
-    """Per-hand figures alone and together (module docstring)."""
+                   seed: int = 7, progress: bool = True, features: str = "projected",
+                   motion: str = "independent") -> dict:
+    """Per-hand figures alone and together (module docstring); `features="rendered"`: both
+    gloves rendered by the sim source in the two-hand `motion` (sim.motion.TwoHandMotion), each
+    hand's one-hand figure on the render of its own one-hand motion (one glove in view)."""
     if len(hands) != 2:
         raise ValueError(f"expected two hands, got {len(hands)}")
+    if features == "rendered":
+        return _evaluate_rendered(hands, rig, prior, frames, seed, progress, motion)
+    if features != "projected":
+        raise ValueError(f"features: expected 'projected' or 'rendered', got {features!r}")
     ids = MultiHandTracker(hands, [_tracker(h, prior, rig.reference_camera_id) for h in hands]).ids
     t_ns, truths = two_hand_poses(hands, seed, frames)
     rng = np.random.default_rng([seed, 99])
@@ -142,6 +186,35 @@ def evaluate_hands(hands: list[HandModel], rig: Rig, prior: PosturePrior | None,
     report["fusion_ms_p50_one_hand"] = one_p50
     report["fusion_ms_p50_two_hands"] = float(np.median(both_ms))
     report["fusion_time_ratio"] = report["fusion_ms_p50_two_hands"] / one_p50
+    return report
+
+
+def _evaluate_rendered(hands, rig, prior, frames, seed, progress, motion) -> dict:
+    ids = MultiHandTracker(hands, [_tracker(h, prior, rig.reference_camera_id) for h in hands]).ids
+    report: dict = {"sequence": {"seed": seed, "frames": frames, "fps": 30.0, "rig": rig.name,
+                                 "features": "rendered (sim.sequence.render_hands_sequence), extracted",
+                                 "mode": "type2", "motion": motion, "hands": ids}, "hands": {}}
+    alone_ms = []
+    for hid, h in zip(ids, hands, strict=True):
+        t_ns, obs, truth = rendered_frames([h], rig, seed, frames, motion, progress)
+        res, ms = _run(MultiHandTracker([h], [_tracker(h, prior, rig.reference_camera_id)]), t_ns, obs,
+                       dict(rig.cameras), progress, f"{hid} alone")
+        alone_ms.append(ms)
+        alone = _hand_figures([r[0] for r in res], truth[0], None, h)
+        report["hands"][hid] = {"side": h.side, "alone": alone}
+        report["hands"][hid]["alone"]["fusion_ms_p50"] = float(np.median(ms))
+    t_ns, obs, truths = rendered_frames(hands, rig, seed, frames, motion, progress)
+    gc.freeze()
+    both = MultiHandTracker(hands, [_tracker(h, prior, rig.reference_camera_id) for h in hands])
+    res, both_ms = _run(both, t_ns, obs, dict(rig.cameras), progress, "both hands")
+    for i, (hid, h) in enumerate(zip(ids, hands, strict=True)):
+        r = _hand_figures([x[i] for x in res], truths[i], truths[1 - i], h)
+        r["finger_median_ratio"] = r["finger_dof_median_abs_rad"] / report["hands"][hid]["alone"][
+            "finger_dof_median_abs_rad"]
+        report["hands"][hid]["both"] = r
+    report["fusion_ms_p50_one_hand"] = float(np.median(alone_ms[0]))
+    report["fusion_ms_p50_two_hands"] = float(np.median(both_ms))
+    report["fusion_time_ratio"] = report["fusion_ms_p50_two_hands"] / report["fusion_ms_p50_one_hand"]
     return report
 
 

@@ -389,8 +389,9 @@ class FusionService:
             counters.update({prefix + k: v for k, v in hand_counters.items()})
             detail[prefix + "side"] = hand.side
             detail[prefix + "state"] = last.value if last is not None else "waiting"
-            detail[prefix + "reference_cam"] = (tracker.reference_cam or self.sync.reference_cam or ""
-                                                if self.mode != Mode.TYPE2 else "world")
+            ref = tracker.reference_cam or self.sync.reference_cam
+            if ref:
+                detail[prefix + "reference_cam"] = ref
         return StatusMsg(time.time_ns(), "fusion", counters, cam_state, detail)
 
     def run_loop(self, pub_pose, pub_status) -> None:
