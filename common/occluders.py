@@ -151,6 +151,100 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     return HandProjection(box_px, q, z, ok, width, shape, scale)
 
 
+_KERNEL: list = []  # [compiled hidden-ring loop or None], loaded once
+
+
+def hidden_kernel():
+    """The compiled hidden-ring count (numba), or None (numba missing, HANDTRACK_KERNEL=numpy):
+    the observation model then counts with numpy (ObservationModel._hidden_by_others)."""
+    if not _KERNEL:
+        import os
+
+        kernel = None
+        if os.environ.get("HANDTRACK_KERNEL", "").lower() != "numpy":
+            try:
+                import numba
+            except ImportError:  # pragma: no cover - numba is a pinned dependency
+                numba = None
+            if numba is not None:
+                kernel = numba.njit(cache=True, nogil=True)(_hidden_loop)
+        _KERNEL.append(kernel)
+    return _KERNEL[0]
+
+
+def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, min_depth_m, out):
+    """out[h] += 1 for each ring h (root frame) that the camera (R, t: root2cam; cam_p fx, fy,
+    cx, cy; dist OpenCV's 8; wh image size) shows (in the image, not behind its own palm box
+    lo..hi) and that lies behind the occluder raster `depth` at its pixel: the numpy count's
+    arithmetic, one pass, no temporaries."""
+    fx, fy, cx, cy = cam_p[0], cam_p[1], cam_p[2], cam_p[3]
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
+    c0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])  # camera centre in the root frame
+    c1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
+    c2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    rh, rw = depth.shape
+    for h in range(ring.shape[0]):
+        q0, q1, q2 = ring[h, 0], ring[h, 1], ring[h, 2]
+        z = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2 + t[2]
+        if not z > min_depth_m + margin_m:
+            continue
+        x = (R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2 + t[0]) / z
+        y = (R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2 + t[1]) / z
+        r2 = x * x + y * y
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        u = fx * (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)) + cx
+        v = fy * (y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y) + cy
+        if not (u >= -0.5 and u < wh[0] - 0.5 and v >= -0.5 and v < wh[1] - 0.5):
+            continue
+        ix, iy = int(np.floor((u + 0.5) / scale)), int(np.floor((v + 0.5) / scale))
+        if ix < 0 or ix >= rw or iy < 0 or iy >= rh or not z > depth[iy, ix] + margin_m:
+            continue
+        # behind its own palm box: the sight line from the camera centre crosses the box
+        t_near, t_far = -np.inf, np.inf
+        crosses = True
+        for a in range(3):
+            c = c0 if a == 0 else c1 if a == 1 else c2
+            d = (q0 if a == 0 else q1 if a == 1 else q2) - c
+            if d == 0.0:
+                if c < lo[a] or c > hi[a]:
+                    crosses = False
+                continue
+            ta, tb = (lo[a] - c) / d, (hi[a] - c) / d
+            t_near = max(t_near, min(ta, tb))
+            t_far = min(t_far, max(ta, tb))
+        if crosses and t_near < t_far and t_far > 0.0 and t_near < 1.0 - 1e-6:
+            continue
+        out[h] += 1.0
+
+
+_ARGS: dict[int, tuple] = {}  # id(camera or hand) -> (object, its kernel arguments)
+
+
+def _cached_args(obj, make) -> tuple:
+    hit = _ARGS.get(id(obj))
+    if hit is None or hit[0] is not obj:
+        if len(_ARGS) > 256:
+            _ARGS.clear()
+        hit = _ARGS[id(obj)] = (obj, make(obj))
+    return hit[1]
+
+
+def _cam_args(cam: CameraModel) -> tuple:
+    K = cam.K
+    return (np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), np.ascontiguousarray(cam.dist, np.float64),
+            np.array([float(cam.width_px), float(cam.height_px)]))
+
+
+def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, cam: CameraModel,
+                          occluder: OccluderRaster, hand: HandModel, out: np.ndarray) -> None:
+    """`_hidden_loop` for one camera (adds into `out` (H,))."""
+    lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
+    cam_p, dist, wh = _cached_args(cam, _cam_args)
+    T = np.ascontiguousarray(root2cam, dtype=np.float64)
+    kernel(np.ascontiguousarray(ring_root, dtype=np.float64), T[:3, :3], T[:3, 3], cam_p, dist, wh, lo, hi,
+           occluder.depth_m, float(occluder.scale), DEPTH_MARGIN_M, float(occluder.min_depth_m), out)
+
+
 def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
                   cam: CameraModel, scale: int = OCCLUDER_SCALE) -> OccluderRaster:
     """The depth raster of one hand (root2cam (4, 4), fingers (5, 4)) seen by `cam`."""
@@ -160,4 +254,4 @@ def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.n
 
 
 __all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
-           "hand_points_root", "project_hand"]
+           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "project_hand"]

@@ -273,3 +273,30 @@ def test_agent_publishes_both_gloves_of_a_rendered_frame():
         seen |= set(obs.markers)
         assert obs.n_tips >= 2 and obs.roi_xywh_px is not None
     assert seen & {0, 1} and seen & {2, 3}, seen  # each glove's markers, from the cameras that see them
+
+
+def test_compiled_hidden_ring_count_matches_numpy(setup):
+    from common.occluders import hidden_kernel
+
+    if hidden_kernel() is None:
+        pytest.skip("numba not available")
+    hands, rig, t_ns, truths = setup
+    cam = replace(rig.cameras["cam0"], dist=np.array([-0.2, 0.05, 0.001, -0.002, 0.01, 0.0, 0.0, 0.0]))
+    hand = hands[0]
+    pose = truths[0][0]
+    T_a = _root2cam(pose, cam)
+    T_b = T_a.copy()
+    T_b[:3, 3] *= 1.0 - 0.12 / np.linalg.norm(T_a[:3, 3])
+    raster = hand_occluder(hand, T_b, pose[6:].reshape(5, 4), cam)
+    rng = np.random.default_rng(3)
+    fingers = rng.integers(0, 5, 400)
+    lim = hand.limits_rad[fingers]
+    angles = rng.uniform(lim[..., 0], lim[..., 1])
+    obs = replace(ideal_observation(pose, cam, hand, 0), occluder=raster)
+    ev = [CameraEvidence.build(cam, T_a, obs)]
+    counts = {}
+    for kernel in ("auto", "numpy"):
+        model = ObservationModel(hand, ObsModelConfig(occlusion_aware_tip=True), kernel=kernel)
+        counts[kernel] = model._hidden_by_others(ev, model.finger_points(fingers, angles))
+    assert counts["numpy"].sum() > 20  # the test sees hidden rings at all
+    assert np.array_equal(counts["auto"], counts["numpy"])
