@@ -23,6 +23,7 @@ from common.hand_model import (
     hand_from_dict,
     load_default_hand,
     load_hand_model,
+    load_hands,
     open_hand_pose,
     resolve_hand_arg,
     split_pose,
@@ -367,6 +368,7 @@ def test_resolve_hand_arg_words_and_paths(tmp_path):
     assert resolve_hand_arg("left").name == "default_left_hand.toml"
     assert resolve_hand_arg(tmp_path / "x.toml") == tmp_path / "x.toml"
     assert load_hand_model("left").hand_id == "left"
+    assert load_hand_model(Path("left")).side == "left"  # argparse type=Path values too
     assert load_hand_model(None).hand_id == "right"
     with pytest.raises(ValueError, match="side"):
         default_hand_path("middle")
@@ -385,6 +387,14 @@ def test_hand_model_refuses_an_unknown_side(hand):
 
     with pytest.raises(ValueError, match="side"):
         dataclasses.replace(hand, side="up")
+
+
+def test_load_hands_words_and_checks(tmp_path):
+    assert [h.hand_id for h in load_hands(None)] == ["right"]
+    assert [h.hand_id for h in load_hands(["both"])] == ["right", "left"]
+    assert [h.side for h in load_hands(["left", DEFAULT_TOML])] == ["left", "right"]
+    with pytest.raises(ConfigError, match="hand_id"):
+        load_hands(["right", "both"])
 
 
 def test_check_hands_accepts_the_two_default_gloves(hand):
