@@ -30,7 +30,7 @@ import numpy as np
 from common import keys
 from common.camera import CameraModel
 from common.config import ConfigError
-from common.hand_model import HandModel, check_hands, load_hand_model
+from common.hand_model import HandModel, load_hands
 from common.messages import (
     CameraInfoMsg,
     FeaturesMsg,
@@ -290,9 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rig file with this camera's intrinsics (and extrinsics); default for --source sim: "
                         "the shipped two-camera sim rig")
     p.add_argument("--hand", action="append", default=None, metavar="FILE",
-                   help="hand-model file, or `right` / `left` for the shipped hands (default: right); once "
-                        "per glove of the rig (their hand_id and palm-marker ids must differ): every glove's "
-                        "features are published, a sim source renders every glove")
+                   help="hand-model file, or `right` / `left` for the shipped hands, `both` for the two "
+                        "(default: right); once per glove of the rig (their hand_id and palm-marker ids must "
+                        "differ): every glove's features are published, a sim source renders every glove")
     p.add_argument("--two-hand-motion", choices=TWO_HAND_MOTIONS, default="independent",
                    help="sim with a right and a left hand: how the two gloves move (independent)")
     p.add_argument("--ring-classifier", type=Path, default=None,
@@ -398,8 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.source is None:
                 raise SourceError("no video device found (/dev/video*); to run without a camera, "
                                   "use the simulated glove: camera-agent --id cam0 --source sim")
-        hands = [load_hand_model(h) for h in (args.hand or [None])]
-        check_hands(hands)
+        hands = load_hands(args.hand)
         hand = hands[0]
         rig_path = args.rig or (default_sim_rig_path() if args.source == "sim" else None)
         rig = load_rig(rig_path) if rig_path else None

@@ -30,7 +30,7 @@ import numpy as np
 from common import keys
 from common.camera import CameraModel
 from common.config import ConfigError
-from common.hand_model import check_hands, load_hand_model
+from common.hand_model import load_hands
 from common.messages import (
     DEFAULT_MAX_FUTURE_NS,
     MAX_CAMERAS,
@@ -457,9 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", type=Path, default=None,
                    help="rig file; its intrinsics and extrinsics override the cameras' info messages")
     p.add_argument("--hand", action="append", default=None, metavar="FILE",
-                   help="hand-model file, or `right` / `left` for the shipped hands (default: right); "
-                        "once per glove to track several hands (their hand_id and palm-marker ids must "
-                        "differ): the first on .../fusion/pose, the others on .../fusion/pose/<hand_id>")
+                   help="hand-model file, or `right` / `left` for the shipped hands, `both` for the two "
+                        "(default: right); once per glove to track several hands (their hand_id and "
+                        "palm-marker ids must differ): the first on .../fusion/pose, the others on "
+                        ".../fusion/pose/<hand_id>")
     p.add_argument("--prior", type=Path, default=None,
                    help="canonical posture prior (JSON from `handtrack-eval fit-prior`; default: shipped)")
     p.add_argument("--reference-cam", default=None,
@@ -487,8 +488,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        hands = [load_hand_model(h) for h in (args.hand or [None])]
-        check_hands(hands)
+        hands = load_hands(args.hand)
         prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
         rig_cameras = load_rig(args.rig).cameras if args.rig else {}
         zconf = zenoh_config_from_args(args)
