@@ -442,6 +442,45 @@ class ObservationModel:
             out["edge"] = raw[:, 3]
         return out
 
+    def _hidden_by_others(self, cameras: list[CameraEvidence], pts_root: np.ndarray) -> np.ndarray:
+        """(H,) rings the tip term counts as shown (in the image, not behind their own palm)
+        that another hand hides (`obs.occluder`): their eq-12 q is taken back (issue 19)."""
+        from common import occluders
+
+        ring = pts_root[:, POINT_RING]  # (H, 3)
+        count = np.zeros(len(ring))
+        kernel = occluders.hidden_kernel() if self.kernel == "auto" else None
+        for ev in cameras:
+            if ev.obs.occluder is None:
+                continue
+            if kernel is not None:
+                occluders.hidden_rings_compiled(kernel, ring, ev.root2cam, ev.cam, ev.obs.occluder, self.hand,
+                                                count)
+                continue
+            R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
+            occ = ev.obs.occluder
+            ring_cam = ring @ R.T + t
+            z = ring_cam[:, 2]
+            # Only rings behind the occluder's nearest point and (pinhole, a quarter image of
+            # slack for the lens distortion) inside its image box can be hidden: the rest skip
+            # the projection.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = ev.cam.K[0, 0] * ring_cam[:, 0] / z + ev.cam.K[0, 2]
+                v = ev.cam.K[1, 1] * ring_cam[:, 1] / z + ev.cam.K[1, 2]
+            x0, y0, x1, y1 = occ.box_px
+            sx, sy = 0.25 * ev.cam.width_px, 0.25 * ev.cam.height_px
+            far = np.flatnonzero((z > occ.min_depth_m) & (u > x0 - sx) & (u < x1 + sx) & (v > y0 - sy)
+                                 & (v < y1 + sy))
+            if not len(far):
+                continue
+            ring_cam = ring_cam[far]
+            px = ev.cam.project(ring_cam)
+            hit = np.flatnonzero(occ.hides(px, ring_cam[:, 2]))
+            if len(hit):
+                count[far[hit]] += ev.cam.in_image(px[hit]) & ~_behind_palm((-R.T @ t)[None], ring[far[hit]],
+                                                                            self.hand)[0]
+        return count
+
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
               prediction: Prediction | None = None, prior: PosturePrior | None = None,
               points_root: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -462,6 +501,8 @@ class ObservationModel:
                     for ev in st.evidence])
             for name, value in self._score_stack(st, finger, st_pts).items():
                 terms[name] = terms.get(name, 0.0) + value
+        if cfg.occlusion_aware_tip and any(ev.obs.occluder is not None for ev in cameras):
+            terms["tip"] = terms.get("tip", 0.0) - np.log(cfg.tip_q) * self._hidden_by_others(cameras, pts)
         if prediction is not None and len(prediction.periods_s):
             sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s
             mu = prediction.postures_rad[:, finger]  # (K, H, 4)

@@ -1,0 +1,257 @@
+"""Other hands as occluders (issue 19): one hand's projected model hides the rings of another.
+
+When fusion scores hand A on a camera, every other hand B of the rig (its estimate of this
+frame, or its last one) is drawn into a coarse depth raster of that camera: B's palm box and
+its fingers as thick polylines, painted far to near so each raster pixel keeps the depth of
+the nearest part of B. A ring of A that projects onto B and lies behind it is hidden: the
+observation model's occlusion-aware tip term then does not charge it as a missed feature
+(ObservationModel.score, `CameraObservation.occluder`). Pure math and OpenCV drawing, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.camera import CameraModel
+from common.hand_model import HandModel
+from common.kinematics import POINT_RING, finger_points_root
+
+# Raster at 1/4 of the image (160 x 120 for VGA): a finger link (8-10 mm wide) at the sim
+# rig's 0.6 m is about 13 px wide, 3 raster pixels, so no link falls between raster pixels.
+OCCLUDER_SCALE = 4
+# A ring this far behind the nearest surface of the other hand at its pixel is hidden: the
+# primitives are painted at their mean depth, and a link's radius is 7-10 mm.
+DEPTH_MARGIN_M = 0.01
+
+
+@dataclass(frozen=True)
+class OccluderRaster:
+    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none."""
+
+    depth_m: np.ndarray  # (h, w) float32
+    scale: int = OCCLUDER_SCALE
+    min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
+    box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf)  # x0, y0, x1, y1 drawn
+
+    def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
+        """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
+        NaN or out-of-raster pixels are never hidden."""
+        h, w = self.depth_m.shape
+        with np.errstate(invalid="ignore"):
+            ix = np.floor((px[..., 0] + 0.5) / self.scale)
+            iy = np.floor((px[..., 1] + 0.5) / self.scale)
+            ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        d = self.depth_m[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
+        with np.errstate(invalid="ignore"):
+            return ok & (z_m > d + margin_m)
+
+    def merged(self, other: OccluderRaster) -> OccluderRaster:
+        """The nearer of two rasters of the same camera (several other hands)."""
+        a, b = self.box_px, other.box_px
+        return OccluderRaster(np.minimum(self.depth_m, other.depth_m), self.scale,
+                              min(self.min_depth_m, other.min_depth_m),
+                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])))
+
+
+@dataclass(frozen=True)
+class HandProjection:
+    """One hand's primitives projected into one camera: its image box, and its raster once
+    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn).
+    Primitives: the palm box (its convex hull), and each finger as a 3-link polyline at the
+    finger's mean depth and mean link width (one draw call per finger)."""
+
+    box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
+    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
+    z_m: np.ndarray  # (6,) painted depth: palm, then the 5 fingers
+    ok: np.ndarray  # (6,) bool: in front of the camera and projectable
+    width: np.ndarray  # (5,) finger widths in raster pixels
+    shape: tuple[int, int]
+    scale: int
+    _raster: list = field(default_factory=list)
+
+    @property
+    def min_depth_m(self) -> float:
+        """The nearest painted depth (inf if nothing is drawn)."""
+        near = self.z_m[self.ok]
+        return float(near.min()) if len(near) else float("inf")
+
+    def overlaps(self, box_px: tuple[float, float, float, float], margin_px: float = 0.0) -> bool:
+        a, b = self.box_px, box_px
+        return (a[0] <= b[2] + margin_px and b[0] <= a[2] + margin_px and a[1] <= b[3] + margin_px
+                and b[1] <= a[3] + margin_px)
+
+    def raster(self) -> OccluderRaster:
+        if not self._raster:
+            depth = np.full(self.shape, np.inf, np.float32)
+            q, z = self.q, self.z_m
+            for k in np.argsort(-z):  # far first: near ones win
+                if not self.ok[k]:
+                    continue
+                if k == 0:
+                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
+                else:
+                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, float(z[k]), int(self.width[k - 1]))
+            self._raster.append(OccluderRaster(depth, self.scale, self.min_depth_m, self.box_px))
+        return self._raster[0]
+
+
+_CORNERS: dict[int, tuple[HandModel, np.ndarray]] = {}
+
+
+def _palm_corners(hand: HandModel) -> np.ndarray:
+    """(8, 3) corners of the hand's palm box in its root frame (cached per hand model)."""
+    hit = _CORNERS.get(id(hand))
+    if hit is None or hit[0] is not hand:
+        lo, hi = hand.palm_box_root
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        if len(_CORNERS) > 64:
+            _CORNERS.clear()
+        hit = _CORNERS[id(hand)] = (hand, corners)
+    return hit[1]
+
+
+def hand_points_root(hand: HandModel, finger_angles_rad: np.ndarray) -> np.ndarray:
+    """(28, 3) points of a hand's occluder model in its root frame: the 8 palm-box corners,
+    then per finger its base, joint 2, joint 3 and tip."""
+    chain = finger_points_root(np.asarray(finger_angles_rad, float), hand)[:, :POINT_RING]  # (5, 4, 3)
+    return np.concatenate([_palm_corners(hand), chain.reshape(20, 3)])
+
+
+def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray | None,
+                 cam: CameraModel, scale: int = OCCLUDER_SCALE, points_root: np.ndarray | None = None
+                 ) -> HandProjection:
+    """One hand (root2cam (4, 4), fingers (5, 4), or its `hand_points_root`) projected into `cam`."""
+    if points_root is None:
+        points_root = hand_points_root(hand, finger_angles_rad)
+    pts = points_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (28, 3) camera frame
+    px = cam.project(pts)  # NaN behind the camera
+    z_pt = pts[:, 2]
+    fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
+    z = np.empty(6)
+    z[0] = z_pt[:8].mean()
+    z[1:] = z_pt[8:].reshape(5, 4).mean(axis=1)
+    ok = np.empty(6, bool)
+    ok[0] = fine[:8].all()
+    ok[1:] = fine[8:].reshape(5, 4).all(axis=1)
+    width_px = hand.link_radii_m.mean(axis=1) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
+    used = fine & np.r_[np.repeat(ok[0], 8), np.repeat(ok[1:], 4)]
+    if used.any():
+        pad = float(width_px.max())
+        lo, hi = px[used].min(axis=0) - pad, px[used].max(axis=0) + pad
+        box_px = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    else:
+        box_px = (np.inf, np.inf, -np.inf, -np.inf)
+    q = np.round(np.where(fine[:, None], px, 0.0) / scale).astype(np.int32)
+    width = np.maximum(1, np.round(width_px / scale)).astype(int)
+    shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
+    return HandProjection(box_px, q, z, ok, width, shape, scale)
+
+
+_KERNEL: list = []  # [compiled hidden-ring loop or None], loaded once
+
+
+def hidden_kernel():
+    """The compiled hidden-ring count (numba), or None (numba missing, HANDTRACK_KERNEL=numpy):
+    the observation model then counts with numpy (ObservationModel._hidden_by_others)."""
+    if not _KERNEL:
+        import os
+
+        kernel = None
+        if os.environ.get("HANDTRACK_KERNEL", "").lower() != "numpy":
+            try:
+                import numba
+            except ImportError:  # pragma: no cover - numba is a pinned dependency
+                numba = None
+            if numba is not None:
+                kernel = numba.njit(cache=True, nogil=True)(_hidden_loop)
+        _KERNEL.append(kernel)
+    return _KERNEL[0]
+
+
+def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, min_depth_m, out):
+    """out[h] += 1 for each ring h (root frame) that the camera (R, t: root2cam; cam_p fx, fy,
+    cx, cy; dist OpenCV's 8; wh image size) shows (in the image, not behind its own palm box
+    lo..hi) and that lies behind the occluder raster `depth` at its pixel: the numpy count's
+    arithmetic, one pass, no temporaries."""
+    fx, fy, cx, cy = cam_p[0], cam_p[1], cam_p[2], cam_p[3]
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
+    c0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])  # camera centre in the root frame
+    c1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
+    c2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
+    rh, rw = depth.shape
+    for h in range(ring.shape[0]):
+        q0, q1, q2 = ring[h, 0], ring[h, 1], ring[h, 2]
+        z = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2 + t[2]
+        if not z > min_depth_m + margin_m:
+            continue
+        x = (R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2 + t[0]) / z
+        y = (R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2 + t[1]) / z
+        r2 = x * x + y * y
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        u = fx * (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)) + cx
+        v = fy * (y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y) + cy
+        if not (u >= -0.5 and u < wh[0] - 0.5 and v >= -0.5 and v < wh[1] - 0.5):
+            continue
+        ix, iy = int(np.floor((u + 0.5) / scale)), int(np.floor((v + 0.5) / scale))
+        if ix < 0 or ix >= rw or iy < 0 or iy >= rh or not z > depth[iy, ix] + margin_m:
+            continue
+        # behind its own palm box: the sight line from the camera centre crosses the box
+        t_near, t_far = -np.inf, np.inf
+        crosses = True
+        for a in range(3):
+            c = c0 if a == 0 else c1 if a == 1 else c2
+            d = (q0 if a == 0 else q1 if a == 1 else q2) - c
+            if d == 0.0:
+                if c < lo[a] or c > hi[a]:
+                    crosses = False
+                continue
+            ta, tb = (lo[a] - c) / d, (hi[a] - c) / d
+            t_near = max(t_near, min(ta, tb))
+            t_far = min(t_far, max(ta, tb))
+        if crosses and t_near < t_far and t_far > 0.0 and t_near < 1.0 - 1e-6:
+            continue
+        out[h] += 1.0
+
+
+_ARGS: dict[int, tuple] = {}  # id(camera or hand) -> (object, its kernel arguments)
+
+
+def _cached_args(obj, make) -> tuple:
+    hit = _ARGS.get(id(obj))
+    if hit is None or hit[0] is not obj:
+        if len(_ARGS) > 256:
+            _ARGS.clear()
+        hit = _ARGS[id(obj)] = (obj, make(obj))
+    return hit[1]
+
+
+def _cam_args(cam: CameraModel) -> tuple:
+    K = cam.K
+    return (np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), np.ascontiguousarray(cam.dist, np.float64),
+            np.array([float(cam.width_px), float(cam.height_px)]))
+
+
+def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, cam: CameraModel,
+                          occluder: OccluderRaster, hand: HandModel, out: np.ndarray) -> None:
+    """`_hidden_loop` for one camera (adds into `out` (H,))."""
+    lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
+    cam_p, dist, wh = _cached_args(cam, _cam_args)
+    T = np.ascontiguousarray(root2cam, dtype=np.float64)
+    kernel(np.ascontiguousarray(ring_root, dtype=np.float64), T[:3, :3], T[:3, 3], cam_p, dist, wh, lo, hi,
+           occluder.depth_m, float(occluder.scale), DEPTH_MARGIN_M, float(occluder.min_depth_m), out)
+
+
+def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
+                  cam: CameraModel, scale: int = OCCLUDER_SCALE) -> OccluderRaster:
+    """The depth raster of one hand (root2cam (4, 4), fingers (5, 4)) seen by `cam`."""
+    return project_hand(hand, root2cam, finger_angles_rad, cam, scale).raster()
+
+
+
+
+__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
+           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "project_hand"]
