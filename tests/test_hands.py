@@ -190,7 +190,11 @@ def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) 
     raise AssertionError(f"fusion-service not listening on {port} after {timeout_s} s")
 
 
-def test_two_hands_over_zenoh():
+def test_two_hands_over_zenoh(tmp_path):
+    """Fusion with two hands and the recorder, as processes on real Zenoh: both poses on their
+    keys, near the truth, and both hands recorded raw and drawn in the Foxglove view."""
+    from mcap_checks import decode_protobuf, read_messages
+
     from sim.motion import GloveMotion, MotionConfig
 
     hands = [load_default_hand("right"), load_default_hand("left")]
@@ -203,6 +207,8 @@ def test_two_hands_over_zenoh():
                                "--listen", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting",
                                "--rig-name", RIG, "--log-level", "WARNING"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out = tmp_path / "two_hands.mcap"
+    recorder = None
     got: dict[str, list] = {}
     lock = threading.Lock()
 
@@ -213,8 +219,14 @@ def test_two_hands_over_zenoh():
     stop = threading.Event()
     try:
         _wait_listening(port, fusion)
+        recorder = subprocess.Popen([sys.executable, "-m", "services.recorder", "--out", str(out),
+                                     "--connect", f"tcp/127.0.0.1:{port}", "--no-multicast-scouting",
+                                     "--rig-name", RIG, "--hand", "right", "--hand", "left",
+                                     "--log-level", "WARNING"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         with open_session(loopback_config(connect_ports=[port])) as session:
             session.declare_subscriber(keys.fusion_pose_all(RIG), on_pose)
+            time.sleep(2.0)  # the recorder's subscription (a loaded machine imports slowly)
             th = threading.Thread(target=_features_publisher, daemon=True,
                                   args=(session, hands, rig, lambda t: [m.pose(t) for m in motions], stop))
             th.start()
@@ -222,9 +234,16 @@ def test_two_hands_over_zenoh():
             stop.set()
             th.join(timeout=5)
     finally:
-        stop_processes([fusion])
+        stop_processes([p for p in (recorder, fusion) if p is not None])
     assert fusion.returncode == 0, fusion.stderr.read()[-2000:]
+    assert recorder.returncode == 0, recorder.stderr.read()[-2000:]
     bare, left = keys.fusion_pose(RIG), keys.fusion_pose(RIG, "left")
+    messages = read_messages(out)
+    topics = {ch.topic for _, ch, _ in messages}
+    assert {bare, left, "/hand/joints", "/hand/joints/left", "/hand/skeleton"} <= topics, sorted(topics)
+    entities = {e.id: e for _, upd in decode_protobuf(messages)["/hand/skeleton"] for e in upd.entities}
+    assert {"fused", "fused/left"} <= set(entities)
+    assert {kv.key: kv.value for kv in entities["fused/left"].metadata}["side"] == "left"
     assert set(got) == {bare, left}, set(got)
     expected = ((bare, "right", "right", motions[0]), (left, "left", "left", motions[1]))
     for key, hand_id, side, motion in expected:
