@@ -107,6 +107,8 @@ class PoseFeatures:
         sinc = np.where(x > 0, np.sin(x) / np.maximum(x, 1e-12), 1.0)
         self._sinc_y, self._sinc_x = sinc[::-1].copy(), x[::-1].copy()
         self._palm_m = np.linalg.norm(hand.base2root[:, :3, 3], axis=-1)
+        self._b2r_R = np.ascontiguousarray(hand.base2root[:, :3, :3])
+        self._b2r_t = np.ascontiguousarray(hand.base2root[:, :3, 3])
         self._reach_m = hand.finger_lengths_m + self._palm_m
         a_open = np.zeros((5, 4))
         a_fist = np.array([[0.1, 0.7, 0.6, 0.8]] + [[0.0, 1.35, 1.5, 1.0]] * 4)  # sim.motion's fist
@@ -138,6 +140,28 @@ class PoseFeatures:
         close = np.clip((c.touch_far_m - d_m) / (c.touch_far_m - c.touch_near_m), 0.0, 1.0)
         return flex, close
 
+    def fingers_one(self, finger_angles_rad: np.ndarray) -> tuple[np.ndarray, float]:
+        """`fingers` for one pose ((20,) -> (5,), float), the same numbers with a third of the
+        numpy calls (the service's per-pose path: np.clip, np.linalg.norm and the generic
+        reductions cost a few microseconds each in call overhead alone)."""
+        a = np.asarray(finger_angles_rad, float).reshape(5, 4)
+        phi = np.cumsum(a[:, 1:], axis=1)
+        L = self.hand.link_lengths_m
+        v = np.empty((5, 3))
+        x = np.einsum("ij,ij->i", L, np.cos(phi))
+        v[:, 0] = x * np.cos(a[:, 0])
+        v[:, 1] = x * np.sin(a[:, 0])
+        v[:, 2] = -np.einsum("ij,ij->i", L, np.sin(phi))
+        tips = np.einsum("fij,fj->fi", self._b2r_R, v) + self._b2r_t
+        ratio = np.minimum(np.sqrt(np.einsum("ij,ij->i", tips, tips)) / self._reach_m, 1.0)
+        major = 2.0 * np.interp(ratio, self._sinc_y, self._sinc_x)
+        flex = (major - self._c_open) / (self._c_fist - self._c_open)
+        d = tips[0] - tips[1]
+        d_m = math.sqrt(float(d @ d))
+        c = self.config
+        close = min(max((c.touch_far_m - d_m) / (c.touch_far_m - c.touch_near_m), 0.0), 1.0)
+        return flex, close
+
 
 def _posture_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     targets = np.array([[0.0 if t is None else t for t in f] + [0.0 if c is None else c]
@@ -156,6 +180,19 @@ def posture_costs(flex: np.ndarray, close: np.ndarray, config: RecogniserConfig)
     tol = np.where(_IS_FLEX > 0, config.flex_tolerance, config.touch_tolerance)
     excess = np.maximum(np.abs(x - _TARGETS) - tol, 0.0)
     return np.sum(_WEIGHTS * excess**2, axis=-1)
+
+
+def posture_costs_one(flex: np.ndarray, close: float, tol: np.ndarray) -> np.ndarray:
+    """`posture_costs` of one pose, `tol` = `posture_tolerances(config)` (the per-pose path)."""
+    x = np.empty(6)
+    x[:5] = flex
+    x[5] = close
+    excess = np.maximum(np.abs(x - _TARGETS) - tol, 0.0)
+    return np.einsum("ij,ij->i", _WEIGHTS, excess * excess)
+
+
+def posture_tolerances(config: RecogniserConfig) -> np.ndarray:
+    return np.where(_IS_FLEX > 0, config.flex_tolerance, config.touch_tolerance)
 
 
 POSTURE_NAMES: tuple[str, ...] = tuple(POSTURES)
@@ -199,8 +236,8 @@ class GestureSet:
 
     def group_starts(self) -> np.ndarray:
         """Index of each gesture's first template in `stacked()` (templates are grouped)."""
-        _, owner = self.stacked()
-        return np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        self.stacked()
+        return self._starts
 
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """All templates (M, n_samples, 9) and the index of each one's gesture (M,), cached."""
@@ -210,6 +247,12 @@ class GestureSet:
             self._stack = (np.concatenate([self.templates[n] for n in names]),
                            np.concatenate([[i] * len(self.templates[n]) for i, n in enumerate(names)]))
             self._stack_key = key
+            allt, owner = self._stack
+            self._starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+            bounds = np.append(self._starts, len(owner))
+            self._members = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            self._flat = allt.reshape(len(allt), -1)  # for the Euclidean distance as one product
+            self._flat_sq = np.einsum("ij,ij->i", self._flat, self._flat)
         return self._stack
 
     def save(self, path: str | Path) -> None:
@@ -255,24 +298,37 @@ N_FEATURES = 9  # root x, y, z (normalised), flexion x 5, closeness
 def segment_features(t_ns: np.ndarray, poses: np.ndarray, config: RecogniserConfig) -> np.ndarray:
     """A segment's (n,) stamps and (n, 9) per-pose features (root position in the gesture frame,
     flexion x 5, closeness) -> (n_samples, 9): equal-time resampled, the root relative to its
-    start divided by max(extent, min_extent_m), then weighted for the DTW's squared distance."""
+    start divided by max(extent, min_extent_m), then weighted for the DTW's squared distance.
+    (Resampling, the shift and the weights are linear, so they are applied to the n_samples
+    resampled rows, not the n poses: a third of the cost on the per-pose path.)"""
     t = np.asarray(t_ns, dtype=np.int64)
-    t = (t - t[0]) / 1e9
-    x = np.array(poses, dtype=float)
-    x[:, :3] -= x[0, :3]
-    extent = max(float(np.sqrt(np.max(np.sum(x[:, :3] ** 2, axis=1)))), config.min_extent_m)
-    x[:, :3] *= config.root_weight / extent
-    x[:, 3:] *= config.posture_weight
-    ts = np.linspace(0.0, t[-1], config.n_samples) if t[-1] > 0 else np.zeros(config.n_samples)
+    t = (t - t[0]) * 1e-9
+    x = np.asarray(poses, dtype=float)
+    d = x[:, :3] - x[0, :3]
+    extent = max(math.sqrt(float(np.einsum("ij,ij->i", d, d).max())), config.min_extent_m)
+    n = config.n_samples
     # linear interpolation of every column at once (np.interp per column costs 9x)
-    if len(t) > 1:
-        hi = np.clip(np.searchsorted(t, ts, side="right"), 1, len(t) - 1)
+    if len(t) > 1 and t[-1] > 0:
+        ts = _unit_steps(n) * t[-1]
+        hi = np.minimum(np.maximum(np.searchsorted(t, ts, side="right"), 1), len(t) - 1)
+        lo = hi - 1
+        span = t[hi] - t[lo]
+        w = np.where(span > 0, (ts - t[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
+        out = x[lo] * (1.0 - w) + x[hi] * w
     else:
-        hi = np.zeros(len(ts), int)
-    lo = np.maximum(hi - 1, 0)
-    span = t[hi] - t[lo]
-    w = np.where(span > 0, (ts - t[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
-    return x[lo] * (1.0 - w) + x[hi] * w
+        out = np.repeat(x[:1], n, axis=0)
+    out[:, :3] -= x[0, :3]
+    out *= np.array([config.root_weight / extent] * 3 + [config.posture_weight] * 6)
+    return out
+
+
+_UNIT_STEPS: dict[int, np.ndarray] = {}
+
+
+def _unit_steps(n: int) -> np.ndarray:
+    if n not in _UNIT_STEPS:
+        _UNIT_STEPS[n] = np.linspace(0.0, 1.0, n)
+    return _UNIT_STEPS[n]
 
 
 def dtw_distances(query: np.ndarray, templates: np.ndarray, band: int, method: str = "dtw") -> np.ndarray:
@@ -282,21 +338,57 @@ def dtw_distances(query: np.ndarray, templates: np.ndarray, band: int, method: s
     (0, 0) to (N-1, N-1): one vectorised row per query sample, so about 0.1 ms for 100 templates."""
     if method == "euclidean":
         return np.sum((templates - query[None]) ** 2, axis=(1, 2)) / len(query)
-    # |q - t|^2 = |q|^2 + |t|^2 - 2 q.t, the cross term as one (N, D) x (D, K N) product.
-    K, N, D = templates.shape
-    cross = (query @ templates.reshape(K * N, D).T).reshape(N, K, N).transpose(1, 0, 2)  # (K, i, j)
-    cost = np.sum(query**2, axis=1)[None, :, None] + np.sum(templates**2, axis=2)[:, None, :] - 2.0 * cross
-    cost[:, _band_mask(N, band)] = np.inf
-    # prev[:, 2 + j]: the best path cost ending at template sample j (two inf columns in front)
-    prev = np.full((K, N + 2), np.inf)
-    prev[:, 2] = cost[:, 0, 0]
-    for i in range(1, N):
-        step = np.minimum(np.minimum(prev[:, 2:], prev[:, 1:-1]), prev[:, :-2])
-        prev[:, 2:] = cost[:, i, :] + step
-    return np.maximum(prev[:, N + 1], 0.0) / N
+    run = DTWRun(query, templates, band)
+    run.advance(len(query))
+    return run.result()
+
+
+class DTWRun:
+    """`dtw_distances` (method "dtw") one row of query samples at a time, so a caller can
+    spread it over several calls (`advance(n_rows)`; `result()` when `done`)."""
+
+    def __init__(self, query: np.ndarray, templates: np.ndarray, band: int):
+        # |q - t|^2 = |q|^2 + |t|^2 - 2 q.t, the cross term as one (N, D) x (D, K N) product.
+        K, N, D = templates.shape
+        cross = (query @ templates.reshape(K * N, D).T).reshape(N, K, N)  # (i, K, j)
+        cost = np.sum(query**2, axis=1)[:, None, None] + np.sum(templates**2, axis=2)[None] - 2.0 * cross
+        cost += _band_inf(N, band)  # inf outside the band
+        self.rows = cost  # (i, K, j): one contiguous row per step
+        # prev[:, 2 + j]: the best path cost ending at template sample j (two inf columns in front)
+        self.prev = np.full((K, N + 2), np.inf)
+        self.prev[:, 2] = cost[0, :, 0]
+        self._step = np.empty((K, N))
+        self.i, self.n = 1, N
+
+    @property
+    def done(self) -> bool:
+        return self.i >= self.n
+
+    def advance(self, n_rows: int) -> None:
+        prev, step = self.prev, self._step
+        p2, p1, p0 = prev[:, 2:], prev[:, 1:-1], prev[:, :-2]  # views, updated in place
+        for i in range(self.i, min(self.i + n_rows, self.n)):
+            np.minimum(p2, p1, out=step)
+            np.minimum(step, p0, out=step)
+            np.add(self.rows[i], step, out=p2)
+        self.i = min(self.i + n_rows, self.n)
+
+    def result(self) -> np.ndarray:
+        if not self.done:
+            raise RuntimeError("DTWRun.result before every row is done")
+        return np.maximum(self.prev[:, self.n + 1], 0.0) / self.n
 
 
 _BAND_MASKS: dict[tuple[int, int], np.ndarray] = {}
+_BAND_INF: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _band_inf(n: int, band: int) -> np.ndarray:
+    """(n, 1, n): inf outside the Sakoe-Chiba band, 0 inside (added to an (i, K, j) cost)."""
+    key = (n, band)
+    if key not in _BAND_INF:
+        _BAND_INF[key] = np.where(_band_mask(n, band), np.inf, 0.0)[:, None, :]
+    return _BAND_INF[key]
 
 
 def _band_mask(n: int, band: int) -> np.ndarray:
@@ -313,32 +405,77 @@ def classify(features: np.ndarray, gestures: GestureSet, config: RecogniserConfi
 
     The `shortlist` gestures nearest by Euclidean distance (an upper bound of the DTW distance)
     are then matched by DTW, every template of each (keeps the per-pose cost under 0.5 ms)."""
+    per, sel = classify_shortlist(features, gestures, config, shortlist)
+    return classify_decide(gestures, classify_dtw(features, gestures, config, per, sel))
+
+
+def classify_shortlist(features: np.ndarray, gestures: GestureSet, config: RecogniserConfig,
+                       shortlist: int = 3) -> tuple[np.ndarray, np.ndarray | None]:
+    """`classify`'s first half: the Euclidean distance per gesture and the templates of the
+    `shortlist` nearest gestures for the DTW (None with method "euclidean")."""
+    gestures.stacked()
+    q = features.reshape(-1)
+    # the Euclidean distance of every template as |t|^2 + |q|^2 - 2 t.q: one product
+    eu = np.maximum(gestures._flat_sq - 2.0 * (gestures._flat @ q) + float(q @ q), 0.0) / len(features)
+    per = np.minimum.reduceat(eu, gestures._starts)
+    if config.method == "euclidean":
+        return per, None
+    short = np.argsort(per)[:shortlist]
+    return per, np.concatenate([gestures._members[k] for k in short])
+
+
+def classify_dtw(features: np.ndarray, gestures: GestureSet, config: RecogniserConfig,
+                 per: np.ndarray, sel: np.ndarray | None) -> list[float]:
+    """`classify`'s second step: the distance per gesture, by DTW on the shortlisted templates
+    (inf for the others); `per` itself with method "euclidean"."""
+    if sel is None:
+        return per.tolist()
+    allt, _owner = gestures.stacked()
+    return per_gesture(gestures, sel, dtw_distances(features, allt[sel], config.band, config.method))
+
+
+def per_gesture(gestures: GestureSet, sel: np.ndarray, d: np.ndarray) -> list[float]:
+    """The nearest of each gesture's templates `sel` (distances `d`), inf for the others."""
+    _allt, owner = gestures.stacked()
+    out = [math.inf] * len(gestures.names)
+    for g, v in zip(owner[sel].tolist(), d.tolist(), strict=True):  # at most shortlist x 5 templates
+        out[g] = min(out[g], v)
+    return out
+
+
+def classify_decide(gestures: GestureSet, per: list[float]):
+    """`classify`'s last step: the nearest gesture if under its threshold, and the confidence."""
     names = gestures.names
-    stacked = gestures.stacked()
-    allt, owner = stacked
-    starts = gestures.group_starts()
-    eu = dtw_distances(features, allt, config.band, "euclidean")
-    per = np.minimum.reduceat(eu, starts)
-    if config.method != "euclidean":
-        short = np.argsort(per)[:shortlist]
-        bounds = np.append(starts, len(allt))
-        sel = np.concatenate([np.arange(bounds[k], bounds[k + 1]) for k in short])
-        d = dtw_distances(features, allt[sel], config.band, config.method)
-        per = np.full(len(names), np.inf)
-        np.minimum.at(per, owner[sel], d)
-    order = np.argsort(per)
-    best = int(order[0])
-    second = int(order[1]) if len(order) > 1 else best
+    order = sorted(range(len(per)), key=per.__getitem__)
+    best = order[0]
+    second = order[1] if len(order) > 1 else best
     thr = gestures.thresholds[names[best]]
-    ratio = per[second] / max(per[best], 1e-9) if len(order) > 1 and np.isfinite(per[second]) else 10.0
+    ratio = per[second] / max(per[best], 1e-9) if len(order) > 1 and math.isfinite(per[second]) else 10.0
     # Confidence: half from the distance against the gesture's threshold, half from the margin
     # to the runner-up (a runner-up twice as far or more: full).
-    confidence = 0.5 * np.clip(1.0 - per[best] / thr, 0.0, 1.0) + 0.5 * np.clip(ratio - 1.0, 0.0, 1.0)
+    confidence = (0.5 * min(max(1.0 - per[best] / thr, 0.0), 1.0)
+                  + 0.5 * min(max(ratio - 1.0, 0.0), 1.0))
     name = names[best] if per[best] <= thr else None
     return name, float(per[best]), float(confidence), names[second]
 
 
 # --- the streaming recogniser --------------------------------------------------------------------
+
+
+class _Pending:
+    """A movement being closed: its trimmed poses and the matching done so far. The rest that
+    ends a movement is `rest_frames` poses long, and the movement's poses are fixed from its
+    first quiet pose on, so the matching is spread over those poses (one stage each) instead
+    of running all at once on the last: the per-pose cost stays under half a millisecond."""
+
+    __slots__ = ("t", "X", "verdict", "feats", "per", "sel", "dtw", "result", "stage")
+
+    def __init__(self, seg: list):
+        self.t = np.array([s[0] for s in seg], dtype=np.int64)
+        self.X = np.array([s[1] for s in seg])
+        self.verdict: str | None = None  # "too_short", "too_small", "no_set" or None (a candidate)
+        self.feats = self.per = self.sel = self.dtw = self.result = None
+        self.stage = 0
 
 
 class Recogniser:
@@ -350,7 +487,9 @@ class Recogniser:
         self.config = config or RecogniserConfig()
         self.gestures = gestures
         self.features = PoseFeatures(hand, self.config)
+        self._tol = posture_tolerances(self.config)
         self._R = _frame_world2gesture(world2gesture)
+        self._R_identity = bool(np.array_equal(self._R, np.eye(3)))
         self.counters: dict[str, int] = {"poses": 0, "segments": 0, "events": 0, "rejected": 0,
                                          "too_long": 0, "too_short": 0, "too_small": 0,
                                          "gaps": 0}
@@ -362,6 +501,7 @@ class Recogniser:
         n = max(self.config.pre_roll_frames, 2) + 1
         self._recent: deque = deque(maxlen=n)  # (t_ns, (9,) root + flexion + closeness) before a segment
         self._segment: list | None = None
+        self._pending: _Pending | None = None
         self._quiet = 0
         self.last_features: tuple[np.ndarray, float] = (np.zeros(5), 0.0)  # flexion, closeness
 
@@ -373,11 +513,11 @@ class Recogniser:
     # posture ---------------------------------------------------------------------------------
     def _update_posture(self, flex: np.ndarray, close: float) -> PostureState:
         c = self.config
-        costs = posture_costs(flex, np.asarray(close), c)
-        k = int(np.argmin(costs))
+        costs = posture_costs_one(flex, close, self._tol).tolist()
+        k = min(range(len(costs)), key=costs.__getitem__)
         best = POSTURE_NAMES[k] if costs[k] <= c.posture_max_cost else POSTURE_NONE
-        best_cost = float(costs[k]) if best != POSTURE_NONE else c.posture_max_cost
-        cur_cost = (float(costs[POSTURE_NAMES.index(self.posture)]) if self.posture != POSTURE_NONE
+        best_cost = costs[k] if best != POSTURE_NONE else c.posture_max_cost
+        cur_cost = (costs[POSTURE_NAMES.index(self.posture)] if self.posture != POSTURE_NONE
                     else c.posture_max_cost)
         changed = False
         if best != self.posture and best_cost < cur_cost - c.switch_margin:
@@ -390,11 +530,10 @@ class Recogniser:
                 self._candidate, self._candidate_n = POSTURE_NONE, 0
         else:
             self._candidate, self._candidate_n = POSTURE_NONE, 0
-        cost = (float(costs[POSTURE_NAMES.index(self.posture)]) if self.posture != POSTURE_NONE
-                else best_cost)
-        conf = float(np.clip(1.0 - cost / c.posture_max_cost, 0.0, 1.0))
+        cost = costs[POSTURE_NAMES.index(self.posture)] if self.posture != POSTURE_NONE else best_cost
+        conf = min(max(1.0 - cost / c.posture_max_cost, 0.0), 1.0)
         if self.posture == POSTURE_NONE:
-            conf = float(np.clip(1.0 - conf, 0.0, 1.0))
+            conf = 1.0 - conf
         return PostureState(self.posture, conf, POSTURE_COUNT.get(self.posture, 0), changed)
 
     # segments --------------------------------------------------------------------------------
@@ -402,36 +541,74 @@ class Recogniser:
         dt = (item[0] - prev[0]) / 1e9
         if dt <= 0:
             return 0.0
-        d = item[1] - prev[1]
-        speed = math.sqrt(float(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])) / dt
-        rate = float(np.max(np.abs(d[3:]))) / dt
+        d = (item[1] - prev[1]).tolist()
+        speed = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) / dt
+        rate = max(abs(v) for v in d[3:]) / dt
         c = self.config
         return max(speed / c.on_speed_m_s, rate / c.on_flex_per_s)
 
-    def _finish(self, t_detect_ns: int) -> list[GestureEvent]:
-        seg, self._segment, self._quiet = self._segment, None, 0
+    def _trimmed(self, seg: list, n_final: int) -> list:
+        """The movement's poses without the rest that ended it (`n_final`: the segment's length
+        when it ends, so the trim is the same whichever quiet pose asks)."""
         c = self.config
-        seg = seg[: len(seg) - max(c.rest_frames - 1, 0)] if len(seg) > c.rest_frames + 2 else seg
+        return seg[: n_final - max(c.rest_frames - 1, 0)] if n_final > c.rest_frames + 2 else seg[:n_final]
+
+    def _advance(self, p: _Pending) -> None:
+        """One stage of closing a movement: 0 the checks, the features and the Euclidean
+        shortlist; 1 the first half of the DTW rows; 2 the other half and the decision."""
+        c = self.config
+        if p.stage == 0:
+            dur_s = (p.t[-1] - p.t[0]) / 1e9
+            X = p.X
+            if dur_s < c.min_segment_s:
+                p.verdict = "too_short"
+            else:
+                d = X[:, :3] - X[0, :3]
+                travel = math.sqrt(float(np.einsum("ij,ij->i", d, d).max()))
+                change = float((X[:, 3:].max(axis=0) - X[:, 3:].min(axis=0)).max())
+                if travel < c.min_motion_m and change < c.min_posture_change:
+                    p.verdict = "too_small"
+                elif self.gestures is None:
+                    p.verdict = "no_set"
+                else:
+                    p.feats = segment_features(p.t, X, c)
+                    p.per, p.sel = classify_shortlist(p.feats, self.gestures, c)
+        elif p.stage == 1:
+            if p.verdict is None:
+                if p.sel is not None:
+                    allt, _owner = self.gestures.stacked()
+                    p.dtw = DTWRun(p.feats, allt[p.sel], c.band)
+                    p.dtw.advance(c.n_samples // 2)
+        elif p.stage == 2:
+            if p.verdict is None:
+                if p.dtw is not None:
+                    p.dtw.advance(c.n_samples)
+                    per = per_gesture(self.gestures, p.sel, p.dtw.result())
+                else:
+                    per = p.per.tolist()
+                p.result = classify_decide(self.gestures, per)
+        p.stage += 1
+
+    def _finish(self, t_detect_ns: int) -> list[GestureEvent]:
+        seg, p = self._segment, self._pending
+        self._segment, self._pending, self._quiet = None, None, 0
+        n = len(seg)
+        if p is None or len(p.t) != len(self._trimmed(seg, n)):
+            p = _Pending(self._trimmed(seg, n))
+        while p.stage < 3:
+            self._advance(p)
         self.counters["segments"] += 1
-        t = np.array([s[0] for s in seg], dtype=np.int64)
-        dur_s = (t[-1] - t[0]) / 1e9
-        if dur_s < c.min_segment_s:
-            self.counters["too_short"] += 1
+        if p.verdict in ("too_short", "too_small"):
+            self.counters[p.verdict] += 1
             return []
-        X = np.array([s[1] for s in seg])
-        travel = float(np.sqrt(np.max(np.sum((X[:, :3] - X[0, :3]) ** 2, axis=1))))
-        change = float(np.max(X[:, 3:].max(axis=0) - X[:, 3:].min(axis=0)))
-        if travel < c.min_motion_m and change < c.min_posture_change:
-            self.counters["too_small"] += 1
+        if p.verdict == "no_set":
             return []
-        if self.gestures is None:
-            return []
-        feats = segment_features(t, X, c)
-        name, dist, conf, second = classify(feats, self.gestures, c)
+        name, dist, conf, second = p.result
         if name is None:
             self.counters["rejected"] += 1
             return []
         self.counters["events"] += 1
+        t = p.t
         return [GestureEvent(name, int(t[0]), int(t[-1]), int(t_detect_ns), conf, dist, len(seg), second)]
 
     def last_segment_features(self, seg: list) -> np.ndarray:
@@ -449,14 +626,14 @@ class Recogniser:
             self.reset()
             return PostureState(POSTURE_NONE, 0.0, 0, False), events
         pose = np.asarray(pose, float)
-        flex, close = self.features.fingers(pose[6:])
-        self.last_features = (flex, float(close))
+        flex, close = self.features.fingers_one(pose[6:])
+        self.last_features = (flex, close)
         vec = np.empty(9)
-        vec[:3] = self._R @ pose[:3]
+        vec[:3] = pose[:3] if self._R_identity else self._R @ pose[:3]
         vec[3:8] = flex
         vec[8] = close
         item = (int(t_ns), vec)
-        state = self._update_posture(flex, float(close))
+        state = self._update_posture(flex, close)
         c = self.config
         if self._recent and item[0] <= self._recent[-1][0]:
             return state, events  # out of order or duplicate stamp: no motion information
@@ -472,9 +649,20 @@ class Recogniser:
             self._quiet = self._quiet + 1 if act < c.off_ratio else 0
             if (item[0] - self._segment[0][0]) / 1e9 > c.max_segment_s:
                 self.counters["too_long"] += 1
-                self._segment, self._quiet = None, 0
+                self._segment, self._pending, self._quiet = None, None, 0
             elif self._quiet >= c.rest_frames:
                 events = self._finish(item[0])
+            elif self._quiet == 0:
+                self._pending = None  # moving again: the movement goes on
+            else:
+                # a quiet pose before the end: if the movement ends at rest_frames quiet poses,
+                # its trimmed poses are these (the trim drops rest_frames - 1 of them)
+                n_final = len(self._segment) + c.rest_frames - self._quiet
+                if self._pending is None:
+                    self._pending = _Pending(self._trimmed(self._segment, n_final))
+                # one stage per quiet pose; the last stage runs with the event message
+                if self._pending.stage < 2:
+                    self._advance(self._pending)
         return state, events
 
 
