@@ -209,7 +209,10 @@ def evaluate_gestures(hand: HandModel, n_instances: int = 208, n_posture_holds: 
                       truth_poses: bool = False, rig=None, prior=None, seed: int = TEST_SEED0,
                       config: RecogniserConfig | None = None, gestures: GestureSet | None = None,
                       n_user_demos: int = 5, n_user_test: int = 20, progress: bool = True,
-                      parts: tuple[str, ...] = PARTS, pose_cache=None, jobs: int = 1) -> dict:
+                      parts: tuple[str, ...] = PARTS, pose_cache=None, jobs: int = 1,
+                      cache_only: bool = False) -> dict:
+    """`cache_only`: render and track the scripts into `pose_cache`, score nothing (so the
+    test sequences can be rendered while thresholds are still being chosen on validation seeds)."""
     config = config or RecogniserConfig()
     t_start = time.perf_counter()
     if gestures is None:
@@ -240,6 +243,19 @@ def evaluate_gestures(hand: HandModel, n_instances: int = 208, n_posture_holds: 
     report: dict = {"mode": "truth poses" if truth_poses else "chain (rendered, 2 cameras, type2)",
                     "config": asdict(config), "templates": {n: len(v) for n, v in gestures.templates.items()}}
     bars: dict[str, bool] = {}
+    if cache_only:
+        if pose_cache is None or chain is None:
+            raise ValueError("cache_only needs pose_cache and the chain (not truth poses)")
+        scripts = {"dynamic": lambda: _dynamic_script(hand, seed, n_instances),
+                   "static": lambda: _static_script(hand, seed + 1, n_posture_holds),
+                   "user": lambda: _user_script(hand, seed + 2, n_user_test)}
+        for part in parts:
+            sc = scripts[part]()
+            poses_of(sc, sc.seed)
+        report["chain"] = {"frames_tracked_here": chain.frames, "frames_from_cache": cached[0]}
+        report["wall_s"] = time.perf_counter() - t_start
+        report["bars"] = bars
+        return report
     if "dynamic" in parts:
         report["dynamic"] = _dynamic(hand, gestures, config, seed, n_instances, poses_of)
         d = report["dynamic"]
@@ -266,8 +282,24 @@ def evaluate_gestures(hand: HandModel, n_instances: int = 208, n_posture_holds: 
 DYNAMIC_REST_S = (0.4, 0.7)  # rests between the scored gestures (shorter than the default: render time)
 
 
+def _dynamic_script(hand, seed, n_instances) -> GestureScript:
+    return GestureScript(hand, seed, BUILTIN_KINDS, n_instances=n_instances, rest_s=DYNAMIC_REST_S)
+
+
+def _static_script(hand, seed, n_posture_holds) -> GestureScript:
+    return GestureScript(hand, seed, mode="postures", n_instances=n_posture_holds)
+
+
+# the user gesture among the swipes that bring the hand back after a tick
+USER_TEST_KINDS = (USER_KINDS[0], "swipe_left", "swipe_down")
+
+
+def _user_script(hand, seed, n_user_test) -> GestureScript:
+    return GestureScript(hand, seed, USER_TEST_KINDS, n_instances=n_user_test * len(USER_TEST_KINDS))
+
+
 def _dynamic(hand, gestures, config, seed, n_instances, poses_of) -> dict:
-    dyn = GestureScript(hand, seed, BUILTIN_KINDS, n_instances=n_instances, rest_s=DYNAMIC_REST_S)
+    dyn = _dynamic_script(hand, seed, n_instances)
     t, p, tr = poses_of(dyn, seed)
     events, _, step_ms, counters = run_recogniser(hand, gestures, config, t, p, tr)
     dscore = score_events(events, dyn.labels, BUILTIN_KINDS)
@@ -286,7 +318,7 @@ def _dynamic(hand, gestures, config, seed, n_instances, poses_of) -> dict:
 
 
 def _static(hand, config, seed, n_posture_holds, poses_of) -> dict:
-    post = GestureScript(hand, seed, mode="postures", n_instances=n_posture_holds)
+    post = _static_script(hand, seed, n_posture_holds)
     t, p, tr = poses_of(post, seed)
     _, states, _, _ = run_recogniser(hand, None, config, t, p, tr)
     truth = post.posture_labels(t)
@@ -313,8 +345,8 @@ def _user(hand, gestures, config, seed, n_user_demos, n_user_test, poses_of) -> 
     extra = build_gesture_set({user: demos.get(user, [])[:n_user_demos]}, config)
     gs.templates.update(extra.templates)
     gs.thresholds.update(extra.thresholds)
-    kinds = (user, "swipe_left", "swipe_down")  # the swipes that bring the hand back after a tick
-    test = GestureScript(hand, seed, kinds, n_instances=n_user_test * len(kinds))
+    kinds = USER_TEST_KINDS
+    test = _user_script(hand, seed, n_user_test)
     test_labels = test.labels
     n_user = sum(1 for k, _, _ in test_labels if k == user)
     t, p, tr = poses_of(test, seed)
@@ -356,6 +388,8 @@ def add_parser(sub) -> None:
                         "(to re-score after changing the recogniser without rendering again)")
     g.add_argument("--jobs", type=positive_int, default=1,
                    help="render and track each long script in this many processes (1)")
+    g.add_argument("--cache-only", action="store_true",
+                   help="with --pose-cache: render and track the scripts into the cache, score nothing")
     g.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g.set_defaults(func=_cmd_gesture)
@@ -380,7 +414,12 @@ def _cmd_gesture(args) -> int:
                                truth_poses=args.truth_poses, rig=rig, prior=prior, seed=args.seed,
                                config=config, gestures=gestures, n_user_test=args.user_instances,
                                progress=not args.quiet, parts=tuple(args.parts), pose_cache=args.pose_cache,
-                               jobs=args.jobs)
+                               jobs=args.jobs, cache_only=args.cache_only)
+    if args.cache_only:
+        c = report["chain"]
+        print(f"cached the chain's poses in {args.pose_cache}: {c['frames_tracked_here']} frame sets "
+              f"tracked, {c['frames_from_cache']} already there ({report['wall_s']:.0f} s)")
+        return 0
     print(summary_text(report))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1) + "\n")
