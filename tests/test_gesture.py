@@ -322,6 +322,150 @@ def test_gesture_service_on_zenoh_and_the_recorder_records_its_topics(tmp_path):
     assert topics.get("/gesture/state", 0) >= 0.8 * len(t_rel)
 
 
+def test_closing_a_movement_in_stages_gives_the_one_shot_result(shipped):
+    # The per-pose path spreads the matching over the rest poses; the events must be what
+    # classify() says of the same segment features (segments_of cuts them the same way).
+    from services.gesture.recogniser import (
+        DTWRun,
+        PoseFeatures,
+        classify,
+        dtw_distances,
+        segments_of,
+    )
+
+    config = RecogniserConfig()
+    script = GestureScript(HAND, TEST_SEED + 4, BUILTIN_KINDS, n_instances=len(BUILTIN_KINDS))
+    t = frame_times_ns(script)
+    poses = script.pose(t)
+    rec = Recogniser(HAND, shipped, config)
+    events = [e for k in range(len(t)) for e in rec.step(int(t[k]), poses[k])[1]]
+    segs = segments_of(HAND, t, poses, config)
+    expected = [(a, b, classify(f, shipped, config)) for a, b, f in segs]
+    expected = [(a, b, r) for a, b, r in expected if r[0] is not None]
+    assert len(events) == len(expected) >= len(BUILTIN_KINDS) - 1
+    for e, (a, b, (name, dist, conf, _)) in zip(events, expected, strict=True):
+        assert (e.name, e.t_start_ns, e.t_end_ns) == (name, a, b)
+        assert e.distance == pytest.approx(dist, rel=1e-9) and e.confidence == pytest.approx(conf, rel=1e-9)
+    # the DTW in pieces, the one-pose features
+    rng = np.random.default_rng(5)
+    q, tmpl = rng.normal(size=(16, 9)), rng.normal(size=(7, 16, 9))
+    run = DTWRun(q, tmpl, 4)
+    run.advance(5)
+    with pytest.raises(RuntimeError):
+        run.result()
+    run.advance(20)
+    np.testing.assert_allclose(run.result(), dtw_distances(q, tmpl, 4))
+    feats = PoseFeatures(HAND, config)
+    angles = rng.uniform(-0.2, 1.5, (20, 20))
+    flex, close = feats.fingers(angles)
+    for k in range(len(angles)):
+        f1, c1 = feats.fingers_one(angles[k])
+        np.testing.assert_allclose(f1, flex[k], atol=1e-12)
+        assert c1 == pytest.approx(close[k], abs=1e-12)
+
+
+def _pose_msg(script, t_ns, seq, t_capture_ns=None, **kw):
+    return PoseMsg.from_pose_vector(script.pose(t_ns), t_capture_ns=t_capture_ns or int(t_ns),
+                                    t_publish_ns=(t_capture_ns or int(t_ns)) + 1, mode="type2",
+                                    frame_id="world", seq=seq, status="tracking", **kw)
+
+
+def test_a_left_hand_gesture_means_the_same_world_direction(shipped):
+    # Trajectories are matched in the world frame: a left hand moving towards +x makes
+    # swipe_right, as a right hand does; a left fist is a fist (mirrored angles, same flexion).
+    svc = GestureService(Recogniser(HAND, shipped), "r")
+    script = GestureScript(HAND, TEST_SEED + 5, ("swipe_right", "swipe_left", "circle_cw"), n_instances=3)
+    t = frame_times_ns(script)
+    events, states = [], []
+    for k in range(len(t)):
+        s, e = svc.process(_pose_msg(script, t[k], k, hand_id="left", side="left"), "left")
+        states.append(s)
+        events += e
+    assert [e.name for e in events] == [k for k, _, _ in script.labels]
+    assert all(e.hand_id == "left" for e in events) and all(s.hand_id == "left" for s in states)
+    assert set(svc.hands) == {None, "left"} and svc.hands[None].recogniser.counters["poses"] == 0
+    fist = np.zeros(26)
+    fist[6:] = HAND_POSTURES["fist"]
+    for k in range(4):
+        s, _ = svc.process(PoseMsg.from_pose_vector(fist, t_capture_ns=int(t[-1]) + (k + 1) * PERIOD,
+                                                    t_publish_ns=int(t[-1]) + (k + 1) * PERIOD + 1,
+                                                    mode="type2", frame_id="world", seq=10_000 + k,
+                                                    status="tracking", hand_id="left", side="left"), "left")
+    assert s.posture == "fist"
+
+
+def test_a_service_behind_the_stream_drops_the_oldest_poses_and_counts_them(shipped):
+    from services.gesture.service import QUEUE_POSES
+
+    svc = GestureService(Recogniser(HAND, shipped), "r")
+    script = GestureScript(HAND, TEST_SEED + 2, ("swipe_right", "swipe_left"), n_instances=4)
+    t = frame_times_ns(script)[: QUEUE_POSES + 40]
+    assert len(t) == QUEUE_POSES + 40
+    for k in range(len(t)):  # the Zenoh callback only enqueues: it never waits for the recogniser
+        svc.on_pose(keys.fusion_pose("r", "left" if k % 2 else None), _pose_msg(script, t[k], k))
+    assert len(svc.queue) == QUEUE_POSES and svc.counters["queue_overflow"] == 40
+    assert svc.queue[0][1].seq == 40 and {h for h, _ in svc.queue} == {None, "left"}
+
+
+def test_two_hands_over_zenoh_each_on_its_own_keys(shipped):
+    # Two pose streams in (the first hand on the bare key, "left" on fusion/pose/left), two
+    # state and event streams out, each with its hand's id and only its hand's gestures.
+    rig = "g2hands"
+    port = find_free_tcp_port()
+    common = ["--no-multicast-scouting", "--rig-name", rig, "--log-level", "WARNING",
+              "--connect", f"tcp/127.0.0.1:{port}"]
+    streams = {None: GestureScript(HAND, TEST_SEED + 6, ("swipe_left", "grab", "release"), n_instances=3),
+               "left": GestureScript(HAND, TEST_SEED + 7, ("swipe_up", "tap", "push"), n_instances=3)}
+    hand_ids = {None: "right", "left": "left"}
+    seq0 = {None: 0, "left": 50_000}
+    received: dict[str, list] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        msg = decode(sample.payload.to_bytes())
+        with lock:
+            received.setdefault(str(sample.key_expr), []).append(msg)
+
+    with open_session(loopback_config(listen_port=port)) as session:
+        session.declare_subscriber(f"handtrack/{rig}/gesture/**", on_sample)
+        proc = subprocess.Popen([sys.executable, "-m", "services.gesture.service", *common],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        pubs = {h: declare_publisher(session, keys.fusion_pose(rig, h)) for h in streams}
+        sent = {h: 0 for h in streams}
+        try:
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not all(p.wait_matching(0.2) for p in pubs.values()):
+                pass
+            times = {h: frame_times_ns(sc) - sc.t0_ns for h, sc in streams.items()}
+            n = max(len(v) for v in times.values())
+            start = time.time_ns()
+            for k in range(n):
+                t_cap = start + k * PERIOD
+                while time.time_ns() < t_cap:
+                    time.sleep(0.002)
+                for h, sc in streams.items():
+                    if k < len(times[h]):
+                        pubs[h].put(_pose_msg(sc, sc.t0_ns + int(times[h][k]), seq0[h] + k, t_cap,
+                                              hand_id=hand_ids[h], side=hand_ids[h]))
+                        sent[h] += 1
+            time.sleep(1.0)
+        finally:
+            codes = stop_processes([proc])
+    assert all(c == 0 for c in codes.values()), (codes, proc.stderr.read())
+    for h, sc in streams.items():
+        state_key, event_key = keys.gesture_state(rig, h), keys.gesture_event(rig, h)
+        with lock:
+            states, events = list(received.get(state_key, [])), list(received.get(event_key, []))
+        assert [e.name for e in events] == [k for k, _, _ in sc.labels], (h, [e.name for e in events])
+        assert all(e.hand_id == hand_ids[h] for e in events)
+        assert len(states) >= 0.9 * sent[h], (h, len(states), sent[h])
+        assert all(s.hand_id == hand_ids[h] for s in states)
+        assert all(seq0[h] <= s.pose_seq < seq0[h] + sent[h] for s in states)  # no cross-talk
+        assert all(seq0[h] <= e.first_pose_seq <= e.last_pose_seq < seq0[h] + sent[h] for e in events)
+    assert set(received) == {keys.gesture_state(rig, h) for h in streams} | {
+        keys.gesture_event(rig, h) for h in streams}
+
+
 def test_posture_names_cover_the_issue():
     for name in ("open", "fist", "point", "pinch", "ok", "thumbs_up", "two", "three", "four"):
         assert name in POSTURE_NAMES
