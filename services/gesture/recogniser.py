@@ -22,6 +22,7 @@ sim rig); `world2gesture` rotates another one in.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from collections import deque
@@ -115,6 +116,12 @@ class PoseFeatures:
         lim = hand.limits_rad
         self._c_open = curvatures_rad(np.clip(a_open, lim[..., 0], lim[..., 1]), hand)[0]
         self._c_fist = curvatures_rad(np.clip(a_fist, lim[..., 0], lim[..., 1]), hand)[0]
+        # the same constants as Python floats, per finger, for fingers_one
+        self._sinc_y_list, self._sinc_x_list = self._sinc_y.tolist(), self._sinc_x.tolist()
+        scale = 1.0 / (self._c_fist - self._c_open)
+        self._per_finger = [
+            (f, tuple(hand.link_lengths_m[f].tolist()), self._b2r_R[f].tolist(), self._b2r_t[f].tolist(),
+             float(self._reach_m[f]), float(self._c_open[f]), float(scale[f])) for f in range(5)]
 
     def tips_root(self, a: np.ndarray) -> np.ndarray:
         """(..., 5, 4) angles -> (..., 5, 3) fingertips in the root frame: the chain of
@@ -140,27 +147,43 @@ class PoseFeatures:
         close = np.clip((c.touch_far_m - d_m) / (c.touch_far_m - c.touch_near_m), 0.0, 1.0)
         return flex, close
 
-    def fingers_one(self, finger_angles_rad: np.ndarray) -> tuple[np.ndarray, float]:
-        """`fingers` for one pose ((20,) -> (5,), float), the same numbers with a third of the
-        numpy calls (the service's per-pose path: np.clip, np.linalg.norm and the generic
-        reductions cost a few microseconds each in call overhead alone)."""
-        a = np.asarray(finger_angles_rad, float).reshape(5, 4)
-        phi = np.cumsum(a[:, 1:], axis=1)
-        L = self.hand.link_lengths_m
-        v = np.empty((5, 3))
-        x = np.einsum("ij,ij->i", L, np.cos(phi))
-        v[:, 0] = x * np.cos(a[:, 0])
-        v[:, 1] = x * np.sin(a[:, 0])
-        v[:, 2] = -np.einsum("ij,ij->i", L, np.sin(phi))
-        tips = np.einsum("fij,fj->fi", self._b2r_R, v) + self._b2r_t
-        ratio = np.minimum(np.sqrt(np.einsum("ij,ij->i", tips, tips)) / self._reach_m, 1.0)
-        major = 2.0 * np.interp(ratio, self._sinc_y, self._sinc_x)
-        flex = (major - self._c_open) / (self._c_fist - self._c_open)
-        d = tips[0] - tips[1]
-        d_m = math.sqrt(float(d @ d))
+    def fingers_one(self, finger_angles_rad: np.ndarray) -> tuple[list[float], float]:
+        """`fingers` for one pose ((20,) -> 5 flexions, closeness), the same numbers in scalar
+        arithmetic over the 5 fingers: on 5-element arrays numpy's per-call overhead is the
+        whole cost (28 calls, 50 us on the loaded test machine, against 15 us here), and this
+        runs on every pose of the service."""
+        a = np.asarray(finger_angles_rad, float).tolist()
         c = self.config
+        cos, sin, sqrt = math.cos, math.sin, math.sqrt
+        flex, tips = [], []
+        for f, (L1, L2, L3), R, t, reach, c_open, c_scale in self._per_finger:
+            abd, p1 = a[4 * f], a[4 * f + 1]
+            p2 = p1 + a[4 * f + 2]
+            p3 = p2 + a[4 * f + 3]
+            x = L1 * cos(p1) + L2 * cos(p2) + L3 * cos(p3)
+            z = -(L1 * sin(p1) + L2 * sin(p2) + L3 * sin(p3))
+            vx, vy = x * cos(abd), x * sin(abd)
+            tx = R[0][0] * vx + R[0][1] * vy + R[0][2] * z + t[0]
+            ty = R[1][0] * vx + R[1][1] * vy + R[1][2] * z + t[1]
+            tz = R[2][0] * vx + R[2][1] * vy + R[2][2] * z + t[2]
+            tips.append((tx, ty, tz))
+            flex.append((2.0 * self._inv_sinc(min(sqrt(tx * tx + ty * ty + tz * tz) / reach, 1.0)) - c_open)
+                        * c_scale)
+        (ax, ay, az), (bx, by, bz) = tips[0], tips[1]
+        d_m = sqrt((ax - bx) ** 2 + (ay - by) ** 2 + (az - bz) ** 2)
         close = min(max((c.touch_far_m - d_m) / (c.touch_far_m - c.touch_near_m), 0.0), 1.0)
         return flex, close
+
+    def _inv_sinc(self, y: float) -> float:
+        """np.interp(y, self._sinc_y, self._sinc_x) for one number (the table is increasing in y)."""
+        ys, xs = self._sinc_y_list, self._sinc_x_list
+        k = bisect.bisect_right(ys, y)
+        if k <= 0:
+            return xs[0]
+        if k >= len(ys):
+            return xs[-1]
+        y0, y1 = ys[k - 1], ys[k]
+        return xs[k - 1] + (xs[k] - xs[k - 1]) * ((y - y0) / (y1 - y0)) if y1 > y0 else xs[k - 1]
 
 
 def _posture_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -253,6 +276,7 @@ class GestureSet:
             self._members = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
             self._flat = allt.reshape(len(allt), -1)  # for the Euclidean distance as one product
             self._flat_sq = np.einsum("ij,ij->i", self._flat, self._flat)
+            self._sample_sq = np.einsum("knd,knd->kn", allt, allt)  # for DTWRun
         return self._stack
 
     def save(self, path: str | Path) -> None:
@@ -301,24 +325,24 @@ def segment_features(t_ns: np.ndarray, poses: np.ndarray, config: RecogniserConf
     start divided by max(extent, min_extent_m), then weighted for the DTW's squared distance.
     (Resampling, the shift and the weights are linear, so they are applied to the n_samples
     resampled rows, not the n poses: a third of the cost on the per-pose path.)"""
-    t = np.asarray(t_ns, dtype=np.int64)
-    t = (t - t[0]) * 1e-9
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    t = (t_ns - t_ns[0]) * 1e-9
     x = np.asarray(poses, dtype=float)
     d = x[:, :3] - x[0, :3]
     extent = max(math.sqrt(float(np.einsum("ij,ij->i", d, d).max())), config.min_extent_m)
     n = config.n_samples
-    # linear interpolation of every column at once (np.interp per column costs 9x)
-    if len(t) > 1 and t[-1] > 0:
+    # linear interpolation of every column at once (np.interp per column costs 9x); the stamps
+    # increase strictly (the recogniser drops a pose not later than the last), so hi >= 1
+    if len(t) > 1:
         ts = _unit_steps(n) * t[-1]
-        hi = np.minimum(np.maximum(np.searchsorted(t, ts, side="right"), 1), len(t) - 1)
-        lo = hi - 1
-        span = t[hi] - t[lo]
-        w = np.where(span > 0, (ts - t[lo]) / np.where(span > 0, span, 1.0), 0.0)[:, None]
-        out = x[lo] * (1.0 - w) + x[hi] * w
+        hi = np.minimum(np.searchsorted(t, ts, side="right"), len(t) - 1)
+        t_lo, x_lo = t[hi - 1], x[hi - 1]
+        out = x_lo + (x[hi] - x_lo) * ((ts - t_lo) / (t[hi] - t_lo))[:, None]
     else:
         out = np.repeat(x[:1], n, axis=0)
     out[:, :3] -= x[0, :3]
-    out *= np.array([config.root_weight / extent] * 3 + [config.posture_weight] * 6)
+    out[:, :3] *= config.root_weight / extent
+    out[:, 3:] *= config.posture_weight
     return out
 
 
@@ -347,11 +371,15 @@ class DTWRun:
     """`dtw_distances` (method "dtw") one row of query samples at a time, so a caller can
     spread it over several calls (`advance(n_rows)`; `result()` when `done`)."""
 
-    def __init__(self, query: np.ndarray, templates: np.ndarray, band: int):
+    def __init__(self, query: np.ndarray, templates: np.ndarray, band: int,
+                 templates_sq: np.ndarray | None = None):
+        """`templates_sq`: (K, N) squared norms of the template samples, if known."""
         # |q - t|^2 = |q|^2 + |t|^2 - 2 q.t, the cross term as one (N, D) x (D, K N) product.
         K, N, D = templates.shape
         cross = (query @ templates.reshape(K * N, D).T).reshape(N, K, N)  # (i, K, j)
-        cost = np.sum(query**2, axis=1)[:, None, None] + np.sum(templates**2, axis=2)[None] - 2.0 * cross
+        if templates_sq is None:
+            templates_sq = np.einsum("knd,knd->kn", templates, templates)
+        cost = np.einsum("nd,nd->n", query, query)[:, None, None] + templates_sq[None] - 2.0 * cross
         cost += _band_inf(N, band)  # inf outside the band
         self.rows = cost  # (i, K, j): one contiguous row per step
         # prev[:, 2 + j]: the best path cost ending at template sample j (two inf columns in front)
@@ -503,7 +531,7 @@ class Recogniser:
         self._segment: list | None = None
         self._pending: _Pending | None = None
         self._quiet = 0
-        self.last_features: tuple[np.ndarray, float] = (np.zeros(5), 0.0)  # flexion, closeness
+        self.last_features: tuple[list[float], float] = ([0.0] * 5, 0.0)  # flexion, closeness
 
     @property
     def moving(self) -> bool:
@@ -554,8 +582,8 @@ class Recogniser:
         return seg[: n_final - max(c.rest_frames - 1, 0)] if n_final > c.rest_frames + 2 else seg[:n_final]
 
     def _advance(self, p: _Pending) -> None:
-        """One stage of closing a movement: 0 the checks, the features and the Euclidean
-        shortlist; 1 the first half of the DTW rows; 2 the other half and the decision."""
+        """One stage of closing a movement: 0 the checks and the features; 1 the Euclidean
+        shortlist and the DTW's cost matrix; 2 the DTW's rows and the decision."""
         c = self.config
         if p.stage == 0:
             dur_s = (p.t[-1] - p.t[0]) / 1e9
@@ -572,13 +600,13 @@ class Recogniser:
                     p.verdict = "no_set"
                 else:
                     p.feats = segment_features(p.t, X, c)
-                    p.per, p.sel = classify_shortlist(p.feats, self.gestures, c)
         elif p.stage == 1:
             if p.verdict is None:
+                p.per, p.sel = classify_shortlist(p.feats, self.gestures, c)
                 if p.sel is not None:
-                    allt, _owner = self.gestures.stacked()
-                    p.dtw = DTWRun(p.feats, allt[p.sel], c.band)
-                    p.dtw.advance(c.n_samples // 2)
+                    gs = self.gestures
+                    allt, _owner = gs.stacked()
+                    p.dtw = DTWRun(p.feats, allt[p.sel], c.band, gs._sample_sq[p.sel])
         elif p.stage == 2:
             if p.verdict is None:
                 if p.dtw is not None:

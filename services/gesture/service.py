@@ -140,7 +140,7 @@ class GestureService:
         flex, close = rec.last_features
         now = max(time.time_ns(), msg.t_capture_ns)
         smsg = GestureStateMsg(msg.t_capture_ns, now, msg.seq, state.name, state.confidence, state.count,
-                               tuple(flex.tolist()), float(close), rec.moving, h.hand_id)
+                               tuple(flex), float(close), rec.moving, h.hand_id)
         out = []
         for e in events:
             h.event_seq += 1
