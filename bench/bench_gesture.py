@@ -1,7 +1,7 @@
 """gesture-service's cost per pose: what `GestureService.process` does for one `fusion/pose`
 (the pose message to a 26-vector, the recogniser's step, the state message and any event
 message, both encoded), with the shipped gesture set, over a scripted sequence of every
-built-in gesture (sim/gestures.py, a test seed). CPU time of the calling thread
+built-in gesture (sim/gestures.py, a validation seed). CPU time of the calling thread
 (`time.thread_time_ns`), so a machine shared with other jobs inflates it little; the wall
 time is reported too. Frames that end a movement run the template matching; they are about
 1 in 40 here, so they set the p99.
@@ -19,7 +19,7 @@ from services.gesture.recogniser import GestureSet, Recogniser
 from services.gesture.service import GestureService, default_gesture_set_path
 from sim.gestures import BUILTIN_KINDS, SEED_RANGES, GestureScript, frame_times_ns
 
-SEED = SEED_RANGES["test"].start + 900
+SEED = SEED_RANGES["validation"].start + 900  # the test range is for the held-out figure only
 INSTANCES = 3 * len(BUILTIN_KINDS)
 
 

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 HAND = load_hand_model()
 T0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333
-TEST_SEED = SEED_RANGES["test"].start + 50
+TEST_SEED = SEED_RANGES["validation"].start + 50  # not the test range: that is for the held-out figure only
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +282,8 @@ def test_gesture_service_on_zenoh_and_the_recorder_records_its_topics(tmp_path):
     with lock:
         names = [e.name for e in received["event"]]
         n_states = len(received["state"])
-    assert names == ["swipe_left", "grab", "release"], names
+    assert names == [k for k, _, _ in script.labels], names
+    assert sorted(names) == ["grab", "release", "swipe_left"]
     assert n_states >= 0.9 * len(t_rel)
     topics: dict[str, int] = {}
     schemas = {}

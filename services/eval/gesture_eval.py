@@ -388,11 +388,31 @@ def add_parser(sub) -> None:
                         "(to re-score after changing the recogniser without rendering again)")
     g.add_argument("--jobs", type=positive_int, default=1,
                    help="render and track each long script in this many processes (1)")
+    g.add_argument("--config", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a RecogniserConfig threshold (repeatable), e.g. on_flex_per_s=1.6: "
+                        "for choosing thresholds on validation seeds")
     g.add_argument("--cache-only", action="store_true",
                    help="with --pose-cache: render and track the scripts into the cache, score nothing")
     g.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     g.add_argument("--quiet", action="store_true", help="no progress bars")
     g.set_defaults(func=_cmd_gesture)
+
+
+def _config_overrides(items: list[str]) -> dict:
+    from dataclasses import fields
+
+    types = {f.name: type(getattr(RecogniserConfig(), f.name)) for f in fields(RecogniserConfig)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in types or name == "method":
+            raise ValueError(f"--config {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{', '.join(n for n in types if n != 'method')}")
+        try:
+            out[name] = types[name](value)
+        except ValueError:
+            raise ValueError(f"--config {item!r}: {value!r} is not a {types[name].__name__}") from None
+    return out
 
 
 def _cmd_gesture(args) -> int:
@@ -406,7 +426,7 @@ def _cmd_gesture(args) -> int:
     if args.json is not None and not args.json.parent.is_dir():
         raise ValueError(f"--json: directory {args.json.parent} does not exist")
     hand = load_hand_model()
-    config = RecogniserConfig(method=args.method)
+    config = RecogniserConfig(method=args.method, **_config_overrides(args.config))
     gestures = GestureSet.load(args.gestures) if args.gestures else None
     rig = None if args.truth_poses else load_rig(default_sim_rig_path())
     prior = None if args.truth_poses else load_default_prior()
