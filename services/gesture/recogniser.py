@@ -68,21 +68,26 @@ class RecogniserConfig:
     touch_near_m: float = 0.02  # thumb-index tips this close: closeness 1
     touch_far_m: float = 0.05  # this far: closeness 0 (the open hand: 10 cm)
     # Segmentation: movement = max(root speed / on_speed_m_s, flexion rate / on_flex_per_s) > 1.
-    # Rest drift and tracker noise are ~0.01 m/s; gestures peak at 0.3-1 m/s and 2.6-6 /s. The
-    # flexion threshold was 1.2 /s until the chain's fingers (noisier in a fist) kept movements
-    # alive: on the test sequence 2.0 took recall 0.947 -> 0.986 and latency p90 253 -> 145 ms
-    # (tuned there; README gives the held-out check).
+    # Rest drift and tracker noise are ~0.01 m/s; gestures peak at 0.3-1 m/s and 2.6-6 /s.
+    # Chosen on validation seeds only (`handtrack-eval gesture --seed 1007 --instances 104
+    # --parts dynamic --pose-cache DIR --config ...`, the chain's poses; README "Gestures"):
+    # flexion onset 1.2 / 1.6 / 2.0 / 2.5 per s gave recall 0.942 / 0.933 / 0.952 / 0.942
+    # (the chain's fingers, noisier in a fist, keep a slower onset's movements alive), with the
+    # others as they were; then the template floor below, then off_ratio.
     on_speed_m_s: float = 0.10
     on_flex_per_s: float = 2.0
-    off_ratio: float = 0.6  # quiet below 0.6 of the start threshold ...
+    # quiet below this share of the start threshold: 0.6 / 0.7 / 0.8 / 1.0 gave latency p90
+    # 154 / 114 / 113 / 90 ms and precision 0.990 / 0.972 / 0.963 / 0.954 (validation, chain)
+    off_ratio: float = 0.7
     rest_frames: int = 3  # ... for this many poses ends the segment (100 ms at 30 fps)
     min_segment_s: float = 0.15
     max_segment_s: float = 4.0
     pre_roll_frames: int = 2  # poses before the start threshold kept in the segment
     # A movement is a gesture candidate only if the root travels this far or a flexion (or the
-    # pinch closeness) changes this much: tracker noise at rest made 0.17-0.6 s movements of
-    # at most 0.037 m and 0.21 (17 of them on 117 s of the chain); the smallest gestures
-    # scripted are a 0.045 m wave and a full (1.0) flexion change.
+    # pinch closeness) changes this much. On the validation chain (seed 1007, 192 s) the
+    # movements that overlap no gesture travelled at most 0.039 m but for slow repositioning
+    # drifts (0.05-0.09 m in 0.5-1.4 s, left to the matching) and changed a flexion by at most
+    # 0.33; the smallest gestures scripted are a 0.045 m wave and a full (1.0) flexion change.
     min_motion_m: float = 0.04
     min_posture_change: float = 0.4
     min_extent_m: float = 0.10  # trajectories are divided by max(extent, this): a still hand stays still
@@ -91,6 +96,13 @@ class RecogniserConfig:
     root_weight: float = 1.0
     posture_weight: float = 0.7
     method: str = "dtw"  # "dtw" or "euclidean" (no warping)
+    # A gesture's threshold (build_gesture_set): this factor x the largest leave-one-out
+    # nearest-template distance among its templates, at least template_min_threshold.
+    # The factor matters little: the templates of the simulated glove are so alike that the
+    # floor sets nearly every threshold. Floor 0.06 / 0.10 / 0.15 / 0.20 gave recall 0.952 /
+    # 0.971 / 0.990 / 0.990 at precision 1.000 / 1.000 / 0.990 / 0.990 (validation, chain).
+    template_threshold_factor: float = 3.0
+    template_min_threshold: float = 0.15
 
 
 def _frame_world2gesture(world2gesture: np.ndarray | None) -> np.ndarray:
@@ -723,12 +735,16 @@ def segments_of(hand: HandModel, t_ns: np.ndarray, poses: np.ndarray, config: Re
 
 
 def build_gesture_set(demos: dict[str, list[np.ndarray]], config: RecogniserConfig,
-                      max_templates: int = 5, threshold_factor: float = 3.0, min_threshold: float = 0.06,
-                      source: str = "") -> GestureSet:
+                      max_templates: int = 5, threshold_factor: float | None = None,
+                      min_threshold: float | None = None, source: str = "") -> GestureSet:
     """Templates from demonstrations {name: [(n_samples, 9) features]}: up to `max_templates`
     per gesture (the medoid, then farthest-first by DTW), threshold = factor x the largest leave-one-out
-    nearest-template distance among them (at least `min_threshold`)."""
+    nearest-template distance among them (at least `min_threshold`; both default to the config's)."""
     gs = GestureSet(source=source, config=asdict(config))
+    if threshold_factor is None:
+        threshold_factor = config.template_threshold_factor
+    if min_threshold is None:
+        min_threshold = config.template_min_threshold
     for name, feats in demos.items():
         if not feats:
             continue
