@@ -156,7 +156,7 @@ class GestureService:
 
     def run_loop(self, publishers) -> None:
         """`publishers(key_hand_id)` -> (state publisher, event publisher) of that hand."""
-        last_log = time.monotonic()
+        last_log, logged_drops = time.monotonic(), 0
         while not self.stop_event.is_set():
             with self._wake:
                 if not self.queue:
@@ -176,10 +176,10 @@ class GestureService:
                 for e in events:
                     pub_event.put(e)
                 pub_state.put(smsg)
-            if time.monotonic() - last_log > 10.0 and self.counters["queue_overflow"]:
+            if time.monotonic() - last_log > 10.0 and self.counters["queue_overflow"] > logged_drops:
                 log.warning("gesture service behind the pose stream: %d poses dropped so far",
                             self.counters["queue_overflow"])
-                last_log = time.monotonic()
+                last_log, logged_drops = time.monotonic(), self.counters["queue_overflow"]
 
     def run(self, session) -> int:
         rig = self.rig_name
