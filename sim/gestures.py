@@ -8,7 +8,8 @@ Two kinds of script, both a deterministic function of a seed:
   unit: the hand stays a fist in between) so the hand's offset stays within the workspace;
 - `postures`: static postures held 1.0-1.6 s with 0.3-0.5 s transitions (frame labels).
 
-Seeds: training 0-999, validation 1000-1999, test 2000-2999 (`SEED_RANGES`).
+Seeds: training 0-999, validation 1000-1999, test 2000-2999 (`SEED_RANGES`); which ones each
+figure used: README "Gestures".
 Directions are in the world of the sim rig: x right, z up, -y towards the cameras.
 """
 

@@ -33,7 +33,10 @@ from sim.gestures import BUILTIN_KINDS, SEED_RANGES, USER_KINDS, GestureScript, 
 FPS = 30.0
 PARTS = ("dynamic", "static", "user")
 TRAIN_SEED0 = SEED_RANGES["train"].start + 100
-TEST_SEED0 = SEED_RANGES["test"].start + 7
+# The held-out figure's seeds (static +1, user +2), scored once after the thresholds were
+# chosen on validation seeds (1007-1009). 2007-2009 and 2100 were scored before that and a
+# threshold was tuned on them: they are no longer held out.
+TEST_SEED0 = SEED_RANGES["test"].start + 200
 
 
 def demos_from_scripts(hand: HandModel, scripts: list[GestureScript], config: RecogniserConfig,
@@ -378,7 +381,9 @@ def add_parser(sub) -> None:
                    help="new instances of the user gesture added from 5 demonstrations (20)")
     g.add_argument("--parts", nargs="+", choices=PARTS, default=list(PARTS), help="what to score (all)")
     g.add_argument("--seed", type=non_negative_int, default=TEST_SEED0,
-                   help=f"test script seed ({TEST_SEED0}; static +1, user +2; templates from training seeds)")
+                   help=f"test script seed ({TEST_SEED0}; static +1, user +2; templates from training "
+                        f"seeds). Choose thresholds on validation seeds ({SEED_RANGES['validation'].start}.."
+                        f"{SEED_RANGES['validation'].stop - 1}), never on test seeds")
     g.add_argument("--method", choices=["dtw", "euclidean"], default=RecogniserConfig().method,
                    help="segment matching: dynamic time warping or plain Euclidean on the resampled features")
     g.add_argument("--gestures", type=Path, default=None,
