@@ -68,3 +68,15 @@ def validate_json(messages) -> dict[str, list[dict]]:
         validators[schema.id].validate(obj)
         out[channel.topic].append(obj)
     return out
+
+
+def layout_panels_placed(layout: dict) -> set[str]:
+    """The panel ids placed in a Foxglove layout's split tree."""
+    placed, stack = set(), [layout["layout"]]
+    while stack:
+        node = stack.pop()
+        if isinstance(node, str):
+            placed.add(node)
+        else:
+            stack.extend([node["first"], node["second"]])
+    return placed

@@ -25,7 +25,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from mcap_checks import decode_protobuf, read_messages, validate_json
+from mcap_checks import decode_protobuf, layout_panels_placed, read_messages, validate_json
 
 from common import keys
 from common.transport import (
@@ -532,11 +532,4 @@ def test_the_foxglove_layout_shows_topics_and_fields_the_recorder_writes(recordi
         assert "number" in node["type"] or node["type"] == "integer", path
     assert written[panels["RawMessages!status"]["topicPath"]].name == "handtrack.FusionStatus"
     # every panel in the tree is configured, and every configured panel is placed
-    placed, stack = set(), [layout["layout"]]
-    while stack:
-        node = stack.pop()
-        if isinstance(node, str):
-            placed.add(node)
-        else:
-            stack.extend([node["first"], node["second"]])
-    assert placed == set(panels)
+    assert layout_panels_placed(layout) == set(panels)

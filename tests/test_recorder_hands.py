@@ -24,7 +24,7 @@ import pytest
 import zenoh
 from foxglove_ws import FoxgloveClient
 from mcap.reader import make_reader
-from mcap_checks import decode_protobuf, read_messages, validate_json
+from mcap_checks import decode_protobuf, layout_panels_placed, read_messages, validate_json
 
 from common import keys
 from common.config import ConfigError, load_toml
@@ -412,14 +412,7 @@ def test_the_two_hand_layout_shows_topics_and_fields_the_recorder_writes(recordi
         assert "number" in node["type"] or node["type"] == "integer", path
     raw = {v["topicPath"] for k, v in panels.items() if k.startswith("RawMessages!")}
     assert {f"/gesture/state/{SECOND}", f"/gesture/event/{SECOND}"} <= raw
-    placed, stack = set(), [layout["layout"]]
-    while stack:
-        node = stack.pop()
-        if isinstance(node, str):
-            placed.add(node)
-        else:
-            stack.extend([node["first"], node["second"]])
-    assert placed == set(panels)
+    assert layout_panels_placed(layout) == set(panels)
 
 
 def test_each_hand_has_its_gesture_state_events_and_marker(recording):
