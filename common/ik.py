@@ -30,7 +30,19 @@ THUMB = 0
 _NEWTON_ITERATIONS = 4  # at most: from the 512-entry table, Newton converges in 2-3 (measured)
 _NEWTON_DONE_STEP_RAD = 1e-9  # after a step this small the next is ~1e-18 rad (quadratic convergence)
 _TABLE_SIZE = 512
+_SEED_TIE_M = 1e-9  # thumb seeds whose residuals differ by less reach the target equally
 _G_SHIFT = 10.0  # m: larger than any finger's G range, to stack the per-finger tables
+
+
+def _kernels(kernel: str) -> dict | None:
+    """The compiled IK loops for kernel="auto" (None without numba), None for "numpy"."""
+    if kernel not in ("auto", "numpy"):
+        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+    if kernel == "numpy":
+        return None
+    from common import ik_kernel
+
+    return ik_kernel._load()
 
 
 def _wrap(angle_rad: np.ndarray) -> np.ndarray:
@@ -101,9 +113,10 @@ class FingerIK:
     `solve` takes one finger id or one id per target, so all four fingers' targets can be
     solved in a single vectorised call."""
 
-    def __init__(self, hand: HandModel, tolerance_m: float = 1e-4):
+    def __init__(self, hand: HandModel, tolerance_m: float = 1e-4, kernel: str = "auto"):
         self.hand = hand
         self.tolerance_m = tolerance_m
+        self._kernel = _kernels(kernel)
         self._models = {f: _error_model(hand, f) for f in range(1, 5)}
         ms = [self._models.get(f) or self._models[1] for f in range(5)]  # row 0 unused (thumb)
         L1, L2, r = (np.array([getattr(m, a) for m in ms]) for a in ("L1", "L2", "r"))
@@ -126,6 +139,14 @@ class FingerIK:
         self._root2base_m = np.ascontiguousarray(root2base[:, :3, 3])
         self._abd_lo, self._abd_hi = hand.limits_rad[:, 0, 0], hand.limits_rad[:, 0, 1]
         self._mcp_lo, self._mcp_hi = hand.limits_rad[:, 1, 0], hand.limits_rad[:, 1, 1]
+        if self._kernel is not None:  # the compiled loop's constant arguments
+            self._kernel_args = (
+                self._root2base_rot, self._root2base_m, *(np.ascontiguousarray(a, float) for a in (
+                    self._abd_lo, self._abd_hi, self._mcp_lo, self._mcp_hi)), self._reach_max, self._G_cat,
+                self._pip_cat, _G_SHIFT, np.ascontiguousarray(self._H_coef),
+                np.ascontiguousarray(self._dH_coef),
+                self._dG0, self._pip_max, np.ascontiguousarray(self._pip_angle_mult[:, 0]), L1, L2, r,
+                float(g), float(hand.dip_over_pip), _NEWTON_ITERATIONS, _NEWTON_DONE_STEP_RAD)
 
     def reach_m(self, finger: int) -> tuple[float, float]:
         """Min and max ring-marker distance from the MCP joint."""
@@ -163,6 +184,12 @@ class FingerIK:
             raise ValueError(f"FingerIK solves fingers 1..4 (index..little), got {np.unique(f).tolist()}")
         f = (f if f.shape == shape else np.broadcast_to(f, shape)).ravel()
         t = targets_root_m.reshape(-1, 3)
+        if self._kernel is not None:
+            angles, residual, inside = np.empty((len(f), 4)), np.empty(len(f)), np.empty(len(f), bool)
+            self._kernel["finger"](np.ascontiguousarray(f), np.ascontiguousarray(t, float),
+                                   *self._kernel_args, angles, residual, inside)
+            feasible = inside & (residual <= self.tolerance_m)
+            return IKResult(angles.reshape(shape + (4,)), feasible.reshape(shape), residual.reshape(shape))
         q = np.einsum("nij,nj->ni", self._root2base_rot[f], t) + self._root2base_m[f]  # base frame
         q0, q1, q2 = q[:, 0], q[:, 1], q[:, 2]
         abd_lo, abd_hi = self._abd_lo[f], self._abd_hi[f]
@@ -232,6 +259,9 @@ class ThumbIK:
     seeds: int = 3  # nearest table entries refined; the best wins (a single seed can stall)
     damping: float = 1e-6
     tolerance_m: float = 1e-3
+    # "auto": the compiled loop (common/ik_kernel.py) when numba is there; "numpy": this
+    # module's arrays (the reference the loop is tested against).
+    kernel: str = "auto"
     table: ThumbTable = field(init=False)
 
     def __post_init__(self):
@@ -249,6 +279,8 @@ class ThumbIK:
         # _lever_mix_m @ (cos or sin of those link angles) = the ring marker's offsets from the
         # CMC, MCP and IP flexion joints along the finger (or below it).
         self._lever_mix_m = np.array([[L1, L2, r], [0.0, L2, r], [0.0, 0.0, r]])
+        self._kernel = _kernels(self.kernel)
+        self._levers_m = (float(L1), float(L2), float(r))
 
     def _windows(self) -> np.ndarray:
         """Every window of `window` consecutive table ring positions, per coordinate:
@@ -333,12 +365,28 @@ class ThumbIK:
     def solve(self, targets_root_m: np.ndarray) -> IKResult:
         targets_root_m = check_shape("targets_root_m", targets_root_m, (3,))
         t = targets_root_m.reshape(-1, 3)
+        shape = targets_root_m.shape[:-1]
+        if self._kernel is not None:
+            angles, residual = np.empty((len(t), 4)), np.empty(len(t))
+            lim = self.hand.limits_rad[THUMB]
+            self._kernel["thumb"](np.ascontiguousarray(t, float), self.table.distance_m,
+                                  self._ring_by_axis_f32, self._angles_by_joint,
+                                  np.ascontiguousarray(self._base_m), np.ascontiguousarray(self._base_rot),
+                                  int(self.window), int(self.seeds),
+                                  *self._levers_m, np.ascontiguousarray(lim[:, 0]),
+                                  np.ascontiguousarray(lim[:, 1]), float(self.damping),
+                                  int(self.refine_iterations), _SEED_TIE_M, angles, residual)
+            residual = residual.reshape(shape)
+            return IKResult(angles.reshape(shape + (4,)), residual <= self.tolerance_m, residual)
         idx = self._nearest(t, self.seeds)
         seeds = idx.shape[1]
         q = np.repeat(((t - self._base_m) @ self._base_rot).T, seeds, axis=1)  # (3, n seeds), base frame
         angles, residual = self._refine(self._angles_by_joint[:, idx.ravel()], q)
-        best = np.argmin(residual.reshape(-1, seeds), axis=-1) + seeds * np.arange(len(t))
-        shape = targets_root_m.shape[:-1]
+        # The nearest seed among those within _SEED_TIE_M of the best residual: seeds that all
+        # reach the target (the thumb's free direction) differ by rounding alone.
+        res = residual.reshape(-1, seeds)
+        tied = res <= np.min(res, axis=1, keepdims=True) + _SEED_TIE_M
+        best = np.argmax(tied, axis=-1) + seeds * np.arange(len(t))
         residual = residual[best].reshape(shape)
         return IKResult(angles[:, best].T.reshape(shape + (4,)), residual <= self.tolerance_m, residual)
 
@@ -346,18 +394,18 @@ class ThumbIK:
 class HandIK:
     """Both solvers behind one call: `solve(finger, targets)` for any finger 0..4."""
 
-    def __init__(self, hand: HandModel, thumb: ThumbIK | None = None):
+    def __init__(self, hand: HandModel, thumb: ThumbIK | None = None, kernel: str = "auto"):
         self.hand = hand
-        self.fingers = FingerIK(hand)
-        self.thumb = thumb or ThumbIK(hand)
+        self.fingers = FingerIK(hand, kernel=kernel)
+        self.thumb = thumb or ThumbIK(hand, kernel=kernel)
         # (5, 2) min and max ring-marker distance from each finger's base joint (see reach_m).
         self.reach_table_m = np.array([self.reach_m(f) for f in range(5)])
 
     @staticmethod
-    def for_hypotheses(hand: HandModel) -> HandIK:
+    def for_hypotheses(hand: HandModel, kernel: str = "auto") -> HandIK:
         """Cheaper thumb settings for hypothesis generation, where the observation model and
         the local search refine the posture anyway (measured: median residual still < 0.1 mm)."""
-        return HandIK(hand, ThumbIK(hand, window=384, seeds=2, refine_iterations=3))
+        return HandIK(hand, ThumbIK(hand, window=384, seeds=2, refine_iterations=3, kernel=kernel), kernel)
 
     def solve(self, finger: int, targets_root_m: np.ndarray) -> IKResult:
         return self.thumb.solve(targets_root_m) if finger == THUMB else \
