@@ -73,9 +73,18 @@ class RingFitConfig:
 class RingFit:
     """The batched Levenberg-Marquardt fit of five fingers' angles to their ring rays."""
 
-    def __init__(self, hand: HandModel, config: RingFitConfig | None = None):
+    def __init__(self, hand: HandModel, config: RingFitConfig | None = None, kernel: str = "auto"):
+        """`kernel`: "auto" fits by the compiled loop (common/ring_fit_kernel.py) when numba is
+        there; "numpy" by this class's arrays (the reference the loop is tested against)."""
         self.hand = hand
         self.config = config or RingFitConfig()
+        if kernel not in ("auto", "numpy"):
+            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+        self._kernel = None
+        if kernel == "auto":
+            from common import ring_fit_kernel
+
+            self._kernel = ring_fit_kernel._load()
         k = hand.dip_over_pip
         # Parameter directions in angle space, (5 fingers, 4 params, 4 angles): the thumb moves
         # every joint; the others abduction, MCP and PIP with DIP = k PIP (4th direction unused).
@@ -93,6 +102,10 @@ class RingFit:
         self._levers = np.column_stack([hand.link_lengths_m[:, :2], hand.ring_offsets_m])  # (5, 3)
         self._link_mix = np.array([[1, 0, 0, 0], [0, 1, 1, 1], [0, 0, 1, 1], [0, 0, 0, 1]], float)
         self._tail_sum = np.tril(np.ones((3, 3)))  # (x @ tail_sum)[j] = sum_{i >= j} x[i]
+        self._kernel_consts = tuple(np.ascontiguousarray(a) for a in (
+            D, self._free, self._lim[..., 0], self._lim[..., 1])) + (float(k),) + tuple(
+            np.ascontiguousarray(a, float)
+            for a in (self._B0, self._B1, self._B2, self._origin, self._levers))
 
     def rings(self, angles: np.ndarray) -> np.ndarray:
         """(5, V, 4) angles -> (5, V, 3) ring points in the root frame (by chain_points)."""
@@ -169,6 +182,11 @@ class RingFit:
         NaN rows for none: triangulated rings, for a finger whose searched ring misses a
         camera's feature."""
         cfg = self.config
+        if self._kernel is not None:
+            from common.ring_fit_kernel import fit
+
+            return fit(self._kernel, self, angles, rays, prior_mean_rad, prior_precision, prior_weight,
+                       targets_root_m)
         angles = np.asarray(angles, float).copy()
         if rays.dirs_root.shape[1] == 0:
             return angles, np.zeros(5, bool)
