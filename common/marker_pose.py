@@ -1,7 +1,9 @@
 """Square-marker pose from four image corners: the paper's N-vector solution plus refinement.
 
 El-Sawah, Georganas, Petriu (IEEE TIM 2008), section III-A-3, eqs. 1-9, batched over any
-leading shape `...`. Pure numpy, no Python loop over the batch.
+leading shape `...`. Pure numpy, no Python loop over the batch; the
+refinement also runs as a compiled loop (common/marker_pose_kernel.py, the default when numba
+is there).
 
 Inputs are NORMALISED undistorted image coordinates (x/z, y/z), i.e. pixels already mapped
 through K^-1 and undistorted, so the paper's focal length is f = 1. Reprojection errors are
@@ -424,10 +426,27 @@ def _cayley_rotation_of_step(step: np.ndarray) -> np.ndarray:
     return (rot_h[:, :16] / rot_h[:, 16:]).reshape(-1, 4, 4)
 
 
-def _refine_lm(pose: np.ndarray, obs: np.ndarray, side: float, iterations: int):
+def _refine_kernel(kernel: str):
+    """The compiled refinement for kernel="auto" (None without numba), None for "numpy"."""
+    if kernel not in ("auto", "numpy"):
+        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+    if kernel == "numpy":
+        return None
+    from common import marker_pose_kernel
+
+    return marker_pose_kernel._load()
+
+
+def _refine_lm(pose: np.ndarray, obs: np.ndarray, side: float, iterations: int, kernel: str = "auto"):
     """Levenberg-Marquardt core on marker2cam (m, 4, 4) and corners (m, 4, 2); returns the
     refined poses and the corners' sum of squared residuals (m,). Elements that are not finite
-    or put a corner behind the camera come back NaN with cost inf."""
+    or put a corner behind the camera come back NaN with cost inf. kernel="auto": the compiled
+    loop of common/marker_pose_kernel.py when numba is there (the same to rounding)."""
+    compiled = _refine_kernel(kernel)
+    if compiled is not None:
+        from common.marker_pose_kernel import refine
+
+        return refine(compiled, pose, obs, side, iterations)
     m = len(pose)
     corner_map = _corner_map(side)
     obs8 = obs.transpose(2, 1, 0).reshape(8, m)
@@ -436,7 +455,7 @@ def _refine_lm(pose: np.ndarray, obs: np.ndarray, side: float, iterations: int):
     if not _all(ok):  # refine the good ones only; each element's LM is independent
         out_pose, out_cost = np.full(pose.shape, np.nan), np.full(m, np.inf)
         if ok.any():
-            out_pose[ok], out_cost[ok] = _refine_lm(pose[ok], obs[ok], side, iterations)
+            out_pose[ok], out_cost[ok] = _refine_lm(pose[ok], obs[ok], side, iterations, "numpy")
         return out_pose, out_cost
 
     lam_diag = np.full((m, 1), 1e-3) * _DIAG6  # Marquardt damping on the J^T J diagonal
@@ -488,7 +507,8 @@ def corner_reprojection_rms(
 
 
 def refine_marker_pose(
-    marker2cam: np.ndarray, corners_norm: np.ndarray, side_m: float, iterations: int = 6
+    marker2cam: np.ndarray, corners_norm: np.ndarray, side_m: float, iterations: int = 6,
+    kernel: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on all four corners' reprojection error (6-DOF), batched.
 
@@ -498,16 +518,18 @@ def refine_marker_pose(
     centre, which decouples rotation from translation far better than a full twist).
     Returns (refined marker2cam (..., 4, 4), corner RMS error (...) in normalised units).
     Poses that are non-finite or put a corner behind the camera come back NaN, error inf.
+    `kernel`: "auto" (compiled when numba is there) or "numpy" (the reference).
     """
     batch, T, obs = _flatten_pair(marker2cam, corners_norm)
     side = _check_side(side_m)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        pose, cost = _refine_lm(_to_transform(T[:, :3, :]), obs, side, iterations)
+        pose, cost = _refine_lm(_to_transform(T[:, :3, :]), obs, side, iterations, kernel)
     return pose.reshape(batch + (4, 4)), np.sqrt(0.25 * cost).reshape(batch)
 
 
 def marker_poses(
-    corners_norm: np.ndarray, side_m: float, refine: bool = True, iterations: int = 6
+    corners_norm: np.ndarray, side_m: float, refine: bool = True, iterations: int = 6,
+    kernel: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Both flip candidates (N-vector solution, each refined on all four corners), best first.
 
@@ -515,6 +537,8 @@ def marker_poses(
     error (..., 2) in normalised units, sorted ascending. Both candidates are always kept,
     since multi-camera fusion resolves the flip; for markers seen nearly face-on the flip
     has no separate minimum and both candidates may converge to the same pose.
+    `kernel`: the refinement compiled ("auto", when numba is there) or numpy's ("numpy", the
+    reference).
     """
     corners = check_shape("corners_norm", corners_norm, (4, 2))
     side = _check_side(side_m)
@@ -528,7 +552,7 @@ def marker_poses(
     obs2 = np.repeat(obs, 2, axis=0)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         if refine:
-            pose, cost = _refine_lm(pose, obs2, side, iterations)
+            pose, cost = _refine_lm(pose, obs2, side, iterations, kernel)
         else:
             cost = _corner_cost(pose, side, obs2.transpose(2, 1, 0).reshape(8, -1))
         err = np.sqrt(0.25 * cost).reshape(n, 2)
