@@ -287,12 +287,21 @@ class CameraModel:
         T = self.world2cam
         return p @ T[:3, :3].T + T[:3, 3]
 
-    def _undistort_xy(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`undistort_pixels` as separate x and y arrays (...)."""
+    def _undistort_xy(self, pixels: np.ndarray, kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+        """`undistort_pixels` as separate x and y arrays (...). kernel="auto": the compiled
+        loop of common/camera_kernel.py when numba is there (the same to rounding)."""
         px = check_shape("pixels", pixels, (2,))
+        m = self._model
+        if not m.identity and kernel == "auto":
+            from common import camera_kernel
+
+            compiled = camera_kernel._load()
+            if compiled is not None:
+                return camera_kernel.undistort(compiled, self, px, _FIXED_POINT_ITERS, _NEWTON_ITERS)
+        elif kernel not in ("auto", "numpy"):
+            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
         tx = (px[..., 0] - self.K[0, 2]) / self.K[0, 0]  # the distorted target
         ty = (px[..., 1] - self.K[1, 2]) / self.K[1, 1]
-        m = self._model
         if m.identity:
             return tx, ty
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -350,17 +359,18 @@ class CameraModel:
                                                                      cand_err), (s, r2, radial, miss, err))
         return tx * s, ty * s
 
-    def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+    def undistort_pixels(self, pixels: np.ndarray, kernel: str = "auto") -> np.ndarray:
         """Distorted pixels (..., 2) -> undistorted normalized coordinates (x/z, y/z) (..., 2).
 
         Like `cv2.undistortPoints` (no R, P) but converged to ~1e-15: fixed-point
         iterations, then Newton steps that are kept only where they reduce the residual.
+        `kernel`: "auto" (compiled when numba is there) or "numpy" (the reference).
         """
-        return np.stack(self._undistort_xy(pixels), axis=-1)
+        return np.stack(self._undistort_xy(pixels, kernel), axis=-1)
 
-    def pixels_to_rays(self, pixels: np.ndarray) -> np.ndarray:
+    def pixels_to_rays(self, pixels: np.ndarray, kernel: str = "auto") -> np.ndarray:
         """Distorted pixels (..., 2) -> unit ray directions in the camera frame (..., 3)."""
-        x, y = self._undistort_xy(pixels)
+        x, y = self._undistort_xy(pixels, kernel)
         norm = np.sqrt(x * x + y * y + 1.0)
         rays = np.empty(x.shape + (3,))
         rays[..., 0], rays[..., 1], rays[..., 2] = x / norm, y / norm, 1.0 / norm

@@ -225,6 +225,26 @@ def test_distortion_jacobian_matches_finite_differences(dist, rng):
         np.testing.assert_allclose(J[..., :, k], fd, atol=1e-8)
 
 
+@pytest.mark.parametrize("dist", [WEBCAM_DIST, RATIONAL_DIST, RADIAL_DIST, RADIAL_RATIONAL_DIST,
+                                  (-0.3, 0.1, 0.0, 0.0)])
+def test_compiled_undistortion_matches_numpy_reference(dist, rng):
+    """common/camera_kernel.py against the numpy path, the whole image and beyond, NaN too."""
+    from common import camera_kernel
+
+    if not camera_kernel.available():
+        pytest.skip("numba kernel unavailable")
+    cam = webcam(dist=dist)
+    px = np.concatenate([pixel_grid(cam).reshape(-1, 2), rng.uniform(-200, 800, (500, 2)), [[np.nan, 3.0]]])
+    ours = cam.undistort_pixels(px)
+    ref = cam.undistort_pixels(px, kernel="numpy")
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
+    assert np.isnan(ours[-1]).all() and np.isfinite(ours[:-1]).all()
+    np.testing.assert_allclose(cam.pixels_to_rays(px[None, :5]), cam.pixels_to_rays(px[None, :5], "numpy"),
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="kernel"):
+        cam.undistort_pixels(px, kernel="c")
+
+
 @pytest.mark.parametrize("dist", [(), WEBCAM_DIST, RADIAL_DIST])
 def test_undistort_nan_pixels_stay_nan_alone(dist):
     cam = webcam(dist=dist)
