@@ -327,13 +327,23 @@ class ObservationModel:
         if self.kernel not in ("auto", "numpy"):
             raise ValueError(f"kernel: expected 'auto' or 'numpy', got {self.kernel!r}")
         self._kernel = None
+        self._points_kernel = None
         if self.kernel == "auto":
-            from common import score_kernel
+            from common import kinematics_kernel, score_kernel
 
             self._kernel = score_kernel._load()
+            self._points_kernel = kinematics_kernel._load()
+            h = self.hand
+            self._hand_arrays = tuple(np.ascontiguousarray(a, float)
+                                      for a in (h.base2root, h.link_lengths_m, h.ring_offsets_m))
 
     def finger_points(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         """(H,) finger ids and (H, 4) angles -> (H, 5, 3) chain points in the root frame."""
+        if self._points_kernel is not None:  # the same points, compiled (common/kinematics_kernel.py)
+            out = np.empty((len(finger), 5, 3))
+            self._points_kernel(np.ascontiguousarray(angles_rad, float),
+                                np.ascontiguousarray(finger, np.int64), *self._hand_arrays, out)
+            return out
         h = self.hand
         return chain_points(angles_rad, h.base2root[finger], h.link_lengths_m[finger],
                             h.ring_offsets_m[finger])
