@@ -90,6 +90,9 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
     n_pts = 7 + 3 * S if sampled else 1
     cam = np.empty((n_pts, 3))
     px = np.empty((n_pts, 2))
+    # A feature farther than this (in d^2 / 2 sigma^2) adds < 1e-13 to the tip term's log1p:
+    # its exp is skipped (the cheap pruning pass scores every hypothesis on every camera).
+    tip_e_max = -np.log(1e-13 * tip_norm)
     for h in range(H):
         f = finger[h]
         tip_sum = 0.0
@@ -99,6 +102,8 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
         for c in range(C):
             # Camera-frame chain points: ring (0), link starts (1..3), link ends (4..6), axis samples.
             for q in range(5):
+                if not sampled and q != 4:  # only the ring is projected
+                    continue
                 a0, a1, a2 = pts_root[h, q, 0], pts_root[h, q, 1], pts_root[h, q, 2]
                 for i in range(3):
                     v = R[c, i, 0] * a0 + R[c, i, 1] * a1 + R[c, i, 2] * a2 + t[c, i]
@@ -130,7 +135,9 @@ def _score_loop(R, t, centre, cam_p, dist, wh, pts_root, finger, radii, tip_px, 
                 for k in range(T):
                     dx = rx - tip_px[c, k, 0]
                     dy = ry - tip_px[c, k, 1]
-                    found += tip_probs[c, k, f] * np.exp(-(dx * dx + dy * dy) / tip_two_s2)
+                    e = (dx * dx + dy * dy) / tip_two_s2
+                    if e < tip_e_max:
+                        found += tip_probs[c, k, f] * np.exp(-e)
                 tip_sum += np.log1p(found / tip_norm)
             if occl:
                 inside = rx >= -0.5 and rx < wh[c, 0] - 0.5 and ry >= -0.5 and ry < wh[c, 1] - 0.5
