@@ -72,6 +72,11 @@ def combination_weights(horizon_s: float | np.ndarray, n_orders: int,
     h = np.asarray(horizon_s, dtype=float)
     if not np.all(np.isfinite(h)) or np.any(h < 0.0):
         raise ValueError("horizon_s: expected finite values >= 0 (no prediction before t0)")
+    return _weights(h, n_orders, tau_s)
+
+
+def _weights(h: np.ndarray, n_orders: int, tau_s: np.ndarray) -> np.ndarray:
+    """combination_weights on checked arguments (tau_s: order_time_constants_s)."""
     w = np.exp(-h[..., None] / tau_s[1:n_orders])  # (..., n_orders-1), orders 1..
     c = np.empty(h.shape + (n_orders,))
     keep = np.ones(h.shape)  # prod of (1 - w_j) over the orders above the current one
@@ -104,6 +109,11 @@ def polynomial_extrapolations(times_s: np.ndarray, postures: np.ndarray,
     times_s (n,), postures (n, dof); `t_s` scalar -> (K, dof), shape (m,) -> (m, K, dof).
     """
     times_s, postures = _check_samples(times_s, postures)
+    return _extrapolations(times_s, postures, t_s)
+
+
+def _extrapolations(times_s: np.ndarray, postures: np.ndarray, t_s: float | np.ndarray) -> np.ndarray:
+    """polynomial_extrapolations on checked samples (the predictor's FIFO is checked by push)."""
     k = min(MAX_ORDER + 1, times_s.size)
     x = times_s[::-1][:k] - times_s[-1]  # nodes, latest first, relative (s)
     d = postures[::-1][:k].copy()  # divided-difference table, (k, dof)
@@ -153,6 +163,7 @@ class PosturePredictor:
         self.dof = dof
         self.capacity = capacity
         self.damping_s = tuple(float(v) for v in _check_damping(damping_s))
+        self._tau_s = order_time_constants_s(self.damping_s)
         self._fifo: deque[tuple[int, np.ndarray]] = deque(maxlen=capacity)
         self._lock = threading.Lock()
 
@@ -218,7 +229,7 @@ class PosturePredictor:
             return np.zeros(0, dtype=int), np.zeros((0, self.dof)), np.zeros(0)
         ts_ns, times_s, postures = snap
         t_s = (t_ns - int(ts_ns[-1])) * 1e-9
-        raw = polynomial_extrapolations(times_s, postures, t_s)
+        raw = _extrapolations(times_s, postures, t_s)  # push checked the samples
         k = raw.shape[0]
         orders = np.arange(k)
         first_ns = ts_ns[::-1][:k]  # oldest sample used by order i is i steps back
@@ -235,7 +246,7 @@ class PosturePredictor:
         t_s = periods_s[0]  # order 0 uses the latest sample only
         if t_s < 0.0:
             raise ValueError(f"t_ns: expected >= latest sample time, got {t_ns}")
-        damped = combination_weights(np.asarray(t_s), len(orders), self.damping_s) @ raw
+        damped = _weights(np.asarray(t_s, dtype=float), len(orders), self._tau_s) @ raw
         return damped, raw, periods_s
 
     def predict(self, t_ns: int) -> np.ndarray | None:
