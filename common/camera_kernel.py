@@ -40,7 +40,7 @@ def _load():
     except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
         _ERROR = f"numba not importable ({exc})"
         return None
-    jit = numba.njit(cache=True, nogil=True)
+    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     g = globals()
     g["_horner"] = jit(_horner)
     g["_distortion"] = jit(_distortion)

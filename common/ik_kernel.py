@@ -38,7 +38,7 @@ def _load() -> dict | None:
     except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
         _ERROR = f"numba not importable ({exc})"
         return None
-    jit = numba.njit(cache=True, nogil=True)
+    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     g = globals()
     g["_thumb_refine_one"] = jit(_thumb_refine_one)
     kernels = {"thumb": jit(_thumb_loop), "finger": jit(_finger_loop)}

@@ -37,7 +37,7 @@ def _load():
     except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
         _ERROR = f"numba not importable ({exc})"
         return None
-    kernel = numba.njit(cache=True, nogil=True)(_points_loop)
+    kernel = numba.njit(cache=True, nogil=True, error_model="numpy")(_points_loop)
     kernel(np.zeros((1, 4)), np.zeros(1, np.int64), np.zeros((1, 4, 4)), np.ones((1, 3)), np.ones(1),
            np.empty((1, 5, 3)))  # compile (or load the cached machine code) now
     _KERNEL = kernel

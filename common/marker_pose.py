@@ -246,9 +246,15 @@ def _flip_pair(d_err, is_real, tilt) -> tuple[np.ndarray, np.ndarray]:
     return np.argmin(keys, axis=-1), np.isfinite(np.min(keys, axis=-1))
 
 
-def _nvector_pairs(obs: np.ndarray, side: float):
+def _nvector_pairs(obs: np.ndarray, side: float, kernel: str = "auto"):
     """Best and flip solution per marker: marker2cam (n, 2, 4, 4), valid (n, 2), D error
-    (n, 2); invalid slots hold unspecified poses and infinite error."""
+    (n, 2); invalid slots hold unspecified poses and infinite error. kernel="auto": the
+    compiled loop of common/marker_pose_kernel.py when numba is there."""
+    compiled = _refine_kernel(kernel)
+    if compiled is not None:
+        from common.marker_pose_kernel import nvector_pairs
+
+        return nvector_pairs(compiled, obs, side)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         pose, valid, d_err, is_real, tilt = _nvector_solutions(obs, side)
         d_err = np.where(valid, d_err, np.inf)
@@ -258,7 +264,7 @@ def _nvector_pairs(obs: np.ndarray, side: float):
 
 
 def nvector_marker_poses(
-    corners_norm: np.ndarray, side_m: float
+    corners_norm: np.ndarray, side_m: float, kernel: str = "auto"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Paper's closed-form pose from corners A, B, C = 0, 1, 2; the two flip solutions.
 
@@ -289,7 +295,7 @@ def nvector_marker_poses(
     corners = check_shape("corners_norm", corners_norm, (4, 2))
     side = _check_side(side_m)
     batch = corners.shape[:-2]
-    marker2cam, valid, d_err = _nvector_pairs(corners.reshape(-1, 4, 2), side)
+    marker2cam, valid, d_err = _nvector_pairs(corners.reshape(-1, 4, 2), side, kernel)
     marker2cam[~valid] = np.nan
     return (
         marker2cam.reshape(batch + (2, 4, 4)),
@@ -427,7 +433,7 @@ def _cayley_rotation_of_step(step: np.ndarray) -> np.ndarray:
 
 
 def _refine_kernel(kernel: str):
-    """The compiled refinement for kernel="auto" (None without numba), None for "numpy"."""
+    """The compiled loops for kernel="auto" (None without numba), None for "numpy"."""
     if kernel not in ("auto", "numpy"):
         raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
     if kernel == "numpy":
@@ -545,7 +551,7 @@ def marker_poses(
     batch = corners.shape[:-2]
     obs = corners.reshape(-1, 4, 2)
     n = obs.shape[0]
-    pose, valid, _ = _nvector_pairs(obs, side)
+    pose, valid, _ = _nvector_pairs(obs, side, kernel)
     if not _all(valid):
         pose[~valid] = np.nan
     pose = pose.reshape(2 * n, 4, 4)

@@ -1,5 +1,7 @@
-"""The four-corner Levenberg-Marquardt refinement of marker poses (marker_pose._refine_lm) as
-one compiled loop (numba).
+"""The marker pose's N-vector solution with its flip pairing (marker_pose._nvector_pairs) and
+its four-corner Levenberg-Marquardt refinement (marker_pose._refine_lm) as compiled loops
+(numba). The quartic's roots are the companion matrix's eigenvalues, as in the reference
+(np.linalg.eigvals, here of the complex matrix: numba's needs the output's type).
 
 marker_pose._refine_lm is the reference: a tracker refines two candidates per seen marker,
 so its cost is numpy's fixed cost per call (about 25 calls per iteration, 6 iterations).
@@ -40,13 +42,13 @@ def _load():
     except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
         _ERROR = f"numba not importable ({exc})"
         return None
-    jit = numba.njit(cache=True, nogil=True)
+    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     g = globals()
     for name in ("_normal", "_solve_spd6"):
         g[name] = jit(g[name])
-    kernel = jit(_refine_loop)
-    _warm_up(kernel)
-    _KERNEL = kernel
+    kernels = {"refine": jit(_refine_loop), "nvector": jit(_nvector_loop)}
+    _warm_up(kernels)
+    _KERNEL = kernels
     return _KERNEL
 
 
@@ -170,14 +172,127 @@ def refine(kernel, pose: np.ndarray, obs: np.ndarray, side: float, iterations: i
     h = 0.5 * side
     obj = np.array([[-h, h], [h, h], [h, -h], [-h, -h]])
     out_pose, out_cost = np.empty((len(pose), 4, 4)), np.empty(len(pose))
-    kernel(np.ascontiguousarray(pose, float), np.ascontiguousarray(obs, float), obj, int(iterations),
-           out_pose, out_cost)
+    kernel["refine"](np.ascontiguousarray(pose, float), np.ascontiguousarray(obs, float), obj,
+                     int(iterations), out_pose, out_cost)
     return out_pose, out_cost
 
 
-def _warm_up(kernel) -> None:
-    """One tiny call, so that compiling (or loading the cached machine code) happens when the
-    kernel is loaded, not in a tracker's first frame set."""
+def nvector_pairs(kernel, obs: np.ndarray, side: float):
+    """marker_pose._nvector_pairs by the compiled loop: marker2cam (n, 2, 4, 4), valid (n, 2),
+    D error (n, 2)."""
+    n = len(obs)
+    pose, valid, err = np.empty((n, 2, 4, 4)), np.empty((n, 2), np.bool_), np.empty((n, 2))
+    kernel["nvector"](np.ascontiguousarray(obs, float), float(side), pose, valid, err)
+    return pose, valid, err
+
+
+def _nvector_loop(obs, side, out_pose, out_valid, out_err):
+    """_nvector_solutions and _flip_pair per marker: corners (n, 4, 2) -> the best root and its
+    flip (marker2cam, valid, D error; invalid slots hold unspecified poses and inf)."""
+    m = np.empty((4, 3))
+    M = np.zeros((4, 4), np.complex128)
+    poses = np.empty((4, 4, 4))
+    d_err = np.empty(4)
+    real = np.empty(4, np.bool_)
+    tilt = np.empty((4, 3))
+    for e in range(obs.shape[0]):
+        for c in range(4):  # N-vectors (eq 1, f = 1) of A, B, C, D
+            x, y = obs[e, c, 0], obs[e, c, 1]
+            nrm = np.sqrt(x * x + y * y + 1.0)
+            m[c, 0], m[c, 1], m[c, 2] = x / nrm, y / nrm, 1.0 / nrm
+        P = Q = S = 0.0
+        for i in range(3):
+            P += (m[0, i] - m[1, i]) ** 2
+            Q += (m[1, i] - m[2, i]) ** 2
+            S += (m[0, i] - m[2, i]) ** 2
+        P, Q, S = 0.5 * P, 0.5 * Q, 0.5 * S
+        scale = np.sqrt(S)
+        d0, n0, d1, n1 = Q - S, S - P - Q, 1.0 - S, S - P
+        g0, g1, g2 = 2.0 * (P - Q), 2.0 * P, 1.0
+        sd1, sn1, sg1, sg2 = d1 * scale, n1 * scale, g1 * scale, g2 * scale * scale
+        # g D^2 - 2 Q N D - N^2 in v (u = scale v), low -> high degree.
+        c0 = g0 * d0 * d0 - 2.0 * Q * n0 * d0 - n0 * n0
+        c1 = g0 * 2.0 * d0 * sd1 + sg1 * d0 * d0 - 2.0 * Q * (n0 * sd1 + sn1 * d0) - 2.0 * n0 * sn1
+        c2 = g0 * sd1 * sd1 + sg1 * 2.0 * d0 * sd1 + sg2 * d0 * d0 - 2.0 * Q * sn1 * sd1 - sn1 * sn1
+        c3 = sg1 * sd1 * sd1 + sg2 * 2.0 * d0 * sd1
+        c4 = sg2 * sd1 * sd1
+        mon0, mon1, mon2, mon3 = c0 / c4, c1 / c4, c2 / c4, c3 / c4
+        if not (scale > 1e-12 and np.isfinite(mon0 + mon1 + mon2 + mon3 + 1.0) and abs(c4) > 1e-300):
+            mon0, mon1, mon2, mon3 = 1.0, 0.0, 0.0, 0.0  # harmless v^4 + 1; no valid solution
+            scale = np.nan
+        M[:, :] = 0.0
+        M[1, 0] = M[2, 1] = M[3, 2] = 1.0
+        M[0, 3], M[1, 3], M[2, 3], M[3, 3] = -mon0, -mon1, -mon2, -mon3
+        roots = np.linalg.eigvals(M)
+        for k in range(4):
+            xr = roots[k].real
+            real[k] = abs(roots[k].imag) <= 1e-7 * max(1.0, abs(xr))
+            u = xr * scale
+            a = 1.0 + u
+            c = 1.0 + (n0 + n1 * u) / (d0 + d1 * u)
+            ab2 = bc2 = 0.0
+            ab, bc, apc = np.empty(3), np.empty(3), np.empty(3)
+            for i in range(3):
+                ab[i] = m[1, i] - a * m[0, i]
+                bc[i] = c * m[2, i] - m[1, i]
+                apc[i] = a * m[0, i] + c * m[2, i]
+                ab2 += ab[i] * ab[i]
+                bc2 += bc[i] * bc[i]
+            r_b = side * np.sqrt(2.0 / (ab2 + bc2))
+            nab = np.sqrt(ab2)
+            xa = ab / nab
+            dot = bc[0] * xa[0] + bc[1] * xa[1] + bc[2] * xa[2]
+            ya = bc - dot * xa
+            ya = ya / np.sqrt(ya[0] * ya[0] + ya[1] * ya[1] + ya[2] * ya[2])
+            nz = np.empty(3)
+            nz[0] = ya[1] * xa[2] - ya[2] * xa[1]
+            nz[1] = ya[2] * xa[0] - ya[0] * xa[2]
+            nz[2] = ya[0] * xa[1] - ya[1] * xa[0]
+            origin = 0.5 * r_b * apc
+            for i in range(3):
+                poses[k, i, 0], poses[k, i, 1] = xa[i], -ya[i]
+                poses[k, i, 2], poses[k, i, 3] = nz[i], origin[i]
+                poses[k, 3, i] = 0.0
+            poses[k, 3, 3] = 1.0
+            pd = apc - m[1]
+            rx, ry = pd[0] / pd[2] - obs[e, 3, 0], pd[1] / pd[2] - obs[e, 3, 1]
+            de = np.sqrt(rx * rx + ry * ry)
+            facing = nz[0] * origin[0] + nz[1] * origin[1] + nz[2] * origin[2]
+            ok = min(a, c) > 0 and r_b > 0 and facing < 0 and np.isfinite(de)
+            d_err[k] = de if ok else np.inf
+            oo = origin[0] * origin[0] + origin[1] * origin[1] + origin[2] * origin[2]
+            for i in range(3):
+                tilt[k, i] = nz[i] * oo - facing * origin[i]
+        # _flip_pair: slot 0 the smallest D error (real roots first), slot 1 the best tilted to
+        # the other side of the line of sight (the flip), then real roots.
+        first, best0 = 0, np.inf
+        for k in range(4):
+            key = d_err[k] + (0.0 if real[k] else 1e6)
+            if key < best0 or (k == 0):
+                first, best0 = k, key
+        second, best1 = 0, np.inf
+        for k in range(4):
+            if k == first:
+                key = np.inf
+            else:
+                opp = (tilt[k, 0] * tilt[first, 0] + tilt[k, 1] * tilt[first, 1]
+                       + tilt[k, 2] * tilt[first, 2]) < 0
+                key = d_err[k] + (0.0 if real[k] else 1e3) + (0.0 if opp else 1e6)
+            if key < best1 or k == 0:
+                second, best1 = k, key
+        for slot in range(2):
+            k = first if slot == 0 else second
+            best = best0 if slot == 0 else best1
+            out_pose[e, slot] = poses[k]
+            out_valid[e, slot] = np.isfinite(best)
+            out_err[e, slot] = d_err[k] if np.isfinite(best) else np.inf
+
+
+def _warm_up(kernels) -> None:
+    """One tiny call each, so that compiling (or loading the cached machine code) happens when
+    the kernels are loaded, not in a tracker's first frame set."""
     pose = np.eye(4)[None].copy()
     pose[0, 2, 3] = 1.0
-    kernel(pose, np.zeros((1, 4, 2)), np.ones((4, 2)) * 0.01, 1, np.empty((1, 4, 4)), np.empty(1))
+    kernels["refine"](pose, np.zeros((1, 4, 2)), np.ones((4, 2)) * 0.01, 1, np.empty((1, 4, 4)), np.empty(1))
+    corners = np.array([[[-0.01, 0.01], [0.01, 0.01], [0.01, -0.01], [-0.01, -0.01]]])
+    kernels["nvector"](corners, 0.03, np.empty((1, 2, 4, 4)), np.empty((1, 2), np.bool_), np.empty((1, 2)))

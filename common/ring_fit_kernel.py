@@ -37,7 +37,7 @@ def _load():
     except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
         _ERROR = f"numba not importable ({exc})"
         return None
-    jit = numba.njit(cache=True, nogil=True)
+    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     g = globals()
     for name in ("_ring_jacobian", "_associate", "_evaluate", "_solve4"):
         g[name] = jit(g[name])

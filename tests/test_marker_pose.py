@@ -427,3 +427,12 @@ def test_compiled_refinement_matches_numpy_reference():
     assert np.isinf(eb[7]) and np.isnan(b[7]).all()
     with pytest.raises(ValueError, match="kernel"):
         marker_poses(corners, SIDE_M, kernel="c")
+    # The N-vector solutions alone (both flip slots), degenerate corners too.
+    corners[9] = corners[9, [0, 0, 2, 3]]
+    a, va, ea = nvector_marker_poses(corners, SIDE_M)
+    b, vb, eb = nvector_marker_poses(corners, SIDE_M, kernel="numpy")
+    np.testing.assert_array_equal(va, vb)
+    np.testing.assert_allclose(np.where(vb[..., None, None], a, 0), np.where(vb[..., None, None], b, 0),
+                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ea, eb, rtol=0, atol=1e-12)
+    assert vb[:, 0].sum() >= 290 and not vb[[5, 9]].any()
