@@ -4,7 +4,8 @@ RingFit.fit is the reference: five fingers of a few cameras each are tiny arrays
 cost is numpy's fixed cost of about 150 calls per fit. This loop fits each finger in turn
 with the same association, residuals, Jacobian, prior and Levenberg-Marquardt steps (4x4
 systems by Gaussian elimination with partial pivoting, as LAPACK's), so it matches the
-reference to rounding (tests/test_ring_fit_kernel.py: 1e-9).
+reference to rounding (tests/test_ring_fit_kernel.py: 1e-9; 1e-8 at the exact condition's
+0.001 px, where the residuals are scaled by 1e6).
 
 Like common/score_kernel.py: compiled on first use and cached next to this file;
 `available()` is False when numba is missing or HANDTRACK_KERNEL=numpy.

@@ -1,5 +1,6 @@
 """The compiled ring fit (common/ring_fit_kernel.py) against the numpy reference
-(RingFit(kernel="numpy")): the same fitted angles to 1e-9 for the fits a type2 tracker asks
+(RingFit(kernel="numpy")): the same fitted angles to 1e-9 (1e-8 at the exact condition's
+0.001 px) for the fits a type2 tracker asks
 for on a motion sequence's noisy ideal features (some fingertip features dropped, extra
 features of other classes, triangulated rings), with and without the posture prior."""
 
@@ -31,8 +32,11 @@ def _degraded(obs: CameraObservation, rng) -> CameraObservation:
                              np.full(len(centers), np.nan), ideal=True)
 
 
-@pytest.mark.parametrize("config", [RingFitConfig(), RingFitConfig(sigma_px=0.001, iterations=6)])
-def test_ring_fit_kernel_matches_numpy(config):
+# The exact condition's fit (sigma 0.001 px) scales the residuals by 1e6: its sums' rounding
+# moves the converged angles by up to ~1.4e-9 (measured), so 1e-8 there.
+@pytest.mark.parametrize("config, atol", [(RingFitConfig(), 1e-9),
+                                          (RingFitConfig(sigma_px=0.001, iterations=6), 1e-8)])
+def test_ring_fit_kernel_matches_numpy(config, atol):
     seq = generate_sequence(HAND, RIG, seed=5, frames=40, rendered=False, progress=False)
     tracker = Tracker(HAND, ObservationModel(HAND, prior=load_default_prior()),
                       TrackerConfig(mode=Mode.TYPE2, ring_fit=config))
@@ -55,12 +59,12 @@ def test_ring_fit_kernel_matches_numpy(config):
         a, fa = RingFit.fit(compiled, *args, **kw)
         b, fb = reference.fit(*args, **kw)
         np.testing.assert_array_equal(fa, fb)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a, b, rtol=0, atol=atol)
         moved += np.abs(b - args[0]).max() > 1e-4
         with_targets += kw.get("targets_root_m", args[5] if len(args) > 5 else None) is not None
         # Without the prior, too.
         a, fa = RingFit.fit(compiled, args[0], args[1])
         b, fb = reference.fit(args[0], args[1])
         np.testing.assert_array_equal(fa, fb)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a, b, rtol=0, atol=atol)
     assert moved >= len(calls) // 2 and with_targets > 0  # the fits did something
