@@ -168,6 +168,23 @@ def test_chain_points_broadcasts_one_finger(hand):
 # --- bad input -----------------------------------------------------------------------------
 
 
+def test_compiled_finger_points_match_chain_points(hand):
+    """ObservationModel.finger_points by the compiled loop (common/kinematics_kernel.py) equals
+    chain_points (the numpy reference, kernel="numpy") to 1e-12, joint limits and beyond."""
+    from common import kinematics_kernel
+    from common.obs_model import ObservationModel
+
+    if not kinematics_kernel.available():
+        pytest.skip("numba kernel unavailable")
+    rng = np.random.default_rng(6)
+    finger = rng.integers(0, 5, 2000)
+    angles = rng.uniform(-2.0, 2.5, (2000, 4))
+    compiled = ObservationModel(hand).finger_points(finger, angles)
+    reference = ObservationModel(hand, kernel="numpy").finger_points(finger, angles)
+    assert compiled.shape == (2000, 5, 3)
+    np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("shape", [(25,), (27,), (3, 25), (26, 1), ()])
 def test_forward_kinematics_rejects_wrong_trailing_shape(hand, shape):
     with pytest.raises(ValueError, match="pose"):
@@ -418,19 +435,3 @@ def test_curvature_range(hand):
         assert np.all((c >= 0) & (c <= 2 * np.pi))
     assert minor.max() > 5.0  # the range is used, not stuck near 0
 
-
-def test_compiled_finger_points_match_chain_points(hand):
-    """ObservationModel.finger_points by the compiled loop (common/kinematics_kernel.py) equals
-    chain_points (the numpy reference, kernel="numpy") to 1e-12, joint limits and beyond."""
-    from common import kinematics_kernel
-    from common.obs_model import ObservationModel
-
-    if not kinematics_kernel.available():
-        pytest.skip("numba kernel unavailable")
-    rng = np.random.default_rng(6)
-    finger = rng.integers(0, 5, 2000)
-    angles = rng.uniform(-2.0, 2.5, (2000, 4))
-    compiled = ObservationModel(hand).finger_points(finger, angles)
-    reference = ObservationModel(hand, kernel="numpy").finger_points(finger, angles)
-    assert compiled.shape == (2000, 5, 3)
-    np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-12)
