@@ -165,9 +165,6 @@ def test_chain_points_broadcasts_one_finger(hand):
     np.testing.assert_allclose(pts, finger_points_root(full, hand)[:, 2], atol=1e-15)
 
 
-# --- bad input -----------------------------------------------------------------------------
-
-
 def test_compiled_finger_points_match_chain_points(hand):
     """ObservationModel.finger_points by the compiled loop (common/kinematics_kernel.py) equals
     chain_points (the numpy reference, kernel="numpy") to 1e-12, joint limits and beyond."""
@@ -183,6 +180,9 @@ def test_compiled_finger_points_match_chain_points(hand):
     reference = ObservationModel(hand, kernel="numpy").finger_points(finger, angles)
     assert compiled.shape == (2000, 5, 3)
     np.testing.assert_allclose(compiled, reference, rtol=0, atol=1e-12)
+
+
+# --- bad input -----------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("shape", [(25,), (27,), (3, 25), (26, 1), ()])
@@ -434,4 +434,3 @@ def test_curvature_range(hand):
         assert np.all(np.isfinite(c))
         assert np.all((c >= 0) & (c <= 2 * np.pi))
     assert minor.max() > 5.0  # the range is used, not stuck near 0
-
