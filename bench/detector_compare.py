@@ -14,7 +14,8 @@ import json
 from dataclasses import replace
 
 KEYS = ("marker_found_given_visible", "marker_detection_rate", "corner_rms_px", "ring_recall",
-        "ring_precision", "ring_class_accuracy", "hand_mask_iou_median", "extract_ms_median")
+        "ring_precision", "ring_class_accuracy", "ring_recall_by_frame", "hand_mask_iou_median",
+        "extract_ms_median")
 OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False,
            band_refine=False,
            aruco_cell_margin=0.13, reread_rejected=False)
@@ -37,12 +38,25 @@ def main(argv=None) -> int:
     ap.add_argument("--adapted", default=None,
                     help="ring classifier for frames with the marker's colour model (default: shipped)")
     ap.add_argument("--only", choices=("old", "new"), default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a FeatureConfig field of 'new' (a Python literal), repeatable")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     clf = RingClassifier.load(a.classifier or default_classifier_path())
     adapted = RingClassifier.load(a.adapted) if a.adapted else "default"
     out = {}
-    for name, over in (("old", OLD), ("new", {})):
+    import ast
+
+    new = {}
+    for kv in a.set:
+        k, sep, v = kv.partition("=")
+        if not sep or k not in FeatureConfig.__dataclass_fields__:
+            ap.error(f"--set: expected FIELD=VALUE with a FeatureConfig field, got {kv!r}")
+        try:
+            new[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            ap.error(f"--set {k}: not a Python literal: {v!r}")
+    for name, over in (("old", OLD), ("new", new)):
         if a.only and name != a.only:
             continue
         cfg = replace(FeatureConfig(), **over)

@@ -184,3 +184,49 @@ def test_blurred_marker_is_read_by_correlation(hand):
     found = FeatureExtractor(hand, None).detect_markers(img)[0]
     assert 0 in found
     assert np.abs(found[0] - res.marker_corners_px[0]).max() < 0.5
+
+
+def test_ring_candidates_from_colour_without_the_glove_segment(hand, frame):
+    cam, res = frame
+    p = Perturbation(glove="navy", gain=0.8, wb_bgr=(0.85, 1.0, 1.2))
+    img = perturb(res.image_bgr, res.labels, p, np.random.default_rng(1))
+    cfg = replace(FeatureConfig(), ring_colour_candidates=True)
+    ex = FeatureExtractor(hand, None, cfg)
+    _obs, dbg = ex.extract(img, cam.cam_id, 0)
+    assert dbg.marker_colour
+    lut, ranges = ex._colour_memory[cam.cam_id]
+    H, W = img.shape[:2]
+    rings = [np.argwhere(res.labels == 100 + f).mean(axis=0)[::-1] for f in range(5)]  # (x, y)
+
+    def covered(boxes):
+        return sum(any(b[0] <= x < b[2] and b[1] <= y < b[3] for b in boxes) for x, y in rings)
+
+    area = dbg.marker_area_px
+    mc, reach = res.marker_corners_px[0].mean(axis=0), cfg.hand_reach_rel * side_px(res.marker_corners_px[0])
+    box = (max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0), min(int(mc[0] + reach), W),
+           min(int(mc[1] + reach), H))  # the hand's reach from its marker, as extract searches
+    boxes = ex._ring_boxes(img, box, lut, ranges[2], ranges[3], area)
+    assert covered(boxes) >= 4, boxes
+    no_dark = ranges[3] * 0  # no pixel dark enough to be glove next to them
+    assert ex._ring_boxes(img, box, lut, ranges[2], no_dark, area) == []
+    # a ring-coloured patch on grey, away from dark pixels: no candidate
+    grey = np.full_like(img, 128)
+    grey[200:215, 300:315] = img[res.labels == 100].mean(axis=0).astype(np.uint8)
+    assert ex._ring_boxes(grey, (0, 0, W, H), lut, ranges[2], ranges[3], area) == []
+
+    # the marker covered and no usable glove candidate (as when a dark glove merges with
+    # dark clutter): the held place's colour candidates still give the rings
+    hidden = img.copy()
+    x0, y0 = np.floor(res.marker_corners_px[0].min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(res.marker_corners_px[0].max(axis=0)).astype(int) + 6
+    hidden[y0:y1, x0:x1] = 30
+    found = {}
+    for on in (True, False):
+        c = replace(cfg, ring_colour_candidates=on, fallback_min_area_px=1e9)
+        ex = FeatureExtractor(hand, None, c)
+        ex.extract(img, cam.cam_id, 0)
+        _obs, d = ex.extract(hidden, cam.cam_id, 1)
+        truth = blob_truth(d, res.labels) if len(d.blob_areas_px) else np.zeros(0, int)
+        found[on] = len(set(truth[truth < 5].tolist()))
+        assert d.marker_source == ("held" if on else "none")
+    assert found[True] >= 3 and found[False] == 0, found

@@ -250,6 +250,18 @@ class FeatureConfig:
     # (randomised validation 2000-2019, 10 frames at 10 Hz per scene: 10 frames gave ring
     # recall 0.299 -> 0.311, precision 0.733 -> 0.761; default scene unchanged)
     hold_frames: int = 10
+    # ring candidates from colour, beside the segment's holes: ring-coloured pixels next to
+    # dark ones in the hand's reach (from the marker, else the held place), found on a
+    # 1/`ring_colour_scale` image, then read at full resolution. Off: on randomised
+    # validation seeds the shipped classifiers call most of them clutter (recall +0.01..0.02
+    # at lower precision, README "Known limits"); retrain with them on to use them
+    ring_colour_candidates: bool = False
+    ring_colour_scale: int = 2
+    ring_dark_touch_px: int = 3  # a ring candidate has a dark (glove) pixel this near
+    ring_colour_grow_rel: float = 0.6  # ROI grown around a colour candidate, x marker side
+    ring_colour_max_boxes: int = 24
+    ring_colour_configured: bool = True  # also where the configured glove colour fits (no white balance)
+    ring_colour_clutter_max_prob: float = 0.2  # stricter clutter cut for blobs of the colour candidates only
     hold_reach_rel: float = 7.0
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
     fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
@@ -973,6 +985,9 @@ class FeatureExtractor:
             dbg.marker_source = "marker"
             self._last_seen[cam_id] = (mc, side_px, marker_area, 0)
             held_area = False
+            best = None
+            search = (max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0),
+                      min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H))
         else:
             held = self._last_seen.get(cam_id)
             if held is not None:
@@ -986,14 +1001,21 @@ class FeatureExtractor:
                 near = ((st[:, 0] <= held[0][0] + r) & (st[:, 0] + st[:, 2] >= held[0][0] - r)
                         & (st[:, 1] <= held[0][1] + r) & (st[:, 1] + st[:, 3] >= held[0][1] - r))
                 cand = cand[near]
-            if len(cand) == 0:
+            best = int(cand[0]) if len(cand) else None
+            if best is not None:
+                area = float(stats_s[best, cv2.CC_STAT_AREA] * s * s)
+                if not (cfg.fallback_min_area_px <= area <= cfg.fallback_max_area_frac * W * H):
+                    best = None
+            search = None
+            if held is not None and colour is not None and cfg.ring_colour_candidates:
+                r = cfg.hold_reach_rel * held[1]
+                search = (max(int(held[0][0] - r), 0), max(int(held[0][1] - r), 0),
+                          min(int(held[0][0] + r) + 1, W), min(int(held[0][1] + r) + 1, H))
+            if best is None and search is None:
                 return empty, dbg
-            best = int(cand[0])
-            area = float(stats_s[best, cv2.CC_STAT_AREA] * s * s)
-            if not (cfg.fallback_min_area_px <= area <= cfg.fallback_max_area_frac * W * H):
-                return empty, dbg
-            x, y, w, h = (int(v) for v in stats_s[best, :4])
-            bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s  # multiples of s
+            if best is not None:
+                x, y, w, h = (int(v) for v in stats_s[best, :4])
+                bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s  # multiples of s
             # the last marker's area where the colour model is the marker's (randomised
             # validation: precision 0.73 -> 0.76); the configured glove keeps the glove estimate
             # the shipped classifier was trained with (default scene: held, recall 0.971 -> 0.968)
@@ -1001,6 +1023,22 @@ class FeatureExtractor:
             marker_area = held[2] if held_area else max(cfg.marker_area_per_glove_px * area, 16.0)
             side_px = math.sqrt(marker_area)
             dbg.marker_source = "glove_estimate" if held is None else "held"
+        # ring candidates from colour in the hand's reach (another glove or light)
+        cboxes = []
+        if search is not None and cfg.ring_colour_candidates and (
+                colour is not None or cfg.ring_colour_configured):
+            cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area)
+        if cboxes:
+            cb = np.array(cboxes)
+            g2 = cfg.ring_colour_grow_rel * side_px + cfg.roi_margin_px
+            ex0, ey0 = max(cb[:, 0].min() - g2, search[0]), max(cb[:, 1].min() - g2, search[1])
+            ex1, ey1 = min(cb[:, 2].max() + g2, search[2]), min(cb[:, 3].max() + g2, search[3])
+            if best is None and not markers:  # no glove candidate: the colour candidates alone
+                bx0, by0, bx1, by1 = ex0, ey0, ex1, ey1
+            else:
+                bx0, by0, bx1, by1 = min(bx0, ex0), min(by0, ey0), max(bx1, ex1), max(by1, ey1)
+        elif best is None and not markers:
+            return empty, dbg
         grow = cfg.tip_margin_rel * side_px + cfg.roi_margin_px
         x0 = int(max(math.floor(bx0 - grow), 0))
         y0 = int(max(math.floor(by0 - grow), 0))
@@ -1034,31 +1072,53 @@ class FeatureExtractor:
         closed = self._close(solid, roi_img, n_it, (y0 == 0, y1 == H, x0 == 0, x1 == W))
         # the hand: the component of the closed segment holding the marker (or the candidate)
         hh, ww = closed.shape
+        seed = None
         if markers:
             c = np.mean([mc.mean(axis=0) for mc in markers.values()], axis=0) - (x0, y0)
             seed = (int(round(c[0])), int(round(c[1])))
             if not (0 <= seed[0] < ww and 0 <= seed[1] < hh) or not closed[seed[1], seed[0]]:
-                return empty, dbg
-        else:  # a pixel of the candidate that is in the closed segment
+                seed = None
+        elif best is not None:  # a pixel of the candidate that is in the closed segment
+            bx0, by0, bx1, by1 = x * s, y * s, (x + w) * s, (y + h) * s
             ys_, xs_ = np.nonzero(lab_s[by0 // s:by1 // s, bx0 // s:bx1 // s] == best)
             yy, xx = ys_ * s + by0 - y0, xs_ * s + bx0 - x0
             inside = (yy >= 0) & (yy < hh) & (xx >= 0) & (xx < ww)
             yy, xx = yy[inside], xx[inside]
             hit = np.flatnonzero(closed[yy, xx])
-            if len(hit) == 0:
-                return empty, dbg
-            seed = (int(xx[hit[0]]), int(yy[hit[0]]))
-        ff = np.zeros((hh + 2, ww + 2), np.uint8)
-        cv2.floodFill(closed, ff, seed, 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
-        region = ff[1:-1, 1:-1]
+            if len(hit):
+                seed = (int(xx[hit[0]]), int(yy[hit[0]]))
+        if seed is None and not cboxes:
+            return empty, dbg
+        if seed is not None:
+            ff = np.zeros((hh + 2, ww + 2), np.uint8)
+            cv2.floodFill(closed, ff, seed, 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+            region = ff[1:-1, 1:-1]
+        else:
+            region = np.zeros_like(closed)
         glove_hand = glove & region
+        ring_like = None
         if colour is not None and cfg.ring_touch_px > 0:
             # another glove or light: the segment may not close around a ring, so ring-coloured
             # pixels next to the hand's glove are candidates too (the classifier sorts them)
             touch = cv2.dilate(glove, _K3, iterations=cfg.ring_touch_px)
-            region = region | (self._ring_like(hsv) & touch & (1 - solid))
+            ring_like = self._ring_like(hsv)
+            region = region | (ring_like & touch & (1 - solid))
+        if cboxes:  # the colour candidates: ring-coloured pixels next to dark ones, in their boxes
+            if ring_like is None:
+                ring_like = self._ring_like(hsv)
+            dark = cv2.inRange(hsv[..., 2], 0, int(chi[2]))
+            near = cv2.dilate(dark, _K3, iterations=cfg.ring_dark_touch_px) & ~cv2.inRange(hsv, clo, chi)
+            inbox = np.zeros_like(glove)
+            for bxa, bya, bxb, byb in cboxes:
+                inbox[max(bya - y0, 0):max(byb - y0, 0), max(bxa - x0, 0):max(bxb - x0, 0)] = 1
+            extra = ring_like & near & inbox & (1 - solid) & (1 - region)
+            region = region | extra
+        if not region.any():
+            return empty, dbg
         gx, gy, gw, gh = cv2.boundingRect(region)
         sub = (slice(gy, gy + gh), slice(gx, gx + gw))
+        if not cboxes:
+            extra = None
         holes = region[sub] & (1 - solid[sub])
         t3 = time.perf_counter()
         tm["segment"] = (t3 - t2) * 1e3
@@ -1103,6 +1163,11 @@ class FeatureExtractor:
             proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
             proba[:, CLUTTER_CLASS] = 0.0
         kept = proba[:, CLUTTER_CLASS] <= cfg.clutter_max_prob
+        if extra is not None and blobs.n:  # blobs mostly of the colour candidates' pixels
+            lb = blobs.label - 1
+            frac = (np.bincount(lb, weights=extra[sub][blobs.ys, blobs.xs], minlength=blobs.n)
+                    / np.maximum(np.bincount(lb, minlength=blobs.n), 1))
+            kept &= (frac <= 0.5) | (proba[:, CLUTTER_CLASS] <= cfg.ring_colour_clutter_max_prob)
         fingers = proba[kept, :N_FINGER_CLASSES]
         fingers = fingers / np.maximum(fingers.sum(axis=1, keepdims=True), 1e-12)
         dbg.blob_proba = proba
@@ -1211,6 +1276,38 @@ class FeatureExtractor:
         coarse_hi = np.clip(tight_hi + dhi, 0, (179, 255, 255))
         ranges = tuple(np.round(r).astype(np.uint8) for r in (tight_lo, tight_hi, coarse_lo, coarse_hi))
         return lut, ranges
+
+    def _ring_boxes(self, image_bgr: np.ndarray, box, lut, glove_lo, glove_hi,
+                    marker_area: float) -> list[list[int]]:
+        """Full-resolution boxes (x0, y0, x1, y1) of ring-coloured blobs next to dark pixels
+        (V <= the glove's highest) but not in the glove's HSV range `glove_lo`..`glove_hi`,
+        inside `box`, on the image subsampled by `ring_colour_scale` (white-balanced by `lut`),
+        of a plausible area for the marker's (`blob_min_area_rel`..`blob_max_area_rel`)."""
+        cfg = self.config
+        s = cfg.ring_colour_scale
+        bx0, by0, bx1, by1 = box
+        if bx1 - bx0 < 2 * s or by1 - by0 < 2 * s:
+            return []
+        small = np.ascontiguousarray(image_bgr[by0:by1:s, bx0:bx1:s])
+        if lut is not None:
+            small = cv2.LUT(small, lut)
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
+        touch = max(1, -(-cfg.ring_dark_touch_px // s))
+        # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
+        ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
+        ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        if n <= 1:
+            return []
+        st = stats[1:]
+        areas = st[:, cv2.CC_STAT_AREA].astype(np.float64) * s * s
+        ok = (areas >= max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)) & (
+            areas <= cfg.blob_max_area_rel * marker_area)
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(-areas[idx], kind="stable")[: cfg.ring_colour_max_boxes]]
+        x, y, w, h = (st[idx, k].astype(np.int64) for k in range(4))
+        return np.stack([x * s + bx0, y * s + by0, (x + w) * s + bx0, (y + h) * s + by0], axis=1).tolist()
 
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
