@@ -250,17 +250,18 @@ class FeatureConfig:
     # (randomised validation 2000-2019, 10 frames at 10 Hz per scene: 10 frames gave ring
     # recall 0.299 -> 0.311, precision 0.733 -> 0.761; default scene unchanged)
     hold_frames: int = 10
-    # ring candidates from colour, beside the segment's holes: ring-coloured pixels next to
-    # dark ones in the hand's reach (from the marker, else the held place), found on a
-    # 1/`ring_colour_scale` image, then read at full resolution. Off: on randomised
-    # validation seeds the shipped classifiers call most of them clutter (recall +0.01..0.02
-    # at lower precision, README "Known limits"); retrain with them on to use them
-    ring_colour_candidates: bool = False
+    # ring candidates from colour, beside the segment's holes (frames on the marker's colour
+    # model): ring-coloured pixels next to dark ones in the hand's reach (from the marker,
+    # else the held place), found on a 1/`ring_colour_scale` image, then read at full
+    # resolution (randomised validation 2000-2019 / 2020-2039, with the adapted classifier
+    # retrained with them and `adapted_clutter_max_prob` 0.4: ring recall 0.33 -> 0.37 /
+    # 0.32 -> 0.38, precision 0.76 -> 0.70 / 0.63 -> 0.63)
+    ring_colour_candidates: bool = True
     ring_colour_scale: int = 2
     ring_dark_touch_px: int = 3  # a ring candidate has a dark (glove) pixel this near
     ring_colour_grow_rel: float = 0.6  # ROI grown around a colour candidate, x marker side
-    ring_colour_max_boxes: int = 24
-    ring_colour_configured: bool = True  # also where the configured glove colour fits (no white balance)
+    ring_colour_max_boxes: int = 24  # largest colour candidates; as many more blobs are classified
+    ring_colour_configured: bool = False  # also where the configured colours fit (the default scene: off)
     ring_colour_clutter_max_prob: float = 0.2  # stricter clutter cut for blobs of the colour candidates only
     hold_reach_rel: float = 7.0
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
@@ -280,6 +281,7 @@ class FeatureConfig:
     blob_max_area_rel: float = 3.0  # x marker area (a ring much nearer than the marker is big)
     max_blobs: int = 24  # largest blobs classified per frame
     clutter_max_prob: float = 0.5  # a blob with P(clutter) above this is dropped
+    adapted_clutter_max_prob: float = 0.4  # the same for the adapted classifier (validation: see above)
     # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
     # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
     # one also decides which hole pixels can belong to a ring blob (the closing fills
@@ -1134,8 +1136,9 @@ class FeatureExtractor:
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
         idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
-        if len(idx) > cfg.max_blobs:
-            idx = np.sort(idx[np.argsort(-areas[idx], kind="stable")[: cfg.max_blobs]])
+        cap = cfg.max_blobs + (cfg.ring_colour_max_boxes if cboxes else 0)
+        if len(idx) > cap:
+            idx = np.sort(idx[np.argsort(-areas[idx], kind="stable")[:cap]])
         blobs = blobs.select(idx)
         blob_lab = np.zeros(glove.shape, np.int32)
         blob_lab[blobs.ys + gy, blobs.xs + gx] = blobs.label
@@ -1162,7 +1165,9 @@ class FeatureExtractor:
         else:
             proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
             proba[:, CLUTTER_CLASS] = 0.0
-        kept = proba[:, CLUTTER_CLASS] <= cfg.clutter_max_prob
+        adapted = clf is not None and clf is self._adapted
+        cut = cfg.adapted_clutter_max_prob if adapted else cfg.clutter_max_prob
+        kept = proba[:, CLUTTER_CLASS] <= cut
         if extra is not None and blobs.n:  # blobs mostly of the colour candidates' pixels
             lb = blobs.label - 1
             frac = (np.bincount(lb, weights=extra[sub][blobs.ys, blobs.xs], minlength=blobs.n)

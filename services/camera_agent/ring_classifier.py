@@ -33,24 +33,29 @@ The feature extractor uses a second shipped model (`default_adapted_classifier_p
 `data/ring_classifier_randomised.yml.gz`) for frames it segments with the colour model from
 the decoded marker (another glove hue, light or camera: the configured glove colours no
 longer fit), whose blobs look different. It is trained on the default renders above plus
-randomised scenes, training seeds only (1000..1023, sim/seeds.py; ~6 min)::
+randomised scenes, training seeds only (1000..1023, sim/seeds.py; ~3-6 min), with the ring
+candidates from colour (`FeatureConfig.ring_colour_candidates`) and up to 48 blobs a frame::
 
+    from dataclasses import replace
     import numpy as np
     from common.hand_model import load_hand_model
+    from services.camera_agent.features import FeatureConfig
     from services.camera_agent.ring_classifier import RingClassifier, default_adapted_classifier_path
     from sim.training import training_data_from_renders
     hand = load_hand_model()
     Xd, yd = training_data_from_renders(hand, 101, 600)
-    Xr, yr = training_data_from_renders(hand, 1000, 480, scene="randomised", n_scenes=24)
+    cfg = replace(FeatureConfig(), ring_colour_candidates=True, max_blobs=48)
+    Xr, yr = training_data_from_renders(hand, 1000, 480, config=cfg, scene="randomised", n_scenes=24)
     clf = RingClassifier(n_trees=60).train(np.concatenate([Xd, Xr]), np.concatenate([yd, yr]),
                                                 rng_seed=101)
     clf.save(default_adapted_classifier_path())
 
-On randomised validation scenes 2000..2009 (60 frames) it gave ring recall 0.23, precision
-0.74, against 0.22 / 0.59 for one trained on the randomised scenes alone
-(`python -m sim.training --scene randomised --seed 1000 --scenes 24 --frames 480`); the
-default scene keeps the first model (with this one there, its ring precision fell from
-0.98 to 0.92).
+(The model before the colour candidates, the same without `config`: on randomised
+validation scenes 2000..2009, 60 frames, ring recall 0.23, precision 0.74, against 0.22 /
+0.59 for one trained on the randomised scenes alone
+(`python -m sim.training --scene randomised --seed 1000 --scenes 24 --frames 480`).) The
+default scene keeps the first model (with the earlier adapted one there, its ring precision
+fell from 0.98 to 0.92).
 """
 
 from __future__ import annotations
