@@ -638,7 +638,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="length of the first run: --track-s x --track-fps frame sets (20 s)")
     pw.add_argument("--track-fps", type=positive_float, default=None,
                     help="frame rate of the first run: the run is --track-s x --track-fps frame sets; "
-                         "your cameras' rate (default 30), or the simulated cameras' (--sim: 10)")
+                         "your cameras' rate, or the simulated cameras' (default 30, the rate the type2 "
+                         "bars are measured at); a pipeline that falls behind skips frames, and the "
+                         "run reports the share of frame slots it got")
     pw.add_argument("--startup-timeout-s", type=positive_float, default=120.0,
                     help="longest wait for an agent's first frame, and for fusion-service and the agents "
                          "of the first run to start (120)")

@@ -287,7 +287,7 @@ class Wizard:
         self._confirm("Hand in view of the cameras.")
         models = ["--glove-colour", str(self.dir / "glove_colour.json"),
                   "--ring-classifier", str(self.dir / "ring_classifier.yml.gz")]
-        fps = self.args.track_fps or (10.0 if "sim" in self.cameras.values() else 30.0)
+        fps = self.args.track_fps or 30.0
         n_poses = max(int(round(self.args.track_s * fps)), 4)
         agents = {}
         for c, s in self.cameras.items():
@@ -302,13 +302,16 @@ class Wizard:
         run = track_run(self.dir, self.port, agents, ["--rig", str(self.rig_path), "--hand",
                                                       str(self.dir / "hand.toml")], n_poses,
                         self.args.startup_timeout_s)
-        fig = run.figures(n_poses)
-        check = (f"{fig['poses']} poses from the first tracked one ({fig['warmup_poses']} before it), "
+        fig = run.figures(n_poses, fps) | {"fps": fps}
+        check = (f"{fig['poses']} poses from the first tracked one ({fig['warmup_poses']} before it) at "
+                 f"{fps:g} fps, {100 * (fig['frame_sets_share'] or 0):.0f} % of the frame slots, "
+                 f"{100 * fig['both_cameras_share']:.0f} % with both cameras, "
                  f"continuity {fig['continuity']:.3f}, {100 * fig['tracking_share']:.0f} % tracked")
         if fig["root_pos_median_mm"] is not None:
             check += (f", root error median {fig['root_pos_median_mm']:.1f} mm / "
                       f"{fig['root_rot_median_deg']:.2f} deg, finger joint error median "
-                      f"{fig['finger_dof_median_abs_rad']:.3f} rad (sim truth)")
+                      f"{fig['finger_dof_median_abs_rad']:.3f} rad, worst-DOF RMSE "
+                      f"{fig['finger_dof_rmse_rad']:.3f} rad (sim truth)")
         # ("tracked" and "root_error_median_mm": the names of earlier setup.json files)
         self.state["track"] = fig | {"tracked": fig["tracking_share"],
                                      "root_error_median_mm": fig["root_pos_median_mm"]}
@@ -347,12 +350,14 @@ class TrackRun:
         """Poses before the first tracked one (the hand not found yet; all of them if never)."""
         return next((i for i, p in enumerate(self.poses) if p.status == "tracking"), len(self.poses))
 
-    def figures(self, n_poses: int | None = None) -> dict:
+    def figures(self, n_poses: int | None = None, fps: float | None = None) -> dict:
         """Continuity (share of frame sets with a tracked or predicted hand) and tracking share,
         as `handtrack-eval fusion` defines them, over `n_poses` poses from the first tracked
         one (the evaluation's sequence starts on the open hand in view, so its first frame
         tracks; here the warm-up before it is counted apart); on the simulator the errors
-        against the truth on the tracked poses (common.metrics)."""
+        against the truth on the tracked poses (common.metrics). With `fps`, `frame_sets_share`:
+        poses over the camera's frame slots their capture times span (under 1: the agents or
+        fusion fell behind and frames were skipped)."""
         from common.hand_model import load_hand_model
         from common.metrics import finger_dof_errors, root_errors
 
@@ -365,7 +370,10 @@ class TrackRun:
                "both_cameras_share": (float(np.mean([len(p.cameras_used) >= 2 for p in window]))
                                       if status else 0.0),
                "root_pos_median_mm": None, "root_rot_median_deg": None, "finger_dof_median_abs_rad": None,
-               "finger_dof_rmse_rad": None, "poses_with_truth": 0}
+               "finger_dof_rmse_rad": None, "poses_with_truth": 0, "frame_sets_share": None}
+        if fps and len(window) >= 2:
+            span_ns = window[-1].t_capture_ns - window[0].t_capture_ns
+            out["frame_sets_share"] = len(window) / (round(span_ns * fps / 1e9) + 1)
         pairs = [(p.to_pose_vector(), self.refs[p.t_capture_ns]) for p in window
                  if p.status == "tracking" and p.t_capture_ns in self.refs]
         if pairs:
