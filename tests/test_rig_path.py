@@ -4,9 +4,9 @@ agents and fusion-service as subprocesses) shared by the tests below, which chec
 result against the truth the simulator renders: issue 7's calibration bars and the type2
 tracking bars. The full-length run is `test_rig_setup.py`'s, behind HANDTRACK_SETUP_E2E=1.
 
-Short: 12 board views per calibration, 10 fixture frames, 80 glove frames, 60 frame sets of
-tracking at 10 fps. Every wait is bounded by counts (views, frames, poses) with generous
-timeouts, never by the machine's speed."""
+Short: 12 board views per calibration, 10 fixture frames, 80 glove frames, 180 frame sets of
+tracking at 30 fps (the default, the rate of the type2 bars). Every wait is bounded by counts
+(views, frames, poses) with generous timeouts, never by the machine's speed."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from services.calibrate.wizard import STEPS
 
 TRUTH = load_rig(default_sim_rig_path())
 SHORT = ["--views", "12", "--hand-frames", "10", "--glove-frames", "80", "--capture-every-s", "0.1",
-         "--min-samples-per-class", "3", "--track-s", "6", "--track-fps", "10"]
+         "--min-samples-per-class", "3", "--track-s", "6"]
 
 
 @pytest.fixture(scope="module")
@@ -97,12 +97,15 @@ def test_glove_models_learnt_from_marker_found_frames(rig_dir):
 
 def test_first_tracking_run_meets_the_type2_bars(rig_dir):
     track = _state(rig_dir)["track"]
-    assert track["poses"] == 60
+    assert track["poses"] == 180 and track["fps"] == 30
+    # At the bars' 30 fps: fusion got most frame slots (94-100 % measured, load 5-7), so the
+    # figures are those of a run that kept up.
+    assert track["frame_sets_share"] >= 0.8, track
     # The type2 bars (issue 4): continuity >= 0.99 (share of frame sets with a tracked or
     # predicted hand, as handtrack-eval fusion counts it), finger DOF median <= 0.10 rad,
     # root <= 2 deg and 5 mm; here with every file from the calibration above.
     assert track["continuity"] >= 0.99, track
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
-    assert track["poses_with_truth"] >= 30, track
+    assert track["poses_with_truth"] >= 90, track
 

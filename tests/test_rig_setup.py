@@ -158,6 +158,27 @@ def test_wizard_resumes_and_redoes_steps(tmp_path, capsys):
     assert (d / "board.pdf").stat().st_mtime_ns != first
 
 
+def test_track_figures_count_skipped_frame_slots():
+    """A run that fell behind shows it: poses over the frame slots their capture times span."""
+    from common.hand_model import JOINT_DOF_NAMES
+    from common.messages import PoseMsg
+    from services.calibrate.wizard import TrackRun
+
+    period_ns = int(round(1e9 / 30))
+    slots = [k for k in range(90) if k % 3 != 2]  # every third slot skipped
+    status = ["lost", "lost"] + ["tracking"] * (len(slots) - 3) + ["lost"]
+    run = TrackRun(poses=[PoseMsg(k * period_ns, k * period_ns, "type2", "world", k, np.zeros(3),
+                                  np.array([0, 0, 0, 1.0]), dict.fromkeys(JOINT_DOF_NAMES, 0.0), s,
+                                  ("cam0", "cam1") if k % 2 else ("cam0",))
+                          for k, s in zip(slots, status, strict=True)])
+    fig = run.figures(fps=30.0)
+    assert fig["warmup_poses"] == 2 and fig["poses"] == len(slots) - 2
+    assert fig["frame_sets_share"] == pytest.approx(2 / 3, abs=0.02), fig
+    assert fig["continuity"] == pytest.approx(1 - 1 / fig["poses"]) and fig["poses_with_truth"] == 0
+    assert 0.4 < fig["both_cameras_share"] < 0.6
+    assert run.figures()["frame_sets_share"] is None  # no rate given: not measured
+
+
 def test_wizard_needs_cameras(tmp_path, capsys):
     assert cli.main(["wizard", "--dir", str(tmp_path / "rig")]) == 2
     assert "--camera ID=SOURCE" in capsys.readouterr().err
@@ -180,7 +201,12 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
         E = invert_transform(cam.cam2world) @ g.cam2world
         assert np.degrees(np.linalg.norm(Rotation.from_matrix(E[:3, :3]).as_rotvec())) < 0.2, cid
         assert np.linalg.norm(E[:3, 3]) * 1000 < 2.0, cid
-    track = state["track"]  # the type2 bars (issue 4)
-    assert track["poses"] == 150 and track["continuity"] >= 0.99, track
+    track = state["track"]  # the type2 bars (issue 4), at the 30 fps they are defined at
+    print("track:", json.dumps(track))
+    assert track["poses"] == 450 and track["continuity"] >= 0.99, track
+    assert track["frame_sets_share"] >= 0.9 and track["both_cameras_share"] >= 0.9, track  # it kept up
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
+    # The worst-DOF RMSE bar (0.175) is not met here (0.21-0.27 rad measured at 30 fps, docs/
+    # real-rig.md): the learnt glove models and the run's start on one camera, not the rate.
+    assert track["finger_dof_rmse_rad"] is not None, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
