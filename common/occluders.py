@@ -71,6 +71,7 @@ class HandProjection:
     shape: tuple[int, int]
     scale: int
     _raster: list = field(default_factory=list)
+    extra_px: np.ndarray | None = None  # pixels of the points given after the 28 (NaN behind the camera)
 
     @property
     def min_depth_m(self) -> float:
@@ -114,6 +115,11 @@ def _palm_corners(hand: HandModel) -> np.ndarray:
     return hit[1]
 
 
+def palm_corners_root(hand: HandModel) -> np.ndarray:
+    """(8, 3) corners of the hand's palm box, root frame (the first rows of `hand_points_root`)."""
+    return _palm_corners(hand)
+
+
 def hand_points_root(hand: HandModel, finger_angles_rad: np.ndarray) -> np.ndarray:
     """(28, 3) points of a hand's occluder model in its root frame: the 8 palm-box corners,
     then per finger its base, joint 2, joint 3 and tip."""
@@ -121,14 +127,41 @@ def hand_points_root(hand: HandModel, finger_angles_rad: np.ndarray) -> np.ndarr
     return np.concatenate([_palm_corners(hand), chain.reshape(20, 3)])
 
 
+def project_px(cam: CameraModel, points_cam: np.ndarray) -> np.ndarray:
+    """(n, 3) camera-frame points -> (n, 2) distorted pixels, NaN where z <= 0: the model of
+    `CameraModel.project` (to ~1e-13 px) through cv2.projectPoints, which costs a third of it
+    on the few points of a hand (17 vs 45 us for 28 points)."""
+    hit = _PX_ARGS.get(id(cam))
+    if hit is None or hit[0] is not cam:
+        if len(_PX_ARGS) > 64:
+            _PX_ARGS.clear()
+        hit = _PX_ARGS[id(cam)] = (cam, np.ascontiguousarray(cam.K, np.float64),
+                                   np.ascontiguousarray(cam.dist, np.float64))
+    K, dist = hit[1], hit[2]
+    pts = np.ascontiguousarray(points_cam, np.float64).reshape(-1, 3)
+    if not len(pts):
+        return np.zeros((0, 2))
+    px = cv2.projectPoints(pts, _ZERO3, _ZERO3, K, dist)[0].reshape(-1, 2)
+    px[~(pts[:, 2] > 0)] = np.nan
+    return px
+
+
+_ZERO3 = np.zeros(3)
+_PX_ARGS: dict[int, tuple] = {}  # id(camera) -> (camera, K, dist)
+
+
 def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray | None,
                  cam: CameraModel, scale: int = OCCLUDER_SCALE, points_root: np.ndarray | None = None
                  ) -> HandProjection:
-    """One hand (root2cam (4, 4), fingers (5, 4), or its `hand_points_root`) projected into `cam`."""
+    """One hand (root2cam (4, 4), fingers (5, 4), or its `hand_points_root`) projected into `cam`.
+    `points_root` may carry further points after the 28 (e.g. the rings): projected in the same
+    call, in `extra_px`."""
     if points_root is None:
         points_root = hand_points_root(hand, finger_angles_rad)
-    pts = points_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (28, 3) camera frame
-    px = cam.project(pts)  # NaN behind the camera
+    pts = points_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (28 + k, 3) camera frame
+    px = project_px(cam, pts)  # NaN behind the camera
+    extra_px = px[28:] if len(px) > 28 else None
+    pts, px = pts[:28], px[:28]
     z_pt = pts[:, 2]
     fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
     z = np.empty(6)
@@ -148,7 +181,7 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     q = np.round(np.where(fine[:, None], px, 0.0) / scale).astype(np.int32)
     width = np.maximum(1, np.round(width_px / scale)).astype(int)
     shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
-    return HandProjection(box_px, q, z, ok, width, shape, scale)
+    return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px)
 
 
 _KERNEL: list = []  # [compiled hidden-ring loop or None], loaded once
@@ -254,4 +287,5 @@ def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.n
 
 
 __all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
-           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "project_hand"]
+           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "palm_corners_root", "project_hand",
+           "project_px"]

@@ -34,13 +34,22 @@ import numpy as np
 from common.camera import CameraModel
 from common.hand_model import HandModel
 from common.hand_model import check_hands as check_hand_models
+from common.kinematics import POINT_RING, finger_points_root
 from common.observation import CameraObservation
-from common.occluders import HandProjection, OccluderRaster, hand_points_root, project_hand
+from common.occluders import HandProjection, OccluderRaster, palm_corners_root, project_hand, project_px
 from services.fusion.tracker import Status, Tracker, TrackResult
 
 # Added to each finger's reach: the root estimate's error (a few mm on rendered type2) and
 # the ring blob centre's offset from the ring's axis point (up to the ring radius, ~9 mm).
 REACH_MARGIN_M = 0.015
+# A candidate in the reach of two hands is not hand A's finger f when hand B's ring f (B's
+# latest estimate) projects within EXPLAINED_M of it, and A's ring f (A's last posture on
+# this frame's root) at least OWN_FAR_M and EXPLAINED_RATIO times further: B explains it, A
+# would only spend hypotheses on it. A ring moves < 1.5 cm between frames at 30 fps in the
+# sim's motions (fingertip speed < 0.45 m/s), and two rings of one hand are > 1.5 cm apart.
+EXPLAINED_M = 0.02
+OWN_FAR_M = 0.05
+EXPLAINED_RATIO = 3.0
 
 
 def hand_id_of(hand: HandModel) -> str:
@@ -71,27 +80,44 @@ def projected_reach(centres_root: np.ndarray, radii_m: np.ndarray, root2cam: np.
     z = c[:, 2]
     near = z - radii_m
     with np.errstate(divide="ignore", invalid="ignore"):
-        radius_px = cam.fx * radii_m * (1.0 + np.linalg.norm(c[:, :2], axis=1) / z) / near
+        radius_px = cam.fx * radii_m * (1.0 + np.sqrt(c[:, 0] ** 2 + c[:, 1] ** 2) / z) / near
     radius_px = np.where(near > 1e-3, radius_px, np.inf)
-    centre_px = cam.project(np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
+    centre_px = project_px(cam, np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
     return centre_px, radius_px
 
 
 def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.ndarray,
-               root2cam: np.ndarray, cam: CameraModel, reach_px: tuple[np.ndarray, np.ndarray] | None = None
-               ) -> CameraObservation:
+               root2cam: np.ndarray, cam: CameraModel, reach_px: tuple[np.ndarray, np.ndarray] | None = None,
+               explained=None) -> CameraObservation:
     """The candidates of `obs` that belong to the hand at `root2cam` (module docstring), with
     their class probabilities of the fingers whose reach they are outside set to 0.
-    `reach_px`: `projected_reach` of the same, if already computed."""
+    `reach_px`: `projected_reach` of the same, if already computed; `explained(tip_centers_px)
+    -> (n, 5) bool`: (candidate, finger) pairs another hand explains (`explained_by_other`),
+    set to 0 too."""
     if obs.n_tips == 0:
         return obs
     centre_px, radius_px = reach_px or projected_reach(centres_root, radii_m, root2cam, cam)
     d2 = np.sum((obs.tip_centers_px[:, None, :] - centre_px[None]) ** 2, axis=-1)  # (n, 5)
     inside = d2 <= np.square(radius_px)[None]
+    if explained is not None:
+        inside &= ~explained(obs.tip_centers_px)
     probs = np.where(inside, obs.tip_probs, 0.0)
     keep = np.any(probs > 0.0, axis=1)
     return replace(obs, tip_centers_px=obs.tip_centers_px[keep], tip_probs=probs[keep],
                    tip_areas_px=obs.tip_areas_px[keep])
+
+
+def explained_by_other(tips_px: np.ndarray, own_ring_px: np.ndarray, own_px_per_m: np.ndarray,
+                       other_ring_px: np.ndarray, other_px_per_m: np.ndarray) -> np.ndarray:
+    """(n, 5) bool: candidate n (tips_px (n, 2)) lies at the other hand's ring f
+    (`other_ring_px` (5, 2), within EXPLAINED_M) and far from this hand's ring f (`own_ring_px`,
+    beyond OWN_FAR_M and EXPLAINED_RATIO x the other's distance); `*_px_per_m` (5,): fx / depth
+    of each ring. NaN rings (behind the camera) explain nothing."""
+    d_other = np.linalg.norm(tips_px[:, None, :] - other_ring_px[None], axis=-1)  # (n, 5)
+    d_own = np.linalg.norm(tips_px[:, None, :] - own_ring_px[None], axis=-1)
+    with np.errstate(invalid="ignore"):
+        return ((d_other <= EXPLAINED_M * other_px_per_m) & (d_own >= OWN_FAR_M * own_px_per_m)
+                & (d_own >= EXPLAINED_RATIO * d_other))
 
 
 def markers_of(obs: CameraObservation, marker_ids: frozenset[int]) -> CameraObservation:
@@ -112,8 +138,11 @@ class MultiHandTracker:
         self.hands, self.trackers = list(hands), list(trackers)
         self._marker_ids = [frozenset(h.palm_markers) for h in hands]
         self._reach = [reach_spheres(h) for h in hands]
-        # Per hand, its projection per camera from its latest estimate (for the other hands).
+        # Per hand, its projection per camera from its latest estimate (for the other hands),
+        # and its rings there: ((5, 2) px, (5,) fx / depth).
         self._proj: list[dict[str, HandProjection]] = [{} for _ in hands]
+        self._rings: list[dict[str, tuple[np.ndarray, np.ndarray]]] = [{} for _ in hands]
+        self._ring_root: list[np.ndarray | None] = [None] * len(hands)  # (5, 3) at its last posture
         self.counters = [{"poses": 0, "tracking": 0, "predicted": 0, "lost": 0} for _ in hands]
         self.last_status: list[Status | None] = [None] * len(hands)
 
@@ -121,9 +150,10 @@ class MultiHandTracker:
         return len(self.hands)
 
     def forget_camera(self, cam_id: str) -> None:
-        for tracker, proj in zip(self.trackers, self._proj, strict=True):
+        for tracker, proj, rings in zip(self.trackers, self._proj, self._rings, strict=True):
             tracker.forget_camera(cam_id)
             proj.pop(cam_id, None)
+            rings.pop(cam_id, None)
 
     def _router(self, i: int):
         """Hand i's hook, run once its root is known: its candidates per camera (route_tips),
@@ -132,13 +162,25 @@ class MultiHandTracker:
 
         def route(observations, root2cam, cameras):
             out = {}
+            own_rings = self._ring_root[i]  # this hand's rings at its last posture, root frame
             for cid, o in observations.items():
                 if cid not in root2cam:
                     out[cid] = o
                     continue
                 T, cam = root2cam[cid], cameras[cid]
                 reach_px = projected_reach(centres, radii, T, cam)
-                o = route_tips(o, centres, radii, T, cam, reach_px)
+                others = [r[cid] for j, r in enumerate(self._rings) if j != i and cid in r]
+                explained = None
+                if others and o.n_tips and own_rings is not None:
+                    ring_cam = own_rings @ T[:3, :3].T + T[:3, 3]
+                    own = (project_px(cam, ring_cam), cam.fx / np.maximum(ring_cam[:, 2], 1e-6))
+
+                    def explained(px, own=own, others=others):
+                        hit = np.zeros((len(px), 5), bool)
+                        for ring_px, px_per_m in others:
+                            hit |= explained_by_other(px, own[0], own[1], ring_px, px_per_m)
+                        return hit
+                o = route_tips(o, centres, radii, T, cam, reach_px, explained)
                 occ = self._occluder(i, cid, reach_px, float(np.max(centres @ T[2, :3] + T[2, 3] + radii)))
                 out[cid] = o if occ is None else replace(o, occluder=occ)
             return out
@@ -167,12 +209,21 @@ class MultiHandTracker:
 
     def _project(self, i: int, res: TrackResult, cameras: dict[str, CameraModel]) -> None:
         if res.status == Status.LOST or not res.root2cam:
-            self._proj[i] = {}
+            self._proj[i], self._rings[i], self._ring_root[i] = {}, {}, None
             return
         hand = self.hands[i]
-        pts = hand_points_root(hand, res.pose[6:].reshape(5, 4))  # forward kinematics once for all cameras
-        self._proj[i] = {cid: project_hand(hand, T, None, cameras[cid], points_root=pts)
-                         for cid, T in res.root2cam.items() if cid in cameras}
+        # forward kinematics once for all cameras: the occluder points (`hand_points_root`),
+        # then the rings, projected in the same call
+        chain = finger_points_root(res.pose[6:].reshape(5, 4), hand)  # (5, 5, 3)
+        ring_root = self._ring_root[i] = chain[:, POINT_RING]
+        pts = np.concatenate([palm_corners_root(hand), chain[:, :POINT_RING].reshape(20, 3), ring_root])
+        self._proj[i], self._rings[i] = {}, {}
+        for cid, T in res.root2cam.items():
+            if cid not in cameras:
+                continue
+            p = self._proj[i][cid] = project_hand(hand, T, None, cameras[cid], points_root=pts)
+            z = ring_root @ T[2, :3] + T[2, 3]
+            self._rings[i][cid] = (p.extra_px, cameras[cid].fx / np.maximum(z, 1e-6))
 
     def step(self, t_ns: int, observations: dict[str, CameraObservation], cameras: dict[str, CameraModel],
              t_capture_ns_by_cam: dict[str, int] | None = None) -> list[TrackResult]:
@@ -195,5 +246,6 @@ class MultiHandTracker:
         return results
 
 
-__all__ = ["MultiHandTracker", "REACH_MARGIN_M", "check_hands", "hand_id_of", "markers_of",
+__all__ = ["EXPLAINED_M", "EXPLAINED_RATIO", "MultiHandTracker", "OWN_FAR_M", "REACH_MARGIN_M", "check_hands",
+           "explained_by_other", "hand_id_of", "markers_of",
            "projected_reach", "reach_spheres", "route_tips"]
