@@ -147,6 +147,20 @@ def project_px(cam: CameraModel, points_cam: np.ndarray) -> np.ndarray:
 
 
 _ZERO3 = np.zeros(3)
+_PRIMITIVE = np.r_[np.zeros(8, np.intp), np.repeat(np.arange(1, 6), 4)]  # point -> palm 0, finger 1..5
+_PRIMITIVE_N = np.bincount(_PRIMITIVE).astype(float)
+
+
+def _mean_link_radius(hand: HandModel) -> np.ndarray:
+    hit = _RADII.get(id(hand))
+    if hit is None or hit[0] is not hand:
+        if len(_RADII) > 64:
+            _RADII.clear()
+        hit = _RADII[id(hand)] = (hand, hand.link_radii_m.mean(axis=1))
+    return hit[1]
+
+
+_RADII: dict[int, tuple] = {}  # id(hand) -> (hand, its mean link radius per finger (5,))
 _PX_ARGS: dict[int, tuple] = {}  # id(camera) -> (camera, K, dist)
 
 
@@ -163,18 +177,17 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     extra_px = px[28:] if len(px) > 28 else None
     pts, px = pts[:28], px[:28]
     z_pt = pts[:, 2]
-    fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
-    z = np.empty(6)
-    z[0] = z_pt[:8].mean()
-    z[1:] = z_pt[8:].reshape(5, 4).mean(axis=1)
-    ok = np.empty(6, bool)
-    ok[0] = fine[:8].all()
-    ok[1:] = fine[8:].reshape(5, 4).all(axis=1)
-    width_px = hand.link_radii_m.mean(axis=1) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
-    used = fine & np.r_[np.repeat(ok[0], 8), np.repeat(ok[1:], 4)]
+    with np.errstate(invalid="ignore"):
+        fine = (z_pt > 0) & (np.abs(px) < 1e5 * scale).all(axis=1)  # NaN compares False: not drawn
+    # per primitive (palm: 8 points, fingers: 4 each): mean depth, all points drawable
+    z = np.bincount(_PRIMITIVE, z_pt, 6) / _PRIMITIVE_N
+    ok = np.bincount(_PRIMITIVE, fine, 6) == _PRIMITIVE_N
+    width_px = _mean_link_radius(hand) * (2 * cam.fx) / np.maximum(z[1:], 1e-6)
+    used = fine & ok[_PRIMITIVE]
     if used.any():
         pad = float(width_px.max())
-        lo, hi = px[used].min(axis=0) - pad, px[used].max(axis=0) + pad
+        u = px[used]
+        lo, hi = u.min(axis=0) - pad, u.max(axis=0) + pad
         box_px = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
     else:
         box_px = (np.inf, np.inf, -np.inf, -np.inf)

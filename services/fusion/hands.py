@@ -78,12 +78,17 @@ def projected_reach(centres_root: np.ndarray, radii_m: np.ndarray, root2cam: np.
     within f r (1 + |c_xy| / c_z) / (c_z - r) of c's projection (distortion: in the margin)."""
     c = centres_root @ root2cam[:3, :3].T + root2cam[:3, 3]  # (5, 3) camera frame
     z = c[:, 2]
+    centre_px = project_px(cam, np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
+    return centre_px, _reach_radius_px(c, radii_m, cam)
+
+
+def _reach_radius_px(c_cam: np.ndarray, radii_m: np.ndarray, cam: CameraModel) -> np.ndarray:
+    """`projected_reach`'s radii from the spheres' centres in the camera frame (5, 3)."""
+    z = c_cam[:, 2]
     near = z - radii_m
     with np.errstate(divide="ignore", invalid="ignore"):
-        radius_px = cam.fx * radii_m * (1.0 + np.sqrt(c[:, 0] ** 2 + c[:, 1] ** 2) / z) / near
-    radius_px = np.where(near > 1e-3, radius_px, np.inf)
-    centre_px = project_px(cam, np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
-    return centre_px, radius_px
+        radius_px = cam.fx * radii_m * (1.0 + np.sqrt(c_cam[:, 0] ** 2 + c_cam[:, 1] ** 2) / z) / near
+    return np.where(near > 1e-3, radius_px, np.inf)
 
 
 def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.ndarray,
@@ -168,20 +173,27 @@ class MultiHandTracker:
                     out[cid] = o
                     continue
                 T, cam = root2cam[cid], cameras[cid]
-                reach_px = projected_reach(centres, radii, T, cam)
                 others = [r[cid] for j, r in enumerate(self._rings) if j != i and cid in r]
+                gate = bool(others) and o.n_tips > 0 and own_rings is not None
+                # reach centres (and this hand's rings, for the gate) projected in one call
+                pts = np.concatenate([centres, own_rings]) if gate else centres
+                c = pts @ T[:3, :3].T + T[:3, 3]
+                z = c[:, 2]
+                px = project_px(cam, np.where((z > 1e-3)[:, None], c, np.array([0.0, 0.0, 1.0])))
+                reach_px = (px[:5], _reach_radius_px(c[:5], radii, cam))
+                far_m = float(np.max(z[:5] + radii))
                 explained = None
-                if others and o.n_tips and own_rings is not None:
-                    ring_cam = own_rings @ T[:3, :3].T + T[:3, 3]
-                    own = (project_px(cam, ring_cam), cam.fx / np.maximum(ring_cam[:, 2], 1e-6))
+                if gate:
+                    own_px = np.where((z[5:] > 1e-3)[:, None], px[5:], np.nan)
+                    own = (own_px, cam.fx / np.maximum(z[5:], 1e-6))
 
-                    def explained(px, own=own, others=others):
-                        hit = np.zeros((len(px), 5), bool)
+                    def explained(tips_px, own=own, others=others):
+                        hit = np.zeros((len(tips_px), 5), bool)
                         for ring_px, px_per_m in others:
-                            hit |= explained_by_other(px, own[0], own[1], ring_px, px_per_m)
+                            hit |= explained_by_other(tips_px, own[0], own[1], ring_px, px_per_m)
                         return hit
                 o = route_tips(o, centres, radii, T, cam, reach_px, explained)
-                occ = self._occluder(i, cid, reach_px, float(np.max(centres @ T[2, :3] + T[2, 3] + radii)))
+                occ = self._occluder(i, cid, reach_px, far_m)
                 out[cid] = o if occ is None else replace(o, occluder=occ)
             return out
         return route
