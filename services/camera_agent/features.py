@@ -878,6 +878,18 @@ class FeatureExtractor:
             out[mid] = np.roll(quads[i], k, axis=0).reshape(1, 4, 2).astype(np.float32)
         return out
 
+    def _claimed_labels(self, lab_s: np.ndarray, claimed: dict) -> np.ndarray:
+        """Labels of the coarse glove components next to the faces of the `claimed` markers
+        (the seeds another glove's segment starts from)."""
+        s = self.config.coarse_scale
+        poly = np.zeros(lab_s.shape, np.uint8)
+        for c in claimed.values():
+            grow = 1.0 + 2.0 * self.config.marker_quiet_zone_rel
+            f = _expand_quad(np.asarray(c, np.float64).reshape(4, 2), grow)
+            cv2.fillConvexPoly(poly, np.round(f / s).astype(np.int32), 1)
+        labels = np.unique(lab_s[cv2.dilate(poly, _K3) > 0])
+        return labels[labels > 0]
+
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
         s, m = cfg.coarse_scale, cfg.candidate_margin_px
@@ -895,8 +907,11 @@ class FeatureExtractor:
         return self._detect_markers(image_bgr, self._boxes(image_bgr, lab_s, stats_s, cand))
 
     # -- the whole frame
-    def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int
+    def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int, claimed=None
                 ) -> tuple[CameraObservation, FeatureDebug]:
+        """`claimed`: other gloves' markers in this image ({id: (4, 2) corners}, several gloves:
+        services/camera_agent/multi.py); without a marker of its own, this glove never takes a
+        glove candidate that holds one of them."""
         cfg = self.config
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"image_bgr: expected (H, W, 3) uint8, got {image_bgr.shape} {image_bgr.dtype}")
@@ -974,6 +989,8 @@ class FeatureExtractor:
             self._last_seen[cam_id] = (mc, side_px, marker_area, 0)
             held_area = False
         else:
+            if claimed and len(cand):  # another glove's segment, not this one's
+                cand = cand[~np.isin(cand, self._claimed_labels(lab_s, claimed))]
             held = self._last_seen.get(cam_id)
             if held is not None:
                 held = (*held[:3], held[3] + 1)

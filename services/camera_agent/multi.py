@@ -79,10 +79,30 @@ class MultiGloveExtractor:
             raise ValueError("expected at least one extractor")
         self.extractors = list(extractors)
         self.marker_ids = frozenset().union(*(e.marker_ids for e in self.extractors))
+        self._last_markers: dict[str, list[dict]] = {}  # cam_id -> per glove, its last frame's markers
+
+    def reset(self) -> None:
+        self._last_markers.clear()
+        for e in self.extractors:
+            e.reset()
 
     def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int):
-        """(merged observation, the first glove's debug record)."""
-        results = [e.extract(image_bgr, cam_id, t_capture_ns) for e in self.extractors]
+        """(merged observation, the first glove's debug record). A glove whose marker is not
+        found never segments from a glove candidate that holds another glove's marker (the
+        earlier gloves' of this frame, the later ones' of the camera's last frame)."""
+        if len(self.extractors) == 1:
+            obs, dbg = self.extractors[0].extract(image_bgr, cam_id, t_capture_ns)
+            return obs, dbg
+        last = self._last_markers.get(cam_id) or [{} for _ in self.extractors]
+        results = []
+        for g, e in enumerate(self.extractors):
+            claimed = {}
+            for r in results:
+                claimed.update(r[0].markers)
+            for m in last[g + 1:]:
+                claimed.update(m)
+            results.append(e.extract(image_bgr, cam_id, t_capture_ns, claimed=claimed))
+        self._last_markers[cam_id] = [dict(obs.markers) for obs, _ in results]
         merged = merge_features([obs for obs, _ in results])
         for _, dbg in results[1:]:  # every glove's step times, summed
             for k, v in dbg.timings_ms.items():
