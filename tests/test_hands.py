@@ -300,3 +300,41 @@ def test_compiled_hidden_ring_count_matches_numpy(setup):
         counts[kernel] = model._hidden_by_others(ev, model.finger_points(fingers, angles))
     assert counts["numpy"].sum() > 20  # the test sees hidden rings at all
     assert np.array_equal(counts["auto"], counts["numpy"])
+
+
+def test_a_glove_without_its_marker_never_takes_the_other_gloves_segment():
+    from services.camera_agent.features import FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.source import SimSource
+
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    cam = load_rig(default_sim_rig_path()).cameras["cam1"]
+    clf = RingClassifier.load(default_classifier_path())
+    blind = second_hand(hands[1], "blind", (8, 9))  # a left glove whose markers are never seen
+    image = SimSource(cam, hands[0], seed=7, hands=hands).capture(10**18).image_bgr
+    right, _ = FeatureExtractor(hands[0], clf).extract(image, "cam1", 0)
+    assert right.markers
+    centre = np.mean([c.mean(axis=0) for c in right.markers.values()], axis=0)
+
+    def holds_right_marker(dbg):
+        x, y, w, h = dbg.roi0_xywh_px
+        return x <= centre[0] <= x + w and y <= centre[1] <= y + h
+
+    _, alone = FeatureExtractor(blind, clf).extract(image, "cam1", 0)
+    assert alone.marker_source == "glove_estimate" and holds_right_marker(alone)  # the largest blob
+    _, claimed = FeatureExtractor(blind, clf).extract(image, "cam1", 0, claimed=right.markers)
+    assert claimed.roi0_xywh_px is None or not holds_right_marker(claimed)
+
+
+def test_a_candidate_at_the_other_hands_ring_is_not_this_hands():
+    from services.fusion.hands import explained_by_other
+
+    own = np.array([[100.0, 100.0]] * 5)
+    other = np.array([[300.0, 100.0]] * 5)
+    other[1] = np.nan  # behind the camera: explains nothing
+    px_per_m = np.full(5, 1000.0)  # 2 cm = 20 px, 5 cm = 50 px
+    tips = np.array([[305.0, 100.0], [330.0, 100.0], [120.0, 100.0]])
+    hit = explained_by_other(tips, own, px_per_m, other, px_per_m)
+    assert hit[0].tolist() == [True, False, True, True, True]
+    assert not hit[1].any()  # 30 px from the other's ring: not explained
+    assert not hit[2].any()  # at this hand's own ring
