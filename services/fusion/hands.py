@@ -93,14 +93,14 @@ def _reach_radius_px(c_cam: np.ndarray, radii_m: np.ndarray, cam: CameraModel) -
 
 def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.ndarray,
                root2cam: np.ndarray, cam: CameraModel, reach_px: tuple[np.ndarray, np.ndarray] | None = None,
-               explained=None) -> CameraObservation:
+               explained=None, occluder: OccluderRaster | None = None) -> CameraObservation:
     """The candidates of `obs` that belong to the hand at `root2cam` (module docstring), with
     their class probabilities of the fingers whose reach they are outside set to 0.
     `reach_px`: `projected_reach` of the same, if already computed; `explained(tip_centers_px)
     -> (n, 5) bool`: (candidate, finger) pairs another hand explains (`explained_by_other`),
-    set to 0 too."""
+    set to 0 too; `occluder`: set as the observation's occluder (one copy of `obs`)."""
     if obs.n_tips == 0:
-        return obs
+        return obs if occluder is None else replace(obs, occluder=occluder)
     centre_px, radius_px = reach_px or projected_reach(centres_root, radii_m, root2cam, cam)
     d2 = np.sum((obs.tip_centers_px[:, None, :] - centre_px[None]) ** 2, axis=-1)  # (n, 5)
     inside = d2 <= np.square(radius_px)[None]
@@ -108,8 +108,9 @@ def route_tips(obs: CameraObservation, centres_root: np.ndarray, radii_m: np.nda
         inside &= ~explained(obs.tip_centers_px)
     probs = np.where(inside, obs.tip_probs, 0.0)
     keep = np.any(probs > 0.0, axis=1)
+    extra = {} if occluder is None else {"occluder": occluder}
     return replace(obs, tip_centers_px=obs.tip_centers_px[keep], tip_probs=probs[keep],
-                   tip_areas_px=obs.tip_areas_px[keep])
+                   tip_areas_px=obs.tip_areas_px[keep], **extra)
 
 
 def explained_by_other(tips_px: np.ndarray, own_ring_px: np.ndarray, own_px_per_m: np.ndarray,
@@ -192,9 +193,8 @@ class MultiHandTracker:
                         for ring_px, px_per_m in others:
                             hit |= explained_by_other(tips_px, own[0], own[1], ring_px, px_per_m)
                         return hit
-                o = route_tips(o, centres, radii, T, cam, reach_px, explained)
                 occ = self._occluder(i, cid, reach_px, far_m)
-                out[cid] = o if occ is None else replace(o, occluder=occ)
+                out[cid] = route_tips(o, centres, radii, T, cam, reach_px, explained, occ)
             return out
         return route
 
