@@ -35,8 +35,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    into wide-range pixels next to it -- with the marker face (black border + white quiet
    zone, which interrupts the glove) filled in. Without a marker, the largest
    glove-coloured candidate of plausible size is taken -- within the hand's reach of where
-   this camera last saw its marker, if that was at most `hold_frames` frames ago -- or no
-   hand is reported.
+   this camera last saw its marker, if that was at most `hold_frames` frames ago, and
+   not one next to another glove's marker (`extract(claimed=...)`) -- or no hand is
+   reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The

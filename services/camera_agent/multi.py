@@ -1,7 +1,10 @@
 """Features of several gloves in one image (issue 19): one FeatureExtractor per glove, merged.
 
 Each glove's extractor decodes that glove's palm markers and segments the glove seeded from
-them (its own colour model, search box and reach), so two gloves never share one segment.
+them (its own colour model, search box and reach), so two gloves never share one segment; a
+glove whose marker is not found never takes a glove candidate that holds another glove's
+marker (`FeatureExtractor.extract(claimed=...)`: the earlier gloves' of this frame, the later
+ones' of the camera's last frame).
 The camera's features message then holds:
 - `markers`: every glove's markers (their ids differ across the rig's hands);
 - `fingertips`: every glove's candidates; a blob found by two gloves' extractions (a ring

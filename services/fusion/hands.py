@@ -11,7 +11,10 @@
   candidate in the reach of both hands goes to both, scored by each hand's own model: when
   two rings of the same colour fall in one finger's reach, the finger's hypotheses are
   generated from both and the observation model (tip, silhouette, edge, prediction and
-  prior terms) chooses; nothing forbids both hands from explaining one candidate.
+  prior terms) chooses; nothing forbids both hands from explaining one candidate -- except
+  where the other hand's ring of that finger (its latest estimate) is at the candidate and
+  this hand's own ring (its last posture) far from it (EXPLAINED_M, OWN_FAR_M,
+  EXPLAINED_RATIO): the candidate is then not this finger's (no hypotheses spent on it).
 - **Occlusion across hands**: when hand A is scored on a camera, every other hand B (its
   estimate of this frame if B was tracked before A in this frame set, else B's last one) is
   drawn into a depth raster (common/occluders.py) and A's rings hidden behind it are not
