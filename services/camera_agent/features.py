@@ -35,8 +35,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    into wide-range pixels next to it -- with the marker face (black border + white quiet
    zone, which interrupts the glove) filled in. Without a marker, the largest
    glove-coloured candidate of plausible size is taken -- within the hand's reach of where
-   this camera last saw its marker, if that was at most `hold_frames` frames ago -- or no
-   hand is reported.
+   this camera last saw its marker, if that was at most `hold_frames` frames ago, and
+   not one next to another glove's marker (`extract(claimed=...)`) -- or no hand is
+   reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The
@@ -892,6 +893,18 @@ class FeatureExtractor:
             out[mid] = np.roll(quads[i], k, axis=0).reshape(1, 4, 2).astype(np.float32)
         return out
 
+    def _claimed_labels(self, lab_s: np.ndarray, claimed: dict) -> np.ndarray:
+        """Labels of the coarse glove components next to the faces of the `claimed` markers
+        (the seeds another glove's segment starts from)."""
+        s = self.config.coarse_scale
+        poly = np.zeros(lab_s.shape, np.uint8)
+        for c in claimed.values():
+            grow = 1.0 + 2.0 * self.config.marker_quiet_zone_rel
+            f = _expand_quad(np.asarray(c, np.float64).reshape(4, 2), grow)
+            cv2.fillConvexPoly(poly, np.round(f / s).astype(np.int32), 1)
+        labels = np.unique(lab_s[cv2.dilate(poly, _K3) > 0])
+        return labels[labels > 0]
+
     def _boxes(self, image: np.ndarray, lab_s, stats_s, cand) -> list[list[int]]:
         cfg = self.config
         s, m = cfg.coarse_scale, cfg.candidate_margin_px
@@ -909,8 +922,11 @@ class FeatureExtractor:
         return self._detect_markers(image_bgr, self._boxes(image_bgr, lab_s, stats_s, cand))
 
     # -- the whole frame
-    def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int
+    def extract(self, image_bgr: np.ndarray, cam_id: str, t_capture_ns: int, claimed=None
                 ) -> tuple[CameraObservation, FeatureDebug]:
+        """`claimed`: other gloves' markers in this image ({id: (4, 2) corners}, several gloves:
+        services/camera_agent/multi.py); without a marker of its own, this glove never takes a
+        glove candidate that holds one of them."""
         cfg = self.config
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"image_bgr: expected (H, W, 3) uint8, got {image_bgr.shape} {image_bgr.dtype}")
@@ -991,6 +1007,8 @@ class FeatureExtractor:
             search = (max(int(mc[0] - reach), 0), max(int(mc[1] - reach), 0),
                       min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H))
         else:
+            if claimed and len(cand):  # another glove's segment, not this one's
+                cand = cand[~np.isin(cand, self._claimed_labels(lab_s, claimed))]
             held = self._last_seen.get(cam_id)
             if held is not None:
                 held = (*held[:3], held[3] + 1)
