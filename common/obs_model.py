@@ -276,24 +276,28 @@ class _CameraStack:
 
     @staticmethod
     def build(evidence: list[CameraEvidence]) -> _CameraStack:
-        T = np.stack([ev.root2cam for ev in evidence])
+        C = len(evidence)
+        T = np.empty((C, 4, 4))
         n_tips = max(ev.obs.n_tips for ev in evidence)
-        tip_px = np.full((len(evidence), n_tips, 2), -_FAR_PX)
-        tip_probs = np.zeros((len(evidence), n_tips, 5))
+        tip_px = np.full((C, n_tips, 2), -_FAR_PX)
+        tip_probs = np.zeros((C, n_tips, 5))
+        cam_params, dist, wh = np.empty((C, 4)), np.empty((C, 8)), np.empty((C, 2))
         for c, ev in enumerate(evidence):
-            tip_px[c, :ev.obs.n_tips] = ev.obs.tip_centers_px
-            tip_probs[c, :ev.obs.n_tips] = ev.obs.tip_probs
+            T[c] = ev.root2cam
+            n = ev.obs.n_tips
+            tip_px[c, :n] = ev.obs.tip_centers_px
+            tip_probs[c, :n] = ev.obs.tip_probs
+            K = ev.cam.K
+            cam_params[c] = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+            dist[c] = ev.cam.dist
+            wh[c] = ev.cam.width_px, ev.cam.height_px
         origins = [ev.roi_xy for ev in evidence]
         first = evidence[0]
         edges = None if first.edges is None else _ImageStack.build([ev.edges for ev in evidence], origins)
         mask = None if first.mask is None else _ImageStack.build([ev.mask for ev in evidence], origins)
         R = T[:, :3, :3]
-        cams = [ev.cam for ev in evidence]
         return _CameraStack(tuple(evidence), R, T[:, :3, 3], -np.einsum("cji,cj->ci", R, T[:, :3, 3]),
-                            np.array([c.K[0, 0] for c in cams]), tip_px, tip_probs, edges, mask,
-                            np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in cams]),
-                            np.array([c.dist for c in cams]),
-                            np.array([[c.width_px, c.height_px] for c in cams], dtype=float))
+                            cam_params[:, 0].copy(), tip_px, tip_probs, edges, mask, cam_params, dist, wh)
 
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """(C, ..., 3) camera-frame points -> pixels (C, ..., 2), each by its own camera."""

@@ -208,28 +208,41 @@ def _div0(x):
     return np.nan
 
 
+def _model_args(model) -> tuple:
+    """The kernel's arguments that depend on the model only (built once per model and config)."""
+    cfg = model.config
+    cached = model.__dict__.get("_kernel_model_args")
+    if cached is not None and cached[0] is cfg:
+        return cached[1]
+    args = (np.array(model.hand.link_radii_m, float),
+            2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2,
+            2 * cfg.tip_sigma_px**2, bool(cfg.occlusion_aware_tip),
+            tuple(np.array(b, float) for b in model.hand.palm_box_root),
+            tuple(np.array(a, float) for a in (model._axis_fractions, model._edge_offsets_px,
+                                               model._edge_weights)))
+    model.__dict__["_kernel_model_args"] = (cfg, args)
+    return args
+
+
 def _stack_args(st, model) -> tuple:
     """The kernel's per-stack arguments (built once per camera stack, which a frame set's
     scorings share)."""
     args = st.__dict__.get("_kernel_args")
     if args is None:
-        cfg = model.config
+        radii, tip_norm, tip_2s2, occlusion_aware, palm_box, sampling = _model_args(model)
         geo = []
         for images in (st.mask, st.edges):
             if images is None:
                 geo += [False, np.zeros(1, bool), np.zeros((len(st.fx), 5))]
             else:
-                g = np.column_stack([images.origin_xy - 1.5, images.width, images.height, images.offset])
-                geo += [True, np.ascontiguousarray(images.flat, bool), g.astype(float)]  # no copy
+                g = np.empty((len(images.width), 5))
+                g[:, 0:2] = images.origin_xy - 1.5
+                g[:, 2], g[:, 3], g[:, 4] = images.width, images.height, images.offset
+                geo += [True, np.ascontiguousarray(images.flat, bool), g]  # no copy
         args = (tuple(np.array(a, float) for a in (st.R, st.t, st.cam_centre_root, st.cam_params, st.dist,
                                                     st.wh)),  # own C-ordered copies: one compiled signature
-                (np.array(model.hand.link_radii_m, float), np.array(st.tip_px, float),
-                 np.array(st.tip_probs, float),
-                 2 * np.pi * cfg.tip_sigma_px**2 * cfg.tip_q * cfg.tip_lambda_per_px2,
-                 2 * cfg.tip_sigma_px**2, bool(cfg.occlusion_aware_tip),
-                 *(np.array(b, float) for b in model.hand.palm_box_root), *geo,
-                 *(np.array(a, float) for a in (model._axis_fractions, model._edge_offsets_px,
-                                                model._edge_weights))))
+                (radii, np.array(st.tip_px, float), np.array(st.tip_probs, float), tip_norm, tip_2s2,
+                 occlusion_aware, *palm_box, *geo, *sampling))
         object.__setattr__(st, "_kernel_args", args)  # the stack is frozen; this is a cache
     return args
 
