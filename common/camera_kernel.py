@@ -15,39 +15,31 @@ Like common/score_kernel.py: compiled on first use and cached next to this file;
 from __future__ import annotations
 
 import functools
-import os
 
 import numpy as np
 
-_KERNEL = None
-_ERROR: str | None = None
+from common.kernel_loader import KernelLoader
 
 
-def available() -> bool:
-    """True when the compiled undistortion can be used (numba importable, not switched off)."""
-    return _load() is not None
-
-
-def _load():
-    global _KERNEL, _ERROR
-    if _KERNEL is not None or _ERROR is not None:
-        return _KERNEL
-    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
-        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
-        return None
-    try:
-        import numba
-    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
-        _ERROR = f"numba not importable ({exc})"
-        return None
-    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+def _build(jit):
     g = globals()
     g["_horner"] = jit(_horner)
     g["_distortion"] = jit(_distortion)
     kernel = jit(_undistort_loop)
     _warm_up(kernel)
-    _KERNEL = kernel
-    return _KERNEL
+    return kernel
+
+
+_LOADER = KernelLoader(_build)
+
+
+def available() -> bool:
+    """True when the compiled undistortion can be used (numba importable, not switched off)."""
+    return _LOADER.get() is not None
+
+
+def _load():
+    return _LOADER.get()
 
 
 def _horner(r2, c):

@@ -13,38 +13,29 @@ Like common/score_kernel.py: compiled on first use and cached next to this file;
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-_KERNELS: dict | None = None
-_ERROR: str | None = None
+from common.kernel_loader import KernelLoader
 
 
-def available() -> bool:
-    """True when the compiled IK can be used (numba importable, not switched off)."""
-    return _load() is not None
-
-
-def _load() -> dict | None:
-    global _KERNELS, _ERROR
-    if _KERNELS is not None or _ERROR is not None:
-        return _KERNELS
-    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
-        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
-        return None
-    try:
-        import numba
-    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
-        _ERROR = f"numba not importable ({exc})"
-        return None
-    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+def _build(jit):
     g = globals()
     g["_thumb_refine_one"] = jit(_thumb_refine_one)
     kernels = {"thumb": jit(_thumb_loop), "finger": jit(_finger_loop)}
     _warm_up(kernels)
-    _KERNELS = kernels
-    return _KERNELS
+    return kernels
+
+
+_LOADER = KernelLoader(_build)
+
+
+def available() -> bool:
+    """True when the compiled IK can be used (numba importable, not switched off)."""
+    return _LOADER.get() is not None
+
+
+def _load():
+    return _LOADER.get()
 
 
 def _thumb_refine_one(a0, a1, a2, a3, q0, q1, q2, L1, L2, r, lo, hi, lam, iterations, out):

@@ -12,36 +12,28 @@ Like common/score_kernel.py: compiled on first use and cached next to this file;
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-_KERNEL = None
-_ERROR: str | None = None
+from common.kernel_loader import KernelLoader
+
+
+def _build(jit):
+    kernel = jit(_points_loop)
+    kernel(np.zeros((1, 4)), np.zeros(1, np.int64), np.zeros((1, 4, 4)), np.ones((1, 3)), np.ones(1),
+           np.empty((1, 5, 3)))  # compile (or load the cached machine code) now
+    return kernel
+
+
+_LOADER = KernelLoader(_build)
 
 
 def available() -> bool:
     """True when the compiled loop can be used (numba importable, not switched off)."""
-    return _load() is not None
+    return _LOADER.get() is not None
 
 
 def _load():
-    global _KERNEL, _ERROR
-    if _KERNEL is not None or _ERROR is not None:
-        return _KERNEL
-    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
-        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
-        return None
-    try:
-        import numba
-    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
-        _ERROR = f"numba not importable ({exc})"
-        return None
-    kernel = numba.njit(cache=True, nogil=True, error_model="numpy")(_points_loop)
-    kernel(np.zeros((1, 4)), np.zeros(1, np.int64), np.zeros((1, 4, 4)), np.ones((1, 3)), np.ones(1),
-           np.empty((1, 5, 3)))  # compile (or load the cached machine code) now
-    _KERNEL = kernel
-    return _KERNEL
+    return _LOADER.get()
 
 
 def _points_loop(angles, finger, base2root, lengths, ring_offsets, out):

@@ -17,6 +17,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
+from common.kernel_loader import KernelLoader
 from common.kinematics import POINT_RING, finger_points_root
 
 # Raster at 1/4 of the image (160 x 120 for VGA): a finger link (8-10 mm wide) at the sim
@@ -197,25 +198,13 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px)
 
 
-_KERNEL: list = []  # [compiled hidden-ring loop or None], loaded once
+_LOADER = KernelLoader(lambda jit: jit(_hidden_loop), error_model=None)
 
 
 def hidden_kernel():
     """The compiled hidden-ring count (numba), or None (numba missing, HANDTRACK_KERNEL=numpy):
     the observation model then counts with numpy (ObservationModel._hidden_by_others)."""
-    if not _KERNEL:
-        import os
-
-        kernel = None
-        if os.environ.get("HANDTRACK_KERNEL", "").lower() != "numpy":
-            try:
-                import numba
-            except ImportError:  # pragma: no cover - numba is a pinned dependency
-                numba = None
-            if numba is not None:
-                kernel = numba.njit(cache=True, nogil=True)(_hidden_loop)
-        _KERNEL.append(kernel)
-    return _KERNEL[0]
+    return _LOADER.get()
 
 
 def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, min_depth_m, out):

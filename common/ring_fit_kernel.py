@@ -13,39 +13,30 @@ Like common/score_kernel.py: compiled on first use and cached next to this file;
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-_KERNEL = None
-_ERROR: str | None = None
+from common.kernel_loader import KernelLoader
 
 
-def available() -> bool:
-    """True when the compiled fit can be used (numba importable, not switched off)."""
-    return _load() is not None
-
-
-def _load():
-    global _KERNEL, _ERROR
-    if _KERNEL is not None or _ERROR is not None:
-        return _KERNEL
-    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
-        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
-        return None
-    try:
-        import numba
-    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
-        _ERROR = f"numba not importable ({exc})"
-        return None
-    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+def _build(jit):
     g = globals()
     for name in ("_ring_jacobian", "_associate", "_evaluate", "_solve4"):
         g[name] = jit(g[name])
     kernel = jit(_fit_loop)
     _warm_up(kernel)
-    _KERNEL = kernel
-    return _KERNEL
+    return kernel
+
+
+_LOADER = KernelLoader(_build)
+
+
+def available() -> bool:
+    """True when the compiled fit can be used (numba importable, not switched off)."""
+    return _LOADER.get() is not None
+
+
+def _load():
+    return _LOADER.get()
 
 
 def _ring_jacobian(f, a, B0, B1, B2, origin, levers, D, ring, J):

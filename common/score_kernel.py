@@ -13,39 +13,30 @@ numba compiles on first use (a few seconds) and caches the machine code next to 
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-_KERNEL = None
-_ERROR: str | None = None
+from common.kernel_loader import KernelLoader
 
 
-def available() -> bool:
-    """True when the compiled kernel can be used (numba importable, not switched off)."""
-    return _load() is not None
-
-
-def _load():
-    global _KERNEL, _ERROR
-    if _KERNEL is not None or _ERROR is not None:
-        return _KERNEL
-    if os.environ.get("HANDTRACK_KERNEL", "").lower() == "numpy":
-        _ERROR = "switched off by HANDTRACK_KERNEL=numpy"
-        return None
-    try:
-        import numba
-    except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
-        _ERROR = f"numba not importable ({exc})"
-        return None
-    jit = numba.njit(cache=True, nogil=True)
+def _build(jit):
     g = globals()
     for name in ("_project", "_outside", "_div0"):  # the loop's helpers, compiled into it
         g[name] = jit(g[name])
     kernel = jit(_score_loop)
     _warm_up(kernel)
-    _KERNEL = kernel
-    return _KERNEL
+    return kernel
+
+
+_LOADER = KernelLoader(_build, error_model=None)
+
+
+def available() -> bool:
+    """True when the compiled kernel can be used (numba importable, not switched off)."""
+    return _LOADER.get() is not None
+
+
+def _load():
+    return _LOADER.get()
 
 
 def _project(p0, p1, p2, fx, fy, cx, cy, k1, k2, q1, q2, k3, k4, k5, k6, rational, tangential):

@@ -12,6 +12,7 @@ from common import score_kernel
 from common.camera import CameraModel
 from common.geometry import make_transform, pose_to_transform, rot_x
 from common.hand_model import load_hand_model
+from common.kernel_loader import KernelLoader
 from common.obs_model import CameraEvidence, ObservationModel, ObsModelConfig, load_default_prior
 from common.observation import CameraObservation
 from common.rig import default_sim_rig_path, load_rig
@@ -79,10 +80,10 @@ def test_kernel_matches_numpy_reference(frames, occlusion):
 
 
 def test_switch_off_by_environment(monkeypatch):
-    monkeypatch.setattr(score_kernel, "_KERNEL", None)
-    monkeypatch.setattr(score_kernel, "_ERROR", None)
+    monkeypatch.setattr(score_kernel, "_LOADER", KernelLoader(score_kernel._build, error_model=None))
     monkeypatch.setenv("HANDTRACK_KERNEL", "numpy")
     assert not score_kernel.available()
+    assert score_kernel._LOADER.error == "switched off by HANDTRACK_KERNEL=numpy"
     assert ObservationModel(HAND)._kernel is None
     with pytest.raises(ValueError, match="kernel"):
         ObservationModel(HAND, kernel="fortran")

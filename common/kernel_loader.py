@@ -1,0 +1,43 @@
+"""One way to load the project's compiled loops (numba), shared by every *_kernel module.
+
+A kernel module keeps its numpy reference elsewhere and hands `KernelLoader` a `build(jit)`
+that compiles its loops (and warms them up, so the cached machine code loads now, not in
+the first frame). The loops are compiled on first use and cached next to the module
+(`cache=True`); `get()` returns None, and `error` says why, when numba is missing or
+`HANDTRACK_KERNEL=numpy` selects the numpy reference.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+NUMPY_SWITCH = ("HANDTRACK_KERNEL", "numpy")
+
+
+class KernelLoader:
+    """Compiles once, on the first `get()`; later calls return the same kernel(s) or None."""
+
+    def __init__(self, build: Callable[[Callable], Any], error_model: str | None = "numpy"):
+        self._build = build
+        self._options: dict[str, Any] = {"cache": True, "nogil": True}
+        if error_model is not None:
+            self._options["error_model"] = error_model
+        self._kernel: Any = None
+        self.error: str | None = None
+
+    def get(self) -> Any:
+        if self._kernel is not None or self.error is not None:
+            return self._kernel
+        name, value = NUMPY_SWITCH
+        if os.environ.get(name, "").lower() == value:
+            self.error = f"switched off by {name}={value}"
+            return None
+        try:
+            import numba
+        except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
+            self.error = f"numba not importable ({exc})"
+            return None
+        self._kernel = self._build(numba.njit(**self._options))
+        return self._kernel
