@@ -3,6 +3,7 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+KERNELS := $(VENV)/.kernels
 
 .PHONY: venv test lint bench demo clean
 
@@ -15,18 +16,23 @@ $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
+# numba compiles the fusion's loops once into its cache (about 30 s of CPU on a fresh clone)
+$(KERNELS): $(STAMP) $(wildcard common/*_kernel.py) common/occluders.py common/kernel_loader.py
+	$(PY) -m common.kernel_loader
+	@touch $(KERNELS)
+
 venv: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check common services sim tests bench
 
-test: lint
+test: lint $(KERNELS)
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+bench: $(KERNELS)
 	$(PY) -m bench.run --json bench.json
 
-demo: $(STAMP)
+demo: $(KERNELS)
 	$(PY) -m services.demo
 
 clean:

@@ -41,3 +41,37 @@ class KernelLoader:
             return None
         self._kernel = self._build(numba.njit(**self._options))
         return self._kernel
+
+
+KERNEL_MODULES: tuple[str, ...] = (
+    "common.score_kernel", "common.kinematics_kernel", "common.camera_kernel", "common.marker_pose_kernel",
+    "common.ring_fit_kernel", "common.ik_kernel", "common.occluders",
+)
+
+
+def load_all() -> dict[str, str | None]:
+    """Compile every compiled loop now (or load its cached machine code): module -> None, or why
+    it runs on numpy. A fresh clone compiles for about 30 s of CPU once; a service calls this
+    before its first frame, so that the first frames are not spent compiling."""
+    import importlib
+
+    out: dict[str, str | None] = {}
+    for name in KERNEL_MODULES:
+        loader = importlib.import_module(name)._LOADER
+        out[name] = None if loader.get() is not None else loader.error
+    return out
+
+
+def main() -> int:
+    """`python -m common.kernel_loader`: compile every loop into numba's cache (make does this once)."""
+    import time
+
+    t0 = time.perf_counter()
+    off = {name: why for name, why in load_all().items() if why is not None}
+    print(f"compiled loops ready in {time.perf_counter() - t0:.1f} s"
+          + (f"; on numpy: {off}" if off else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

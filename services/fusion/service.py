@@ -31,6 +31,7 @@ from common import keys
 from common.camera import CameraModel
 from common.config import ConfigError
 from common.hand_model import load_hands
+from common.kernel_loader import load_all
 from common.messages import (
     DEFAULT_MAX_FUTURE_NS,
     MAX_CAMERAS,
@@ -510,6 +511,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fusion-service: error: --rig: {exc}", file=sys.stderr)
         return 2
 
+    t0 = time.perf_counter()
+    off = {name: why for name, why in load_all().items() if why is not None}
+    log.info("compiled loops ready in %.1f s%s", time.perf_counter() - t0,
+             f"; on numpy: {off}" if off else "")
     stop_on_signals(service.stop_event, log)
     with open_session(zconf) as session:
         return service.run(session)
