@@ -513,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     off = {name: why for name, why in load_all().items() if why is not None}
-    log.info("compiled loops ready in %.1f s%s", time.perf_counter() - t0,
+    log.debug("compiled loops ready in %.1f s%s", time.perf_counter() - t0,
              f"; on numpy: {off}" if off else "")
     stop_on_signals(service.stop_event, log)
     with open_session(zconf) as session:
