@@ -33,13 +33,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build)
 
 
-def available() -> bool:
-    """True when the compiled undistortion can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _horner(r2, c):

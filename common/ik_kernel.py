@@ -29,13 +29,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build)
 
 
-def available() -> bool:
-    """True when the compiled IK can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _thumb_refine_one(a0, a1, a2, a3, q0, q1, q2, L1, L2, r, lo, hi, lam, iterations, out):

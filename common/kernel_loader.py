@@ -27,6 +27,10 @@ class KernelLoader:
         self._kernel: Any = None
         self.error: str | None = None
 
+    def available(self) -> bool:
+        """True when the compiled loops can be used (numba importable, not switched off)."""
+        return self.get() is not None
+
     def get(self) -> Any:
         if self._kernel is not None or self.error is not None:
             return self._kernel
@@ -41,6 +45,32 @@ class KernelLoader:
             return None
         self._kernel = self._build(numba.njit(**self._options))
         return self._kernel
+
+
+def solve_pivoted(A, b, x):
+    """x = A^-1 b for a small square A by Gaussian elimination with partial pivoting (as
+    LAPACK's; A and b are overwritten). Plain Python: the kernel modules compile it into their
+    loops (`jit(solve_pivoted)` in their `build`)."""
+    n = A.shape[0]
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(A[r, col]) > abs(A[piv, col]):
+                piv = r
+        if piv != col:
+            for s in range(n):
+                A[col, s], A[piv, s] = A[piv, s], A[col, s]
+            b[col], b[piv] = b[piv], b[col]
+        for r in range(col + 1, n):
+            m = A[r, col] / A[col, col]
+            for s in range(col, n):
+                A[r, s] -= m * A[col, s]
+            b[r] -= m * b[col]
+    for r in range(n - 1, -1, -1):
+        acc = b[r]
+        for s in range(r + 1, n):
+            acc -= A[r, s] * x[s]
+        x[r] = acc / A[r, r]
 
 
 KERNEL_MODULES: tuple[str, ...] = (

@@ -27,13 +27,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build)
 
 
-def available() -> bool:
-    """True when the compiled loop can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _points_loop(angles, finger, base2root, lengths, ring_offsets, out):

@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, solve_pivoted
+
+_solve_spd6 = solve_pivoted  # a 6x6 solve, compiled into the loops by _build
 
 
 def _build(jit):
     g = globals()
-    for name in ("_normal", "_solve_spd6"):
+    for name in ("_solve_spd6", "_normal"):
         g[name] = jit(g[name])
     kernels = {"refine": jit(_refine_loop), "nvector": jit(_nvector_loop)}
     _warm_up(kernels)
@@ -34,13 +36,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build)
 
 
-def available() -> bool:
-    """True when the compiled refinement can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _normal(R, t, obj, obs, N):
@@ -78,29 +75,6 @@ def _normal(R, t, obj, obs, N):
         N[6, 6] = np.nan
     return N[6, 6]
 
-
-def _solve_spd6(A, b, x):
-    """x = A^-1 b for 6x6 A: Gaussian elimination with partial pivoting (A, b overwritten)."""
-    n = 6
-    for col in range(n):
-        piv = col
-        for r in range(col + 1, n):
-            if abs(A[r, col]) > abs(A[piv, col]):
-                piv = r
-        if piv != col:
-            for s in range(n):
-                A[col, s], A[piv, s] = A[piv, s], A[col, s]
-            b[col], b[piv] = b[piv], b[col]
-        for r in range(col + 1, n):
-            m = A[r, col] / A[col, col]
-            for s in range(col, n):
-                A[r, s] -= m * A[col, s]
-            b[r] -= m * b[col]
-    for r in range(n - 1, -1, -1):
-        acc = b[r]
-        for s in range(r + 1, n):
-            acc -= A[r, s] * x[s]
-        x[r] = acc / A[r, r]
 
 
 def _refine_loop(pose, obs, obj, iterations, out_pose, out_cost):

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, solve_pivoted
+
+_solve4 = solve_pivoted  # a 4x4 solve, compiled into the loops by _build
 
 
 def _build(jit):
     g = globals()
-    for name in ("_ring_jacobian", "_associate", "_evaluate", "_solve4"):
+    for name in ("_solve4", "_ring_jacobian", "_associate", "_evaluate"):
         g[name] = jit(g[name])
     kernel = jit(_fit_loop)
     _warm_up(kernel)
@@ -30,13 +32,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build)
 
 
-def available() -> bool:
-    """True when the compiled fit can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _ring_jacobian(f, a, B0, B1, B2, origin, levers, D, ring, J):
@@ -124,29 +121,6 @@ def _evaluate(f, a, d, scale, origins, have_prior, mean, Pw, P, D, jacobian, B0,
                     H[p, s] += P[f, p, s]
     return cost
 
-
-def _solve4(A, b, x):
-    """x = A^-1 b for a 4x4 system: Gaussian elimination with partial pivoting (A, b overwritten)."""
-    n = 4
-    for col in range(n):
-        piv = col
-        for r in range(col + 1, n):
-            if abs(A[r, col]) > abs(A[piv, col]):
-                piv = r
-        if piv != col:
-            for s in range(n):
-                A[col, s], A[piv, s] = A[piv, s], A[col, s]
-            b[col], b[piv] = b[piv], b[col]
-        for r in range(col + 1, n):
-            m = A[r, col] / A[col, col]
-            for s in range(col, n):
-                A[r, s] -= m * A[col, s]
-            b[r] -= m * b[col]
-    for r in range(n - 1, -1, -1):
-        acc = b[r]
-        for s in range(r + 1, n):
-            acc -= A[r, s] * x[s]
-        x[r] = acc / A[r, r]
 
 
 def _fit_loop(angles, origins, dirs, probs, focal, have_prior, mean, Pw, P, have_targets, targets, sigma_px,

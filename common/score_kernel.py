@@ -30,13 +30,8 @@ def _build(jit):
 _LOADER = KernelLoader(_build, error_model=None)
 
 
-def available() -> bool:
-    """True when the compiled kernel can be used (numba importable, not switched off)."""
-    return _LOADER.get() is not None
-
-
-def _load():
-    return _LOADER.get()
+available = _LOADER.available  # True when the compiled loops can be used
+_load = _LOADER.get
 
 
 def _project(p0, p1, p2, fx, fy, cx, cy, k1, k2, q1, q2, k3, k4, k5, k6, rational, tangential):

@@ -80,10 +80,12 @@ def test_kernel_matches_numpy_reference(frames, occlusion):
 
 
 def test_switch_off_by_environment(monkeypatch):
-    monkeypatch.setattr(score_kernel, "_LOADER", KernelLoader(score_kernel._build, error_model=None))
+    loader = KernelLoader(score_kernel._build, error_model=None)  # not loaded yet
+    monkeypatch.setattr(score_kernel, "available", loader.available)
+    monkeypatch.setattr(score_kernel, "_load", loader.get)
     monkeypatch.setenv("HANDTRACK_KERNEL", "numpy")
     assert not score_kernel.available()
-    assert score_kernel._LOADER.error == "switched off by HANDTRACK_KERNEL=numpy"
+    assert loader.error == "switched off by HANDTRACK_KERNEL=numpy"
     assert ObservationModel(HAND)._kernel is None
     with pytest.raises(ValueError, match="kernel"):
         ObservationModel(HAND, kernel="fortran")
