@@ -432,12 +432,7 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         integral = step[:, None] * (frac.sum(axis=2) - 0.5 * (frac[:, :, 0] + frac[:, :, -1]))
         e = r_out[:, None] - integral  # (4, k) edge offset along the normal
         w = ((e > -r_in[:, None] + 0.3) & (e < r_out[:, None] - 0.3)).astype(np.float64)
-        if np.any(w.sum(axis=1) < 4):
-            return None
-        fit = _lines_from_edges(e, w, t, cfg)
-        if fit is None:
-            return None
-        c = _corners_from_lines(a, d, n, *fit, side_px)
+        c = _corners_from_edges(e, w, t, a, d, n, side_px, cfg)
         if c is None:
             return None
     return c + off
@@ -504,15 +499,23 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
         e = centre - 0.5 * q[:, None]
         w = ((mass > 0.25 * np.median(mass, axis=1, keepdims=True))
              & (e > -s_in[:, None] + 0.3) & (e < s_out[:, None])).astype(np.float64)
-        if np.any(w.sum(axis=1) < 4):
-            return None
-        fit = _lines_from_edges(e, w, t, cfg)
-        if fit is None:
-            return None
-        c = _corners_from_lines(a, d, n, *fit, side_px)
+        c = _corners_from_edges(e, w, t, a, d, n, side_px, cfg)
         if c is None:
             return None
     return c + off
+
+
+def _corners_from_edges(e: np.ndarray, w: np.ndarray, t: np.ndarray, a: np.ndarray, d: np.ndarray,
+                        n: np.ndarray, side_px: float, cfg: FeatureConfig) -> np.ndarray | None:
+    """(4, 2) corners from the edge offsets e (4, k) with weights w along each side's normal:
+    lines fitted per side, then intersected; None with fewer than 4 edge samples on a side, or
+    when a fit or an intersection fails."""
+    if np.any(w.sum(axis=1) < 4):
+        return None
+    fit = _lines_from_edges(e, w, t, cfg)
+    if fit is None:
+        return None
+    return _corners_from_lines(a, d, n, *fit, side_px)
 
 
 def _corners_from_lines(a: np.ndarray, d: np.ndarray, n: np.ndarray, alpha: np.ndarray, beta: np.ndarray,
