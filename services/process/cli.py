@@ -19,6 +19,12 @@ file's fps, or --fps CAM=R, which forces index / fps); an image folder named
 absolute times, other folders use index / fps. The offset (--offset CAM=VALUE, units ns,
 us, ms, s, or f = frames of that camera) moves a camera that started recording at a
 different moment: +X means its frame at file time T shows the instant T + X.
+
+Several gloves (`--hand right --hand left`, or `--hand both`): every glove's features are
+extracted from each frame and each hand is tracked on its own, as fusion-service does; the
+first hand's poses go on .../fusion/pose, each further hand's on .../fusion/pose/<hand_id>,
+and the pose tables get a `hand_id` column (one row per hand and frame set). --find-offsets
+uses the first hand's palm markers.
 """
 
 from __future__ import annotations
@@ -37,9 +43,10 @@ import numpy as np
 
 from common import keys
 from common.config import ConfigError
-from common.hand_model import JOINT_DOF_NAMES, load_hand_model
+from common.hand_model import JOINT_DOF_NAMES, load_hands
 from common.obs_model import ObservationModel, PosturePrior, load_default_prior
 from common.rig import load_rig
+from services.fusion.hands import MultiHandTracker
 from services.fusion.service import FusionService
 from services.fusion.tracker import Mode, Tracker, TrackerConfig
 from services.process.inputs import CameraInput, InputError, parse_camera_spec, parse_fps, parse_offset
@@ -84,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="as fusion-service: single, type1 (extrinsics unknown), type2 (extrinsics known; "
                         "default)")
     p.add_argument("--reference-cam", default=None, help="single/type1: the camera the pose is reported in")
-    p.add_argument("--hand", type=Path, default=None,
-                   help="hand-model file (default: the shipped adult hand)")
+    p.add_argument("--hand", action="append", default=None, metavar="FILE",
+                   help="hand-model file, or `right` / `left` for the shipped hands, `both` for the two "
+                        "(default: right); once per glove to track several hands")
     p.add_argument("--prior", type=Path, default=None, help="posture prior JSON (default: shipped)")
     p.add_argument("--ring-classifier", type=Path, default=None,
                    help="fingertip ring classifier (as camera-agent; default: the shipped sim-glove model)")
@@ -217,9 +225,11 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
         if path.exists() and not args.overwrite:
             raise InputError(f"{path}: already exists (use --overwrite to replace it)")
     try:
-        hand = load_hand_model(args.hand)
+        hands = load_hands(args.hand)
+        hand = hands[0]
         prior = PosturePrior.load(args.prior) if args.prior else load_default_prior()
-        spec = ExtractorSpec(hand, args.ring_classifier, args.glove_colour)
+        spec = ExtractorSpec(hand, args.ring_classifier, args.glove_colour,
+                             hands=tuple(hands) if len(hands) > 1 else ())
         spec.build()  # a bad classifier or colour file fails here, once, with its message
     except (ValueError, OSError) as exc:  # model files: their loaders name the file and the problem
         raise InputError(str(exc)) from None
@@ -305,15 +315,18 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 bar.update(1)
                 yield item
 
-        tracker = Tracker(hand, ObservationModel(hand, prior=prior),
-                          TrackerConfig(mode=mode, max_predict_s=args.max_predict_s,
-                                        reference_cam=args.reference_cam))
+        config = TrackerConfig(mode=mode, max_predict_s=args.max_predict_s, reference_cam=args.reference_cam)
+        tracker = MultiHandTracker(hands, [Tracker(h, ObservationModel(h, prior=prior), config)
+                                           for h in hands])
+        several = len(hands) > 1
+        pose_keys = [keys.fusion_pose(args.rig_name, None if i == 0 else h.hand_id)
+                     for i, h in enumerate(hands)]
         cameras = {c: rig.cameras[c] for c in cams}
         sets = FrameSets(cams, tolerance_ns)
         service = FusionService(tracker, mode, args.rig_name, sets.sync, cameras)
         meta = {"process.cameras": json.dumps({c: str(inputs[c].path) for c in cams}),
                 "process.offsets_ns": json.dumps(offsets), "process.mode": mode.value}
-        rec = (RecordingProcess if use_process else OfflineRecording)(args.out, args.rig_name, hand,
+        rec = (RecordingProcess if use_process else OfflineRecording)(args.out, args.rig_name, hands,
                                                                       args.overwrite, meta)
         rows: list[dict] = []
         info_due = {c: None for c in cams}
@@ -328,18 +341,21 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
                 n_sets += 1
                 n_complete += len(fs.items) == len(cams)
                 t0 = time.perf_counter()
-                pose = service.process(replace(fs, items={c: it[0] for c, it in fs.items.items()}))
+                poses = service.process_all(replace(fs, items={c: it[0] for c, it in fs.items.items()}))
                 fusion_ns = int((time.perf_counter() - t0) * 1e9)
                 for c in fs.items:
                     paired_frames[c] += 1
                 service.counters["frame_sets"] += 1
-                if pose is None:
+                if not poses:
                     continue
                 t_pub = max(fs.t_capture_ns_by_cam.values()) + fusion_ns
-                pose = restamp_pose(pose, t_pub)
-                rec.write(keys.fusion_pose(args.rig_name), pose, t_pub)
+                frames = {c: fs.items[c][1] for c in fs.items}
+                for h, key, pose in zip(hands, pose_keys, poses, strict=True):
+                    pose = restamp_pose(pose, t_pub)
+                    rec.write(key, pose, t_pub)
+                    rows.append(_row(pose, frames, fs.t_capture_ns_by_cam, cams,
+                                     h.hand_id if several else None))
                 rec.last_log_ns = max(rec.last_log_ns, t_pub)
-                rows.append(_row(pose, {c: fs.items[c][1] for c in fs.items}, fs.t_capture_ns_by_cam, cams))
                 if status_due is None or t_pub >= status_due:
                     st = service.status_msg()
                     st = replace(st, t_publish_ns=t_pub)
@@ -386,7 +402,12 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
             "reference": cams[0], "mode": mode.value, "start_ns": start_ns, "tolerance_ns": tolerance_ns,
             "offset_estimates": estimates, "start_offset_warnings": warnings,
             "frame_sets": n_sets, "frame_sets_all_cameras": n_complete, "poses": len(rows),
-            "status": {s: sum(r["status"] == s for r in rows) for s in ("tracking", "predicted", "lost")},
+            "status": _status_counts(rows),
+            "hands": {h.hand_id: {"side": h.side, "poses": sum(r.get("hand_id", hand.hand_id) == h.hand_id
+                                                               for r in rows),
+                                  "status": _status_counts([r for r in rows
+                                                            if r.get("hand_id", hand.hand_id) == h.hand_id])}
+                      for h in hands},
             "sync": sync_counters, "fusion_counters": dict(service.counters),
             "duration_s": duration_s, "processing_s": elapsed,
             "frames_per_s": n_frames / elapsed if elapsed > 0 else None,
@@ -400,25 +421,35 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
         bar.close()
         for s in streams.values():
             s.close()
-    _write_tables(rows, cams, csv_path, json_path, summary)
+    _write_tables(rows, cams, csv_path, json_path, summary, several)
+    tracking = ", ".join(f"{hid} {h['status']['tracking']}" for hid, h in summary["hands"].items()) \
+        if several else str(summary["status"]["tracking"])
     print(f"{PROG}: {n_sets} frame sets ({n_complete} with every camera) from {n_frames} frames, "
-          f"{len(rows)} poses ({summary['status']['tracking']} tracking) in {elapsed:.1f} s: "
+          f"{len(rows)} poses ({tracking} tracking) in {elapsed:.1f} s: "
           f"{summary['frames_per_s']:.1f} frames/s, {summary['realtime_factor']:.2f}x real time; wrote "
           f"{args.out}, {csv_path}, {json_path}", file=sys.stderr)
     return 130 if interrupted else 0
 
 
-def table_columns(cams: list[str]) -> list[str]:
-    return (["t_capture_ns", "t_s", "status", "cameras_used", "frame_id"]
+def _status_counts(rows: list[dict]) -> dict[str, int]:
+    return {s: sum(r["status"] == s for r in rows) for s in ("tracking", "predicted", "lost")}
+
+
+def table_columns(cams: list[str], with_hand_id: bool = False) -> list[str]:
+    return (["t_capture_ns", "t_s"] + (["hand_id"] if with_hand_id else [])
+            + ["status", "cameras_used", "frame_id"]
             + [f"frame_{c}" for c in cams] + [f"t_{c}_ns" for c in cams] + list(ROOT_COLUMNS)
             + [f"{n}_rad" for n in JOINT_DOF_NAMES])
 
 
-def _row(pose, frames: dict[str, int], t_by_cam: dict[str, int], cams: list[str]) -> dict:
+def _row(pose, frames: dict[str, int], t_by_cam: dict[str, int], cams: list[str], hand_id: str | None = None
+         ) -> dict:
     vec = pose.to_pose_vector()
     row = {"t_capture_ns": pose.t_capture_ns, "status": str(pose.status.value if hasattr(pose.status, "value")
                                                                 else pose.status),
            "cameras_used": list(pose.cameras_used), "frame_id": pose.frame_id}
+    if hand_id is not None:
+        row["hand_id"] = hand_id
     for c in cams:
         row[f"frame_{c}"] = frames.get(c)
         row[f"t_{c}_ns"] = t_by_cam.get(c)
@@ -429,8 +460,9 @@ def _row(pose, frames: dict[str, int], t_by_cam: dict[str, int], cams: list[str]
     return row
 
 
-def _write_tables(rows: list[dict], cams: list[str], csv_path: Path, json_path: Path, summary: dict) -> None:
-    cols = table_columns(cams)
+def _write_tables(rows: list[dict], cams: list[str], csv_path: Path, json_path: Path, summary: dict,
+                  with_hand_id: bool = False) -> None:
+    cols = table_columns(cams, with_hand_id)
     t0 = rows[0]["t_capture_ns"] if rows else 0
     for r in rows:
         r["t_s"] = (r["t_capture_ns"] - t0) / 1e9

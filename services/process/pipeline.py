@@ -49,6 +49,7 @@ class ExtractorSpec:
     hand: HandModel
     ring_classifier: Path | None = None
     glove_colour: Path | None = None
+    hands: tuple[HandModel, ...] = ()  # every glove of the rig (empty: `hand` alone)
 
     def build(self):
         from services.camera_agent.features import FeatureConfig, FeatureExtractor
@@ -60,7 +61,13 @@ class ExtractorSpec:
 
             config = feature_config_with(FeatureConfig(), load_glove_colour(self.glove_colour))
         classifier = RingClassifier.load(self.ring_classifier or default_classifier_path())
-        return FeatureExtractor(self.hand, classifier, config)
+        extractor = FeatureExtractor(self.hand, classifier, config)
+        if len(self.hands) <= 1:
+            return extractor
+        from services.camera_agent.multi import MultiGloveExtractor
+
+        return MultiGloveExtractor([extractor] + [FeatureExtractor(h, classifier, config)
+                                                  for h in self.hands[1:]])
 
 
 @dataclass
@@ -211,7 +218,8 @@ class OfflineRecording:
     """The recorder's MCAP (McapSink + FoxgloveView, services/recorder), written from here: raw
     msgpack channels at their (virtual) receive time and the Foxglove view of each message."""
 
-    def __init__(self, path: Path, rig_name: str, hand: HandModel, overwrite: bool, metadata: dict[str, str]):
+    def __init__(self, path: Path, rig_name: str, hands: HandModel | list[HandModel], overwrite: bool,
+                 metadata: dict[str, str]):
         from services.recorder.mcapio import McapSink
         from services.recorder.view import FoxgloveView
 
@@ -221,7 +229,7 @@ class OfflineRecording:
             "rig": rig_name, "key_expr": keys.rig_all(rig_name), "started_ns": str(time.time_ns()),
             "protocol_version": "1", "raw_channels": "message encoding msgpack, topic = the Zenoh key",
             "written_by": "handtrack-process (offline, from recorded videos)", **metadata})
-        self.view = FoxgloveView(hand)
+        self.view = FoxgloveView(hands)
         self.recorded = 0
         self.by_topic: dict[str, int] = {}
 
@@ -311,12 +319,13 @@ class RecordingProcess:
     """`OfflineRecording` in its own process (the Foxglove view and zstd take about a third of
     the main process's time), fed in batches; same interface."""
 
-    def __init__(self, path: Path, rig_name: str, hand: HandModel, overwrite: bool, metadata: dict[str, str]):
+    def __init__(self, path: Path, rig_name: str, hands: HandModel | list[HandModel], overwrite: bool,
+                 metadata: dict[str, str]):
         ctx = _mp_context()
         self._in, self._out = ctx.Queue(WRITER_DEPTH), ctx.Queue()
         self.path = path
         self._proc = ctx.Process(target=_writer_main, name="mcap-writer", daemon=True,
-                                 args=((path, rig_name, hand, overwrite, metadata), self._in, self._out))
+                                 args=((path, rig_name, hands, overwrite, metadata), self._in, self._out))
         self._proc.start()
         self._batch: list[tuple] = []
         self.last_log_ns = 0
