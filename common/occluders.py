@@ -28,41 +28,67 @@ OCCLUDER_SCALE = 4
 DEPTH_MARGIN_M = 0.01
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class OccluderRaster:
-    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none."""
+    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none.
+    Drawn on the first read of `depth_m` (a raster no ring falls on is never drawn)."""
 
-    depth_m: np.ndarray  # (h, w) float32
+    sources: tuple  # the HandProjections drawn into it
     scale: int = OCCLUDER_SCALE
     min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
     box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf)  # x0, y0, x1, y1 drawn
+    # (4,) int64 x0, y0, x1, y1 (inclusive) of the raster cells that can be drawn (none if x0 > x1)
+    cells: np.ndarray = field(default_factory=lambda: np.array([0, 0, -1, -1], np.int64))
+    _depth: list = field(default_factory=list, repr=False)
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """(h, w) float32, drawn now if not yet."""
+        if not self._depth:
+            d = self.sources[0].depth_m()
+            for s in self.sources[1:]:
+                d = np.minimum(d, s.depth_m())
+            self._depth.append(d)
+        return self._depth[0]
+
+    @property
+    def drawn(self) -> bool:
+        return bool(self._depth)
 
     def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
         """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
         NaN or out-of-raster pixels are never hidden."""
-        h, w = self.depth_m.shape
+        depth = self.depth_m
+        h, w = depth.shape
         with np.errstate(invalid="ignore"):
             ix = np.floor((px[..., 0] + 0.5) / self.scale)
             iy = np.floor((px[..., 1] + 0.5) / self.scale)
             ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        d = self.depth_m[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
+        d = depth[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
         with np.errstate(invalid="ignore"):
             return ok & (z_m > d + margin_m)
 
     def merged(self, other: OccluderRaster) -> OccluderRaster:
         """The nearer of two rasters of the same camera (several other hands)."""
         a, b = self.box_px, other.box_px
-        return OccluderRaster(np.minimum(self.depth_m, other.depth_m), self.scale,
-                              min(self.min_depth_m, other.min_depth_m),
-                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])))
+        c, d = self.cells, other.cells
+        if c[0] > c[2]:
+            cells = d
+        elif d[0] > d[2]:
+            cells = c
+        else:
+            cells = np.r_[np.minimum(c[:2], d[:2]), np.maximum(c[2:], d[2:])]
+        near = min(self.min_depth_m, other.min_depth_m)
+        return OccluderRaster(self.sources + other.sources, self.scale, near,
+                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])), cells)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class HandProjection:
-    """One hand's primitives projected into one camera: its image box, and its raster once
-    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn).
-    Primitives: the palm box (its convex hull), and each finger as a 3-link polyline at the
-    finger's mean depth and mean link width (one draw call per finger)."""
+    """One hand's primitives projected into one camera: its image box, and its raster
+    (`raster()`, drawn on the first read of its depth: a hand far from the others' rings is
+    never drawn). Primitives: the palm box (its convex hull), and each finger as a 3-link
+    polyline at the finger's mean depth and mean link width (one draw call per finger)."""
 
     box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
     q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
@@ -73,6 +99,8 @@ class HandProjection:
     scale: int
     _raster: list = field(default_factory=list)
     extra_px: np.ndarray | None = None  # pixels of the points given after the 28 (NaN behind the camera)
+    cells: np.ndarray | None = None  # (4,) int64 raster cells that can be drawn (`drawn_cells`)
+    _depth: list = field(default_factory=list, repr=False)
 
     @property
     def min_depth_m(self) -> float:
@@ -85,8 +113,9 @@ class HandProjection:
         return (a[0] <= b[2] + margin_px and b[0] <= a[2] + margin_px and a[1] <= b[3] + margin_px
                 and b[1] <= a[3] + margin_px)
 
-    def raster(self) -> OccluderRaster:
-        if not self._raster:
+    def depth_m(self) -> np.ndarray:
+        """The (h, w) float32 depth raster, drawn on the first call."""
+        if not self._depth:
             depth = np.full(self.shape, np.inf, np.float32)
             q, z = self.q, self.z_m
             for k in np.argsort(-z):  # far first: near ones win
@@ -96,8 +125,31 @@ class HandProjection:
                     cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
                 else:
                     cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, float(z[k]), int(self.width[k - 1]))
-            self._raster.append(OccluderRaster(depth, self.scale, self.min_depth_m, self.box_px))
+            self._depth.append(depth)
+        return self._depth[0]
+
+    def raster(self) -> OccluderRaster:
+        if not self._raster:
+            cells = self.cells
+            if cells is None:
+                cells = drawn_cells(self.q, self.ok, self.width, self.shape)
+            self._raster.append(OccluderRaster((self,), self.scale, self.min_depth_m, self.box_px, cells))
         return self._raster[0]
+
+
+def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(4,) int64 x0, y0, x1, y1 (inclusive, clipped to the raster) of every cell the primitives
+    can paint: the drawn points' box padded by half the widest drawn link plus 2 cells (OpenCV's
+    thick line reaches thickness / 2 + 1 from its points; tests/test_hands.py checks it)."""
+    used = ok[_PRIMITIVE]
+    if not used.any():
+        return np.array([0, 0, -1, -1], np.int64)
+    w_max = int(width[ok[1:]].max()) if ok[1:].any() else 0
+    pad = w_max // 2 + 2
+    u = q[used]
+    lo, hi = u.min(axis=0) - pad, u.max(axis=0) + pad
+    return np.array([max(lo[0], 0), max(lo[1], 0), min(hi[0], shape[1] - 1), min(hi[1], shape[0] - 1)],
+                    np.int64)
 
 
 _CORNERS: dict[int, tuple[HandModel, np.ndarray]] = {}
@@ -195,7 +247,8 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     q = np.round(np.where(fine[:, None], px, 0.0) / scale).astype(np.int32)
     width = np.maximum(1, np.round(width_px / scale)).astype(int)
     shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
-    return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px)
+    return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px,
+                          cells=drawn_cells(q, ok, width, shape))
 
 
 _LOADER = KernelLoader(lambda jit: jit(_hidden_loop), error_model=None)
@@ -207,32 +260,38 @@ def hidden_kernel():
     return _LOADER.get()
 
 
-def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, min_depth_m, out):
-    """out[h] += 1 for each ring h (root frame) that the camera (R, t: root2cam; cam_p fx, fy,
-    cx, cy; dist OpenCV's 8; wh image size) shows (in the image, not behind its own palm box
-    lo..hi) and that lies behind the occluder raster `depth` at its pixel: the numpy count's
-    arithmetic, one pass, no temporaries."""
-    fx, fy, cx, cy = cam_p[0], cam_p[1], cam_p[2], cam_p[3]
-    k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
-    c0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])  # camera centre in the root frame
-    c1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
-    c2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
-    rh, rw = depth.shape
+def _hidden_loop(ring, T, cam, lo, hi, depth, cells, scale, margin_m, min_depth_m, out):
+    """out[h] += 1 for each ring h (root frame) that the camera (T: root2cam (4, 4); cam:
+    `camera_args`) shows (in the image, not behind its own palm box lo..hi) and that lies behind
+    the occluder raster `depth` at its pixel: the numpy count's arithmetic, one pass, no
+    temporaries. Only the raster `cells` can be drawn. An empty `depth` (not drawn yet): returns
+    1 (out untouched) as soon as a ring needs it, else 0."""
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
+    w_px, h_px = cam[12], cam[13]
+    c0 = -(T[0, 0] * T[0, 3] + T[1, 0] * T[1, 3] + T[2, 0] * T[2, 3])  # camera centre in the root frame
+    c1 = -(T[0, 1] * T[0, 3] + T[1, 1] * T[1, 3] + T[2, 1] * T[2, 3])
+    c2 = -(T[0, 2] * T[0, 3] + T[1, 2] * T[1, 3] + T[2, 2] * T[2, 3])
+    drawn = depth.shape[0] > 0
     for h in range(ring.shape[0]):
         q0, q1, q2 = ring[h, 0], ring[h, 1], ring[h, 2]
-        z = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2 + t[2]
+        z = T[2, 0] * q0 + T[2, 1] * q1 + T[2, 2] * q2 + T[2, 3]
         if not z > min_depth_m + margin_m:
             continue
-        x = (R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2 + t[0]) / z
-        y = (R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2 + t[1]) / z
+        x = (T[0, 0] * q0 + T[0, 1] * q1 + T[0, 2] * q2 + T[0, 3]) / z
+        y = (T[1, 0] * q0 + T[1, 1] * q1 + T[1, 2] * q2 + T[1, 3]) / z
         r2 = x * x + y * y
         radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         u = fx * (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)) + cx
         v = fy * (y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y) + cy
-        if not (u >= -0.5 and u < wh[0] - 0.5 and v >= -0.5 and v < wh[1] - 0.5):
+        if not (u >= -0.5 and u < w_px - 0.5 and v >= -0.5 and v < h_px - 0.5):
             continue
         ix, iy = int(np.floor((u + 0.5) / scale)), int(np.floor((v + 0.5) / scale))
-        if ix < 0 or ix >= rw or iy < 0 or iy >= rh or not z > depth[iy, ix] + margin_m:
+        if ix < cells[0] or ix > cells[2] or iy < cells[1] or iy > cells[3]:
+            continue  # a cell nothing is drawn in: inf
+        if not drawn:
+            return 1
+        if not z > depth[iy, ix] + margin_m:
             continue
         # behind its own palm box: the sight line from the camera centre crosses the box
         t_near, t_far = -np.inf, np.inf
@@ -250,12 +309,13 @@ def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, mi
         if crosses and t_near < t_far and t_far > 0.0 and t_near < 1.0 - 1e-6:
             continue
         out[h] += 1.0
+    return 0
 
 
 _ARGS: dict[int, tuple] = {}  # id(camera or hand) -> (object, its kernel arguments)
 
 
-def _cached_args(obj, make) -> tuple:
+def _cached_args(obj, make):
     hit = _ARGS.get(id(obj))
     if hit is None or hit[0] is not obj:
         if len(_ARGS) > 256:
@@ -264,20 +324,33 @@ def _cached_args(obj, make) -> tuple:
     return hit[1]
 
 
-def _cam_args(cam: CameraModel) -> tuple:
+def _camera_args(cam: CameraModel) -> np.ndarray:
     K = cam.K
-    return (np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), np.ascontiguousarray(cam.dist, np.float64),
-            np.array([float(cam.width_px), float(cam.height_px)]))
+    return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.asarray(cam.dist, np.float64),
+                 float(cam.width_px), float(cam.height_px)]
+
+
+def camera_args(cam: CameraModel) -> np.ndarray:
+    """(14,) float64 of the compiled loops: fx, fy, cx, cy, OpenCV's 8 distortion coefficients,
+    width and height (px); cached per camera model."""
+    return _cached_args(cam, _camera_args)
+
+
+_NOT_DRAWN = np.zeros((0, 0), np.float32)
 
 
 def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, cam: CameraModel,
                           occluder: OccluderRaster, hand: HandModel, out: np.ndarray) -> None:
-    """`_hidden_loop` for one camera (adds into `out` (H,))."""
+    """`_hidden_loop` for one camera (adds into `out` (H,)); draws the occluder only when a ring
+    falls on a cell it can paint."""
     lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
-    cam_p, dist, wh = _cached_args(cam, _cam_args)
-    T = np.ascontiguousarray(root2cam, dtype=np.float64)
-    kernel(np.ascontiguousarray(ring_root, dtype=np.float64), T[:3, :3], T[:3, 3], cam_p, dist, wh, lo, hi,
-           occluder.depth_m, float(occluder.scale), DEPTH_MARGIN_M, float(occluder.min_depth_m), out)
+    cam_a = _cached_args(cam, _camera_args)
+    T = root2cam if root2cam.dtype == np.float64 else root2cam.astype(np.float64)
+    ring = ring_root if ring_root.dtype == np.float64 else ring_root.astype(np.float64)
+    scale, near, cells = float(occluder.scale), float(occluder.min_depth_m), occluder.cells
+    depth = occluder.depth_m if occluder.drawn else _NOT_DRAWN
+    if kernel(ring, T, cam_a, lo, hi, depth, cells, scale, DEPTH_MARGIN_M, near, out):
+        kernel(ring, T, cam_a, lo, hi, occluder.depth_m, cells, scale, DEPTH_MARGIN_M, near, out)
 
 
 def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
@@ -288,6 +361,6 @@ def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.n
 
 
 
-__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
-           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "palm_corners_root", "project_hand",
-           "project_px"]
+__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "camera_args",
+           "drawn_cells", "hand_occluder", "hand_points_root", "hidden_kernel", "hidden_rings_compiled",
+           "palm_corners_root", "project_hand", "project_px"]

@@ -30,16 +30,25 @@ Pure computation and state (no transport), like the tracker.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 
+from common import hands_kernel
 from common.camera import CameraModel
 from common.hand_model import HandModel
 from common.hand_model import check_hands as check_hand_models
 from common.kinematics import POINT_RING, finger_points_root
 from common.observation import CameraObservation
-from common.occluders import HandProjection, OccluderRaster, palm_corners_root, project_hand, project_px
+from common.occluders import (
+    OCCLUDER_SCALE,
+    HandProjection,
+    OccluderRaster,
+    camera_args,
+    palm_corners_root,
+    project_hand,
+    project_px,
+)
 from services.fusion.tracker import Status, Tracker, TrackResult
 
 # Added to each finger's reach: the root estimate's error (a few mm on rendered type2) and
@@ -129,17 +138,40 @@ def explained_by_other(tips_px: np.ndarray, own_ring_px: np.ndarray, own_px_per_
                 & (d_own >= EXPLAINED_RATIO * d_other))
 
 
+# CameraObservation has only init fields: a copy with changes is its __dict__ updated, a third
+# of dataclasses.replace's cost (20 vs 7 us, loaded machine); replace otherwise.
+_OBS_PLAIN = all(f.init for f in fields(CameraObservation))
+
+
+def _with(obs: CameraObservation, **changes) -> CameraObservation:
+    if not _OBS_PLAIN:  # pragma: no cover - CameraObservation has no non-init field today
+        return replace(obs, **changes)
+    kw = dict(obs.__dict__)
+    kw.update(changes)
+    return CameraObservation(**kw)
+
+
 def markers_of(obs: CameraObservation, marker_ids: frozenset[int]) -> CameraObservation:
     """`obs` with the palm markers of one hand only."""
     if all(m in marker_ids for m in obs.markers):
         return obs
-    return replace(obs, markers={m: c for m, c in obs.markers.items() if m in marker_ids})
+    return _with(obs, markers={m: c for m, c in obs.markers.items() if m in marker_ids})
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    """`a` as a C-contiguous float64 array (no copy if it is one)."""
+    return a if a.dtype == np.float64 and a.flags.c_contiguous else np.ascontiguousarray(a, np.float64)
+
+
+_NO_RINGS = np.zeros((5, 3))  # the compiled route's own rings when the hand has none yet
 
 
 class MultiHandTracker:
     """One `Tracker` per hand; `step` tracks every hand on one frame set (in hand order)."""
 
-    def __init__(self, hands: list[HandModel], trackers: list[Tracker]):
+    def __init__(self, hands: list[HandModel], trackers: list[Tracker], kernel: str = "auto"):
+        """`kernel`: "auto" uses the compiled projection and routing when available, "numpy"
+        the reference."""
         if not hands or len(hands) != len(trackers):
             raise ValueError(f"expected one tracker per hand, got {len(hands)} hands and "
                              f"{len(trackers)} trackers")
@@ -154,6 +186,12 @@ class MultiHandTracker:
         self._ring_root: list[np.ndarray | None] = [None] * len(hands)  # (5, 3) at its last posture
         self.counters = [{"poses": 0, "tracking": 0, "predicted": 0, "lost": 0} for _ in hands]
         self.last_status: list[Status | None] = [None] * len(hands)
+        # Compiled projection and routing (common/hands_kernel.py), None: the numpy reference.
+        self._kernels = hands_kernel._load() if kernel == "auto" else None
+        # Per camera, every hand's state row for the others (hands_kernel.ROW), compiled path.
+        self._state: dict[str, np.ndarray] = {}
+        self._consts = [_hand_constants(h) for h in hands]
+        self._reach4 = [np.ascontiguousarray(np.c_[c, r]) for c, r in self._reach]
 
     def __len__(self) -> int:
         return len(self.hands)
@@ -163,10 +201,51 @@ class MultiHandTracker:
             tracker.forget_camera(cam_id)
             proj.pop(cam_id, None)
             rings.pop(cam_id, None)
+        self._state.pop(cam_id, None)
+
+    def _cam_state(self, cam_id: str) -> np.ndarray:
+        state = self._state.get(cam_id)
+        if state is None:
+            state = self._state[cam_id] = np.zeros((len(self.hands), hands_kernel.ROW))
+        return state
+
+    def _router_compiled(self, i: int):
+        """`_router`, one compiled call per camera (hands_kernel._route_loop)."""
+        route = self._kernels[1]
+        reach = self._reach4[i]
+        occ = np.empty(len(self.hands), np.int64)
+
+        def hook(observations, root2cam, cameras):
+            out = {}
+            own = self._ring_root[i]
+            own_a, has_own = (_NO_RINGS, False) if own is None else (own, True)
+            for cid, o in observations.items():
+                T = root2cam.get(cid)
+                if T is None:
+                    out[cid] = o
+                    continue
+                n = len(o.tip_centers_px)
+                tips, probs, areas = np.empty((n, 2)), np.empty((n, 5)), np.empty(n)
+                kept, n_occ = route(_f64(o.tip_centers_px), _f64(o.tip_probs), _f64(o.tip_areas_px), reach,
+                                    _f64(T), camera_args(cameras[cid]), own_a, has_own, self._cam_state(cid),
+                                    i, tips, probs, areas, occ, EXPLAINED_M, OWN_FAR_M, EXPLAINED_RATIO)
+                occluder = None
+                for k in range(n_occ):
+                    r = self._proj[occ[k]][cid].raster()
+                    occluder = r if occluder is None else occluder.merged(r)
+                if n == 0:
+                    out[cid] = o if occluder is None else _with(o, occluder=occluder)
+                else:
+                    out[cid] = _with(o, tip_centers_px=tips[:kept], tip_probs=probs[:kept],
+                                     tip_areas_px=areas[:kept], occluder=occluder)
+            return out
+        return hook
 
     def _router(self, i: int):
         """Hand i's hook, run once its root is known: its candidates per camera (route_tips),
         and the other hands as occluders where they can hide it (`_occluder`)."""
+        if self._kernels is not None:
+            return self._router_compiled(i)
         centres, radii = self._reach[i]
 
         def route(observations, root2cam, cameras):
@@ -222,7 +301,35 @@ class MultiHandTracker:
             out = r if out is None else out.merged(r)
         return out
 
+    def _project_compiled(self, i: int, res: TrackResult, cameras: dict[str, CameraModel]) -> None:
+        """`_project`, one compiled call per camera (hands_kernel._project_loop): the hand's
+        projection for the rasters, and its state row for the other hands' routing."""
+        for state in self._state.values():
+            state[i, -1] = 0.0  # not valid until projected below
+        self._proj[i], self._ring_root[i] = {}, None
+        if res.status == Status.LOST or not res.root2cam:
+            return
+        project = self._kernels[0]
+        fingers = _f64(res.pose[6:])
+        ring = np.empty((5, 3))
+        proj = self._proj[i]
+        for cid, T in res.root2cam.items():
+            cam = cameras.get(cid)
+            if cam is None:
+                continue
+            shape = (-(-cam.height_px // OCCLUDER_SCALE), -(-cam.width_px // OCCLUDER_SCALE))
+            row = self._cam_state(cid)[i]
+            q, z, ok, width, cells = project(fingers, *self._consts[i], _f64(T), camera_args(cam),
+                                             OCCLUDER_SCALE, shape[0], shape[1], ring, row)
+            proj[cid] = HandProjection(tuple(row[15:19].tolist()), q, z, ok, width, shape, OCCLUDER_SCALE,
+                                       cells=cells)
+        self._ring_root[i] = ring if proj else finger_points_root(res.pose[6:].reshape(5, 4),
+                                                                  self.hands[i])[:, POINT_RING]
+
     def _project(self, i: int, res: TrackResult, cameras: dict[str, CameraModel]) -> None:
+        if self._kernels is not None:
+            self._project_compiled(i, res, cameras)
+            return
         if res.status == Status.LOST or not res.root2cam:
             self._proj[i], self._rings[i], self._ring_root[i] = {}, {}, None
             return
@@ -259,6 +366,14 @@ class MultiHandTracker:
             c["poses"] += 1
             self.last_status[i] = res.status
         return results
+
+
+def _hand_constants(hand: HandModel) -> tuple[np.ndarray, ...]:
+    """The compiled projection's hand arrays (writable, contiguous copies): base2root (5, 4, 4),
+    link lengths (5, 3), ring offsets (5,), palm-box corners (8, 3), mean link radius (5,)."""
+    arrays = (hand.base2root, hand.link_lengths_m, hand.ring_offsets_m, palm_corners_root(hand),
+              hand.link_radii_m.mean(axis=1))
+    return tuple(np.array(a, np.float64, order="C") for a in arrays)
 
 
 __all__ = ["EXPLAINED_M", "EXPLAINED_RATIO", "MultiHandTracker", "OWN_FAR_M", "REACH_MARGIN_M", "check_hands",
