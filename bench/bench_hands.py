@@ -1,7 +1,10 @@
 """Fusion time for one and two hands (issue 19): the two-hand evaluation sequence of
 `handtrack-eval fusion --hands both` (the shipped right and left hands side by side, features
 projected from both with 0.3 px noise, type2 on the 2-camera sim rig), CPU time of the
-calling thread per frame set (time.thread_time), median over FRAMES frame sets.
+calling thread per frame set (time.thread_time), median over FRAMES frame sets. The one-hand
+and the two-hand trackers step in turn on each frame set, so that both medians see the same
+machine load (on the shared 2-core machine, one run after the other gave ratios of 1.9-2.7
+for the same code within minutes).
 
 - `fusion_type2_cpu_ms_p50_one_hand`: the right hand alone on its own features;
 - `fusion_type2_cpu_ms_p50_two_hands`: both hands at once on the merged features
@@ -28,14 +31,16 @@ FRAMES = 200
 SEED = 7
 
 
-def _cpu_p50(multi: MultiHandTracker, t_ns, features, cams) -> float:
-    cpu = []
+def _cpu_p50(runs: list[tuple[MultiHandTracker, dict]], t_ns, cams) -> list[float]:
+    """Per (tracker, its features): the median CPU ms of its step, the trackers in turn per frame set."""
+    cpu = [[] for _ in runs]
     for k in range(len(t_ns)):
-        obs = {cid: features[cid][k] for cid in cams}
-        c0 = time.thread_time()
-        multi.step(int(t_ns[k]), obs, cams)
-        cpu.append((time.thread_time() - c0) * 1e3)
-    return float(np.median(cpu))
+        for (multi, features), out in zip(runs, cpu, strict=True):
+            obs = {cid: features[cid][k] for cid in cams}
+            c0 = time.thread_time()
+            multi.step(int(t_ns[k]), obs, cams)
+            out.append((time.thread_time() - c0) * 1e3)
+    return [float(np.median(c)) for c in cpu]
 
 
 def bench_hands() -> dict[str, float]:
@@ -58,9 +63,8 @@ def bench_hands() -> dict[str, float]:
     def trackers(hs):
         return MultiHandTracker(hs, [Tracker(h, ObservationModel(h, prior=prior), config) for h in hs])
 
-    _cpu_p50(trackers(hands[:1]), t_ns[:20], own[0], cams)  # warm-up (compiled kernel, caches)
-    one = _cpu_p50(trackers(hands[:1]), t_ns, own[0], cams)
-    two = _cpu_p50(trackers(hands), t_ns, merged, cams)
+    _cpu_p50([(trackers(hands[:1]), own[0]), (trackers(hands), merged)], t_ns[:20], cams)  # warm-up
+    one, two = _cpu_p50([(trackers(hands[:1]), own[0]), (trackers(hands), merged)], t_ns, cams)
     gc.unfreeze()
     return {"fusion_type2_cpu_ms_p50_one_hand": one, "fusion_type2_cpu_ms_p50_two_hands": two,
             "fusion_two_hands_ratio": two / one}

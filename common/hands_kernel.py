@@ -35,7 +35,7 @@ def _build(jit):
     cam = np.r_[600.0, 600.0, 320.0, 240.0, np.zeros(8), 640.0, 480.0]
     ring = np.empty((5, 3))
     project(np.zeros(20), np.tile(np.eye(4), (5, 1, 1)), np.ones((5, 3)), np.ones(5), np.zeros((8, 3)),
-            np.ones(5), T, cam, 4, 120, 160, ring, np.zeros(ROW))  # compile (or load the cached code) now
+            np.ones(5), T, cam, 4, 120, 160, ring, np.zeros(ROW), *projection_buffers())  # compile now
     state = np.zeros((2, ROW))
     tips = (np.zeros((1, 2)), np.ones((1, 5)), np.ones(1))
     for readonly in (False, True):  # features decoded from a message are read-only arrays
@@ -53,6 +53,13 @@ available = _LOADER.available  # True when the compiled loops can be used
 _load = _LOADER.get
 
 
+def projection_buffers() -> tuple[np.ndarray, ...]:
+    """Fresh outputs of `_project_loop`: q (28, 2) int32, z (6,), ok (6,) bool, width (5,) and
+    cells (4,) int64."""
+    return (np.empty((28, 2), np.int32), np.empty(6), np.empty(6, np.bool_), np.empty(5, np.int64),
+            np.empty(4, np.int64))
+
+
 def _pixel(X, Y, Z, cam):
     """One camera-frame point -> (u, v), OpenCV's 8-coefficient model (z > 0)."""
     x, y = X / Z, Y / Z
@@ -65,11 +72,12 @@ def _pixel(X, Y, Z, cam):
 
 
 def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radius, T, cam, scale, rh, rw,
-                  ring_root, row):
+                  ring_root, row, q, z, ok, width, cells):
     """One hand (fingers (20,) rad) into one camera (T root2cam, cam `camera_args`): the
-    `project_hand` primitives (q (28, 2) int32, z (6,), ok (6,), width (5,), drawn cells (4,)),
-    returned; its rings (root frame) into ring_root (5, 3); its state for the other hands into
-    row (ROW,)."""
+    `project_hand` primitives into q (28, 2) int32, z (6,), ok (6,) bool, width (5,) int64 and
+    the drawn cells (4,) int64 (occluders.drawn_cells); its rings (root frame) into ring_root
+    (5, 3); its state for the other hands into row (ROW,). (Outputs as arguments: a returned
+    array costs more than the loop.)"""
     pts = np.empty((33, 3))  # palm corners, 4 chain points per finger, then the 5 rings
     pts[:8] = corners
     u = np.empty(5)
@@ -112,8 +120,6 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
             px[k, 0], px[k, 1] = np.nan, np.nan
         if k < 28:
             fine[k] = Z > 0 and abs(px[k, 0]) < lim and abs(px[k, 1]) < lim
-    z = np.empty(6)
-    ok = np.empty(6, np.bool_)
     s, good = 0.0, True
     for k in range(8):
         s += zc[k]
@@ -126,16 +132,16 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
             good = good and fine[k]
         z[f + 1], ok[f + 1] = s / 4.0, good
     width_px = np.empty(5)
-    width = np.empty(5, np.int64)
     pad = -np.inf
     for f in range(5):
         width_px[f] = mean_radius[f] * (2 * cam[0]) / max(z[f + 1], 1e-6)
         width[f] = max(1, int(np.rint(width_px[f] / scale)))
         pad = max(pad, width_px[f])
-    q = np.zeros((28, 2), np.int32)
     for k in range(28):
         if fine[k]:
             q[k, 0], q[k, 1] = np.int32(np.rint(px[k, 0] / scale)), np.int32(np.rint(px[k, 1] / scale))
+        else:
+            q[k, 0], q[k, 1] = 0, 0
     lo0, lo1, hi0, hi1 = np.inf, np.inf, -np.inf, -np.inf
     ql0, ql1, qh0, qh1 = 1 << 30, 1 << 30, -(1 << 30), -(1 << 30)
     any_used = False
@@ -150,7 +156,6 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
             hi0, hi1 = max(hi0, px[k, 0]), max(hi1, px[k, 1])
             ql0, ql1 = min(ql0, q[k, 0]), min(ql1, q[k, 1])
             qh0, qh1 = max(qh0, q[k, 0]), max(qh1, q[k, 1])
-    cells = np.empty(4, np.int64)
     if any_used:
         row[_BOX], row[_BOX + 1], row[_BOX + 2], row[_BOX + 3] = lo0 - pad, lo1 - pad, hi0 + pad, hi1 + pad
         cpad = w_max // 2 + 2  # occluders.drawn_cells
@@ -168,7 +173,6 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
         row[_RING_PX + 2 * f], row[_RING_PX + 2 * f + 1] = px[28 + f, 0], px[28 + f, 1]
         row[_PPM + f] = cam[0] / max(zc[28 + f], 1e-6)
     row[_VALID] = 1.0
-    return q, z, ok, width, cells
 
 
 def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, tips_out, probs_out,
@@ -258,4 +262,4 @@ def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, 
     return kept, n_occ
 
 
-__all__ = ["ROW", "available"]
+__all__ = ["ROW", "available", "projection_buffers"]

@@ -10,8 +10,6 @@ observation model's occlusion-aware tip term then does not charge it as a missed
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import cv2
 import numpy as np
 
@@ -28,32 +26,42 @@ OCCLUDER_SCALE = 4
 DEPTH_MARGIN_M = 0.01
 
 
-@dataclass(frozen=True, eq=False)
+_NO_CELLS = np.array([0, 0, -1, -1], np.int64)
+_NO_CELLS.flags.writeable = False
+
+
 class OccluderRaster:
     """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none.
-    Drawn on the first read of `depth_m` (a raster no ring falls on is never drawn)."""
+    Drawn on the first read of `depth_m` (a raster no ring falls on is never drawn). A plain
+    class with slots: one or two are made per hand and camera in every frame set."""
 
-    sources: tuple  # the HandProjections drawn into it
-    scale: int = OCCLUDER_SCALE
-    min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
-    box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf)  # x0, y0, x1, y1 drawn
-    # (4,) int64 x0, y0, x1, y1 (inclusive) of the raster cells that can be drawn (none if x0 > x1)
-    cells: np.ndarray = field(default_factory=lambda: np.array([0, 0, -1, -1], np.int64))
-    _depth: list = field(default_factory=list, repr=False)
+    __slots__ = ("sources", "scale", "min_depth_m", "box_px", "cells", "_depth", "kernel_args")
+
+    def __init__(self, sources: tuple, scale: int = OCCLUDER_SCALE, min_depth_m: float = 0.0,
+                 box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf),
+                 cells: np.ndarray = _NO_CELLS):
+        self.sources = sources  # the HandProjections drawn into it
+        self.scale = scale
+        self.min_depth_m = min_depth_m  # the nearest depth drawn: a point nearer is never hidden
+        self.box_px = box_px  # x0, y0, x1, y1 drawn
+        # (4,) int64 x0, y0, x1, y1 (inclusive) of the raster cells that can be drawn (none if x0 > x1)
+        self.cells = cells
+        self._depth: np.ndarray | None = None
+        self.kernel_args: tuple | None = None  # hidden_rings_compiled's, for the camera and hand it met
 
     @property
     def depth_m(self) -> np.ndarray:
         """(h, w) float32, drawn now if not yet."""
-        if not self._depth:
+        if self._depth is None:
             d = self.sources[0].depth_m()
             for s in self.sources[1:]:
                 d = np.minimum(d, s.depth_m())
-            self._depth.append(d)
-        return self._depth[0]
+            self._depth = d
+        return self._depth
 
     @property
     def drawn(self) -> bool:
-        return bool(self._depth)
+        return self._depth is not None
 
     def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
         """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
@@ -83,30 +91,40 @@ class OccluderRaster:
                               (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])), cells)
 
 
-@dataclass(frozen=True, eq=False)
 class HandProjection:
     """One hand's primitives projected into one camera: its image box, and its raster
     (`raster()`, drawn on the first read of its depth: a hand far from the others' rings is
     never drawn). Primitives: the palm box (its convex hull), and each finger as a 3-link
-    polyline at the finger's mean depth and mean link width (one draw call per finger)."""
+    polyline at the finger's mean depth and mean link width (one draw call per finger).
+    A plain class with slots (one per hand and camera in every frame set)."""
 
-    box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
-    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
-    z_m: np.ndarray  # (6,) painted depth: palm, then the 5 fingers
-    ok: np.ndarray  # (6,) bool: in front of the camera and projectable
-    width: np.ndarray  # (5,) finger widths in raster pixels
-    shape: tuple[int, int]
-    scale: int
-    _raster: list = field(default_factory=list)
-    extra_px: np.ndarray | None = None  # pixels of the points given after the 28 (NaN behind the camera)
-    cells: np.ndarray | None = None  # (4,) int64 raster cells that can be drawn (`drawn_cells`)
-    _depth: list = field(default_factory=list, repr=False)
+    __slots__ = ("box_px", "q", "z_m", "ok", "width", "shape", "scale", "extra_px", "cells", "_near",
+                 "_raster", "_depth")
+
+    def __init__(self, box_px: tuple[float, float, float, float], q: np.ndarray, z_m: np.ndarray,
+                 ok: np.ndarray, width: np.ndarray, shape: tuple[int, int], scale: int,
+                 extra_px: np.ndarray | None = None, cells: np.ndarray | None = None,
+                 min_depth_m: float | None = None):
+        self.box_px = box_px  # x0, y0, x1, y1 of everything drawn (inf if nothing)
+        self.q = q  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
+        self.z_m = z_m  # (6,) painted depth: palm, then the 5 fingers
+        self.ok = ok  # (6,) bool: in front of the camera and projectable
+        self.width = width  # (5,) finger widths in raster pixels
+        self.shape = shape
+        self.scale = scale
+        self.extra_px = extra_px  # pixels of the points given after the 28 (NaN behind the camera)
+        self.cells = cells  # (4,) int64 raster cells that can be drawn (`drawn_cells`), None: computed
+        self._near = min_depth_m  # `min_depth_m` if known
+        self._raster: OccluderRaster | None = None
+        self._depth: np.ndarray | None = None
 
     @property
     def min_depth_m(self) -> float:
         """The nearest painted depth (inf if nothing is drawn)."""
-        near = self.z_m[self.ok]
-        return float(near.min()) if len(near) else float("inf")
+        if self._near is None:
+            near = self.z_m[self.ok]
+            self._near = float(near.min()) if len(near) else float("inf")
+        return self._near
 
     def overlaps(self, box_px: tuple[float, float, float, float], margin_px: float = 0.0) -> bool:
         a, b = self.box_px, box_px
@@ -115,26 +133,26 @@ class HandProjection:
 
     def depth_m(self) -> np.ndarray:
         """The (h, w) float32 depth raster, drawn on the first call."""
-        if not self._depth:
+        if self._depth is None:
             depth = np.full(self.shape, np.inf, np.float32)
-            q, z = self.q, self.z_m
-            for k in np.argsort(-z):  # far first: near ones win
-                if not self.ok[k]:
-                    continue
+            q, z, ok, width = self.q, self.z_m.tolist(), self.ok.tolist(), self.width.tolist()
+            # far first, near ones win (the order of np.argsort(-z), a stable sort, on the drawn ones)
+            for k in sorted((k for k in range(6) if ok[k]), key=z.__getitem__, reverse=True):
                 if k == 0:
-                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
+                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), z[0])
                 else:
-                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, float(z[k]), int(self.width[k - 1]))
-            self._depth.append(depth)
-        return self._depth[0]
+                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, z[k], width[k - 1])
+            self._depth = depth
+        return self._depth
 
     def raster(self) -> OccluderRaster:
-        if not self._raster:
+        """Its raster (one object per projection: drawn at most once whichever hand reads it)."""
+        if self._raster is None:
             cells = self.cells
             if cells is None:
-                cells = drawn_cells(self.q, self.ok, self.width, self.shape)
-            self._raster.append(OccluderRaster((self,), self.scale, self.min_depth_m, self.box_px, cells))
-        return self._raster[0]
+                cells = self.cells = drawn_cells(self.q, self.ok, self.width, self.shape)
+            self._raster = OccluderRaster((self,), self.scale, self.min_depth_m, self.box_px, cells)
+        return self._raster
 
 
 def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -143,7 +161,7 @@ def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[i
     thick line reaches thickness / 2 + 1 from its points; tests/test_hands.py checks it)."""
     used = ok[_PRIMITIVE]
     if not used.any():
-        return np.array([0, 0, -1, -1], np.int64)
+        return _NO_CELLS
     w_max = int(width[ok[1:]].max()) if ok[1:].any() else 0
     pad = w_max // 2 + 2
     u = q[used]
@@ -343,12 +361,15 @@ def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, c
                           occluder: OccluderRaster, hand: HandModel, out: np.ndarray) -> None:
     """`_hidden_loop` for one camera (adds into `out` (H,)); draws the occluder only when a ring
     falls on a cell it can paint."""
-    lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
-    cam_a = _cached_args(cam, _camera_args)
+    a = occluder.kernel_args
+    if a is None or a[0] is not cam or a[1] is not hand:
+        lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
+        a = occluder.kernel_args = (cam, hand, _cached_args(cam, _camera_args), lo, hi, occluder.cells,
+                                    float(occluder.scale), float(occluder.min_depth_m))
+    _, _, cam_a, lo, hi, cells, scale, near = a
     T = root2cam if root2cam.dtype == np.float64 else root2cam.astype(np.float64)
     ring = ring_root if ring_root.dtype == np.float64 else ring_root.astype(np.float64)
-    scale, near, cells = float(occluder.scale), float(occluder.min_depth_m), occluder.cells
-    depth = occluder.depth_m if occluder.drawn else _NOT_DRAWN
+    depth = _NOT_DRAWN if occluder._depth is None else occluder._depth
     if kernel(ring, T, cam_a, lo, hi, depth, cells, scale, DEPTH_MARGIN_M, near, out):
         kernel(ring, T, cam_a, lo, hi, occluder.depth_m, cells, scale, DEPTH_MARGIN_M, near, out)
 

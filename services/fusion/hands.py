@@ -138,17 +138,22 @@ def explained_by_other(tips_px: np.ndarray, own_ring_px: np.ndarray, own_px_per_
                 & (d_own >= EXPLAINED_RATIO * d_other))
 
 
-# CameraObservation has only init fields: a copy with changes is its __dict__ updated, a third
-# of dataclasses.replace's cost (20 vs 7 us, loaded machine); replace otherwise.
-_OBS_PLAIN = all(f.init for f in fields(CameraObservation))
+# CameraObservation has only init fields and no __post_init__: a copy with changes is its
+# __dict__ copied and updated, 1/8 of dataclasses.replace's cost (18 vs 2 us, loaded machine).
+_OBS_PLAIN = (all(f.init for f in fields(CameraObservation))
+              and not hasattr(CameraObservation, "__post_init__"))
 
 
 def _with(obs: CameraObservation, **changes) -> CameraObservation:
-    if not _OBS_PLAIN:  # pragma: no cover - CameraObservation has no non-init field today
+    """`replace(obs, **changes)` without its per-field checks: a copy of the (frozen) instance's
+    fields, as copy.copy makes it, with the changes."""
+    if not _OBS_PLAIN or type(obs) is not CameraObservation:  # pragma: no cover - no such field today
         return replace(obs, **changes)
-    kw = dict(obs.__dict__)
-    kw.update(changes)
-    return CameraObservation(**kw)
+    new = object.__new__(CameraObservation)
+    d = new.__dict__
+    d.update(obs.__dict__)
+    d.update(changes)
+    return new
 
 
 def markers_of(obs: CameraObservation, marker_ids: frozenset[int]) -> CameraObservation:
@@ -319,10 +324,12 @@ class MultiHandTracker:
                 continue
             shape = (-(-cam.height_px // OCCLUDER_SCALE), -(-cam.width_px // OCCLUDER_SCALE))
             row = self._cam_state(cid)[i]
-            q, z, ok, width, cells = project(fingers, *self._consts[i], _f64(T), camera_args(cam),
-                                             OCCLUDER_SCALE, shape[0], shape[1], ring, row)
-            proj[cid] = HandProjection(tuple(row[15:19].tolist()), q, z, ok, width, shape, OCCLUDER_SCALE,
-                                       cells=cells)
+            q, z, ok, width, cells = out = hands_kernel.projection_buffers()
+            project(fingers, *self._consts[i], _f64(T), camera_args(cam), OCCLUDER_SCALE, shape[0], shape[1],
+                    ring, row, *out)
+            a = row[15:20].tolist()  # box, nearest depth
+            proj[cid] = HandProjection((a[0], a[1], a[2], a[3]), q, z, ok, width, shape, OCCLUDER_SCALE,
+                                       cells=cells, min_depth_m=a[4])
         self._ring_root[i] = ring if proj else finger_points_root(res.pose[6:].reshape(5, 4),
                                                                   self.hands[i])[:, POINT_RING]
 
