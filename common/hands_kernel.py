@@ -55,9 +55,9 @@ _load = _LOADER.get
 
 def projection_buffers() -> tuple[np.ndarray, ...]:
     """Fresh outputs of `_project_loop`: q (28, 2) int32, z (6,), ok (6,) bool, width (5,) and
-    cells (4,) int64."""
+    cells (6, 4) int64."""
     return (np.empty((28, 2), np.int32), np.empty(6), np.empty(6, np.bool_), np.empty(5, np.int64),
-            np.empty(4, np.int64))
+            np.empty((6, 4), np.int64))
 
 
 def _pixel(X, Y, Z, cam):
@@ -75,7 +75,7 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
                   ring_root, row, q, z, ok, width, cells):
     """One hand (fingers (20,) rad) into one camera (T root2cam, cam `camera_args`): the
     `project_hand` primitives into q (28, 2) int32, z (6,), ok (6,) bool, width (5,) int64 and
-    the drawn cells (4,) int64 (occluders.drawn_cells); its rings (root frame) into ring_root
+    the drawn cells (6, 4) int64 (occluders.drawn_cells); its rings (root frame) into ring_root
     (5, 3); its state for the other hands into row (ROW,). (Outputs as arguments: a returned
     array costs more than the loop.)"""
     pts = np.empty((33, 3))  # palm corners, 4 chain points per finger, then the 5 rings
@@ -143,27 +143,26 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
         else:
             q[k, 0], q[k, 1] = 0, 0
     lo0, lo1, hi0, hi1 = np.inf, np.inf, -np.inf, -np.inf
-    ql0, ql1, qh0, qh1 = 1 << 30, 1 << 30, -(1 << 30), -(1 << 30)
     any_used = False
-    w_max = 0
-    for f in range(5):
-        if ok[f + 1]:
-            w_max = max(w_max, width[f])
-    for k in range(28):
-        if ok[0 if k < 8 else 1 + (k - 8) // 4]:
-            any_used = True
-            lo0, lo1 = min(lo0, px[k, 0]), min(lo1, px[k, 1])
-            hi0, hi1 = max(hi0, px[k, 0]), max(hi1, px[k, 1])
-            ql0, ql1 = min(ql0, q[k, 0]), min(ql1, q[k, 1])
-            qh0, qh1 = max(qh0, q[k, 0]), max(qh1, q[k, 1])
+    for k in range(6):
+        cells[k, 0], cells[k, 1], cells[k, 2], cells[k, 3] = 0, 0, -1, -1
+        if not ok[k]:
+            continue
+        any_used = True
+        a, b = (0, 8) if k == 0 else (4 + 4 * k, 8 + 4 * k)
+        cpad = 2 if k == 0 else width[k - 1] // 2 + 2  # occluders.drawn_cells
+        ql0, ql1, qh0, qh1 = q[a, 0], q[a, 1], q[a, 0], q[a, 1]
+        for m in range(a, b):
+            lo0, lo1 = min(lo0, px[m, 0]), min(lo1, px[m, 1])
+            hi0, hi1 = max(hi0, px[m, 0]), max(hi1, px[m, 1])
+            ql0, ql1 = min(ql0, q[m, 0]), min(ql1, q[m, 1])
+            qh0, qh1 = max(qh0, q[m, 0]), max(qh1, q[m, 1])
+        cells[k, 0], cells[k, 1] = max(ql0 - cpad, 0), max(ql1 - cpad, 0)
+        cells[k, 2], cells[k, 3] = min(qh0 + cpad, rw - 1), min(qh1 + cpad, rh - 1)
     if any_used:
         row[_BOX], row[_BOX + 1], row[_BOX + 2], row[_BOX + 3] = lo0 - pad, lo1 - pad, hi0 + pad, hi1 + pad
-        cpad = w_max // 2 + 2  # occluders.drawn_cells
-        cells[0], cells[1] = max(ql0 - cpad, 0), max(ql1 - cpad, 0)
-        cells[2], cells[3] = min(qh0 + cpad, rw - 1), min(qh1 + cpad, rh - 1)
     else:
         row[_BOX], row[_BOX + 1], row[_BOX + 2], row[_BOX + 3] = np.inf, np.inf, -np.inf, -np.inf
-        cells[0], cells[1], cells[2], cells[3] = 0, 0, -1, -1
     near = np.inf
     for k in range(6):
         if ok[k]:

@@ -26,7 +26,7 @@ OCCLUDER_SCALE = 4
 DEPTH_MARGIN_M = 0.01
 
 
-_NO_CELLS = np.array([0, 0, -1, -1], np.int64)
+_NO_CELLS = np.tile(np.array([0, 0, -1, -1], np.int64), (6, 1))  # nothing drawn: every box empty
 _NO_CELLS.flags.writeable = False
 
 
@@ -44,7 +44,8 @@ class OccluderRaster:
         self.scale = scale
         self.min_depth_m = min_depth_m  # the nearest depth drawn: a point nearer is never hidden
         self.box_px = box_px  # x0, y0, x1, y1 drawn
-        # (4,) int64 x0, y0, x1, y1 (inclusive) of the raster cells that can be drawn (none if x0 > x1)
+        # (k, 4) int64 x0, y0, x1, y1 (inclusive): boxes of the raster cells each drawn primitive can
+        # paint (empty if x0 > x1), `drawn_cells`; outside all of them the raster is inf
         self.cells = cells
         self._depth: np.ndarray | None = None
         self.kernel_args: tuple | None = None  # hidden_rings_compiled's, for the camera and hand it met
@@ -79,13 +80,7 @@ class OccluderRaster:
     def merged(self, other: OccluderRaster) -> OccluderRaster:
         """The nearer of two rasters of the same camera (several other hands)."""
         a, b = self.box_px, other.box_px
-        c, d = self.cells, other.cells
-        if c[0] > c[2]:
-            cells = d
-        elif d[0] > d[2]:
-            cells = c
-        else:
-            cells = np.r_[np.minimum(c[:2], d[:2]), np.maximum(c[2:], d[2:])]
+        cells = np.concatenate([self.cells, other.cells])
         near = min(self.min_depth_m, other.min_depth_m)
         return OccluderRaster(self.sources + other.sources, self.scale, near,
                               (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])), cells)
@@ -113,7 +108,7 @@ class HandProjection:
         self.shape = shape
         self.scale = scale
         self.extra_px = extra_px  # pixels of the points given after the 28 (NaN behind the camera)
-        self.cells = cells  # (4,) int64 raster cells that can be drawn (`drawn_cells`), None: computed
+        self.cells = cells  # (6, 4) int64 cells each primitive can paint (`drawn_cells`), None: computed
         self._near = min_depth_m  # `min_depth_m` if known
         self._raster: OccluderRaster | None = None
         self._depth: np.ndarray | None = None
@@ -156,18 +151,18 @@ class HandProjection:
 
 
 def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(4,) int64 x0, y0, x1, y1 (inclusive, clipped to the raster) of every cell the primitives
-    can paint: the drawn points' box padded by half the widest drawn link plus 2 cells (OpenCV's
-    thick line reaches thickness / 2 + 1 from its points; tests/test_hands.py checks it)."""
-    used = ok[_PRIMITIVE]
-    if not used.any():
-        return _NO_CELLS
-    w_max = int(width[ok[1:]].max()) if ok[1:].any() else 0
-    pad = w_max // 2 + 2
-    u = q[used]
-    lo, hi = u.min(axis=0) - pad, u.max(axis=0) + pad
-    return np.array([max(lo[0], 0), max(lo[1], 0), min(hi[0], shape[1] - 1), min(hi[1], shape[0] - 1)],
-                    np.int64)
+    """(6, 4) int64 x0, y0, x1, y1 (inclusive, clipped to the raster) of the cells each primitive
+    can paint, empty (0, 0, -1, -1) if it is not drawn: its points' box padded by half its link
+    width plus 2 cells for a finger (OpenCV's thick line reaches thickness / 2 + 1 from its
+    points), 2 for the palm (tests/test_hands.py checks it)."""
+    out = np.tile(np.array([0, 0, -1, -1], np.int64), (6, 1))
+    for k in range(6):
+        if not ok[k]:
+            continue
+        pts, pad = (q[:8], 2) if k == 0 else (q[4 + 4 * k:8 + 4 * k], int(width[k - 1]) // 2 + 2)
+        lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+        out[k] = max(lo[0], 0), max(lo[1], 0), min(hi[0], shape[1] - 1), min(hi[1], shape[0] - 1)
+    return out
 
 
 _CORNERS: dict[int, tuple[HandModel, np.ndarray]] = {}
@@ -282,8 +277,8 @@ def _hidden_loop(ring, T, cam, lo, hi, depth, cells, scale, margin_m, min_depth_
     """out[h] += 1 for each ring h (root frame) that the camera (T: root2cam (4, 4); cam:
     `camera_args`) shows (in the image, not behind its own palm box lo..hi) and that lies behind
     the occluder raster `depth` at its pixel: the numpy count's arithmetic, one pass, no
-    temporaries. Only the raster `cells` can be drawn. An empty `depth` (not drawn yet): returns
-    1 (out untouched) as soon as a ring needs it, else 0."""
+    temporaries. Only the `cells` boxes (k, 4) can be painted. An empty `depth` (not drawn yet):
+    returns 1 (out untouched) as soon as a ring needs it, else 0."""
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
     w_px, h_px = cam[12], cam[13]
@@ -305,8 +300,13 @@ def _hidden_loop(ring, T, cam, lo, hi, depth, cells, scale, margin_m, min_depth_
         if not (u >= -0.5 and u < w_px - 0.5 and v >= -0.5 and v < h_px - 0.5):
             continue
         ix, iy = int(np.floor((u + 0.5) / scale)), int(np.floor((v + 0.5) / scale))
-        if ix < cells[0] or ix > cells[2] or iy < cells[1] or iy > cells[3]:
-            continue  # a cell nothing is drawn in: inf
+        painted = False
+        for b in range(cells.shape[0]):
+            if cells[b, 0] <= ix <= cells[b, 2] and cells[b, 1] <= iy <= cells[b, 3]:
+                painted = True
+                break
+        if not painted:
+            continue  # a cell no primitive paints: inf
         if not drawn:
             return 1
         if not z > depth[iy, ix] + margin_m:
