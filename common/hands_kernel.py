@@ -23,6 +23,12 @@ import numpy as np
 
 from common.kernel_loader import KernelLoader
 
+# The explained-candidate gate (services/fusion/hands.py imports them from here; their reasons
+# are given there): candidate within EXPLAINED_M of the other hand's ring, own ring at least
+# OWN_FAR_M and EXPLAINED_RATIO times further.
+EXPLAINED_M = 0.02
+OWN_FAR_M = 0.05
+EXPLAINED_RATIO = 3.0
 ROW = 21  # per hand and camera: ring px (5, 2), fx / depth (5,), box (4,), min depth, valid
 _RING_PX, _PPM, _BOX, _MIN_DEPTH, _VALID = 0, 10, 15, 19, 20
 
@@ -42,7 +48,7 @@ def _build(jit):
         for a in tips:
             a.flags.writeable = not readonly
         route(*tips, np.ones((5, 4)), T, cam, ring, True, state, 0, np.empty((1, 2)), np.empty((1, 5)),
-              np.empty(1), np.empty(2, np.int64), 0.02, 0.05, 3.0)
+              np.empty(1), np.empty(2, np.int64))
     return project, route
 
 
@@ -175,13 +181,15 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
 
 
 def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, tips_out, probs_out,
-                areas_out, occ, explained_m, own_far_m, ratio):
+                areas_out, occ):
     """Hand i's candidates on one camera (tips (n, 2), probs (n, 5), areas (n,)): kept ones, with
     the probabilities of the fingers whose projected reach (reach (5, 4): centre root frame,
     radius m) they are outside of, or that another valid hand explains (its state row, against
     own_ring (5, 3) root frame when has_own), set to 0, compacted into *_out; the other hands
     whose projection can hide hand i (image box meets the reach discs' box, nearest depth
-    before the farthest reach) into occ. Returns (kept, hands in occ)."""
+    before the farthest reach) into occ. Returns (kept, hands in occ). The gate's thresholds are
+    hands.py's EXPLAINED_M, OWN_FAR_M and EXPLAINED_RATIO (compiled in)."""
+    explained_m, own_far_m, ratio = EXPLAINED_M, OWN_FAR_M, EXPLAINED_RATIO
     fx = cam[0]
     cpx = np.empty((5, 2))
     rad = np.empty(5)
@@ -261,4 +269,4 @@ def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, 
     return kept, n_occ
 
 
-__all__ = ["ROW", "available", "projection_buffers"]
+__all__ = ["EXPLAINED_M", "EXPLAINED_RATIO", "OWN_FAR_M", "ROW", "available", "projection_buffers"]

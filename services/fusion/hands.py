@@ -59,9 +59,9 @@ REACH_MARGIN_M = 0.015
 # this frame's root) at least OWN_FAR_M and EXPLAINED_RATIO times further: B explains it, A
 # would only spend hypotheses on it. A ring moves < 1.5 cm between frames at 30 fps in the
 # sim's motions (fingertip speed < 0.45 m/s), and two rings of one hand are > 1.5 cm apart.
-EXPLAINED_M = 0.02
-OWN_FAR_M = 0.05
-EXPLAINED_RATIO = 3.0
+# (Defined in common/hands_kernel.py, whose compiled gate has them built in.)
+EXPLAINED_M, OWN_FAR_M = hands_kernel.EXPLAINED_M, hands_kernel.OWN_FAR_M
+EXPLAINED_RATIO = hands_kernel.EXPLAINED_RATIO
 
 
 def hand_id_of(hand: HandModel) -> str:
@@ -197,6 +197,7 @@ class MultiHandTracker:
         self._state: dict[str, np.ndarray] = {}
         self._consts = [_hand_constants(h) for h in hands]
         self._reach4 = [np.ascontiguousarray(np.c_[c, r]) for c, r in self._reach]
+        self._hooks = [self._router(i) for i in range(len(hands))]
 
     def __len__(self) -> int:
         return len(self.hands)
@@ -233,7 +234,7 @@ class MultiHandTracker:
                 tips, probs, areas = np.empty((n, 2)), np.empty((n, 5)), np.empty(n)
                 kept, n_occ = route(_f64(o.tip_centers_px), _f64(o.tip_probs), _f64(o.tip_areas_px), reach,
                                     _f64(T), camera_args(cameras[cid]), own_a, has_own, self._cam_state(cid),
-                                    i, tips, probs, areas, occ, EXPLAINED_M, OWN_FAR_M, EXPLAINED_RATIO)
+                                    i, tips, probs, areas, occ)
                 occluder = None
                 for k in range(n_occ):
                     r = self._proj[occ[k]][cid].raster()
@@ -364,7 +365,7 @@ class MultiHandTracker:
             results = []
             for i, tracker in enumerate(self.trackers):
                 obs_i = {cid: markers_of(o, self._marker_ids[i]) for cid, o in observations.items()}
-                res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._router(i))
+                res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._hooks[i])
                 self._project(i, res, cameras)
                 results.append(res)
         for i, res in enumerate(results):
