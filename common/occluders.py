@@ -5,7 +5,9 @@ frame, or its last one) is drawn into a coarse depth raster of that camera: B's 
 its fingers as thick polylines, painted far to near so each raster pixel keeps the depth of
 the nearest part of B. A ring of A that projects onto B and lies behind it is hidden: the
 observation model's occlusion-aware tip term then does not charge it as a missed feature
-(ObservationModel.score, `CameraObservation.occluder`). Pure math and OpenCV drawing, no I/O.
+(ObservationModel.score, `CameraObservation.occluder`). The raster is drawn only when a ring
+falls on a cell one of B's primitives can paint (`drawn_cells`); `hidden_rings_compiled` finds
+that out before drawing. Pure math and OpenCV drawing, no I/O.
 """
 
 from __future__ import annotations

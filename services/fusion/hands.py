@@ -22,8 +22,11 @@
   Another hand is drawn only on the cameras where it can hide part of A: its image box meets
   A's reach discs of this frame and its nearest part is nearer than A's farthest reach.
 - **Cost**: each hand runs its own tracker once per frame set on the candidates of its reach,
-  and each hand is projected once per camera and frame set (drawn at most once), so the cost
-  grows linearly with the hands.
+  and each hand is projected once per camera and frame set (drawn at most once, and only when
+  a ring of another hand's hypothesis falls on a cell it paints), so the cost grows linearly
+  with the hands. The projection and the routing run as compiled loops, one call per hand and
+  camera (common/hands_kernel.py); the numpy functions here are their reference
+  (`MultiHandTracker(kernel="numpy")`, or HANDTRACK_KERNEL=numpy).
 
 Pure computation and state (no transport), like the tracker.
 """
