@@ -29,7 +29,6 @@ DEPTH_MARGIN_M = 0.01
 
 
 _NO_CELLS = np.tile(np.array([0, 0, -1, -1], np.int64), (6, 1))  # nothing drawn: every box empty
-_NO_CELLS.flags.writeable = False
 
 
 class OccluderRaster:
@@ -157,7 +156,7 @@ def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[i
     can paint, empty (0, 0, -1, -1) if it is not drawn: its points' box padded by half its link
     width plus 2 cells for a finger (OpenCV's thick line reaches thickness / 2 + 1 from its
     points), 2 for the palm (tests/test_hands.py checks it)."""
-    out = np.tile(np.array([0, 0, -1, -1], np.int64), (6, 1))
+    out = _NO_CELLS.copy()
     for k in range(6):
         if not ok[k]:
             continue
@@ -266,7 +265,17 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
                           cells=drawn_cells(q, ok, width, shape))
 
 
-_LOADER = KernelLoader(lambda jit: jit(_hidden_loop), error_model=None)
+def _build(jit):
+    kernel = jit(_hidden_loop)
+    T, cam = np.eye(4), np.r_[600.0, 600.0, 320.0, 240.0, np.zeros(8), 640.0, 480.0]
+    pts = np.zeros((2, 5, 3))  # the observation model passes its chain points' ring column (strided)
+    for ring in (pts[:, POINT_RING], np.zeros((2, 3))):
+        kernel(ring, T, cam, np.zeros(3), np.ones(3), _NOT_DRAWN, np.zeros((6, 4), np.int64), 4.0,
+               DEPTH_MARGIN_M, 0.0, np.zeros(2))  # compile (or load the cached code) now
+    return kernel
+
+
+_LOADER = KernelLoader(_build, error_model=None)
 
 
 def hidden_kernel():
