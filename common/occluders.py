@@ -269,9 +269,9 @@ def _build(jit):
     kernel = jit(_hidden_loop)
     T, cam = np.eye(4), np.r_[600.0, 600.0, 320.0, 240.0, np.zeros(8), 640.0, 480.0]
     pts = np.zeros((2, 5, 3))  # the observation model passes its chain points' ring column (strided)
+    par = np.r_[cam, np.zeros(3), np.ones(3), 4.0, DEPTH_MARGIN_M, 0.0]
     for ring in (pts[:, POINT_RING], np.zeros((2, 3))):
-        kernel(ring, T, cam, np.zeros(3), np.ones(3), _NOT_DRAWN, np.zeros((6, 4), np.int64), 4.0,
-               DEPTH_MARGIN_M, 0.0, np.zeros(2))  # compile (or load the cached code) now
+        kernel(ring, T, par, _NOT_DRAWN, np.zeros((6, 4), np.int64), np.zeros(2))  # compile (or load) now
     return kernel
 
 
@@ -284,12 +284,16 @@ def hidden_kernel():
     return _LOADER.get()
 
 
-def _hidden_loop(ring, T, cam, lo, hi, depth, cells, scale, margin_m, min_depth_m, out):
-    """out[h] += 1 for each ring h (root frame) that the camera (T: root2cam (4, 4); cam:
-    `camera_args`) shows (in the image, not behind its own palm box lo..hi) and that lies behind
-    the occluder raster `depth` at its pixel: the numpy count's arithmetic, one pass, no
-    temporaries. Only the `cells` boxes (k, 4) can be painted. An empty `depth` (not drawn yet):
-    returns 1 (out untouched) as soon as a ring needs it, else 0."""
+def _hidden_loop(ring, T, cam, depth, cells, out):
+    """out[h] += 1 for each ring h (root frame) that the camera (T: root2cam (4, 4); cam (23,):
+    `camera_args`, then the palm box's lo (3,) and hi (3,), the raster scale, the depth margin
+    and the raster's nearest depth) shows (in the image, not behind its own palm box) and that
+    lies behind the occluder raster `depth` at its pixel: the numpy count's arithmetic, one
+    pass, no temporaries. Only the `cells` boxes (k, 4) can be painted. An empty `depth` (not
+    drawn yet): returns 1 (out untouched) as soon as a ring needs it, else 0. (One packed array
+    of constants: each argument costs the call about 0.3 us.)"""
+    lo, hi = cam[14:17], cam[17:20]
+    scale, margin_m, min_depth_m = cam[20], cam[21], cam[22]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
     w_px, h_px = cam[12], cam[13]
@@ -375,14 +379,15 @@ def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, c
     a = occluder.kernel_args
     if a is None or a[0] is not cam or a[1] is not hand:
         lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
-        a = occluder.kernel_args = (cam, hand, _cached_args(cam, _camera_args), lo, hi, occluder.cells,
-                                    float(occluder.scale), float(occluder.min_depth_m))
-    _, _, cam_a, lo, hi, cells, scale, near = a
+        par = np.r_[_cached_args(cam, _camera_args), lo, hi, float(occluder.scale), DEPTH_MARGIN_M,
+                    float(occluder.min_depth_m)]
+        a = occluder.kernel_args = (cam, hand, par)
+    par = a[2]
     T = root2cam if root2cam.dtype == np.float64 else root2cam.astype(np.float64)
     ring = ring_root if ring_root.dtype == np.float64 else ring_root.astype(np.float64)
     depth = _NOT_DRAWN if occluder._depth is None else occluder._depth
-    if kernel(ring, T, cam_a, lo, hi, depth, cells, scale, DEPTH_MARGIN_M, near, out):
-        kernel(ring, T, cam_a, lo, hi, occluder.depth_m, cells, scale, DEPTH_MARGIN_M, near, out)
+    if kernel(ring, T, par, depth, occluder.cells, out):
+        kernel(ring, T, par, occluder.depth_m, occluder.cells, out)
 
 
 def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
