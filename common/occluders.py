@@ -5,12 +5,12 @@ frame, or its last one) is drawn into a coarse depth raster of that camera: B's 
 its fingers as thick polylines, painted far to near so each raster pixel keeps the depth of
 the nearest part of B. A ring of A that projects onto B and lies behind it is hidden: the
 observation model's occlusion-aware tip term then does not charge it as a missed feature
-(ObservationModel.score, `CameraObservation.occluder`). Pure math and OpenCV drawing, no I/O.
+(ObservationModel.score, `CameraObservation.occluder`). The raster is drawn only when a ring
+falls on a cell one of B's primitives can paint (`drawn_cells`); `hidden_rings_compiled` finds
+that out before drawing. Pure math and OpenCV drawing, no I/O.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -28,76 +28,142 @@ OCCLUDER_SCALE = 4
 DEPTH_MARGIN_M = 0.01
 
 
-@dataclass(frozen=True)
-class OccluderRaster:
-    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none."""
+_NO_CELLS = np.tile(np.array([0, 0, -1, -1], np.int64), (6, 1))  # nothing drawn: every box empty
 
-    depth_m: np.ndarray  # (h, w) float32
-    scale: int = OCCLUDER_SCALE
-    min_depth_m: float = 0.0  # the nearest depth drawn: a point nearer than this is never hidden
-    box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf)  # x0, y0, x1, y1 drawn
+
+class OccluderRaster:
+    """Nearest depth (m, camera frame) of the occluding hands per raster pixel, inf where none.
+    Drawn on the first read of `depth_m` (a raster no ring falls on is never drawn). A plain
+    class with slots: one or two are made per hand and camera in every frame set."""
+
+    __slots__ = ("sources", "scale", "min_depth_m", "box_px", "cells", "_depth", "kernel_args")
+
+    def __init__(self, sources: tuple, scale: int = OCCLUDER_SCALE, min_depth_m: float = 0.0,
+                 box_px: tuple[float, float, float, float] = (-np.inf, -np.inf, np.inf, np.inf),
+                 cells: np.ndarray = _NO_CELLS):
+        self.sources = sources  # the HandProjections drawn into it
+        self.scale = scale
+        self.min_depth_m = min_depth_m  # the nearest depth drawn: a point nearer is never hidden
+        self.box_px = box_px  # x0, y0, x1, y1 drawn
+        # (k, 4) int64 x0, y0, x1, y1 (inclusive): boxes of the raster cells each drawn primitive can
+        # paint (empty if x0 > x1), `drawn_cells`; outside all of them the raster is inf
+        self.cells = cells
+        self._depth: np.ndarray | None = None
+        self.kernel_args: tuple | None = None  # hidden_rings_compiled's, for the camera and hand it met
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """(h, w) float32, drawn now if not yet."""
+        if self._depth is None:
+            d = self.sources[0].depth_m()
+            for s in self.sources[1:]:
+                d = np.minimum(d, s.depth_m())
+            self._depth = d
+        return self._depth
+
+    @property
+    def drawn(self) -> bool:
+        return self._depth is not None
 
     def hides(self, px: np.ndarray, z_m: np.ndarray, margin_m: float = DEPTH_MARGIN_M) -> np.ndarray:
         """(..., 2) pixels and (...) depths -> (...) bool: behind an occluder at that pixel.
         NaN or out-of-raster pixels are never hidden."""
-        h, w = self.depth_m.shape
+        depth = self.depth_m
+        h, w = depth.shape
         with np.errstate(invalid="ignore"):
             ix = np.floor((px[..., 0] + 0.5) / self.scale)
             iy = np.floor((px[..., 1] + 0.5) / self.scale)
             ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        d = self.depth_m[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
+        d = depth[np.where(ok, iy, 0).astype(np.intp), np.where(ok, ix, 0).astype(np.intp)]
         with np.errstate(invalid="ignore"):
             return ok & (z_m > d + margin_m)
 
     def merged(self, other: OccluderRaster) -> OccluderRaster:
         """The nearer of two rasters of the same camera (several other hands)."""
         a, b = self.box_px, other.box_px
-        return OccluderRaster(np.minimum(self.depth_m, other.depth_m), self.scale,
-                              min(self.min_depth_m, other.min_depth_m),
-                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])))
+        cells = np.concatenate([self.cells, other.cells])
+        near = min(self.min_depth_m, other.min_depth_m)
+        return OccluderRaster(self.sources + other.sources, self.scale, near,
+                              (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])), cells)
 
 
-@dataclass(frozen=True)
 class HandProjection:
-    """One hand's primitives projected into one camera: its image box, and its raster once
-    drawn (`raster()`, drawn on the first call: a hand far from the others is never drawn).
-    Primitives: the palm box (its convex hull), and each finger as a 3-link polyline at the
-    finger's mean depth and mean link width (one draw call per finger)."""
+    """One hand's primitives projected into one camera: its image box, and its raster
+    (`raster()`, drawn on the first read of its depth: a hand far from the others' rings is
+    never drawn). Primitives: the palm box (its convex hull), and each finger as a 3-link
+    polyline at the finger's mean depth and mean link width (one draw call per finger).
+    A plain class with slots (one per hand and camera in every frame set)."""
 
-    box_px: tuple[float, float, float, float]  # x0, y0, x1, y1 of everything drawn (inf if nothing)
-    q: np.ndarray  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
-    z_m: np.ndarray  # (6,) painted depth: palm, then the 5 fingers
-    ok: np.ndarray  # (6,) bool: in front of the camera and projectable
-    width: np.ndarray  # (5,) finger widths in raster pixels
-    shape: tuple[int, int]
-    scale: int
-    _raster: list = field(default_factory=list)
-    extra_px: np.ndarray | None = None  # pixels of the points given after the 28 (NaN behind the camera)
+    __slots__ = ("box_px", "q", "z_m", "ok", "width", "shape", "scale", "extra_px", "cells", "_near",
+                 "_raster", "_depth")
+
+    def __init__(self, box_px: tuple[float, float, float, float], q: np.ndarray, z_m: np.ndarray,
+                 ok: np.ndarray, width: np.ndarray, shape: tuple[int, int], scale: int,
+                 extra_px: np.ndarray | None = None, cells: np.ndarray | None = None,
+                 min_depth_m: float | None = None):
+        self.box_px = box_px  # x0, y0, x1, y1 of everything drawn (inf if nothing)
+        self.q = q  # (28, 2) int32 raster coordinates: palm box corners, then 4 chain points per finger
+        self.z_m = z_m  # (6,) painted depth: palm, then the 5 fingers
+        self.ok = ok  # (6,) bool: in front of the camera and projectable
+        self.width = width  # (5,) finger widths in raster pixels
+        self.shape = shape
+        self.scale = scale
+        self.extra_px = extra_px  # pixels of the points given after the 28 (NaN behind the camera)
+        self.cells = cells  # (6, 4) int64 cells each primitive can paint (`drawn_cells`), None: computed
+        self._near = min_depth_m  # `min_depth_m` if known
+        self._raster: OccluderRaster | None = None
+        self._depth: np.ndarray | None = None
 
     @property
     def min_depth_m(self) -> float:
         """The nearest painted depth (inf if nothing is drawn)."""
-        near = self.z_m[self.ok]
-        return float(near.min()) if len(near) else float("inf")
+        if self._near is None:
+            near = self.z_m[self.ok]
+            self._near = float(near.min()) if len(near) else float("inf")
+        return self._near
 
     def overlaps(self, box_px: tuple[float, float, float, float], margin_px: float = 0.0) -> bool:
         a, b = self.box_px, box_px
         return (a[0] <= b[2] + margin_px and b[0] <= a[2] + margin_px and a[1] <= b[3] + margin_px
                 and b[1] <= a[3] + margin_px)
 
-    def raster(self) -> OccluderRaster:
-        if not self._raster:
+    def depth_m(self) -> np.ndarray:
+        """The (h, w) float32 depth raster, drawn on the first call."""
+        if self._depth is None:
             depth = np.full(self.shape, np.inf, np.float32)
-            q, z = self.q, self.z_m
-            for k in np.argsort(-z):  # far first: near ones win
-                if not self.ok[k]:
-                    continue
+            q, z, ok, width = self.q, self.z_m.tolist(), self.ok.tolist(), self.width.tolist()
+            # far first, near ones win (the order of np.argsort(-z), a stable sort, on the drawn ones)
+            for k in sorted((k for k in range(6) if ok[k]), key=z.__getitem__, reverse=True):
                 if k == 0:
-                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), float(z[0]))
+                    cv2.fillConvexPoly(depth, cv2.convexHull(q[:8]), z[0])
                 else:
-                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, float(z[k]), int(self.width[k - 1]))
-            self._raster.append(OccluderRaster(depth, self.scale, self.min_depth_m, self.box_px))
-        return self._raster[0]
+                    cv2.polylines(depth, [q[4 + 4 * k:8 + 4 * k]], False, z[k], width[k - 1])
+            self._depth = depth
+        return self._depth
+
+    def raster(self) -> OccluderRaster:
+        """Its raster (one object per projection: drawn at most once whichever hand reads it)."""
+        if self._raster is None:
+            cells = self.cells
+            if cells is None:
+                cells = self.cells = drawn_cells(self.q, self.ok, self.width, self.shape)
+            self._raster = OccluderRaster((self,), self.scale, self.min_depth_m, self.box_px, cells)
+        return self._raster
+
+
+def drawn_cells(q: np.ndarray, ok: np.ndarray, width: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(6, 4) int64 x0, y0, x1, y1 (inclusive, clipped to the raster) of the cells each primitive
+    can paint, empty (0, 0, -1, -1) if it is not drawn: its points' box padded by half its link
+    width plus 2 cells for a finger (OpenCV's thick line reaches thickness / 2 + 1 from its
+    points), 2 for the palm (tests/test_hands.py checks it)."""
+    out = _NO_CELLS.copy()
+    for k in range(6):
+        if not ok[k]:
+            continue
+        pts, pad = (q[:8], 2) if k == 0 else (q[4 + 4 * k:8 + 4 * k], int(width[k - 1]) // 2 + 2)
+        lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
+        out[k] = max(lo[0], 0), max(lo[1], 0), min(hi[0], shape[1] - 1), min(hi[1], shape[0] - 1)
+    return out
 
 
 _CORNERS: dict[int, tuple[HandModel, np.ndarray]] = {}
@@ -195,10 +261,21 @@ def project_hand(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.nd
     q = np.round(np.where(fine[:, None], px, 0.0) / scale).astype(np.int32)
     width = np.maximum(1, np.round(width_px / scale)).astype(int)
     shape = (-(-cam.height_px // scale), -(-cam.width_px // scale))
-    return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px)
+    return HandProjection(box_px, q, z, ok, width, shape, scale, extra_px=extra_px,
+                          cells=drawn_cells(q, ok, width, shape))
 
 
-_LOADER = KernelLoader(lambda jit: jit(_hidden_loop), error_model=None)
+def _build(jit):
+    kernel = jit(_hidden_loop)
+    T, cam = np.eye(4), np.r_[600.0, 600.0, 320.0, 240.0, np.zeros(8), 640.0, 480.0]
+    pts = np.zeros((2, 5, 3))  # the observation model passes its chain points' ring column (strided)
+    par = np.r_[cam, np.zeros(3), np.ones(3), 4.0, DEPTH_MARGIN_M, 0.0]
+    for ring in (pts[:, POINT_RING], np.zeros((2, 3))):
+        kernel(ring, T, par, _NOT_DRAWN, np.zeros((6, 4), np.int64), np.zeros(2))  # compile (or load) now
+    return kernel
+
+
+_LOADER = KernelLoader(_build, error_model=None)
 
 
 def hidden_kernel():
@@ -207,32 +284,47 @@ def hidden_kernel():
     return _LOADER.get()
 
 
-def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, min_depth_m, out):
-    """out[h] += 1 for each ring h (root frame) that the camera (R, t: root2cam; cam_p fx, fy,
-    cx, cy; dist OpenCV's 8; wh image size) shows (in the image, not behind its own palm box
-    lo..hi) and that lies behind the occluder raster `depth` at its pixel: the numpy count's
-    arithmetic, one pass, no temporaries."""
-    fx, fy, cx, cy = cam_p[0], cam_p[1], cam_p[2], cam_p[3]
-    k1, k2, p1, p2, k3, k4, k5, k6 = dist[0], dist[1], dist[2], dist[3], dist[4], dist[5], dist[6], dist[7]
-    c0 = -(R[0, 0] * t[0] + R[1, 0] * t[1] + R[2, 0] * t[2])  # camera centre in the root frame
-    c1 = -(R[0, 1] * t[0] + R[1, 1] * t[1] + R[2, 1] * t[2])
-    c2 = -(R[0, 2] * t[0] + R[1, 2] * t[1] + R[2, 2] * t[2])
-    rh, rw = depth.shape
+def _hidden_loop(ring, T, cam, depth, cells, out):
+    """out[h] += 1 for each ring h (root frame) that the camera (T: root2cam (4, 4); cam (23,):
+    `camera_args`, then the palm box's lo (3,) and hi (3,), the raster scale, the depth margin
+    and the raster's nearest depth) shows (in the image, not behind its own palm box) and that
+    lies behind the occluder raster `depth` at its pixel: the numpy count's arithmetic, one
+    pass, no temporaries. Only the `cells` boxes (k, 4) can be painted. An empty `depth` (not
+    drawn yet): returns 1 (out untouched) as soon as a ring needs it, else 0. (One packed array
+    of constants: each argument costs the call about 0.3 us.)"""
+    lo, hi = cam[14:17], cam[17:20]
+    scale, margin_m, min_depth_m = cam[20], cam[21], cam[22]
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    k1, k2, p1, p2, k3, k4, k5, k6 = cam[4], cam[5], cam[6], cam[7], cam[8], cam[9], cam[10], cam[11]
+    w_px, h_px = cam[12], cam[13]
+    c0 = -(T[0, 0] * T[0, 3] + T[1, 0] * T[1, 3] + T[2, 0] * T[2, 3])  # camera centre in the root frame
+    c1 = -(T[0, 1] * T[0, 3] + T[1, 1] * T[1, 3] + T[2, 1] * T[2, 3])
+    c2 = -(T[0, 2] * T[0, 3] + T[1, 2] * T[1, 3] + T[2, 2] * T[2, 3])
+    drawn = depth.shape[0] > 0
     for h in range(ring.shape[0]):
         q0, q1, q2 = ring[h, 0], ring[h, 1], ring[h, 2]
-        z = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2 + t[2]
+        z = T[2, 0] * q0 + T[2, 1] * q1 + T[2, 2] * q2 + T[2, 3]
         if not z > min_depth_m + margin_m:
             continue
-        x = (R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2 + t[0]) / z
-        y = (R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2 + t[1]) / z
+        x = (T[0, 0] * q0 + T[0, 1] * q1 + T[0, 2] * q2 + T[0, 3]) / z
+        y = (T[1, 0] * q0 + T[1, 1] * q1 + T[1, 2] * q2 + T[1, 3]) / z
         r2 = x * x + y * y
         radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         u = fx * (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)) + cx
         v = fy * (y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y) + cy
-        if not (u >= -0.5 and u < wh[0] - 0.5 and v >= -0.5 and v < wh[1] - 0.5):
+        if not (u >= -0.5 and u < w_px - 0.5 and v >= -0.5 and v < h_px - 0.5):
             continue
         ix, iy = int(np.floor((u + 0.5) / scale)), int(np.floor((v + 0.5) / scale))
-        if ix < 0 or ix >= rw or iy < 0 or iy >= rh or not z > depth[iy, ix] + margin_m:
+        painted = False
+        for b in range(cells.shape[0]):
+            if cells[b, 0] <= ix <= cells[b, 2] and cells[b, 1] <= iy <= cells[b, 3]:
+                painted = True
+                break
+        if not painted:
+            continue  # a cell no primitive paints: inf
+        if not drawn:
+            return 1
+        if not z > depth[iy, ix] + margin_m:
             continue
         # behind its own palm box: the sight line from the camera centre crosses the box
         t_near, t_far = -np.inf, np.inf
@@ -250,12 +342,13 @@ def _hidden_loop(ring, R, t, cam_p, dist, wh, lo, hi, depth, scale, margin_m, mi
         if crosses and t_near < t_far and t_far > 0.0 and t_near < 1.0 - 1e-6:
             continue
         out[h] += 1.0
+    return 0
 
 
 _ARGS: dict[int, tuple] = {}  # id(camera or hand) -> (object, its kernel arguments)
 
 
-def _cached_args(obj, make) -> tuple:
+def _cached_args(obj, make):
     hit = _ARGS.get(id(obj))
     if hit is None or hit[0] is not obj:
         if len(_ARGS) > 256:
@@ -264,20 +357,37 @@ def _cached_args(obj, make) -> tuple:
     return hit[1]
 
 
-def _cam_args(cam: CameraModel) -> tuple:
+def _camera_args(cam: CameraModel) -> np.ndarray:
     K = cam.K
-    return (np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]), np.ascontiguousarray(cam.dist, np.float64),
-            np.array([float(cam.width_px), float(cam.height_px)]))
+    return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.asarray(cam.dist, np.float64),
+                 float(cam.width_px), float(cam.height_px)]
+
+
+def camera_args(cam: CameraModel) -> np.ndarray:
+    """(14,) float64 of the compiled loops: fx, fy, cx, cy, OpenCV's 8 distortion coefficients,
+    width and height (px); cached per camera model."""
+    return _cached_args(cam, _camera_args)
+
+
+_NOT_DRAWN = np.zeros((0, 0), np.float32)
 
 
 def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, cam: CameraModel,
                           occluder: OccluderRaster, hand: HandModel, out: np.ndarray) -> None:
-    """`_hidden_loop` for one camera (adds into `out` (H,))."""
-    lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
-    cam_p, dist, wh = _cached_args(cam, _cam_args)
-    T = np.ascontiguousarray(root2cam, dtype=np.float64)
-    kernel(np.ascontiguousarray(ring_root, dtype=np.float64), T[:3, :3], T[:3, 3], cam_p, dist, wh, lo, hi,
-           occluder.depth_m, float(occluder.scale), DEPTH_MARGIN_M, float(occluder.min_depth_m), out)
+    """`_hidden_loop` for one camera (adds into `out` (H,)); draws the occluder only when a ring
+    falls on a cell it can paint."""
+    a = occluder.kernel_args
+    if a is None or a[0] is not cam or a[1] is not hand:
+        lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
+        par = np.r_[_cached_args(cam, _camera_args), lo, hi, float(occluder.scale), DEPTH_MARGIN_M,
+                    float(occluder.min_depth_m)]
+        a = occluder.kernel_args = (cam, hand, par)
+    par = a[2]
+    T = root2cam if root2cam.dtype == np.float64 else root2cam.astype(np.float64)
+    ring = ring_root if ring_root.dtype == np.float64 else ring_root.astype(np.float64)
+    depth = _NOT_DRAWN if occluder._depth is None else occluder._depth
+    if kernel(ring, T, par, depth, occluder.cells, out):
+        kernel(ring, T, par, occluder.depth_m, occluder.cells, out)
 
 
 def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.ndarray,
@@ -288,6 +398,6 @@ def hand_occluder(hand: HandModel, root2cam: np.ndarray, finger_angles_rad: np.n
 
 
 
-__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "hand_occluder",
-           "hand_points_root", "hidden_kernel", "hidden_rings_compiled", "palm_corners_root", "project_hand",
-           "project_px"]
+__all__ = ["DEPTH_MARGIN_M", "OCCLUDER_SCALE", "HandProjection", "OccluderRaster", "camera_args",
+           "drawn_cells", "hand_occluder", "hand_points_root", "hidden_kernel", "hidden_rings_compiled",
+           "palm_corners_root", "project_hand", "project_px"]
