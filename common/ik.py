@@ -400,6 +400,7 @@ class HandIK:
         self.thumb = thumb or ThumbIK(hand, kernel=kernel)
         # (5, 2) min and max ring-marker distance from each finger's base joint (see reach_m).
         self.reach_table_m = np.array([self.reach_m(f) for f in range(5)])
+        self.base_m = np.ascontiguousarray(hand.base2root[:, :3, 3], float)  # (5, 3) base joints, root frame
 
     @staticmethod
     def for_hypotheses(hand: HandModel, kernel: str = "auto") -> HandIK:
@@ -482,6 +483,10 @@ def ray_samples_batch(ik: HandIK, fingers: np.ndarray, origins_root_m: np.ndarra
     fingers = np.asarray(fingers, dtype=np.int64)
     o = check_shape("origins_root_m", origins_root_m, (3,)).reshape(-1, 3)
     d = check_shape("dirs_root", dirs_root, (3,)).reshape(-1, 3)
+    kernel = ik.fingers._kernel
+    if kernel is not None:  # the same samples, compiled (common/ik_kernel.py)
+        return kernel["rays"](np.ascontiguousarray(fingers), np.ascontiguousarray(o, float),
+                              np.ascontiguousarray(d, float), ik.reach_table_m, ik.base_m, float(step_m))
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     reach = ik.reach_table_m[fingers]  # (m, 2)
     oc = o - ik.hand.base2root[fingers, :3, 3]

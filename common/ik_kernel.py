@@ -1,6 +1,7 @@
 """Compiled loops (numba) of the hypothesis search's inverse kinematics: the thumb's table
-lookup with its damped least-squares refinement (ik.ThumbIK.solve) and the finger
-error-model IK (ik.FingerIK.solve).
+lookup with its damped least-squares refinement (ik.ThumbIK.solve), the finger
+error-model IK (ik.FingerIK.solve) and the sampling of the rays inside each finger's reach
+(ik.ray_samples_batch).
 
 The numpy code in common/ik.py is the reference: for the few hundred targets of a frame set
 its cost is numpy's fixed cost per call (about 40 calls per solve), not arithmetic. These
@@ -21,7 +22,7 @@ from common.kernel_loader import KernelLoader
 def _build(jit):
     g = globals()
     g["_thumb_refine_one"] = jit(_thumb_refine_one)
-    kernels = {"thumb": jit(_thumb_loop), "finger": jit(_finger_loop)}
+    kernels = {"thumb": jit(_thumb_loop), "finger": jit(_finger_loop), "rays": jit(_ray_samples_loop)}
     _warm_up(kernels)
     return kernels
 
@@ -177,6 +178,58 @@ def _finger_loop(fingers, targets, root2base_rot, root2base_m, abd_lo, abd_hi, m
                          and mcp >= mcp_lo[f] - 1e-9 and mcp <= mcp_hi[f] + 1e-9)
 
 
+def _ray_samples_loop(fingers, origins, dirs, reach, base_m, step):
+    """ik.ray_samples_batch: the ray index (n,), distance t (n,) and point (n, 3) of every
+    sample of the (finger, ray) pairs, in the reference's order and arithmetic."""
+    m = fingers.shape[0]
+    unit = np.empty((m, 3))
+    start = np.empty((m, 2))
+    count = np.zeros((m, 2), np.int64)
+    total = 0
+    for i in range(m):
+        f = fingers[i]
+        d0, d1, d2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        norm = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0, d1, d2 = d0 / norm, d1 / norm, d2 / norm
+        unit[i, 0], unit[i, 1], unit[i, 2] = d0, d1, d2
+        o0, o1, o2 = origins[i, 0] - base_m[f, 0], origins[i, 1] - base_m[f, 1], origins[i, 2] - base_m[f, 2]
+        b = (o0 * d0 + o2 * d2) + o1 * d1  # the order of numpy's einsum over 3 (tangent rays amplify it)
+        c0 = (o0 * o0 + o2 * o2) + o1 * o1
+        r_in, r_out = reach[f, 0], reach[f, 1]
+        disc_out = b * b - (c0 - r_out * r_out)
+        disc_in = b * b - (c0 - r_in * r_in)
+        if not disc_out >= 0.0:
+            continue
+        s_out = np.sqrt(disc_out)
+        hits_in = disc_in >= 0.0 and r_in > 0.0
+        s_in = np.sqrt(disc_in) if hits_in else 0.0
+        # Up to two intervals: [outer entry, inner entry] and [inner exit, outer exit].
+        a0 = max(-b - s_out, 0.0)
+        e0 = -b - s_in if hits_in else s_out - b
+        a1 = max(s_in - b, 0.0) if hits_in else np.inf
+        e1 = s_out - b
+        if e0 > a0:
+            start[i, 0] = a0
+            count[i, 0] = np.int64(np.floor((e0 - a0 + 1e-12) / step)) + 1
+        if e1 > a1:
+            start[i, 1] = a1
+            count[i, 1] = np.int64(np.floor((e1 - a1 + 1e-12) / step)) + 1
+        total += count[i, 0] + count[i, 1]
+    ray = np.empty(total, np.int64)
+    t = np.empty(total)
+    pts = np.empty((total, 3))
+    n = 0
+    for i in range(m):
+        for part in range(2):
+            for k in range(count[i, part]):
+                tk = start[i, part] + k * step
+                ray[n], t[n] = i, tk
+                for c in range(3):
+                    pts[n, c] = origins[i, c] + tk * unit[i, c]
+                n += 1
+    return ray, t, pts
+
+
 def _warm_up(kernels: dict) -> None:
     """One tiny call of each, so that compiling (or loading the cached machine code) happens
     when the kernels are loaded, not in a tracker's first frame set."""
@@ -189,3 +242,5 @@ def _warm_up(kernels: dict) -> None:
                       z5 + 1, -z5 - 1, z5 + 1, z5 + 0.1, np.array([0.0, 1.0]), np.array([0.0, 1.0]), 10.0,
                       np.ones((3, 5)), np.ones((3, 5)), z5 + 1, z5 + 1, np.ones(6), z5 + 0.04, z5 + 0.03,
                       z5 + 0.02, 1.6, 0.6, 2, 1e-9, np.empty((1, 4)), np.empty(1), np.empty(1, np.bool_))
+    kernels["rays"](np.zeros(1, np.int64), np.zeros((1, 3)), np.ones((1, 3)), np.ones((5, 2)),
+                    np.zeros((5, 3)), 0.002)

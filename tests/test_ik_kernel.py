@@ -9,7 +9,7 @@ import pytest
 
 from common import ik_kernel
 from common.hand_model import load_hand_model
-from common.ik import FingerIK, HandIK, ThumbIK
+from common.ik import FingerIK, HandIK, ThumbIK, ray_samples_batch
 from common.kinematics import POINT_RING, chain_points
 
 HAND = load_hand_model()
@@ -54,6 +54,25 @@ def test_finger_kernel_matches_numpy():
     np.testing.assert_allclose(a.residual_m, b.residual_m, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(a.feasible, b.feasible)
     assert 0.3 < b.feasible.mean() < 1.0
+
+
+def test_ray_samples_kernel_matches_numpy():
+    """Rays from cameras and from inside the hand, through, past and away from every finger's
+    reach shell: the same samples (ray, t, point) as the numpy reference."""
+    rng = np.random.default_rng(5)
+    m = 3000
+    fingers = rng.integers(0, 5, m)
+    origins = np.concatenate([rng.normal(0.0, 0.5, (m // 2, 3)), rng.normal(0.0, 0.03, (m - m // 2, 3))])
+    aim = HAND.base2root[fingers, :3, 3] + rng.normal(0.0, 0.06, (m, 3))
+    dirs = (aim - origins) * rng.uniform(0.5, 3.0, (m, 1)) * np.where(rng.random((m, 1)) < 0.1, -1.0, 1.0)
+    compiled, reference = HandIK.for_hypotheses(HAND), HandIK.for_hypotheses(HAND, kernel="numpy")
+    for step_m in (0.002, 0.0007):
+        a = ray_samples_batch(compiled, fingers, origins, dirs, step_m)
+        b = ray_samples_batch(reference, fingers, origins, dirs, step_m)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_allclose(a[1], b[1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a[2], b[2], rtol=0, atol=1e-12)
+        assert 0 < len(np.unique(b[0])) < m  # rays that reach a shell and rays that miss
 
 
 def test_hand_ik_kernel_switch():
