@@ -228,13 +228,15 @@ def _pose_variants(T: np.ndarray) -> np.ndarray:
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
                       cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 2,
                       damping: float = 1e-3, prior: RootPrior | None = None,
-                      corner_sigma_px: float = 0.3) -> tuple[np.ndarray, float]:
+                      corner_sigma_px: float = 0.3, corners: MarkerCorners | None = None
+                      ) -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px), with
     an optional prior on the pose. The Jacobian is by forward differences: each evaluation
     projects the pose and its 6 variants in one batch (the variants of an accepted pose are
     the next iteration's Jacobian). Returns the pose and the corners' RMS reprojection error
-    (px)."""
-    corners = marker_observations(observations, cameras, hand)
+    (px). `corners`: marker_observations(observations, cameras, hand), if already built."""
+    if corners is None:
+        corners = marker_observations(observations, cameras, hand)
     n_px = len(corners)
     if not n_px:
         return root2world, float("inf")

@@ -390,7 +390,7 @@ class Tracker:
             best = int(np.argmin(errs))
         T = worlds[best]
         if len({c.cam_id for c in cands}) > 1:  # one camera: its candidates are already refined
-            T, _ = refine_root_world(T, observations, cameras, self.hand, prior=prior)
+            T, _ = refine_root_world(T, observations, cameras, self.hand, prior=prior, corners=rows)
         self._remember_root("world", t_ns, T)
         return T
 
