@@ -20,7 +20,7 @@ Terms (each a log-probability up to a constant; eq 13 multiplies them, so they a
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -299,6 +299,14 @@ class _CameraStack:
         return _CameraStack(tuple(evidence), R, T[:, :3, 3], -np.einsum("cji,cj->ci", R, T[:, :3, 3]),
                             cam_params[:, 0].copy(), tip_px, tip_probs, edges, mask, cam_params, dist, wh)
 
+    def without_images(self) -> _CameraStack:
+        """The stack of the same cameras without their edge and mask images (built once)."""
+        bare = self.__dict__.get("_without_images")
+        if bare is None:
+            bare = replace(self, edges=None, mask=None)
+            object.__setattr__(self, "_without_images", bare)  # the stack is frozen; this is a cache
+        return bare
+
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """(C, ..., 3) camera-frame points -> pixels (C, ..., 2), each by its own camera."""
         return np.stack([ev.cam.project(p) for ev, p in zip(self.evidence, points_cam, strict=True)])
@@ -332,11 +340,13 @@ class ObservationModel:
             raise ValueError(f"kernel: expected 'auto' or 'numpy', got {self.kernel!r}")
         self._kernel = None
         self._points_kernel = None
+        self._posture_kernel = None
         if self.kernel == "auto":
-            from common import kinematics_kernel, score_kernel
+            from common import kinematics_kernel, posture_kernel, score_kernel
 
             self._kernel = score_kernel._load()
             self._points_kernel = kinematics_kernel._load()
+            self._posture_kernel = posture_kernel._load()
             h = self.hand
             self._hand_arrays = tuple(np.ascontiguousarray(a, float)
                                       for a in (h.base2root, h.link_lengths_m, h.ring_offsets_m))
@@ -497,16 +507,25 @@ class ObservationModel:
 
     def score(self, finger: np.ndarray, angles_rad: np.ndarray, cameras: list[CameraEvidence],
               prediction: Prediction | None = None, prior: PosturePrior | None = None,
-              points_root: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+              points_root: np.ndarray | None = None, image_terms: bool = True
+              ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total log-score (H,) of finger hypotheses on all cameras, and the per-term sums.
         `prior` replaces the model's posture prior for this call (e.g. a conditional one);
-        `points_root` are the hypotheses' chain points if already computed (`finger_points`)."""
+        `points_root` are the hypotheses' chain points if already computed (`finger_points`);
+        `image_terms=False` scores as if no camera had edge or mask images (the cheap terms:
+        end effector, prediction, prior), on the same camera stacks as the full scoring."""
         cfg = self.config
         finger = np.asarray(finger, dtype=np.int64)
         angles_rad = np.asarray(angles_rad, dtype=float)
         pts = self.finger_points(finger, angles_rad) if points_root is None else points_root
         terms: dict[str, np.ndarray] = {}
-        for st in self._stacks(cameras):
+        stacks = self._stacks(cameras)
+        if not image_terms:
+            # One stack of them all, as the bare cameras group (several: the terms' sums would
+            # be in another order, so the bare cameras are stacked anew).
+            stacks = ([stacks[0].without_images()] if len(stacks) == 1 else
+                      self._stacks([replace(ev, edges=None, mask=None) for ev in cameras]))
+        for st in stacks:
             st_pts = pts
             if any(ev.angle_shift_rad is not None for ev in st.evidence):
                 lim = self.hand.limits_rad[finger]  # (H, 4, 2)
@@ -517,14 +536,26 @@ class ObservationModel:
                 terms[name] = terms.get(name, 0.0) + value
         if cfg.occlusion_aware_tip and any(ev.obs.occluder is not None for ev in cameras):
             terms["tip"] = terms.get("tip", 0.0) - np.log(cfg.tip_q) * self._hidden_by_others(cameras, pts)
-        if prediction is not None and len(prediction.periods_s):
+        prior = prior or self.prior
+        if self._posture_kernel is not None:  # the same two terms, compiled (common/posture_kernel.py)
+            from common.posture_kernel import posture_terms
+
+            pred = prediction if prediction is not None and len(prediction.periods_s) else None
+            pred_term, prior_term = posture_terms(
+                self._posture_kernel, finger, angles_rad, None if pred is None else pred.periods_s,
+                None if pred is None else pred.postures_rad, cfg.prediction_sigma_rad,
+                cfg.prediction_sigma_rate_rad_per_s, prior)
+            if pred_term is not None:
+                terms["prediction"] = pred_term
+            if prior_term is not None:
+                terms["prior"] = prior_term
+        elif prediction is not None and len(prediction.periods_s):
             sigma = cfg.prediction_sigma_rad + cfg.prediction_sigma_rate_rad_per_s * prediction.periods_s
             mu = prediction.postures_rad[:, finger]  # (K, H, 4)
             d2 = np.sum((angles_rad[None] - mu) ** 2, axis=-1) / sigma[:, None] ** 2
             logn = -0.5 * d2 - 4 * np.log(sigma[:, None])
             terms["prediction"] = np.logaddexp.reduce(logn, axis=0) - np.log(len(sigma))
-        prior = prior or self.prior
-        if prior is not None:
+        if prior is not None and self._posture_kernel is None:
             terms["prior"] = prior.log_prob(finger, angles_rad)
         weights = {"edge": cfg.weight_edge, "silhouette": cfg.weight_silhouette, "tip": cfg.weight_tip,
                    "prediction": cfg.weight_prediction, "prior": cfg.weight_prior}

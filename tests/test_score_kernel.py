@@ -13,7 +13,7 @@ from common.camera import CameraModel
 from common.geometry import make_transform, pose_to_transform, rot_x
 from common.hand_model import load_hand_model
 from common.kernel_loader import KernelLoader
-from common.obs_model import CameraEvidence, ObservationModel, ObsModelConfig, load_default_prior
+from common.obs_model import CameraEvidence, ObservationModel, ObsModelConfig, Prediction, load_default_prior
 from common.observation import CameraObservation
 from common.rig import default_sim_rig_path, load_rig
 from services.eval.fusion_eval import generate_sequence
@@ -77,6 +77,59 @@ def test_kernel_matches_numpy_reference(frames, occlusion):
         edge_spread.append(np.ptp(reference.score(finger, angles, evidence)[1]["edge"]))
     assert checked == 15
     assert min(edge_spread) > 1.0  # the images matter: the edge term tells hypotheses apart
+
+
+def test_scoring_without_image_terms_is_scoring_the_bare_cameras(frames):
+    """score(image_terms=False) on the frame set's evidence: the same totals, bit for bit, as
+    scoring the cameras with their images removed (one stack, and mixed stacks)."""
+    prior = load_default_prior()
+    rng = np.random.default_rng(16)
+    pose, obs = frames[1]
+    root2world = pose_to_transform(pose[3:6], pose[0:3])
+    evidence = [CameraEvidence.build(RIG.cameras[c], RIG.cameras[c].world2cam @ root2world, obs[c])
+                for c in sorted(obs)]
+    mixed = [evidence[0], CameraEvidence(evidence[1].cam, evidence[1].root2cam, evidence[1].obs)]
+    finger, angles = _hypotheses(rng, pose[6:])
+    for model in (ObservationModel(HAND, prior=prior), ObservationModel(HAND, prior=prior, kernel="numpy")):
+        for ev in (evidence, mixed):
+            bare = [CameraEvidence(e.cam, e.root2cam, e.obs) for e in ev]
+            total, terms = model.score(finger, angles, ev, image_terms=False)
+            assert terms.keys() == {"tip", "prior"}
+            np.testing.assert_array_equal(total, model.score(finger, angles, bare)[0])
+            assert np.ptp(model.score(finger, angles, ev)[0] - total) > 1.0  # the images were left out
+
+
+@pytest.mark.parametrize("orders", [1, 2, 4])
+def test_posture_kernel_matches_numpy_reference(orders):
+    """The prediction (eq 10) and prior terms of common/posture_kernel.py: the numpy
+    reference's values to 1e-12, with the model's prior, a conditional one and none."""
+    prior = load_default_prior()
+    compiled = ObservationModel(HAND, prior=prior)
+    reference = ObservationModel(HAND, prior=prior, kernel="numpy")
+    assert compiled._posture_kernel is not None and reference._posture_kernel is None
+    rng = np.random.default_rng(orders)
+    finger, angles = _hypotheses(rng, prior.mean_rad, n=500)
+    lim = HAND.limits_rad
+    postures = rng.uniform(lim[..., 0], lim[..., 1], (orders, 5, 4))
+    periods = np.linspace(0.0, 0.1, orders)
+    if orders == 2:  # two equal extrapolations: logaddexp's equal-argument branch
+        postures[1], periods[1] = postures[0], periods[0]
+    prediction = Prediction(postures, periods)
+    angles[5] = postures[0, finger[5]]  # on an extrapolation
+    cond = prior.conditional(postures[0])
+    both = {"prediction", "prior"}
+    for pred, pri, keys in ((prediction, None, both), (prediction, cond, both), (None, None, {"prior"})):
+        total_c, terms_c = compiled.score(finger, angles, [], pred, prior=pri)
+        total_r, terms_r = reference.score(finger, angles, [], pred, prior=pri)
+        assert terms_c.keys() == terms_r.keys() == keys
+        for name in keys:
+            np.testing.assert_allclose(terms_c[name], terms_r[name], rtol=0, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(total_c, total_r, rtol=0, atol=1e-12)
+        assert np.ptp(terms_r["prior"]) > 1.0  # the terms tell hypotheses apart
+    bare_c, bare_r = ObservationModel(HAND), ObservationModel(HAND, kernel="numpy")
+    assert bare_c.score(finger, angles, [], prediction)[1].keys() == {"prediction"}
+    np.testing.assert_allclose(bare_c.score(finger, angles, [], prediction)[0],
+                               bare_r.score(finger, angles, [], prediction)[0], rtol=0, atol=1e-12)
 
 
 def test_switch_off_by_environment(monkeypatch):

@@ -529,8 +529,8 @@ class Tracker:
         points = self.model.finger_points(hyps.finger, hyps.angles_rad)
         if cfg.prune_per_finger and len(hyps) > 5 * cfg.prune_per_finger:
             # Cheap terms first (end effector, prediction, prior); image terms on the best few.
-            cheap = [replace(ev, edges=None, mask=None) for ev in evidence]
-            rough, _ = self.model.score(hyps.finger, hyps.angles_rad, cheap, prediction, points_root=points)
+            rough, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction,
+                                        points_root=points, image_terms=False)
             keep = top_per_group(hyps.finger, rough, cfg.prune_per_finger)
             hyps, points = hyps.subset(keep), points[keep]
         total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction, points_root=points)
