@@ -228,18 +228,29 @@ def _pose_variants(T: np.ndarray) -> np.ndarray:
 def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObservation],
                       cameras: dict[str, CameraModel], hand: HandModel, iterations: int = 2,
                       damping: float = 1e-3, prior: RootPrior | None = None,
-                      corner_sigma_px: float = 0.3, corners: MarkerCorners | None = None
-                      ) -> tuple[np.ndarray, float]:
+                      corner_sigma_px: float = 0.3, corners: MarkerCorners | None = None,
+                      kernel: str = "auto") -> tuple[np.ndarray, float]:
     """Levenberg-Marquardt on the 6-DOF root pose over all cameras' marker corners (px), with
     an optional prior on the pose. The Jacobian is by forward differences: each evaluation
     projects the pose and its 6 variants in one batch (the variants of an accepted pose are
     the next iteration's Jacobian). Returns the pose and the corners' RMS reprojection error
-    (px). `corners`: marker_observations(observations, cameras, hand), if already built."""
+    (px). `corners`: marker_observations(observations, cameras, hand), if already built.
+    `kernel`: "auto" the compiled loop (common/root_kernel.py) when numba is there, "numpy"
+    this function's arrays (the reference)."""
+    if kernel not in ("auto", "numpy"):
+        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
     if corners is None:
         corners = marker_observations(observations, cameras, hand)
     n_px = len(corners)
     if not n_px:
         return root2world, float("inf")
+    if kernel == "auto":
+        from common import root_kernel
+
+        compiled = root_kernel._load()
+        if compiled is not None:
+            return root_kernel.refine(compiled, root2world, corners, prior, iterations, damping,
+                                      corner_sigma_px, _FD_ROTATIONS, _FD_DELTAS, _FD_EPS)
 
     def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M [+ 6])
         res = [((corners.project(T_batch) - corners.px) / corner_sigma_px).reshape(len(T_batch), -1)]

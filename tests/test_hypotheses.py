@@ -225,6 +225,43 @@ def test_refine_root_world_converges_to_the_truth_on_ideal_corners(hand, rig):
     assert np.array_equal(T0, start) and e0 == float("inf")
 
 
+def test_refine_root_world_kernel_matches_numpy(hand, rig):
+    """The compiled refinement (common/root_kernel.py) against the numpy reference: the same
+    pose to 1e-8 (the forward-difference Jacobian scales rounding by 1e6; measured up to
+    1.2e-9 from these 1 deg / 4 mm starts) and corner RMS to 1e-7 px, with and without the
+    prior, on one and on two cameras, one of them with every distortion term."""
+    from common import root_kernel
+
+    if not root_kernel.available():
+        pytest.skip("numba kernel unavailable")
+    t, poses = motion_poses(hand, seed=5, n=40)
+    rng = np.random.default_rng(3)
+    cams = dict(rig.cameras)
+    every_term = np.array([-0.05, 0.01, 0.001, -0.002, 0.003, 0.01, 0.002, 0.001])
+    cams["cam1"] = dataclasses.replace(cams["cam1"], dist=every_term)
+    checked = 0
+    for x, p in zip(t, poses, strict=True):
+        obs = {cid: ideal_observation(p, cam, hand, int(x), 0.3, rng) for cid, cam in cams.items()}
+        truth = pose_to_transform(p[3:6], p[0:3])
+        start = make_transform(truth[:3, :3] @ rotvec_to_matrix(rng.normal(0.0, 0.02, 3)),
+                               truth[:3, 3] + rng.normal(0.0, 0.004, 3))
+        prior = RootPrior(make_transform(truth[:3, :3], truth[:3, 3] + [0.002, 0.0, -0.001]), 0.1, 0.01)
+        for sub in (obs, {"cam1": obs["cam1"]}):
+            if not any(o.markers for o in sub.values()):
+                continue
+            for pri in (None, prior):
+                a = refine_root_world(start, sub, cams, hand, prior=pri)
+                b = refine_root_world(start, sub, cams, hand, prior=pri, kernel="numpy")
+                np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-8)
+                assert abs(a[1] - b[1]) < 1e-7
+                checked += 1
+                moved = rot_deg(b[0], start)
+                assert moved > 0.01  # the refinement did move the pose
+    assert checked >= 80
+    with pytest.raises(ValueError, match="kernel"):
+        refine_root_world(start, obs, cams, hand, kernel="c")
+
+
 def test_marker_corners_project_like_the_camera_model(hand, rig):
     """The stacked all-camera projection is CameraModel.project, whichever distortion terms the
     cameras use (here one camera with every term, one with k1, k2 only), NaN behind a camera."""
