@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from sim_poses import facing_pose
@@ -179,7 +180,7 @@ def test_blurred_marker_is_read_by_correlation(hand):
     pose = facing_pose(cam.cam2world[:3, 3], POSTURES["spread"])
     res = R.Scene(seed=5).render(pose, cam, hand, rng=3)
     img = perturb(res.image_bgr, res.labels, Perturbation(blur_sigma_px=1.5), np.random.default_rng(0))
-    bits_only = replace(FeatureConfig(), reread_min_corr=0.0)
+    bits_only = replace(FeatureConfig(), reread_min_corr=0.0, reread_quiet_zone=False)  # rejected quads only
     assert 0 not in FeatureExtractor(hand, None, bits_only).detect_markers(img)[0]
     found = FeatureExtractor(hand, None).detect_markers(img)[0]
     assert 0 in found
@@ -230,3 +231,23 @@ def test_ring_candidates_from_colour_without_the_glove_segment(hand, frame):
         found[on] = len(set(truth[truth < 5].tolist()))
         assert d.marker_source == ("held" if on else "none")
     assert found[True] >= 3 and found[False] == 0, found
+
+
+def test_marker_with_a_broken_quiet_zone_is_read_from_its_outline(hand, frame):
+    """A knuckle across the white margin (glove colour from the border out, on an eighth of
+    one side: as the rendered two-hand frames' metacarpals at 45-50 deg) opens the black border's
+    contour into the glove: ArUco has no quad there at all. The quiet zone's outline is still
+    one, read and fitted to within 0.5 px."""
+    cam, res = frame
+    c = res.marker_corners_px[0]
+    img = res.image_bgr.copy()
+    glove_bgr = np.median(img[res.glove_mask], axis=0)
+    a, b = c[0] + (c[1] - c[0]) * 7 / 16, c[0] + (c[1] - c[0]) * 9 / 16  # mid-eighth of the top side
+    out = (c[0] + c[1] - c[2] - c[3]) / 2 * 0.4  # outwards, past the margin (0.13 side)
+    cv2.fillConvexPoly(img, np.round(np.array([a, b, b + out, a + out]) * 16).astype(np.int32),
+                       glove_bgr.tolist(), cv2.LINE_AA, 4)
+    off = replace(FeatureConfig(), reread_quiet_zone=False)
+    assert 0 not in FeatureExtractor(hand, None, off).detect_markers(img)[0]
+    found = FeatureExtractor(hand, None).detect_markers(img)[0]
+    assert 0 in found
+    assert np.abs(found[0] - c).max() < 0.5

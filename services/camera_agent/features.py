@@ -14,8 +14,10 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    when it has one). ArUco's rejected quads are read again (`_reread`: cell means
    thresholded between the border and the quiet zone, or correlated with the hand's codes
    when blur keeps isolated cells from the half-way level; also shrunk to where the border
-   is when ArUco outlined the white margin). Corners to sub-pixel accuracy as the paper does
-   (`refine_corners_ls`): the outer contour of the black border is cut at its four
+   is when ArUco outlined the white margin); where no search finds one of the hand's
+   markers, the quads the white quiet zone outlines (`_quiet_zone_quads`: a knuckle across
+   the margin keeps them from ArUco) are read the same way. Corners to sub-pixel accuracy as
+   the paper does (`refine_corners_ls`): the outer contour of the black border is cut at its four
    corners, each side is fitted by least squares to many sub-pixel grey-level edge points
    along it, and adjacent sides are intersected; where the quiet zone's centre line
    (`refine_corners_band`: the light centroid in linear light, minus half the printed
@@ -184,6 +186,15 @@ class FeatureConfig:
     # quad scales tried (the white margin's outline -> the border: 1 / (1 + 2 margin / side)
     # for margins of 0.1..0.2 side)
     reread_shrink: tuple[float, ...] = (0.83, 0.79, 0.75, 0.71)
+    # ... and, where no search found one of the hand's markers, the quads the white quiet zone
+    # outlines (`_quiet_zone_quads`): a knuckle or the glove's edge across the margin opens the
+    # black border's contour into the glove, so ArUco has no quad there at all (rendered
+    # two-hand seed 17: 119 of 132 lost frame-hand pairs, markers 24-29 px at 45-51 deg, 94-96 %
+    # unoccluded); the convex hull of the bright margin still is its outline, read shrunk to
+    # the border by `reread_shrink` and kept only if the corner fit confirms it
+    reread_quiet_zone: bool = True
+    reread_quiet_zone_c: float = 7.0  # grey levels above the local mean (ArUco's constant)
+    reread_quiet_zone_frame: bool = True  # also on the whole-frame search (not only in boxes)
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -580,6 +591,44 @@ def _square_to_quads(q: np.ndarray) -> np.ndarray:
     return H
 
 
+def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: float,
+                      decoded=()) -> list[np.ndarray]:
+    """Quads (1, 4, 2) outlined by bright regions of `grey` (adaptive mean threshold, `c`
+    above the `window_px` mean): each outer contour's convex hull simplified to 4 vertices,
+    in ArUco's corner order (clockwise on the image), except those around a `decoded`
+    marker's corners (any id: that quiet zone is that marker's). A marker's quiet zone cut
+    by the glove is a broken ring, whose hull is still the margin's outline."""
+    bright = cv2.adaptiveThreshold(grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, window_px, -c)
+    contours, _ = cv2.findContours(bright, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+    # a margin's outline is at least the border's side (quads under min_side_px the re-read
+    # drops) and at most 4:1 (the re-read's limit): most of a cluttered frame's ~900 bright
+    # specks are out before their hulls are taken
+    wh = np.array([cv2.boundingRect(cnt)[2:] for cnt in contours])
+    big, small = wh.max(axis=1), wh.min(axis=1)
+    out = []
+    for i in np.flatnonzero((big >= min_side_px / 0.83) & (4 * small >= big)):
+        hull = cv2.convexHull(contours[i])
+        q = cv2.approxPolyDP(hull, 0.06 * cv2.arcLength(hull, True), True).reshape(-1, 2)
+        if len(q) != 4:
+            continue
+        d = np.roll(q, -1, axis=0) - q
+        turn = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+        if np.all(turn < 0):
+            q = q[::-1]
+        elif not np.all(turn > 0):
+            continue
+        out.append(q.reshape(1, 4, 2).astype(np.float32))
+    if out and len(decoded):
+        known = np.asarray([np.asarray(d, np.float64).reshape(4, 2) for d in decoded])
+        centres = np.asarray(out, np.float64).reshape(-1, 4, 2).mean(axis=1)
+        off = np.linalg.norm(centres[:, None] - known.mean(axis=1)[None], axis=2)  # (quads, decoded)
+        side = np.linalg.norm(known - np.roll(known, -1, axis=1), axis=2).mean(axis=1)
+        out = [q for q, near in zip(out, np.any(off < 0.5 * side[None], axis=1), strict=True) if not near]
+    return out
+
+
 def _fx(quad: np.ndarray) -> np.ndarray:
     """Quad corners for cv2 fills with 4 fractional bits."""
     return np.round(quad * 16).astype(np.int32)
@@ -669,14 +718,10 @@ class FeatureExtractor:
                 setattr(p2, name, getattr(params, name))
             p2.adaptiveThreshWinSizeMin = p2.adaptiveThreshWinSizeMax = cfg.aruco_second_window_px
             self._detectors.append(cv2.aruco.ArucoDetector(dictionary, p2))
-        # re-reading rejected quads: the hand's codes in 4 rotations, the sample points
-        self._reread_ids = sorted(self.marker_ids)
-        codes = []
-        for mid in self._reread_ids:
-            b0 = cv2.aruco.Dictionary.getBitsFromByteList(dictionary.bytesList[mid:mid + 1],
-                                                          dictionary.markerSize)
-            codes += [np.rot90(b0, k).ravel() for k in range(4)]
-        self._reread_codes = np.array(codes, bool).reshape(-1, 16)
+        # re-reading rejected quads: the hand's codes in 4 rotations (`set_rig_marker_ids`: and
+        # the other gloves'), the sample points
+        self._dictionary = dictionary
+        self._reread_codes_of(sorted(self.marker_ids))
         o = np.array([-0.22, 0.0, 0.22])
         cy, cx, oy, ox = np.meshgrid(np.arange(6), np.arange(6), o, o, indexing="ij")
         cells = np.stack([(cx + 0.5 + ox).ravel(), (cy + 0.5 + oy).ravel(), np.ones(cx.size)], axis=1)
@@ -686,13 +731,6 @@ class FeatureExtractor:
         quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
                                 np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
         self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
-        # correlation templates: 6 x 6 cells (border black, bits) then the 24 quiet samples
-        # (white), centred and of unit norm
-        grid = np.zeros((len(codes), 6, 6))
-        grid[:, 1:5, 1:5] = self._reread_codes.reshape(-1, 4, 4)
-        tpl = np.concatenate([grid.reshape(len(codes), 36), np.ones((len(codes), 24))], axis=1)
-        tpl -= tpl.mean(axis=1, keepdims=True)
-        self._reread_templates = tpl / np.linalg.norm(tpl, axis=1, keepdims=True)
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -710,6 +748,28 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+
+    def _reread_codes_of(self, ids: list[int]) -> None:
+        """The re-read's codes of `ids` (the hand's first) in 4 rotations and its correlation
+        templates: 6 x 6 cells (border black, bits) then the 24 quiet samples (white), centred
+        and of unit norm."""
+        d = self._dictionary
+        bits = [cv2.aruco.Dictionary.getBitsFromByteList(d.bytesList[m:m + 1], d.markerSize) for m in ids]
+        codes = [np.rot90(b, k).ravel() for b in bits for k in range(4)]
+        self._reread_ids = list(ids)
+        self._reread_codes = np.array(codes, bool).reshape(-1, 16)
+        grid = np.zeros((len(codes), 6, 6))
+        grid[:, 1:5, 1:5] = self._reread_codes.reshape(-1, 4, 4)
+        tpl = np.concatenate([grid.reshape(len(codes), 36), np.ones((len(codes), 24))], axis=1)
+        tpl -= tpl.mean(axis=1, keepdims=True)
+        self._reread_templates = tpl / np.linalg.norm(tpl, axis=1, keepdims=True)
+
+    def set_rig_marker_ids(self, ids) -> None:
+        """Every palm-marker id of the rig (all gloves): the other gloves' codes compete in the
+        re-read, so a quad that reads best as another glove's marker is not this hand's (the
+        codes of ids 2 and 3 correlate up to 0.77 with those of 0 and 1)."""
+        rivals = sorted(int(m) for m in set(ids) - self.marker_ids)
+        self._reread_codes_of(sorted(self.marker_ids) + rivals)
 
     def reset(self) -> None:
         """Forget the per-camera colour models (a new session, another glove or room)."""
@@ -736,27 +796,53 @@ class FeatureExtractor:
     def _detect_markers(self, image: np.ndarray, boxes: list[list[int]], cam_id: str | None = None):
         """The hand's markers: in the candidate boxes, else (`candidates_then_frame`) around
         where this camera last saw one (its reach box), else on the whole frame, at most
-        every `frame_search_every` frames of the camera (`cam_id` None: every time)."""
+        every `frame_search_every` frames of the camera (`cam_id` None: every time); if none
+        of these finds one, the quads the quiet zone outlines in the boxes searched
+        (`reread_quiet_zone`: the last resort, so it never replaces another path's reading)."""
         cfg = self.config
         H, W = image.shape[:2]
+        pending: list | None = [] if cfg.reread_rejected and cfg.reread_quiet_zone else None
         if cfg.marker_search != "frame":
-            found, rough = self._search(image, boxes, self._detectors[:1])
+            found, rough = self._search(image, boxes, self._detectors[:1], pending)
             if found or cfg.marker_search == "candidates":
-                self._note_markers(cam_id, found, W, H)
-                return found, rough
+                return self._last_resort(cam_id, found, rough, pending, W, H)
         track = self._track.get(cam_id) if cam_id is not None else None
         if track is not None and track[0] is not None:
-            found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows])
+            found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows], pending)
             if found:
                 self._note_markers(cam_id, found, W, H)
                 return found, rough
         if (cfg.marker_search == "frame" or cam_id is None or track is None
                 or track[1] + 1 >= cfg.frame_search_every):
-            found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows])
-            self._note_markers(cam_id, found, W, H)
-            return found, rough
+            found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows],
+                                        pending if cfg.reread_quiet_zone_frame else None)
+            return self._last_resort(cam_id, found, rough, pending, W, H)
         self._track[cam_id] = (None, track[1] + 1)
-        return {}, {}
+        found, rough = self._quiet_zone_search(pending)
+        if found:
+            self._note_markers(cam_id, found, W, H)
+        return found, rough
+
+    def _last_resort(self, cam_id, found, rough, pending, W: int, H: int):
+        if not found:
+            found, rough = self._quiet_zone_search(pending)
+        self._note_markers(cam_id, found, W, H)
+        return found, rough
+
+    def _quiet_zone_search(self, pending) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """The hand's markers among the quads the quiet zone outlines (`_quiet_zone_quads`) in
+        the boxes `_search` found none in: (grey crop, ArUco's decoded quads, offset) each."""
+        cfg = self.config
+        found: dict[int, np.ndarray] = {}
+        rough: dict[int, np.ndarray] = {}
+        for grey, decoded, offset in pending or ():
+            quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
+                                      cfg.reread_min_side_px, decoded)
+            more = self._reread(grey, quads, set()) if quads else {}
+            self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
+            if found:
+                break
+        return found, rough
 
     def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
         """Remember the reach box of the markers found (the next frame's first place to look)."""
@@ -772,7 +858,9 @@ class FeatureExtractor:
                min(int(mc[0] + reach) + 1, W), min(int(mc[1] + reach) + 1, H)]
         self._track[cam_id] = (box, 0)
 
-    def _search(self, image: np.ndarray, boxes: list[list[int]], detectors):
+    def _search(self, image: np.ndarray, boxes: list[list[int]], detectors, pending: list | None = None):
+        """ArUco and the re-read of its rejected quads in each box; `pending` collects the boxes
+        where none of the hand's markers was confirmed (`_quiet_zone_search`)."""
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
@@ -791,18 +879,26 @@ class FeatureExtractor:
                         reread.append(True)
                 if self.marker_ids & set(ids):
                     break
-            for cs, mid, again in zip(corners, ids, reread, strict=True):
-                if mid not in self.marker_ids or mid in found:
-                    continue
-                c = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
-                refined = True
-                if cfg.corner_refinement == "paper_ls":
-                    c, refined = self._refine(grey, c, mid, (x0, y0))
-                if again and not refined:  # a re-read quad whose sides no fit confirms: not trusted
-                    continue
-                rough[mid] = cs.reshape(4, 2).astype(np.float64) + (x0, y0)
-                found[mid] = c
+            self._confirm(grey, corners, ids, reread, (x0, y0), found, rough)
+            if pending is not None and not found:  # for the quiet-zone search, if all else fails
+                pending.append((grey, [cs for cs, again in zip(corners, reread, strict=True) if not again],
+                                (x0, y0)))
         return found, rough
+
+    def _confirm(self, grey, corners, ids, reread, offset_xy, found, rough) -> None:
+        """The hand's markers of one box into `found` (refined) and `rough`; a re-read quad
+        whose sides no fit confirms is not trusted."""
+        for cs, mid, again in zip(corners, ids, reread, strict=True):
+            if mid not in self.marker_ids or mid in found:
+                continue
+            c = cs.reshape(4, 2).astype(np.float64) + offset_xy
+            refined = True
+            if self.config.corner_refinement == "paper_ls":
+                c, refined = self._refine(grey, c, mid, offset_xy)
+            if again and not refined:
+                continue
+            rough[mid] = cs.reshape(4, 2).astype(np.float64) + offset_xy
+            found[mid] = c
 
     def _refine(self, grey: np.ndarray, c: np.ndarray, mid: int, offset_xy) -> np.ndarray:
         """Sub-pixel corners of marker `mid` from ArUco's `c`: the edge fit
@@ -832,8 +928,9 @@ class FeatureExtractor:
         not a marker; the 4 x 4 bits must be within `reread_max_bit_errors` of one of the
         hand's ids in some rotation, and of only one -- or, for blur that keeps an isolated
         cell from the half-way level, the cells and quiet-zone samples must correlate with one
-        code and rotation by `reread_min_corr`, `reread_corr_margin` ahead of the next.
-        Returns {id: (1, 4, 2) corners} in ArUco's order."""
+        code and rotation by `reread_min_corr`, `reread_corr_margin` ahead of the next. The
+        rig's other gloves' codes (`set_rig_marker_ids`) compete too: a quad read as one of
+        them is not this hand's. Returns {id: (1, 4, 2) corners} in ArUco's order."""
         cfg = self.config
         quads = np.asarray([r.reshape(4, 2) for r in rejected], np.float64)
         d = quads[:, _NEXT] - quads
@@ -891,7 +988,7 @@ class FeatureExtractor:
         order = np.argsort(score, kind="stable")  # best readings first
         for i in order[accept[order]]:
             mid, k = self._reread_ids[best[i] // 4], int(best[i] % 4)
-            if mid in have or mid in out:
+            if mid not in self.marker_ids or mid in have or mid in out:  # another glove's, or read
                 continue
             out[mid] = np.roll(quads[i], k, axis=0).reshape(1, 4, 2).astype(np.float32)
         return out

@@ -82,6 +82,9 @@ class MultiGloveExtractor:
             raise ValueError("expected at least one extractor")
         self.extractors = list(extractors)
         self.marker_ids = frozenset().union(*(e.marker_ids for e in self.extractors))
+        if len(self.extractors) > 1:
+            for e in self.extractors:  # the other gloves' codes compete in each glove's re-read
+                e.set_rig_marker_ids(self.marker_ids)
         self._last_markers: dict[str, list[dict]] = {}  # cam_id -> per glove, its last frame's markers
 
     def reset(self) -> None:
