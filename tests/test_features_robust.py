@@ -251,3 +251,29 @@ def test_marker_with_a_broken_quiet_zone_is_read_from_its_outline(hand, frame):
     found = FeatureExtractor(hand, None).detect_markers(img)[0]
     assert 0 in found
     assert np.abs(found[0] - c).max() < 0.5
+
+
+def test_other_gloves_codes_compete_in_the_re_read():
+    """A two-glove extractor gives each glove the rig's other ids: the left glove's re-read
+    scores the right glove's codes too and takes none of their quads, and still reads its own
+    marker in ArUco's corner order."""
+    from common.hand_model import load_default_hand
+    from services.camera_agent.multi import MultiGloveExtractor
+
+    right, left = load_default_hand("right"), load_default_hand("left")
+    multi = MultiGloveExtractor([FeatureExtractor(right, None), FeatureExtractor(left, None)])
+    ex_r, ex_l = multi.extractors
+    assert ex_l._reread_ids == [2, 3, 0, 1] and ex_r._reread_ids == [0, 1, 2, 3]
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    img = np.full((160, 320), 40, np.uint8)
+    for mid, x in ((0, 30), (2, 190)):
+        img[30:130, x:x + 100] = 200  # quiet zone
+        img[40:120, x + 10:x + 90] = cv2.aruco.generateImageMarker(d, mid, 80)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    corners, ids, _ = cv2.aruco.ArucoDetector(d).detectMarkers(img)
+    assert sorted(ids.ravel().tolist()) == [0, 2]
+    left_read = ex_l._reread(img, corners, set())
+    assert list(left_read) == [2]
+    k = int(np.flatnonzero(ids.ravel() == 2)[0])
+    assert np.allclose(left_read[2].reshape(4, 2), corners[k].reshape(4, 2))
+    assert list(ex_r._reread(img, corners, set())) == [0]
