@@ -191,7 +191,10 @@ class FeatureConfig:
     # black border's contour into the glove, so ArUco has no quad there at all (rendered
     # two-hand seed 17: 119 of 132 lost frame-hand pairs, markers 24-29 px at 45-51 deg, 94-96 %
     # unoccluded); the convex hull of the bright margin still is its outline, read shrunk to
-    # the border by `reread_shrink` and kept only if the corner fit confirms it
+    # the border by `reread_shrink` and kept only if the corner fit confirms it (randomised
+    # validation 2000-2019, 15 frames each: found given visible 0.766 -> 0.957, partly covered
+    # markers 9 -> 24 of 65, reads > 3 px off 0 -> 2; extraction CPU +35 % there, where the
+    # glove segment fails and the whole frame is searched)
     reread_quiet_zone: bool = True
     reread_quiet_zone_c: float = 7.0  # grey levels above the local mean (ArUco's constant)
     reread_quiet_zone_frame: bool = True  # also on the whole-frame search (not only in boxes)
