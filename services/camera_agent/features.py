@@ -194,7 +194,8 @@ class FeatureConfig:
     # the border by `reread_shrink` and kept only if the corner fit confirms it (randomised
     # validation 2000-2019, 15 frames each: found given visible 0.766 -> 0.957, partly covered
     # markers 9 -> 24 of 65, reads > 3 px off 0 -> 2; extraction CPU +35 % there, where the
-    # glove segment fails and the whole frame is searched)
+    # glove segment fails and the whole frame is searched; the detector's dollied default
+    # sequence, 100 frames: 0.926 -> 0.992, 7 -> 16 of 35, CPU mean +28 %, median +10 %)
     reread_quiet_zone: bool = True
     reread_quiet_zone_c: float = 7.0  # grey levels above the local mean (ArUco's constant)
     reread_quiet_zone_frame: bool = True  # also on the whole-frame search (not only in boxes)
