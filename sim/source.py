@@ -88,7 +88,9 @@ class SimSource:
     seed, two_hand_motion)`; `hand` is then ignored for rendering and `self.hand` is hands[0].
     Every capture's truth has "pose_world" (the first hand's (26,) pose) and "hands": one
     {"hand_id", "side", "pose_world"} dict per hand, in the order given (one entry without
-    `hands`), for the agent to publish per-hand reference poses.
+    `hands`), for the agent to publish per-hand reference poses. `drawn_hand_ids`: only these
+    gloves are drawn (the others still move and keep their truth): one hand of a two-hand
+    motion seen alone, the evaluation's one-hand figure on the same poses.
     """
 
     kind = "sim"
@@ -96,7 +98,8 @@ class SimSource:
     def __init__(self, cam: CameraModel, hand: HandModel, seed: int = 0, fps: float = 30.0,
                  ideal: bool = False, noise_sigma: float = 2.0, duration_s: float | None = None,
                  prerender_frames: int = 0, phase_ms: float = 0.0, rate_ppm: float = 0.0,
-                 jitter_ms: float = 0.0, hands=None, two_hand_motion: str = "independent"):
+                 jitter_ms: float = 0.0, hands=None, two_hand_motion: str = "independent",
+                 drawn_hand_ids=None):
         if cam.cam2world is None:
             raise SourceError(f"--source sim needs extrinsics (cam2world) for {cam.cam_id} in the rig file")
         self.hands: tuple[HandModel, ...] = (hand,) if not hands else tuple(hands)
@@ -120,6 +123,12 @@ class SimSource:
             except ValueError as e:
                 raise SourceError(f"--source sim with several hands: {e}") from None
             self._order = [0 if h.side == "right" else 1 for h in self.hands]
+        ids = [h.hand_id for h in self.hands]
+        unknown = sorted(set(drawn_hand_ids or ()) - set(ids))
+        if unknown or (drawn_hand_ids is not None and not drawn_hand_ids):
+            raise SourceError(f"drawn_hand_ids: expected some of {ids}, got {drawn_hand_ids}")
+        self._drawn = [i for i, h in enumerate(self.hands)
+                       if drawn_hand_ids is None or h.hand_id in drawn_hand_ids]
         self.clock = FreeRunClock(fps, phase_ms, rate_ppm, jitter_ms,
                                   seed=zlib.crc32(f"{seed}/{cam.cam_id}/clock".encode()))
         self.skipped = 0  # slots not rendered because the agent fell behind
@@ -167,8 +176,10 @@ class SimSource:
             result = self._render.render(poses[0], self.cam, self.hand, self._background, self._appearance,
                                          rng=rng, noise_sigma=self.noise_sigma)
         else:
-            result = self._render.render_hands(poses, self.cam, self.hands, self._background,
-                                               self._appearances, rng=rng, noise_sigma=self.noise_sigma)
+            d = self._drawn
+            result = self._render.render_hands(poses[d], self.cam, [self.hands[i] for i in d],
+                                               self._background, [self._appearances[i] for i in d],
+                                               rng=rng, noise_sigma=self.noise_sigma)
         truth["render"] = result
         return Capture(t_ns, result.image_bgr, truth)
 

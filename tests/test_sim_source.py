@@ -36,3 +36,23 @@ def test_prerendered_frames_carry_their_truth():
         assert cap.truth["prerendered"]
         n += 1
     assert n >= 3
+
+
+def test_drawn_hand_ids_draw_one_glove_of_a_two_hand_motion():
+    import pytest
+
+    from common.hand_model import load_default_hand
+    from sim.source import SourceError
+
+    hands = [load_default_hand("right"), load_default_hand("left")]
+    cam = load_rig(default_sim_rig_path()).cameras["cam0"]
+    both = SimSource(cam, hands[0], seed=3, hands=hands).capture(2_000_000_000)
+    left = SimSource(cam, hands[0], seed=3, hands=hands, drawn_hand_ids=["left"]).capture(2_000_000_000)
+    # the same poses and truth for both hands, but only the left glove in the image
+    for a, b in zip(both.truth["hands"], left.truth["hands"], strict=True):
+        assert np.array_equal(a["pose_world"], b["pose_world"])
+    assert [h.hand_id for h in left.truth["render"].hands] == ["left"]
+    assert [h.hand_id for h in both.truth["render"].hands] == ["right", "left"]
+    assert not np.array_equal(both.image_bgr, left.image_bgr)
+    with pytest.raises(SourceError, match="drawn_hand_ids"):
+        SimSource(cam, hands[0], seed=3, hands=hands, drawn_hand_ids=["middle"])

@@ -85,11 +85,12 @@ def _run(trackers: MultiHandTracker, t_ns, features, cams, progress: bool, desc:
     return results, times
 
 
-def rendered_frames(hands: list[HandModel], rig: Rig, seed: int, frames: int, motion: str, progress: bool):
+def rendered_frames(hands: list[HandModel], rig: Rig, seed: int, frames: int, motion: str, progress: bool,
+                    drawn_hand_ids=None):
     """The sim source's renders (sim.source.SimSource, the cameras of `rig`, 30 fps: as the
-    one-hand type2 condition) of one hand's own motion or of both gloves in the two-hand
-    `motion`, through one feature extractor per glove and the features message codec:
-    times (N,), per-frame observations, truths (n_hands, N, 26)."""
+    one-hand type2 condition) of both gloves in the two-hand `motion` (`drawn_hand_ids`: only
+    these gloves drawn, and extracted), through one feature extractor per drawn glove and the
+    features message codec: times (N,), per-frame observations, truths (n_hands, N, 26)."""
     from common.messages import decode
     from services.camera_agent.agent import observation_to_msg
     from services.camera_agent.features import FeatureExtractor
@@ -105,9 +106,10 @@ def rendered_frames(hands: list[HandModel], rig: Rig, seed: int, frames: int, mo
     truths = np.zeros((len(hands), frames, 26))
     for cid, cam in rig.cameras.items():
         source = SimSource(cam, hands[0], seed=seed, hands=hands if len(hands) > 1 else None,
-                           two_hand_motion=motion)
-        extractor = MultiGloveExtractor([FeatureExtractor(h, clf) for h in hands])
-        desc = f"render+features {cid} {'+'.join(h.hand_id for h in hands)}"
+                           two_hand_motion=motion, drawn_hand_ids=drawn_hand_ids)
+        drawn = [h for h in hands if drawn_hand_ids is None or h.hand_id in drawn_hand_ids]
+        extractor = MultiGloveExtractor([FeatureExtractor(h, clf) for h in drawn])
+        desc = f"render+features {cid} {'+'.join(h.hand_id for h in drawn)}"
         for k in _progress(range(frames), progress, desc):
             cap = source.capture(int(t_ns[k]))
             if len(hands) == 1:
@@ -146,7 +148,8 @@ def evaluate_hands(hands: list[HandModel], rig: Rig, prior: PosturePrior | None,
                    motion: str = "independent") -> dict:
     """Per-hand figures alone and together (module docstring); `features="rendered"`: both
     gloves rendered by the sim source in the two-hand `motion` (sim.motion.TwoHandMotion), each
-    hand's one-hand figure on the render of its own one-hand motion (one glove in view)."""
+    hand's one-hand figure on the same motion rendered with only its own glove drawn (the same
+    poses and images, less the other glove)."""
     if len(hands) != 2:
         raise ValueError(f"expected two hands, got {len(hands)}")
     if features == "rendered":
@@ -195,12 +198,13 @@ def _evaluate_rendered(hands, rig, prior, frames, seed, progress, motion) -> dic
                                  "features": "rendered (sim.sequence.render_hands_sequence), extracted",
                                  "mode": "type2", "motion": motion, "hands": ids}, "hands": {}}
     alone_ms = []
-    for hid, h in zip(ids, hands, strict=True):
-        t_ns, obs, truth = rendered_frames([h], rig, seed, frames, motion, progress)
+    for i, (hid, h) in enumerate(zip(ids, hands, strict=True)):
+        # alone: the same two-hand motion with only this glove drawn (the same poses, no other hand)
+        t_ns, obs, truth = rendered_frames(hands, rig, seed, frames, motion, progress, drawn_hand_ids=[hid])
         res, ms = _run(MultiHandTracker([h], [_tracker(h, prior, rig.reference_camera_id)]), t_ns, obs,
                        dict(rig.cameras), progress, f"{hid} alone")
         alone_ms.append(ms)
-        alone = _hand_figures([r[0] for r in res], truth[0], None, h)
+        alone = _hand_figures([r[0] for r in res], truth[i], None, h)
         report["hands"][hid] = {"side": h.side, "alone": alone}
         report["hands"][hid]["alone"]["fusion_ms_p50"] = float(np.median(ms))
     t_ns, obs, truths = rendered_frames(hands, rig, seed, frames, motion, progress)
