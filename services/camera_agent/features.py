@@ -199,6 +199,11 @@ class FeatureConfig:
     reread_quiet_zone: bool = True
     reread_quiet_zone_c: float = 7.0  # grey levels above the local mean (ArUco's constant)
     reread_quiet_zone_frame: bool = True  # also on the whole-frame search (not only in boxes)
+    # after a quiet-zone search of a camera found nothing, the next ones are skipped until this
+    # many frames have passed (a hand turned away costs the search on every frame otherwise:
+    # bench_agent's default frames, paired: +5.3 ms per frame at 1, a read delayed by at most
+    # this many frames - 1 when a cut margin comes into view; once read, searched every frame)
+    reread_quiet_zone_every: int = 3
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -609,21 +614,24 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
     # a margin's outline is at least the border's side (quads under min_side_px the re-read
     # drops) and at most 4:1 (the re-read's limit): most of a cluttered frame's ~900 bright
     # specks are out before their hulls are taken
-    wh = np.array([cv2.boundingRect(cnt)[2:] for cnt in contours])
+    starts = np.cumsum([0] + [len(cnt) for cnt in contours[:-1]])
+    pts = np.concatenate(contours).reshape(-1, 2)
+    wh = np.maximum.reduceat(pts, starts) - np.minimum.reduceat(pts, starts) + 1  # boundingRect's w, h
     big, small = wh.max(axis=1), wh.min(axis=1)
-    out = []
+    four = []
     for i in np.flatnonzero((big >= min_side_px / 0.83) & (4 * small >= big)):
         hull = cv2.convexHull(contours[i])
-        q = cv2.approxPolyDP(hull, 0.06 * cv2.arcLength(hull, True), True).reshape(-1, 2)
-        if len(q) != 4:
-            continue
-        d = np.roll(q, -1, axis=0) - q
-        turn = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
-        if np.all(turn < 0):
-            q = q[::-1]
-        elif not np.all(turn > 0):
-            continue
-        out.append(q.reshape(1, 4, 2).astype(np.float32))
+        q = cv2.approxPolyDP(hull, 0.06 * cv2.arcLength(hull, True), True)
+        if len(q) == 4:
+            four.append(q.reshape(4, 2))
+    if not four:
+        return []
+    q = np.asarray(four)  # (m, 4, 2): every simplified hull's turn signs at once
+    d = q[:, _NEXT] - q
+    turn = d[:, :, 0] * d[:, _NEXT, 1] - d[:, :, 1] * d[:, _NEXT, 0]
+    cw, ccw = np.all(turn > 0, axis=1), np.all(turn < 0, axis=1)
+    q = np.where(ccw[:, None, None], q[:, ::-1], q)
+    out = [qi.reshape(1, 4, 2).astype(np.float32) for qi in q[cw | ccw]]
     if out and len(decoded):
         known = np.asarray([np.asarray(d, np.float64).reshape(4, 2) for d in decoded])
         centres = np.asarray(out, np.float64).reshape(-1, 4, 2).mean(axis=1)
@@ -742,6 +750,7 @@ class FeatureExtractor:
         self._colour_memory: dict[str, tuple] = {}  # cam_id -> last marker-confirmed colour model
         # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
         self._track: dict[str, tuple[list[int] | None, int]] = {}
+        self._quiet_zone_wait: dict[str | None, int] = {}  # cam_id -> frames until the next search
         # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
         self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
@@ -780,6 +789,7 @@ class FeatureExtractor:
         self._colour_memory.clear()
         self._track.clear()
         self._last_seen.clear()
+        self._quiet_zone_wait.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -822,30 +832,41 @@ class FeatureExtractor:
                                         pending if cfg.reread_quiet_zone_frame else None)
             return self._last_resort(cam_id, found, rough, pending, W, H)
         self._track[cam_id] = (None, track[1] + 1)
-        found, rough = self._quiet_zone_search(pending)
+        found, rough = self._quiet_zone_search(pending, cam_id)
         if found:
             self._note_markers(cam_id, found, W, H)
         return found, rough
 
     def _last_resort(self, cam_id, found, rough, pending, W: int, H: int):
         if not found:
-            found, rough = self._quiet_zone_search(pending)
+            found, rough = self._quiet_zone_search(pending, cam_id)
         self._note_markers(cam_id, found, W, H)
         return found, rough
 
-    def _quiet_zone_search(self, pending) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    def _quiet_zone_search(self, pending, cam_id: str | None = None
+                           ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """The hand's markers among the quads the quiet zone outlines (`_quiet_zone_quads`) in
-        the boxes `_search` found none in: (grey crop, ArUco's decoded quads, offset) each."""
+        the boxes `_search` found none in: (grey crop, ArUco's decoded quads, offset) each;
+        on a camera whose last search found nothing, only every `reread_quiet_zone_every` frames."""
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
-        for grey, decoded, offset in pending or ():
+        if not pending:
+            return found, rough
+        if cam_id is not None:
+            wait = self._quiet_zone_wait.get(cam_id, 0)
+            if wait > 0:
+                self._quiet_zone_wait[cam_id] = wait - 1
+                return found, rough
+        for grey, decoded, offset in pending:
             quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
                                       cfg.reread_min_side_px, decoded)
             more = self._reread(grey, quads, set()) if quads else {}
             self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
             if found:
                 break
+        if cam_id is not None:
+            self._quiet_zone_wait[cam_id] = 0 if found else max(int(cfg.reread_quiet_zone_every) - 1, 0)
         return found, rough
 
     def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
@@ -855,6 +876,7 @@ class FeatureExtractor:
         if not found:
             self._track[cam_id] = (None, 0)
             return
+        self._quiet_zone_wait[cam_id] = 0  # seen: a miss next frame is searched at once
         side = max(_max_side_px(c) for c in found.values())
         reach = self.config.hand_reach_rel * side
         mc = np.mean([c.mean(axis=0) for c in found.values()], axis=0)
