@@ -270,15 +270,22 @@ class Wizard:
                   f"bending); the wizard captures {self.args.glove_frames} frames")
         self._confirm("Glove in view.")
         world = self._sim_world() if source == "sim" else self.rig_path  # sim: rendered by the true camera
-        self._capture(cam_id, source, frames, self.args.glove_frames, ["--calibration", "--rig", str(world)])
+        # lossless frames: the pixels the agent's features see (a JPEG's chroma subsampling shifts the
+        # small rings' colours: on the sim 80 % of the proposals right instead of 96 %)
+        self._capture(cam_id, source, frames, self.args.glove_frames,
+                      ["--calibration", "--rig", str(world), "--frame-encoding", "png"])
         labels = self.dir / "labels"
-        self._calibrate(["label", "--images", str(frames), "--out", str(labels)])
-        self._confirm(f"Review {labels / 'review'}; fix {labels / 'labels.json'} and delete wrong masks.")
         gc, rc = self.dir / "glove_colour.json", self.dir / "ring_classifier.yml.gz"
+        self._calibrate(["label", "--images", str(frames), "--out", str(labels)])
+        self._confirm(f"Review {labels / 'review'}; delete wrong masks in {labels / 'masks'}.")
         self._calibrate(["glove-colour", "--images", str(frames), "--masks", str(labels / "masks"),
                          "--skip-unmasked", "--out", str(gc)])
+        # the rings again, found with this glove's colour as the agents will find them
+        self._calibrate(["label", "--images", str(frames), "--out", str(labels), "--glove-colour", str(gc)])
+        self._confirm(f"Review {labels / 'review'}; fix {labels / 'labels.json'}.")
+        rc.unlink(missing_ok=True)
         self._calibrate(["glove", "--images", str(frames), "--labels", str(labels / "labels.json"),
-                         "--out", str(rc), "--force", "--min-samples-per-class",
+                         "--glove-colour", str(gc), "--out", str(rc), "--force", "--min-samples-per-class",
                          str(self.args.min_samples_per_class)])
         self._done("glove", f"{gc.name} and {rc.name} written")
 

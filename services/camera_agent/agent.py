@@ -88,6 +88,7 @@ class AgentConfig:
     ideal: bool = False
     ideal_noise_px: float = 0.3
     jpeg_quality: int = 90
+    frame_encoding: str = "jpeg"  # "png": lossless frames (training captures: the pixels the features see)
     publish_frames: bool = True
     info_period_s: float = 1.0
     publish_reference: bool = False
@@ -215,11 +216,10 @@ class CameraAgent:
                         pub_feat.put(observation_to_msg(obs, seq, self.cam.width_px, self.cam.height_px,
                                                         timings))
                         if capture.image_bgr is not None and cfg.publish_frames:
-                            jpeg = _encode_jpeg(capture.image_bgr, cfg.jpeg_quality)
+                            enc, data = _encode_frame(capture.image_bgr, cfg)
                             pub_frame.put(FrameMsg(cfg.cam_id, seq, capture.t_capture_ns,
                                                    max(time.time_ns(), capture.t_capture_ns),
-                                                   self.cam.width_px, self.cam.height_px,
-                                                   ImageEncoding.JPEG, jpeg))
+                                                   self.cam.width_px, self.cam.height_px, enc, data))
                         self.counters["published"] += 1
                         seq += 1
                         if now - t_log > 10.0:
@@ -254,9 +254,9 @@ class CameraAgent:
         if capture.image_bgr is None:
             return
         h, w = capture.image_bgr.shape[:2]
+        enc, data = _encode_frame(capture.image_bgr, self.config)
         pub_frame.put(FrameMsg(self.config.cam_id, seq, capture.t_capture_ns,
-                               max(time.time_ns(), capture.t_capture_ns), w, h, ImageEncoding.JPEG,
-                               _encode_jpeg(capture.image_bgr, self.config.jpeg_quality)))
+                               max(time.time_ns(), capture.t_capture_ns), w, h, enc, data))
         self.counters["published"] += 1
 
 
@@ -268,6 +268,17 @@ def _size_arg(text: str) -> tuple[int, int]:
     except ValueError:
         pass
     raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in px (e.g. 640x480), got {text!r}")
+
+
+def _encode_frame(image_bgr: np.ndarray, cfg: AgentConfig) -> tuple[ImageEncoding, bytes]:
+    if cfg.frame_encoding == "png":
+        import cv2
+
+        ok, buf = cv2.imencode(".png", image_bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise RuntimeError("PNG encoding failed")
+        return ImageEncoding.PNG, buf.tobytes()
+    return ImageEncoding.JPEG, _encode_jpeg(image_bgr, cfg.jpeg_quality)
 
 
 def _encode_jpeg(image_bgr: np.ndarray, quality: int) -> bytes:
@@ -326,6 +337,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frames", action="store_true", help="publish features only, no JPEG frames")
     p.add_argument("--jpeg-quality", type=int_range(0, 100), default=90,
                    help="JPEG quality of published frames (90)")
+    p.add_argument("--frame-encoding", choices=("jpeg", "png"), default="jpeg",
+                   help="published frames: jpeg (default) or png, lossless: the pixels the features are "
+                        "extracted from, for frames captured to train on (`handtrack-calibrate label`, "
+                        "`glove`: JPEG's chroma subsampling changes the small rings' colours); about 9x "
+                        "the bytes and 60 ms a 640x480 frame (the source then skips frames)")
     p.add_argument("--info-period-s", type=positive_float, default=1.0,
                    help="camera info re-publish period (1 s)")
     p.add_argument("--reference", dest="reference", action="store_true", default=None,
@@ -444,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     config = AgentConfig(cam_id=args.cam_id, source=args.source or "device", rig_name=args.rig_name,
                          rig=rig, hand=hand, fps=args.fps or 30.0, seed=args.seed, ideal=args.ideal,
                          ideal_noise_px=args.ideal_noise_px, jpeg_quality=args.jpeg_quality,
+                         frame_encoding=args.frame_encoding,
                          publish_frames=not args.no_frames, info_period_s=args.info_period_s,
                          publish_reference=publish_reference and not args.calibration,
                          duration_s=args.duration_s, loop=args.loop, calibration=args.calibration,
