@@ -395,10 +395,12 @@ class TrackRun:
 
 def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]], fusion_flags: list[str],
               n_poses: int, startup_timeout_s: float = 120.0) -> TrackRun:
-    """A type2 run, as `make demo` runs one: a Zenoh router here on `port`, fusion-service and
-    the camera agents (cam_id -> (source, flags)) its clients. The agents start once fusion
-    publishes its status; the run ends `n_poses` poses after fusion's first tracked one
-    (however long this machine takes to start them; `startup_timeout_s` bounds each wait)."""
+    """A type2 run: a Zenoh router here on `port`, the camera agents (cam_id -> (source, flags))
+    and fusion-service its clients. Fusion starts once every agent publishes features, so its
+    first frame sets hold every camera (started first, it tracked the first frames from the
+    camera whose agent came up first: 0.5-0.9 rad finger errors in the first 8 poses of a run on
+    the simulator); the run ends `n_poses` poses after fusion's first tracked one (however long
+    this machine takes to start them; `startup_timeout_s` bounds each wait)."""
     import threading
 
     import zenoh
@@ -410,7 +412,20 @@ def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]]
 
     run = TrackRun()
     lock = threading.Lock()
-    status_seen, first_pose, tracked, enough = (threading.Event() for _ in range(4))
+    status_seen, first_pose, tracked, enough, cameras_up = (threading.Event() for _ in range(5))
+    publishing: set[str] = set()
+
+    def on_features(sample) -> None:  # the key alone: which agents publish
+        if cameras_up.is_set():
+            return
+        try:
+            cam_id = keys.parse_key(str(sample.key_expr)).cam_id
+        except ValueError:
+            return
+        with lock:
+            publishing.add(cam_id)
+            if publishing >= set(agents):
+                cameras_up.set()
 
     def on_sample(sample) -> None:
         try:
@@ -457,13 +472,15 @@ def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]]
     with open_session(conf) as router:
         subs = [subscribe_callback(router, k, on_sample) for k in
                 (keys.fusion_status(RIG_NAME), keys.fusion_pose(RIG_NAME), keys.reference_pose(RIG_NAME))]
+        subs.append(subscribe_callback(router, keys.cams_all(RIG_NAME, "features"), on_features))
         try:
-            spawn("fusion", ["services.fusion.service", "--mode", "type2", *fusion_flags])
-            wait(status_seen, "fusion status (fusion-service starting)")
             for cam_id, (source, flags) in agents.items():
                 spawn(f"agent-{cam_id}", ["services.camera_agent.agent", "--id", cam_id, "--source", source,
                                           *flags])
-            wait(first_pose, "first pose (camera agents starting)")
+            wait(cameras_up, "features from every camera (camera agents starting)")
+            spawn("fusion", ["services.fusion.service", "--mode", "type2", *fusion_flags])
+            wait(status_seen, "fusion status (fusion-service starting)")
+            wait(first_pose, "first pose")
             wait(tracked, "tracked pose (the palm marker not found by any camera?)")
             wait(enough, f"{n_poses} poses")
         finally:
