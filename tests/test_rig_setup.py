@@ -210,3 +210,80 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
     # real-rig.md): the learnt glove models and the run's start on one camera, not the rate.
     assert track["finger_dof_rmse_rad"] is not None, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
+
+
+def test_glove_frames_are_captured_losslessly(tmp_path):
+    """`--frame-encoding png`: the captured training frames are the agent's pixels exactly (JPEG's
+    chroma subsampling shifts the small rings' colours the classifier learns)."""
+    import subprocess
+    import sys
+
+    from common.transport import loopback_config
+    from services.calibrate.live import capture_frames
+    from services.lifecycle import stop_processes
+
+    src = tmp_path / "src"
+    src.mkdir()
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+    for i, im in enumerate(images):
+        cv2.imwrite(str(src / f"f{i}.png"), im)
+    port = find_free_tcp_port()
+    agent = subprocess.Popen([sys.executable, "-m", "services.camera_agent.agent", "--id", "cam0", "--source",
+                              str(src), "--calibration", "--frame-encoding", "png", "--fps", "20", "--loop",
+                              "--rig-name", "setup", "--no-multicast-scouting", "--connect",
+                              f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        paths = capture_frames(loopback_config(listen_port=port), "setup", "cam0", 4, tmp_path / "got",
+                               every_s=0.01, no_frames_s=60.0, timeout_s=90.0, progress=False)
+    finally:
+        stop_processes([agent])
+    for p in paths:
+        got = cv2.imread(str(p))
+        assert any(np.array_equal(got, im) for im in images), p
+
+
+def test_glove_colour_range_leaves_out_background_the_masks_rim_holds():
+    """Masks whose rim takes in a greyish background (low saturation, the glove's hue): the
+    percentile range would take that background in; the learnt range is moved in off it."""
+    from services.calibrate.glove_colour import TIGHT_BACKGROUND_FRAC, learn_glove_colour
+
+    rng = np.random.default_rng(0)
+    images, masks = [], []
+    for _ in range(4):
+        hsv = np.empty((120, 160, 3), np.float64)
+        hsv[...] = (115, 30, 45)  # background: the glove's hue, greyish
+        hsv[:, 100:] = (40, 120, 160)
+        glove = np.zeros((120, 160), bool)
+        glove[30:90, 30:80] = True
+        hsv[glove] = (115, 80, 45)
+        hsv += rng.normal(0, (1.5, 4, 3), hsv.shape)
+        mask = cv2.dilate(glove.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0  # the rim
+        images.append(cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2BGR))
+        masks.append(mask)
+    model = learn_glove_colour(images, masks)
+    (lo, _hi), (clo, _chi) = model["tight_hsv"], model["coarse_hsv"]
+    print(model["tight_hsv"], model["coarse_hsv"])
+    assert lo[1] >= 38 and clo[1] >= 34, model  # the background: S 30 +- 4
+    assert model["background_in_tight_range"] <= TIGHT_BACKGROUND_FRAC, model["background_in_tight_range"]
+    assert model["background_in_coarse_range"] <= 0.03
+
+
+def test_glove_refuses_a_model_that_does_not_know_a_finger(capsys):
+    from services.calibrate.cli import check_holdout
+    from services.calibrate.glove import holdout_check
+    from services.camera_agent.features import BLOB_FEATURE_NAMES
+
+    rng = np.random.default_rng(1)
+    y = np.repeat(np.arange(6), 60)
+    X = rng.normal(0, 1, (len(y), len(BLOB_FEATURE_NAMES))).astype(np.float32)
+    X[:, 0] += 6.0 * y  # every class apart...
+    ring = y == 3  # ...but the ring finger's labels sit on blobs of the other classes
+    X[ring, 0] = 6.0 * rng.choice([0, 1, 2, 4, 5], ring.sum()) + rng.normal(0, 1, ring.sum())
+    groups = np.tile(np.arange(60), 6)
+    h = holdout_check(X, y, groups)
+    assert h["held_out_frames"] == 12 and h["recall"][2] > 0.9 and h["recall"][3] < 0.5, h
+    with pytest.raises(Exception, match="held-out rings of ring"):
+        check_holdout(X, y, groups, None, accept_poor=False)
+    check_holdout(X, y, groups, None, accept_poor=True)
+    assert "held-out check" in capsys.readouterr().out

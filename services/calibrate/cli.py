@@ -332,6 +332,29 @@ def check_class_counts(counts: np.ndarray, minimum: int) -> None:
                                "no model written")
 
 
+def check_holdout(X: np.ndarray, y: np.ndarray, groups: np.ndarray, config, accept_poor: bool) -> None:
+    """Print the held-out check of `glove.holdout_check`; CalibrationError for a finger the model
+    does not recognise (unless `accept_poor`)."""
+    from common.hand_model import FINGERS
+    from services.calibrate.glove import HOLDOUT_EVERY, MIN_HOLDOUT_RECALL, holdout_check
+    from services.camera_agent.features import FeatureConfig
+
+    cut = (config or FeatureConfig()).clutter_max_prob
+    h = holdout_check(X, y, groups, cut)
+    recall = ", ".join(f"{f} {'-' if r is None else f'{r:.2f}'}"
+                       for f, r in zip(FINGERS, h["recall"], strict=True))
+    clutter = "-" if h["clutter_kept"] is None else f"{h['clutter_kept']:.2f}"
+    print(f"held-out check (a model trained without every {HOLDOUT_EVERY}th frame, on the "
+          f"{h['held_out_frames']} left out): rings kept and named right: {recall}; clutter kept as a "
+          f"ring: {clutter}")
+    poor = [f for f, r in zip(FINGERS, h["recall"], strict=True) if r is not None and r < MIN_HOLDOUT_RECALL]
+    if poor and not accept_poor:
+        raise CalibrationError(f"the model recognises under {MIN_HOLDOUT_RECALL:.0%} of the held-out rings "
+                               f"of {', '.join(poor)}: check those labels in the review pictures (a wrong "
+                               "finger, a ring on the background) and label more frames with them in view; "
+                               "no model written (--accept-poor writes it anyway)")
+
+
 def cmd_glove(args) -> int:
     from common.hand_model import load_hand_model
     from services.camera_agent.ring_classifier import RingClassifier
@@ -356,8 +379,9 @@ def cmd_glove(args) -> int:
                 config = feature_config_with(FeatureConfig(), load_glove_colour(args.glove_colour))
             except ValueError as exc:
                 raise CalibrationError(str(exc)) from None
+        groups: list[int] = []
         X, y, stats = training_data_from_labels(hand, args.images, read_ring_labels(args.labels),
-                                                match_px=args.match_px, config=config)
+                                                match_px=args.match_px, config=config, groups=groups)
         print(f"glove frames: {stats}")
         if stats["rings_matched"] < 0.8 * stats["rings_labelled"]:
             raise CalibrationError(f"only {stats['rings_matched']} of {stats['rings_labelled']} labelled "
@@ -367,6 +391,7 @@ def cmd_glove(args) -> int:
             print(f"note: {describe_misses(stats)}")
         counts = np.bincount(y, minlength=6)
         check_class_counts(counts, args.min_samples_per_class)
+        check_holdout(X, y, np.asarray(groups), config, args.accept_poor)
         clf = RingClassifier().train(X, y)
         clf.info = {"source": f"{args.images} with {args.labels}",
                     "class_counts": ",".join(str(int(c)) for c in counts)}
@@ -577,6 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--min-samples-per-class", type=positive_int, default=MIN_SAMPLES_PER_CLASS, metavar="N",
                     help=f"refuse to write a model with fewer than N training blobs of any finger or of "
                          f"clutter ({MIN_SAMPLES_PER_CLASS})")
+    pg.add_argument("--accept-poor", action="store_true",
+                    help="--labels: write the model even when the held-out check finds a finger it does not "
+                         "recognise (a model trained without every 5th labelled frame, tested on those)")
     pg.set_defaults(func=cmd_glove)
 
     pc = sub.add_parser("glove-colour", help="the glove's colour histogram and segmentation ranges, from "

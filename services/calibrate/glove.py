@@ -19,6 +19,11 @@ from services.calibrate.board import CalibrationError
 from services.calibrate.intrinsics import read_image
 
 _AMBIGUOUS_FACTOR = 3.0
+HOLDOUT_EVERY = 5  # every 5th labelled frame is held out to check a model trained on the others
+# A finger whose held-out rings the model keeps and names right under this share: the model does
+# not know that finger (too few or wrong labels). A gross-failure gate: on the simulator the
+# held-out recall was 0.76-1.00 per finger (three sets of 200 glove frames).
+MIN_HOLDOUT_RECALL = 0.5
 
 
 def read_ring_labels(path: str | Path) -> dict[str, np.ndarray]:
@@ -40,9 +45,10 @@ def read_ring_labels(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def training_data_from_labels(hand: HandModel, folder: str | Path, labels: dict[str, np.ndarray],
-                              match_px: float = 4.0, progress: bool = True, config=None
+                              match_px: float = 4.0, progress: bool = True, config=None, groups=None
                               ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Blob attributes (N, D), labels (N,) (5 = clutter) and counts of matched / missed rings.
+    """Blob attributes (N, D), labels (N,) (5 = clutter) and counts of matched / missed rings;
+    `groups` (a list), if given, gets each sample's frame number (for `holdout_check`).
 
     `config`: the FeatureConfig to find candidates with (e.g. `glove_colour.feature_config_with`
     the glove's colour model). The counts say, for every labelled ring without a candidate
@@ -98,6 +104,8 @@ def training_data_from_labels(hand: HandModel, folder: str | Path, labels: dict[
             stats["clutter_blobs"] += int(np.sum(keep & (y == CLUTTER)))
             xs.append(dbg.blob_features[keep])
             ys.append(y[keep])
+            if groups is not None:
+                groups.extend([stats["images"] - 1] * int(keep.sum()))
         stats["rings_matched"] += int(matched.sum())
         for r in np.flatnonzero(~matched):
             causes[_miss_cause(extractor, image, dbg, rings[r, :2], d_label[r], match_px, cv2)] += 1
@@ -105,6 +113,32 @@ def training_data_from_labels(hand: HandModel, folder: str | Path, labels: dict[
         raise CalibrationError(f"no candidate blobs in the labelled images: is the glove in view? "
                                f"({describe_misses(stats)})")
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys), stats
+
+
+def holdout_check(X: np.ndarray, y: np.ndarray, groups: np.ndarray, clutter_max_prob: float = 0.5,
+                  every: int = HOLDOUT_EVERY) -> dict:
+    """Train on all frames but every `every`-th, classify the held-out frames' blobs as the agent
+    does (dropped when P(clutter) > `clutter_max_prob`, else the most likely finger): per finger
+    the share of its held-out rings kept and named right (`recall`, None without any), and the
+    share of held-out clutter kept as a ring (`clutter_kept`)."""
+    from services.camera_agent.ring_classifier import CLUTTER, RingClassifier
+
+    held = (np.asarray(groups) % every) == every - 1
+    out = {"held_out_frames": int(len(np.unique(np.asarray(groups)[held]))), "recall": [None] * CLUTTER,
+           "clutter_kept": None}
+    if not held.any() or held.all():
+        return out
+    proba = RingClassifier().train(X[~held], y[~held]).predict_proba(X[held])
+    kept = proba[:, CLUTTER] <= clutter_max_prob
+    named = np.argmax(proba[:, :CLUTTER], axis=1)
+    yh = y[held]
+    for f in range(CLUTTER):
+        sel = yh == f
+        if sel.any():
+            out["recall"][f] = round(float(np.mean(kept[sel] & (named[sel] == f))), 3)
+    if (yh == CLUTTER).any():
+        out["clutter_kept"] = round(float(np.mean(kept[yh == CLUTTER])), 3)
+    return out
 
 
 def _miss_cause(extractor, image: np.ndarray, dbg, xy: np.ndarray, d_blob: float, match_px: float,

@@ -95,14 +95,18 @@ def _shrink_from_background(g_cum: np.ndarray, b_cum: np.ndarray, box: tuple[lis
         for c in range(3):
             for side in (0, 1):
                 nlo, nhi = list(lo), list(hi)
-                if side == 0:
-                    nlo[c] += 1
-                else:
-                    nhi[c] -= 1
-                if nlo[c] > nhi[c] or (inner and (nlo[c] > ilo[c] or nhi[c] < ihi[c])):
-                    continue
-                g, b = _in_box(g_cum, nlo, nhi), _in_box(b_cum, nlo, nhi)
-                if g < min_glove or b == b_in:
+                while True:  # to the first step that drops background (across empty bins)
+                    if side == 0:
+                        nlo[c] += 1
+                    else:
+                        nhi[c] -= 1
+                    if nlo[c] > nhi[c] or (inner and (nlo[c] > ilo[c] or nhi[c] < ihi[c])):
+                        g = None
+                        break
+                    g, b = _in_box(g_cum, nlo, nhi), _in_box(b_cum, nlo, nhi)
+                    if g < min_glove or b < b_in:
+                        break
+                if g is None or g < min_glove:
                     continue
                 score = (b_in - b) / (g_in - g + 1.0)  # background dropped per glove pixel lost
                 if best is None or score > best[0]:
