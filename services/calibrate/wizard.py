@@ -5,7 +5,7 @@ Steps, in order, each with its check; everything lands in one folder (`--dir`):
   intrinsics  rig.toml, one camera at a time               (the quality gates of `intrinsics`)
   extrinsics  rig.toml with every camera's pose, extrinsic_views/ (per-camera error, views, baselines)
   hand        hand.toml (T2 from root-marker frames; --hand-length-mm scales the hand)
-  glove       glove_frames/, labels/ (proposals to review), glove_colour.json, ring_classifier.yml.gz
+  glove       glove_frames/ (lossless), labels/ (to review), glove_colour.json, ring_classifier.yml.gz
   track       a first type2 run: continuity and tracking share (and, on the sim, the errors)
 `setup.json` records the steps done; a rerun resumes at the first step not done (`--redo
 STEP` repeats one). The wizard runs its own camera agents (calibration mode, then tracking
