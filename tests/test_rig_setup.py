@@ -184,7 +184,55 @@ def test_wizard_needs_cameras(tmp_path, capsys):
     assert "--camera ID=SOURCE" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 3 min: HANDTRACK_SETUP_E2E=1")
+def _lockstep_finger_rmse_rad(d, n_poses: int, fps: float = 30.0) -> float:
+    """The track run's frames (each camera's prerendered cycle, as its agent plays it) through
+    the feature extractor with the wizard's glove models and a type2 tracker with its rig and
+    hand, in lock step (every frame set with both cameras, nothing skipped): the worst finger
+    DOF's RMSE on the tracked poses, a figure this machine's load does not change."""
+    from common.hand_model import load_hand_model
+    from common.messages import decode
+    from common.metrics import finger_dof_errors
+    from common.obs_model import ObservationModel, load_default_prior
+    from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+    from services.camera_agent.agent import observation_to_msg
+    from services.camera_agent.features import FeatureConfig, FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier
+    from services.fusion.service import observation_from_msg
+    from services.fusion.tracker import Mode, Tracker, TrackerConfig
+    from sim.motion import segment_start_ns
+    from sim.source import PRERENDER_START_NS, SimSource, prerender_index
+
+    true_hand = load_hand_model()
+    config = feature_config_with(FeatureConfig(), load_glove_colour(d / "glove_colour.json"))
+    clf = RingClassifier.load(d / "ring_classifier.yml.gz")
+    n = n_poses // 2 + 1
+    period_ns = int(round(1e9 / fps))
+    frames = {}
+    for c, cam in SIM_RIG.cameras.items():  # as `camera-agent --source sim --prerender-frames n` renders
+        src = SimSource(cam, true_hand, fps=fps)
+        t0_ns = segment_start_ns(src.motion, "open", PRERENDER_START_NS)
+        caps = (src.capture(t0_ns + k * period_ns) for k in range(n))
+        frames[c] = [(cap.image_bgr, cap.truth) for cap in caps]
+    rig, hand = load_rig(d / "rig.toml"), load_hand_model(d / "hand.toml")
+    extractors = {c: FeatureExtractor(true_hand, clf, config) for c in rig.cameras}
+    tracker = Tracker(hand, ObservationModel(hand, prior=load_default_prior()),
+                      TrackerConfig(mode=Mode.TYPE2))
+    est, ref = [], []
+    for slot in range(n_poses):
+        k, t_ns = prerender_index(slot, n), slot * period_ns
+        obs = {}
+        for c, ex in extractors.items():
+            o, _ = ex.extract(frames[c][k][0], c, t_ns)
+            obs[c] = observation_from_msg(decode(observation_to_msg(o, slot, 640, 480, {}).encode()))
+        res = tracker.step(t_ns, obs, dict(rig.cameras))
+        if res.status.value == "tracking":
+            est.append(res.pose)
+            ref.append(frames["cam0"][k][1]["pose_world"])
+    assert len(est) >= 0.9 * n_poses, len(est)
+    return finger_dof_errors(np.array(est), np.array(ref), true_hand)["finger_dof_rmse_rad"]
+
+
+@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 5 min: HANDTRACK_SETUP_E2E=1")
 def test_wizard_end_to_end_on_the_simulator(tmp_path):
     """The full-length path (docs/real-rig.md's figures); tests/test_rig_path.py runs a short one
     in `make test`."""
@@ -203,6 +251,9 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
         assert np.linalg.norm(E[:3, 3]) * 1000 < 2.0, cid
     track = state["track"]  # the type2 bars (issue 4), at the 30 fps they are defined at
     print("track:", json.dumps(track))
+    lockstep = _lockstep_finger_rmse_rad(d, 450)
+    print(f"lock step: worst finger DOF RMSE {lockstep:.3f} rad")
+    assert lockstep <= 0.175, lockstep  # the type2 bar, with the wizard's files, whatever the load
     assert track["poses"] == 450 and track["continuity"] >= 0.99, track
     assert track["frame_sets_share"] >= 0.9 and track["both_cameras_share"] >= 0.9, track  # it kept up
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
