@@ -334,20 +334,21 @@ def check_class_counts(counts: np.ndarray, minimum: int) -> None:
 
 def check_holdout(X: np.ndarray, y: np.ndarray, groups: np.ndarray, config, accept_poor: bool) -> None:
     """Print the held-out check of `glove.holdout_check`; CalibrationError for a finger the model
-    does not recognise (unless `accept_poor`)."""
+    does not recognise, judged on MIN_HOLDOUT_RINGS held-out rings or more (unless `accept_poor`)."""
     from common.hand_model import FINGERS
-    from services.calibrate.glove import HOLDOUT_EVERY, MIN_HOLDOUT_RECALL, holdout_check
+    from services.calibrate.glove import HOLDOUT_EVERY, MIN_HOLDOUT_RECALL, MIN_HOLDOUT_RINGS, holdout_check
     from services.camera_agent.features import FeatureConfig
 
     cut = (config or FeatureConfig()).clutter_max_prob
     h = holdout_check(X, y, groups, cut)
-    recall = ", ".join(f"{f} {'-' if r is None else f'{r:.2f}'}"
-                       for f, r in zip(FINGERS, h["recall"], strict=True))
+    recall = ", ".join(f"{f} {'-' if r is None else f'{r:.2f}'} of {n}"
+                       for f, r, n in zip(FINGERS, h["recall"], h["rings"], strict=True))
     clutter = "-" if h["clutter_kept"] is None else f"{h['clutter_kept']:.2f}"
     print(f"held-out check (a model trained without every {HOLDOUT_EVERY}th frame, on the "
           f"{h['held_out_frames']} left out): rings kept and named right: {recall}; clutter kept as a "
           f"ring: {clutter}")
-    poor = [f for f, r in zip(FINGERS, h["recall"], strict=True) if r is not None and r < MIN_HOLDOUT_RECALL]
+    poor = [f for f, r, n in zip(FINGERS, h["recall"], h["rings"], strict=True)
+            if n >= MIN_HOLDOUT_RINGS and r < MIN_HOLDOUT_RECALL]
     if poor and not accept_poor:
         raise CalibrationError(f"the model recognises under {MIN_HOLDOUT_RECALL:.0%} of the held-out rings "
                                f"of {', '.join(poor)}: check those labels in the review pictures (a wrong "

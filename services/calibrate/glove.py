@@ -24,6 +24,7 @@ HOLDOUT_EVERY = 5  # every 5th labelled frame is held out to check a model train
 # not know that finger (too few or wrong labels). A gross-failure gate: on the simulator the
 # held-out recall was 0.76-1.00 per finger (three sets of 200 glove frames).
 MIN_HOLDOUT_RECALL = 0.5
+MIN_HOLDOUT_RINGS = 10  # a finger with fewer held-out rings is reported, not judged
 
 
 def read_ring_labels(path: str | Path) -> dict[str, np.ndarray]:
@@ -120,12 +121,12 @@ def holdout_check(X: np.ndarray, y: np.ndarray, groups: np.ndarray, clutter_max_
     """Train on all frames but every `every`-th, classify the held-out frames' blobs as the agent
     does (dropped when P(clutter) > `clutter_max_prob`, else the most likely finger): per finger
     the share of its held-out rings kept and named right (`recall`, None without any), and the
-    share of held-out clutter kept as a ring (`clutter_kept`)."""
+    share of held-out clutter kept as a ring (`clutter_kept`); `rings`: held-out rings per finger."""
     from services.camera_agent.ring_classifier import CLUTTER, RingClassifier
 
     held = (np.asarray(groups) % every) == every - 1
     out = {"held_out_frames": int(len(np.unique(np.asarray(groups)[held]))), "recall": [None] * CLUTTER,
-           "clutter_kept": None}
+           "rings": [int(np.sum(y[held] == f)) for f in range(CLUTTER)], "clutter_kept": None}
     if not held.any() or held.all():
         return out
     proba = RingClassifier().train(X[~held], y[~held]).predict_proba(X[held])
