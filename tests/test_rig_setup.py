@@ -257,8 +257,8 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
     assert track["poses"] == 450 and track["continuity"] >= 0.99, track
     assert track["frame_sets_share"] >= 0.9 and track["both_cameras_share"] >= 0.9, track  # it kept up
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
-    # The worst-DOF RMSE bar (0.175) is not met here (0.21-0.27 rad measured at 30 fps, docs/
-    # real-rig.md): the learnt glove models and the run's start on one camera, not the rate.
+    # The live run's worst-DOF RMSE (0.16-0.21 rad measured, docs/real-rig.md) is not asserted:
+    # no run that kept up was measured on the loaded machine; the lock-step figure above is.
     assert track["finger_dof_rmse_rad"] is not None, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
 
