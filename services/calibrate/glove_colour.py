@@ -5,8 +5,10 @@ ranges the feature extractor segments the glove with, derived from it.
 File (JSON): {"kind": "handtrack.glove_colour", "version": 1, "bins": [h, s, v],
 "histogram": [...] (glove pixel counts, h x s x v), "tight_hsv": [[lo], [hi]] (96% of the
 glove pixels),
-"coarse_hsv": [[lo], [hi]], "background_in_tight_range": share of the frames' other pixels
-inside the tight range, "neutral": hue range too wide to mean anything, "source": "..."}.
+"coarse_hsv": [[lo], [hi]], "background_in_tight_range" / "background_in_coarse_range": share
+of the frames' other pixels inside the range, "neutral": hue range too wide to mean anything,
+"source": "..."}. Both ranges start from the glove pixels' percentiles and are then moved in off
+the background (TIGHT_BACKGROUND_FRAC below).
 `camera-agent --glove-colour FILE` and `handtrack-calibrate glove --glove-colour FILE` load it.
 
 A near-neutral dark glove (black) has no hue: its range takes in hair, sleeves, monitors and
@@ -45,8 +47,8 @@ BACKGROUND_WARN_FRAC = 0.02
 # tracking frames fell from 0.97 to 0.80 (the largest glove-coloured component was background);
 # the shipped range takes in 0.4 %.
 TIGHT_BACKGROUND_FRAC = 0.005
-TIGHT_MIN_MASS = 0.85
-COARSE_BACKGROUND_FRAC = 0.03
+TIGHT_MIN_MASS = 0.85  # the shipped tight range holds 0.91 of the true glove pixels (tracking frames)
+COARSE_BACKGROUND_FRAC = 0.03  # the shipped coarse range takes in 3.0-3.2 % (glove / tracking frames)
 SHRINK_STEP_HSV = (1, 4, 4)  # bin widths of the shrink (hue 0..179, S and V 0..255)
 
 
