@@ -184,7 +184,55 @@ def test_wizard_needs_cameras(tmp_path, capsys):
     assert "--camera ID=SOURCE" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 3 min: HANDTRACK_SETUP_E2E=1")
+def _lockstep_finger_rmse_rad(d, n_poses: int, fps: float = 30.0) -> float:
+    """The track run's frames (each camera's prerendered cycle, as its agent plays it) through
+    the feature extractor with the wizard's glove models and a type2 tracker with its rig and
+    hand, in lock step (every frame set with both cameras, nothing skipped): the worst finger
+    DOF's RMSE on the tracked poses, a figure this machine's load does not change."""
+    from common.hand_model import load_hand_model
+    from common.messages import decode
+    from common.metrics import finger_dof_errors
+    from common.obs_model import ObservationModel, load_default_prior
+    from services.calibrate.glove_colour import feature_config_with, load_glove_colour
+    from services.camera_agent.agent import observation_to_msg
+    from services.camera_agent.features import FeatureConfig, FeatureExtractor
+    from services.camera_agent.ring_classifier import RingClassifier
+    from services.fusion.service import observation_from_msg
+    from services.fusion.tracker import Mode, Tracker, TrackerConfig
+    from sim.motion import segment_start_ns
+    from sim.source import PRERENDER_START_NS, SimSource, prerender_index
+
+    true_hand = load_hand_model()
+    config = feature_config_with(FeatureConfig(), load_glove_colour(d / "glove_colour.json"))
+    clf = RingClassifier.load(d / "ring_classifier.yml.gz")
+    n = n_poses // 2 + 1
+    period_ns = int(round(1e9 / fps))
+    frames = {}
+    for c, cam in SIM_RIG.cameras.items():  # as `camera-agent --source sim --prerender-frames n` renders
+        src = SimSource(cam, true_hand, fps=fps)
+        t0_ns = segment_start_ns(src.motion, "open", PRERENDER_START_NS)
+        caps = (src.capture(t0_ns + k * period_ns) for k in range(n))
+        frames[c] = [(cap.image_bgr, cap.truth) for cap in caps]
+    rig, hand = load_rig(d / "rig.toml"), load_hand_model(d / "hand.toml")
+    extractors = {c: FeatureExtractor(true_hand, clf, config) for c in rig.cameras}
+    tracker = Tracker(hand, ObservationModel(hand, prior=load_default_prior()),
+                      TrackerConfig(mode=Mode.TYPE2))
+    est, ref = [], []
+    for slot in range(n_poses):
+        k, t_ns = prerender_index(slot, n), slot * period_ns
+        obs = {}
+        for c, ex in extractors.items():
+            o, _ = ex.extract(frames[c][k][0], c, t_ns)
+            obs[c] = observation_from_msg(decode(observation_to_msg(o, slot, 640, 480, {}).encode()))
+        res = tracker.step(t_ns, obs, dict(rig.cameras))
+        if res.status.value == "tracking":
+            est.append(res.pose)
+            ref.append(frames["cam0"][k][1]["pose_world"])
+    assert len(est) >= 0.9 * n_poses, len(est)
+    return finger_dof_errors(np.array(est), np.array(ref), true_hand)["finger_dof_rmse_rad"]
+
+
+@pytest.mark.skipif(not os.environ.get("HANDTRACK_SETUP_E2E"), reason="about 5 min: HANDTRACK_SETUP_E2E=1")
 def test_wizard_end_to_end_on_the_simulator(tmp_path):
     """The full-length path (docs/real-rig.md's figures); tests/test_rig_path.py runs a short one
     in `make test`."""
@@ -203,10 +251,90 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
         assert np.linalg.norm(E[:3, 3]) * 1000 < 2.0, cid
     track = state["track"]  # the type2 bars (issue 4), at the 30 fps they are defined at
     print("track:", json.dumps(track))
+    lockstep = _lockstep_finger_rmse_rad(d, 450)
+    print(f"lock step: worst finger DOF RMSE {lockstep:.3f} rad")
+    assert lockstep <= 0.175, lockstep  # the type2 bar, with the wizard's files, whatever the load
     assert track["poses"] == 450 and track["continuity"] >= 0.99, track
     assert track["frame_sets_share"] >= 0.9 and track["both_cameras_share"] >= 0.9, track  # it kept up
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
-    # The worst-DOF RMSE bar (0.175) is not met here (0.21-0.27 rad measured at 30 fps, docs/
-    # real-rig.md): the learnt glove models and the run's start on one camera, not the rate.
+    # The live run's worst-DOF RMSE (0.16-0.21 rad measured, docs/real-rig.md) is not asserted:
+    # no run that kept up was measured on the loaded machine; the lock-step figure above is.
     assert track["finger_dof_rmse_rad"] is not None, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
+
+
+def test_glove_frames_are_captured_losslessly(tmp_path):
+    """`--frame-encoding png`: the captured training frames are the agent's pixels exactly (JPEG's
+    chroma subsampling shifts the small rings' colours the classifier learns)."""
+    import subprocess
+    import sys
+
+    from common.transport import loopback_config
+    from services.calibrate.live import capture_frames
+    from services.lifecycle import stop_processes
+
+    src = tmp_path / "src"
+    src.mkdir()
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3)]
+    for i, im in enumerate(images):
+        cv2.imwrite(str(src / f"f{i}.png"), im)
+    port = find_free_tcp_port()
+    agent = subprocess.Popen([sys.executable, "-m", "services.camera_agent.agent", "--id", "cam0", "--source",
+                              str(src), "--calibration", "--frame-encoding", "png", "--fps", "20", "--loop",
+                              "--rig-name", "setup", "--no-multicast-scouting", "--connect",
+                              f"tcp/127.0.0.1:{port}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        paths = capture_frames(loopback_config(listen_port=port), "setup", "cam0", 4, tmp_path / "got",
+                               every_s=0.01, no_frames_s=60.0, timeout_s=90.0, progress=False)
+    finally:
+        stop_processes([agent])
+    for p in paths:
+        got = cv2.imread(str(p))
+        assert any(np.array_equal(got, im) for im in images), p
+
+
+def test_glove_colour_range_leaves_out_background_the_masks_rim_holds():
+    """Masks whose rim takes in a greyish background (low saturation, the glove's hue): the
+    percentile range would take that background in; the learnt range is moved in off it."""
+    from services.calibrate.glove_colour import TIGHT_BACKGROUND_FRAC, learn_glove_colour
+
+    rng = np.random.default_rng(0)
+    images, masks = [], []
+    for _ in range(4):
+        hsv = np.empty((120, 160, 3), np.float64)
+        hsv[...] = (115, 30, 45)  # background: the glove's hue, greyish
+        hsv[:, 100:] = (40, 120, 160)
+        glove = np.zeros((120, 160), bool)
+        glove[30:90, 30:80] = True
+        hsv[glove] = (115, 80, 45)
+        hsv += rng.normal(0, (1.5, 4, 3), hsv.shape)
+        mask = cv2.dilate(glove.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2) > 0  # the rim
+        images.append(cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2BGR))
+        masks.append(mask)
+    model = learn_glove_colour(images, masks)
+    (lo, _hi), (clo, _chi) = model["tight_hsv"], model["coarse_hsv"]
+    print(model["tight_hsv"], model["coarse_hsv"])
+    assert lo[1] >= 38 and clo[1] >= 34, model  # the background: S 30 +- 4
+    assert model["background_in_tight_range"] <= TIGHT_BACKGROUND_FRAC, model["background_in_tight_range"]
+    assert model["background_in_coarse_range"] <= 0.03
+
+
+def test_glove_refuses_a_model_that_does_not_know_a_finger(capsys):
+    from services.calibrate.cli import check_holdout
+    from services.calibrate.glove import holdout_check
+    from services.camera_agent.features import BLOB_FEATURE_NAMES
+
+    rng = np.random.default_rng(1)
+    y = np.repeat(np.arange(6), 60)
+    X = rng.normal(0, 1, (len(y), len(BLOB_FEATURE_NAMES))).astype(np.float32)
+    X[:, 0] += 6.0 * y  # every class apart...
+    ring = y == 3  # ...but the ring finger's labels sit on blobs of the other classes
+    X[ring, 0] = 6.0 * rng.choice([0, 1, 2, 4, 5], ring.sum()) + rng.normal(0, 1, ring.sum())
+    groups = np.tile(np.arange(60), 6)
+    h = holdout_check(X, y, groups)
+    assert h["held_out_frames"] == 12 and h["recall"][2] > 0.9 and h["recall"][3] < 0.5, h
+    with pytest.raises(Exception, match="held-out rings of ring"):
+        check_holdout(X, y, groups, None, accept_poor=False)
+    check_holdout(X, y, groups, None, accept_poor=True)
+    assert "held-out check" in capsys.readouterr().out

@@ -5,7 +5,7 @@ Steps, in order, each with its check; everything lands in one folder (`--dir`):
   intrinsics  rig.toml, one camera at a time               (the quality gates of `intrinsics`)
   extrinsics  rig.toml with every camera's pose, extrinsic_views/ (per-camera error, views, baselines)
   hand        hand.toml (T2 from root-marker frames; --hand-length-mm scales the hand)
-  glove       glove_frames/, labels/ (proposals to review), glove_colour.json, ring_classifier.yml.gz
+  glove       glove_frames/ (lossless), labels/ (to review), glove_colour.json, ring_classifier.yml.gz
   track       a first type2 run: continuity and tracking share (and, on the sim, the errors)
 `setup.json` records the steps done; a rerun resumes at the first step not done (`--redo
 STEP` repeats one). The wizard runs its own camera agents (calibration mode, then tracking
@@ -270,15 +270,22 @@ class Wizard:
                   f"bending); the wizard captures {self.args.glove_frames} frames")
         self._confirm("Glove in view.")
         world = self._sim_world() if source == "sim" else self.rig_path  # sim: rendered by the true camera
-        self._capture(cam_id, source, frames, self.args.glove_frames, ["--calibration", "--rig", str(world)])
+        # lossless frames: the pixels the agent's features see (a JPEG's chroma subsampling shifts the
+        # small rings' colours: on the sim 80 % of the proposals right instead of 96 %)
+        self._capture(cam_id, source, frames, self.args.glove_frames,
+                      ["--calibration", "--rig", str(world), "--frame-encoding", "png"])
         labels = self.dir / "labels"
-        self._calibrate(["label", "--images", str(frames), "--out", str(labels)])
-        self._confirm(f"Review {labels / 'review'}; fix {labels / 'labels.json'} and delete wrong masks.")
         gc, rc = self.dir / "glove_colour.json", self.dir / "ring_classifier.yml.gz"
+        self._calibrate(["label", "--images", str(frames), "--out", str(labels)])
+        self._confirm(f"Review {labels / 'review'}; delete wrong masks in {labels / 'masks'}.")
         self._calibrate(["glove-colour", "--images", str(frames), "--masks", str(labels / "masks"),
                          "--skip-unmasked", "--out", str(gc)])
+        # the rings again, found with this glove's colour as the agents will find them
+        self._calibrate(["label", "--images", str(frames), "--out", str(labels), "--glove-colour", str(gc)])
+        self._confirm(f"Review {labels / 'review'}; fix {labels / 'labels.json'}.")
+        rc.unlink(missing_ok=True)
         self._calibrate(["glove", "--images", str(frames), "--labels", str(labels / "labels.json"),
-                         "--out", str(rc), "--force", "--min-samples-per-class",
+                         "--glove-colour", str(gc), "--out", str(rc), "--force", "--min-samples-per-class",
                          str(self.args.min_samples_per_class)])
         self._done("glove", f"{gc.name} and {rc.name} written")
 
@@ -388,10 +395,12 @@ class TrackRun:
 
 def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]], fusion_flags: list[str],
               n_poses: int, startup_timeout_s: float = 120.0) -> TrackRun:
-    """A type2 run, as `make demo` runs one: a Zenoh router here on `port`, fusion-service and
-    the camera agents (cam_id -> (source, flags)) its clients. The agents start once fusion
-    publishes its status; the run ends `n_poses` poses after fusion's first tracked one
-    (however long this machine takes to start them; `startup_timeout_s` bounds each wait)."""
+    """A type2 run: a Zenoh router here on `port`, the camera agents (cam_id -> (source, flags))
+    and fusion-service its clients. Fusion starts once every agent publishes features, so its
+    first frame sets hold every camera (started first, it tracked the first frames from the
+    camera whose agent came up first: 0.5-0.9 rad finger errors in the first 8 poses of a run on
+    the simulator); the run ends `n_poses` poses after fusion's first tracked one (however long
+    this machine takes to start them; `startup_timeout_s` bounds each wait)."""
     import threading
 
     import zenoh
@@ -403,7 +412,20 @@ def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]]
 
     run = TrackRun()
     lock = threading.Lock()
-    status_seen, first_pose, tracked, enough = (threading.Event() for _ in range(4))
+    status_seen, first_pose, tracked, enough, cameras_up = (threading.Event() for _ in range(5))
+    publishing: set[str] = set()
+
+    def on_features(sample) -> None:  # the key alone: which agents publish
+        if cameras_up.is_set():
+            return
+        try:
+            cam_id = keys.parse_key(str(sample.key_expr)).cam_id
+        except ValueError:
+            return
+        with lock:
+            publishing.add(cam_id)
+            if publishing >= set(agents):
+                cameras_up.set()
 
     def on_sample(sample) -> None:
         try:
@@ -450,13 +472,15 @@ def track_run(log_dir: Path, port: int, agents: dict[str, tuple[str, list[str]]]
     with open_session(conf) as router:
         subs = [subscribe_callback(router, k, on_sample) for k in
                 (keys.fusion_status(RIG_NAME), keys.fusion_pose(RIG_NAME), keys.reference_pose(RIG_NAME))]
+        subs.append(subscribe_callback(router, keys.cams_all(RIG_NAME, "features"), on_features))
         try:
-            spawn("fusion", ["services.fusion.service", "--mode", "type2", *fusion_flags])
-            wait(status_seen, "fusion status (fusion-service starting)")
             for cam_id, (source, flags) in agents.items():
                 spawn(f"agent-{cam_id}", ["services.camera_agent.agent", "--id", cam_id, "--source", source,
                                           *flags])
-            wait(first_pose, "first pose (camera agents starting)")
+            wait(cameras_up, "features from every camera (camera agents starting)")
+            spawn("fusion", ["services.fusion.service", "--mode", "type2", *fusion_flags])
+            wait(status_seen, "fusion status (fusion-service starting)")
+            wait(first_pose, "first pose")
             wait(tracked, "tracked pose (the palm marker not found by any camera?)")
             wait(enough, f"{n_poses} poses")
         finally:
