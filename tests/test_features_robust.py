@@ -125,12 +125,15 @@ def test_colour_memory_serves_a_frame_without_marker(hand, frame):
     patch = np.broadcast_to(glove_bgr, (h, 300, 3))
     decoy = np.ascontiguousarray(np.concatenate([hidden, gap, patch], axis=1))
     assert patch.shape[0] * patch.shape[1] > 2 * res.glove_mask.sum()
-    for hold, better in ((FeatureConfig().hold_frames, True), (0, False)):
-        ex = FeatureExtractor(hand, None, replace(FeatureConfig(), hold_frames=hold))
+    # without the held place, the hand is found by its rings (`ring_search`), else the decoy wins
+    hold0 = FeatureConfig().hold_frames
+    for hold, rings, better in ((hold0, True, True), (0, True, True), (0, False, False)):
+        ex = FeatureExtractor(hand, None, replace(FeatureConfig(), hold_frames=hold, ring_search=rings))
         ex.extract(img, cam.cam_id, 0)
         _obs, dbg = ex.extract(decoy, cam.cam_id, 1)
         on_hand = dbg.roi0_xywh_px is not None and dbg.roi0_xywh_px[0] < hidden.shape[1]
-        assert (on_hand and glove_iou(dbg) > 0.6) == better, (hold, dbg.roi0_xywh_px)
+        assert (on_hand and glove_iou(dbg) > 0.6) == better, (hold, rings, dbg.roi0_xywh_px)
+        assert dbg.marker_source == ("held" if hold else "rings" if rings else "glove_estimate")
 
 
 def test_small_blurred_marker_is_read_again_and_sized_by_its_quiet_zone(hand):

@@ -36,8 +36,11 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    zone, which interrupts the glove) filled in. Without a marker, the largest
    glove-coloured candidate of plausible size is taken -- within the hand's reach of where
    this camera last saw its marker, if that was at most `hold_frames` frames ago, and
-   not one next to another glove's marker (`extract(claimed=...)`) -- or no hand is
-   reported.
+   not one next to another glove's marker (`extract(claimed=...)`). Without that held
+   place, the hand is looked for by its rings on the whole frame (`ring_search`: groups of
+   ring-coloured blobs next to dark pixels, the group with the most ring colours; its blob
+   sizes give the palm-marker area) unless the configured glove's largest candidate holds
+   most of them -- or no hand is reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The
@@ -265,6 +268,24 @@ class FeatureConfig:
     ring_colour_configured: bool = False  # also where the configured colours fit (the default scene: off)
     ring_colour_clutter_max_prob: float = 0.2  # stricter clutter cut for blobs of the colour candidates only
     hold_reach_rel: float = 7.0
+    # no marker and no held place: the hand is looked for by its rings on the whole frame
+    # (1/`ring_colour_scale`): ring-coloured blobs next to dark pixels, grouped by distance
+    # (`ring_search_reach_rel` x the blob's sqrt(area), clipped to `ring_search_reach_px`;
+    # validation truth: thumb-to-little spread / sqrt(ring px) 4..18, 5..95 %); the group
+    # with the most ring colours (>= `ring_search_min_colours`) is the hand, the palm-marker
+    # area its median blob area / `ring_area_per_marker_area` (validation truth: median 0.16)
+    ring_search: bool = True
+    ring_search_configured: bool = True  # also without a colour model from the marker
+    ring_search_min_area_px: float = 8.0
+    ring_search_max_area_px: float = 600.0
+    ring_search_max_blobs: int = 48
+    ring_search_reach_rel: float = 14.0
+    ring_search_reach_px: tuple[float, float] = (30.0, 160.0)
+    ring_search_area_ratio: float = 6.0  # a group's blobs are within this factor of its centre's area
+    ring_search_min_colours: int = 2
+    ring_search_range: int = -1  # colour range (`ring_ranges`) of the blobs' pixels
+    ring_search_pad_rel: float = 3.0  # search box = group box + this x sqrt(median blob area)
+    ring_area_per_marker_area: float = 0.16
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
     fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
     # no marker: palm-marker area estimated from the glove area (median ratio on renders 0.061,
@@ -323,7 +344,9 @@ class FeatureDebug:
 
     timings_ms: dict[str, float] = field(default_factory=dict)
     candidate_boxes_xywh_px: list[tuple[int, int, int, int]] = field(default_factory=list)
-    marker_source: str = "none"  # "marker" | "held" (last marker's place) | "glove_estimate" | "none"
+    # "marker" | "held" (last marker's place) | "rings" (`FeatureConfig.ring_search`) |
+    # "glove_estimate" | "none"
+    marker_source: str = "none"
     marker_area_px: float = float("nan")  # normaliser of the blob attributes
     closing_iterations: int = 0
     roi0_xywh_px: tuple[int, int, int, int] | None = None
@@ -710,6 +733,17 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+        # `_ring_like` as lookup tables of the hue, per colour range: the S range of the hue's
+        # ring colour (empty: none, or the hue outside that range's half-width)
+        s_ring = self._ring_hsv[np.maximum(self._hue_class, 0), 1]
+        dh_hue = np.min(np.minimum(dh, 180 - dh), axis=1)
+        dh_hue = np.concatenate([dh_hue, np.full(76, 255)])
+        self._ring_luts = []
+        for half, ds_max, v_min in cfg.ring_ranges:
+            has = (self._hue_class >= 0) & (dh_hue <= half)
+            s_lo = np.where(has, np.clip(np.ceil(s_ring - ds_max), 0, 255), 255).astype(np.uint8)
+            s_hi = np.where(has, np.clip(np.floor(s_ring + ds_max), 0, 255), 0).astype(np.uint8)
+            self._ring_luts.append((s_lo, s_hi, float(v_min)))
 
     def reset(self) -> None:
         """Forget the per-camera colour models (a new session, another glove or room)."""
@@ -972,6 +1006,7 @@ class FeatureExtractor:
             lut, (lo, hi, clo, chi) = colour
             if not markers and colour is not remembered:  # candidates in this camera's glove colour
                 lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
+        ring_hand = None  # no marker: the hand found by its rings (`_ring_hand_search`)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
         if markers:
@@ -1024,6 +1059,24 @@ class FeatureExtractor:
                 near = ((st[:, 0] <= held[0][0] + r) & (st[:, 0] + st[:, 2] >= held[0][0] - r)
                         & (st[:, 1] <= held[0][1] + r) & (st[:, 1] + st[:, 3] >= held[0][1] - r))
                 cand = cand[near]
+            if cfg.ring_search and held is None and (colour is not None or cfg.ring_search_configured):
+                ring_hand = self._ring_hand_search(image_bgr, lut, clo, chi)
+                if ring_hand is not None and len(cand):  # glove candidates meeting the rings' box
+                    qx0, qy0, qx1, qy1 = ring_hand[0]
+                    st = stats_s[cand].astype(np.int64) * s
+                    meet = ((st[:, 0] <= qx1) & (st[:, 0] + st[:, 2] >= qx0)
+                            & (st[:, 1] <= qy1) & (st[:, 1] + st[:, 3] >= qy0))
+                    area0 = float(stats_s[cand[0], cv2.CC_STAT_AREA] * s * s)
+                    gx_, gy_, gw_, gh_ = (float(v) for v in st[0, :4])
+                    g_ = 0.25 * max(gw_, gh_)  # fingertips cut off by their rings
+                    rc = ring_hand[2]
+                    n_in = int(np.count_nonzero((rc[:, 0] >= gx_ - g_) & (rc[:, 0] <= gx_ + gw_ + g_)
+                                                & (rc[:, 1] >= gy_ - g_) & (rc[:, 1] <= gy_ + gh_ + g_)))
+                    if colour is None and 2 * n_in >= len(rc) and (
+                            cfg.fallback_min_area_px <= area0 <= cfg.fallback_max_area_frac * W * H):
+                        ring_hand = None  # the configured glove's largest candidate holds the rings
+                    else:
+                        cand = cand[meet]
             best = int(cand[0]) if len(cand) else None
             if best is not None:
                 area = float(stats_s[best, cv2.CC_STAT_AREA] * s * s)
@@ -1034,6 +1087,8 @@ class FeatureExtractor:
                 r = cfg.hold_reach_rel * held[1]
                 search = (max(int(held[0][0] - r), 0), max(int(held[0][1] - r), 0),
                           min(int(held[0][0] + r) + 1, W), min(int(held[0][1] + r) + 1, H))
+            elif ring_hand is not None:
+                search = ring_hand[0]
             if best is None and search is None:
                 return empty, dbg
             if best is not None:
@@ -1043,13 +1098,20 @@ class FeatureExtractor:
             # validation: precision 0.73 -> 0.76); the configured glove keeps the glove estimate
             # the shipped classifier was trained with (default scene: held, recall 0.971 -> 0.968)
             held_area = held is not None and colour is not None
-            marker_area = held[2] if held_area else max(cfg.marker_area_per_glove_px * area, 16.0)
+            if held_area:
+                marker_area = held[2]
+            elif ring_hand is not None:  # from the rings' size; the glove here may be another thing
+                marker_area = ring_hand[1]
+                held_area = True
+            else:
+                marker_area = max(cfg.marker_area_per_glove_px * area, 16.0)
             side_px = math.sqrt(marker_area)
-            dbg.marker_source = "glove_estimate" if held is None else "held"
+            dbg.marker_source = ("rings" if ring_hand is not None else "glove_estimate" if held is None
+                                 else "held")
         # ring candidates from colour in the hand's reach (another glove or light)
         cboxes = []
         if search is not None and cfg.ring_colour_candidates and (
-                colour is not None or cfg.ring_colour_configured):
+                colour is not None or cfg.ring_colour_configured or ring_hand is not None):
             cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area)
         if cboxes:
             cb = np.array(cboxes)
@@ -1152,8 +1214,8 @@ class FeatureExtractor:
             dbg.marker_area_px = marker_area
 
         # -- fingertip blobs: the holes, split into parts of one ring colour each
-        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub],
-                                   cfg.ring_core_v_rel if colour is not None else 0.0)
+        adapt = colour is not None or ring_hand is not None  # the adapted classifier's blobs
+        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub], cfg.ring_core_v_rel if adapt else 0.0)
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
         idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
@@ -1175,7 +1237,7 @@ class FeatureExtractor:
         tm["blobs"] = (t4 - t3) * 1e3
 
         clf = self.classifier
-        if colour is not None and self._adapted is not None:
+        if (colour is not None or ring_hand is not None) and self._adapted is not None:
             if isinstance(self._adapted, str):
                 from services.camera_agent.ring_classifier import load_default_adapted
 
@@ -1335,6 +1397,62 @@ class FeatureExtractor:
         x, y, w, h = (st[idx, k].astype(np.int64) for k in range(4))
         return np.stack([x * s + bx0, y * s + by0, (x + w) * s + bx0, (y + h) * s + by0], axis=1).tolist()
 
+    def _ring_hand_search(self, image_bgr: np.ndarray, lut, glove_lo, glove_hi):
+        """The hand found by its rings on the whole frame (no marker, no held place):
+        ring-coloured blobs next to dark pixels (as `_ring_boxes`) of a plausible size, each
+        with its ring colour; around each blob the blobs within its reach; the group with the
+        most distinct ring colours (then the most pixels) is the hand. Returns (search box
+        (x0, y0, x1, y1), palm-marker area estimate px, (k, 2) centroids of the group's blobs)
+        or None."""
+        cfg = self.config
+        s = cfg.ring_colour_scale
+        H, W = image_bgr.shape[:2]
+        small = np.ascontiguousarray(image_bgr[::s, ::s])
+        if lut is not None:
+            small = cv2.LUT(small, lut)
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
+        touch = max(1, -(-cfg.ring_dark_touch_px // s))
+        ring = self._ring_like(hsv, cfg.ring_search_range) & cv2.dilate(dark, _K3, iterations=touch)
+        ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        if n <= 2:
+            return None
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64) * s * s
+        idx = np.flatnonzero((areas >= cfg.ring_search_min_area_px) & (areas <= cfg.ring_search_max_area_px))
+        if len(idx) < cfg.ring_search_min_colours:
+            return None
+        idx = idx[np.argsort(-areas[idx], kind="stable")[: cfg.ring_search_max_blobs]]
+        # ring colour of each blob: the most frequent hue class of its pixels
+        ys, xs = np.nonzero(lab)
+        cls = self._hue_class[hsv[ys, xs, 0]]
+        votes = np.zeros((n, N_FINGER_CLASSES), np.int64)
+        np.add.at(votes, (lab[ys, xs], np.maximum(cls, 0)), 1)
+        colour = np.argmax(votes[idx + 1], axis=1)
+        c = cent[idx + 1] * s
+        a = areas[idx]
+        d = np.sqrt(((c[:, None, :] - c[None, :, :]) ** 2).sum(axis=2))
+        lo_r, hi_r = cfg.ring_search_reach_px
+        reach = np.clip(cfg.ring_search_reach_rel * np.sqrt(a), lo_r, hi_r)
+        member = d <= reach[:, None]  # (i, j): blob j in blob i's group
+        k = cfg.ring_search_area_ratio
+        member &= (a[None, :] <= k * a[:, None]) & (a[None, :] * k >= a[:, None])
+        onehot = np.eye(N_FINGER_CLASSES, dtype=bool)[colour]
+        n_col = (member[:, :, None] & onehot[None]).any(axis=1).sum(axis=1)
+        score = n_col * 1e7 + member @ np.sqrt(a)
+        i = int(np.argmax(score))
+        if n_col[i] < cfg.ring_search_min_colours:
+            return None
+        m = member[i]
+        st = stats[idx[m] + 1]
+        med = float(np.median(a[m]))
+        pad = cfg.ring_search_pad_rel * math.sqrt(med)
+        x0 = max(int(st[:, 0].min() * s - pad), 0)
+        y0 = max(int(st[:, 1].min() * s - pad), 0)
+        x1 = min(int((st[:, 0] + st[:, 2]).max() * s + pad) + 1, W)
+        y1 = min(int((st[:, 1] + st[:, 3]).max() * s + pad) + 1, H)
+        return (x0, y0, x1, y1), max(med / cfg.ring_area_per_marker_area, 16.0), c[m]
+
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
         """The paper's closing: 3x3 dilate n_it times, then erode n_it times. Where the search
@@ -1357,14 +1475,15 @@ class FeatureExtractor:
         closed = cv2.erode(cv2.dilate(padded, _K3, iterations=n_it), _K3, iterations=n_it)
         return np.ascontiguousarray(closed[pads[0]:pads[0] + h, pads[2]:pads[2] + w])
 
-    def _ring_like(self, hsv: np.ndarray) -> np.ndarray:
-        """uint8 0/1 of an (h, w, 3) HSV image: the pixel is in some ring colour's widest range."""
-        dh_max, ds_max, v_min = self.config.ring_ranges[-1]
-        p = hsv.reshape(-1, 3)
-        cls = self._hue_class[p[:, 0]]
-        ok = (cls >= 0) & (p[:, 2] >= v_min)
-        ok &= np.abs(p[:, 1].astype(np.int16) - self._ring_hsv[np.maximum(cls, 0), 1]) <= ds_max
-        return ok.reshape(hsv.shape[:2]).view(np.uint8)
+    def _ring_like(self, hsv: np.ndarray, k: int = -1) -> np.ndarray:
+        """uint8 0/1 of an (h, w, 3) HSV image: the pixel is in colour range `k` (default the
+        widest, `ring_ranges`) of the ring colour nearest its hue."""
+        s_lo, s_hi, v_min = self._ring_luts[k]
+        h, sat, val = cv2.split(np.ascontiguousarray(hsv))
+        ok = cv2.compare(sat, cv2.LUT(h, s_lo), cv2.CMP_GE)
+        ok &= cv2.compare(sat, cv2.LUT(h, s_hi), cv2.CMP_LE)
+        ok &= cv2.compare(val, v_min, cv2.CMP_GE)
+        return np.bitwise_and(ok, 1, out=ok)
 
     # -- blobs
     def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray,
