@@ -16,7 +16,7 @@ from services.camera_agent.features import FeatureConfig, FeatureExtractor
 from sim import render as R
 from sim.motion import POSTURES
 from sim.perturb import Perturbation, perturb
-from sim.sequence import blob_truth, default_rig_path, dolly_camera
+from sim.sequence import blob_truth, default_rig_path, dolly_camera, render_sequence
 
 OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False,
            band_refine=False,
@@ -233,3 +233,45 @@ def test_ring_candidates_from_colour_without_the_glove_segment(hand, frame):
         found[on] = len(set(truth[truth < 5].tolist()))
         assert d.marker_source == ("held" if on else "none")
     assert found[True] >= 3 and found[False] == 0, found
+
+
+def test_ring_like_lookup_tables_match_the_colour_ranges(hand):
+    """`_ring_like` (lookup tables) is the widest colour range of the ring colour nearest
+    the hue, written out: every H x S at the V edges of the range, and each nested range."""
+    ex = FeatureExtractor(hand, None)
+    H, S = np.meshgrid(np.arange(180), np.arange(256), indexing="ij")
+    for k, (half, ds_max, v_min) in enumerate(ex.config.ring_ranges):
+        for v in (0, v_min - 1, v_min, 255):
+            hsv = np.stack([H, S, np.full_like(H, v)], axis=-1).astype(np.uint8)
+            cls = ex._hue_class[H]
+            dh = np.abs(H - ex._ring_hsv[np.maximum(cls, 0), 0])
+            dh = np.minimum(dh, 180 - dh)
+            want = ((cls >= 0) & (dh <= half) & (v >= v_min)
+                    & (np.abs(S - ex._ring_hsv[np.maximum(cls, 0), 1]) <= ds_max))
+            got = ex._ring_like(hsv, k)
+            assert got.dtype == np.uint8 and set(np.unique(got)) <= {0, 1}
+            assert np.array_equal(got.astype(bool), want), (k, v)
+
+
+def test_one_blob_per_finger_on_a_randomised_frame(hand):
+    """A randomised validation frame (scene 2010, frame 2, cam0) where the adapted classifier
+    keeps a clutter blob as a second index ring: only the least clutter-like blob of each
+    finger class is kept, the true ones."""
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    rig = load_rig(default_rig_path())
+    seq = render_sequence(hand, 2010, 15, rig, scene="randomised")  # lazy: 5 of its 30 images
+    ef = [next(seq) for _ in range(5)][4]
+    assert (ef.frame, ef.cam.cam_id) == (2, "cam0")
+    clf = RingClassifier.load(default_classifier_path())
+    found = {}
+    for one in (False, True):
+        ex = FeatureExtractor(ef.hand, clf, replace(FeatureConfig(), one_blob_per_finger=one))
+        obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+        truth = blob_truth(dbg, ef.render.labels)[dbg.blob_kept]
+        found[one] = (np.argmax(obs.tip_probs, axis=1), truth)
+    pred, truth = found[False]
+    assert len(set(pred.tolist())) < len(pred) and np.any(truth == 5)  # a duplicate class, clutter
+    pred, truth = found[True]
+    assert len(set(pred.tolist())) == len(pred) and np.all(truth == pred)
+    assert set(pred.tolist()) == set(found[False][0].tolist())

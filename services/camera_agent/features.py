@@ -276,10 +276,13 @@ class FeatureConfig:
     # area its median blob area / `ring_area_per_marker_area` (validation truth: median 0.16)
     ring_search: bool = True
     ring_search_configured: bool = True  # also without a colour model from the marker
+    ring_search_adapted: bool = True  # ... classified by the adapted classifier there too
+    # the ROI within this x the marker side of the search box (3: default scene recall 0.972 -> 0.967)
+    ring_search_clip_rel: float = 6.0
     ring_search_min_area_px: float = 8.0
     ring_search_max_area_px: float = 600.0
     ring_search_max_blobs: int = 48
-    ring_search_reach_rel: float = 14.0
+    ring_search_reach_rel: float = 10.0
     ring_search_reach_px: tuple[float, float] = (30.0, 160.0)
     ring_search_area_ratio: float = 6.0  # a group's blobs are within this factor of its centre's area
     ring_search_min_colours: int = 2
@@ -303,6 +306,10 @@ class FeatureConfig:
     blob_max_area_rel: float = 3.0  # x marker area (a ring much nearer than the marker is big)
     max_blobs: int = 24  # largest blobs classified per frame
     clutter_max_prob: float = 0.5  # a blob with P(clutter) above this is dropped
+    # frames on the adapted classifier: of the kept blobs of one finger class only the least
+    # clutter-like (each ring colour is on one finger; randomised validation 2000-2019 with the
+    # retrained adapted classifier: ring recall 0.54 -> 0.52, precision 0.69 -> 0.80)
+    one_blob_per_finger: bool = True
     adapted_clutter_max_prob: float = 0.4  # the same for the adapted classifier (validation: see above)
     # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
     # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
@@ -1132,6 +1139,10 @@ class FeatureExtractor:
         if markers:  # no part of the hand is further from its palm marker than the hand's reach
             x0, y0 = max(x0, int(mc[0] - reach)), max(y0, int(mc[1] - reach))
             x1, y1 = min(x1, int(mc[0] + reach) + 1), min(y1, int(mc[1] + reach) + 1)
+        elif ring_hand is not None:  # near the rings, not all of a dark thing the glove touches
+            g3 = cfg.ring_search_clip_rel * side_px + cfg.roi_margin_px
+            x0, y0 = max(x0, int(search[0] - g3)), max(y0, int(search[1] - g3))
+            x1, y1 = min(x1, int(search[2] + g3)), min(y1, int(search[3] + g3))
         dbg.roi0_xywh_px = (x0, y0, x1 - x0, y1 - y0)
         dbg.marker_area_px = marker_area
 
@@ -1214,7 +1225,8 @@ class FeatureExtractor:
             dbg.marker_area_px = marker_area
 
         # -- fingertip blobs: the holes, split into parts of one ring colour each
-        adapt = colour is not None or ring_hand is not None  # the adapted classifier's blobs
+        # the adapted classifier's blobs (`ring_search_adapted`: also the rings' hand without one)
+        adapt = colour is not None or (ring_hand is not None and cfg.ring_search_adapted)
         blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub], cfg.ring_core_v_rel if adapt else 0.0)
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
@@ -1237,7 +1249,7 @@ class FeatureExtractor:
         tm["blobs"] = (t4 - t3) * 1e3
 
         clf = self.classifier
-        if (colour is not None or ring_hand is not None) and self._adapted is not None:
+        if adapt and self._adapted is not None:
             if isinstance(self._adapted, str):
                 from services.camera_agent.ring_classifier import load_default_adapted
 
@@ -1256,6 +1268,14 @@ class FeatureExtractor:
             frac = (np.bincount(lb, weights=extra[sub][blobs.ys, blobs.xs], minlength=blobs.n)
                     / np.maximum(np.bincount(lb, minlength=blobs.n), 1))
             kept &= (frac <= 0.5) | (proba[:, CLUTTER_CLASS] <= cfg.ring_colour_clutter_max_prob)
+        if cfg.one_blob_per_finger and adapted and np.count_nonzero(kept) > 1:
+            # each ring colour is on one finger: of the blobs of one class the least clutter-like
+            ki = np.flatnonzero(kept)
+            fc = np.argmax(proba[ki, :N_FINGER_CLASSES], axis=1)
+            order = np.lexsort((proba[ki, CLUTTER_CLASS], fc))
+            first = np.r_[True, fc[order][1:] != fc[order][:-1]]
+            kept = np.zeros_like(kept)
+            kept[ki[order[first]]] = True
         fingers = proba[kept, :N_FINGER_CLASSES]
         fingers = fingers / np.maximum(fingers.sum(axis=1, keepdims=True), 1e-12)
         dbg.blob_proba = proba

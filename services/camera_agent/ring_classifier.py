@@ -32,24 +32,37 @@ evaluation seed; the detector evaluation uses seed 7).
 The feature extractor uses a second shipped model (`default_adapted_classifier_path()`,
 `data/ring_classifier_randomised.yml.gz`) for frames it segments with the colour model from
 the decoded marker (another glove hue, light or camera: the configured glove colours no
-longer fit), whose blobs look different. It is trained on the default renders above plus
-randomised scenes, training seeds only (1000..1023, sim/seeds.py; ~3-6 min), with the ring
-candidates from colour (`FeatureConfig.ring_colour_candidates`) and up to 48 blobs a frame::
+longer fit), whose blobs look different, and for the hand found by its rings
+(`FeatureConfig.ring_search`). It is trained on the default renders above plus randomised
+scenes, training seeds only (1000..1047, sim/seeds.py, 20 frames each; ~8 min), with the
+ring candidates from colour (`FeatureConfig.ring_colour_candidates`) and up to 48 blobs a
+frame, clutter subsampled to 6 x the mean finger count and no class balancing::
 
     from dataclasses import replace
     import numpy as np
     from common.hand_model import load_hand_model
     from services.camera_agent.features import FeatureConfig
-    from services.camera_agent.ring_classifier import RingClassifier, default_adapted_classifier_path
+    from services.camera_agent.ring_classifier import CLUTTER, RingClassifier, default_adapted_classifier_path
     from sim.training import training_data_from_renders
     hand = load_hand_model()
     Xd, yd = training_data_from_renders(hand, 101, 600)
     cfg = replace(FeatureConfig(), ring_colour_candidates=True, max_blobs=48)
-    Xr, yr = training_data_from_renders(hand, 1000, 480, config=cfg, scene="randomised", n_scenes=24)
-    clf = RingClassifier(n_trees=60).train(np.concatenate([Xd, Xr]), np.concatenate([yd, yr]),
-                                                rng_seed=101)
+    Xr, yr = training_data_from_renders(hand, 1000, 960, config=cfg, scene="randomised", n_scenes=48,
+                                        n_background_only=48)
+    X, y = np.concatenate([Xd, Xr]), np.concatenate([yd, yr])
+    clutter = np.flatnonzero(y == CLUTTER)
+    n_keep = int(6 * np.bincount(y, minlength=6)[:5].mean())
+    keep = np.sort(np.concatenate([np.flatnonzero(y != CLUTTER),
+                                   np.random.default_rng(101).choice(clutter, n_keep, replace=False)]))
+    clf = RingClassifier(n_trees=60).train(X[keep], y[keep], balance=False, rng_seed=101)
     clf.save(default_adapted_classifier_path())
 
+(The shipped file: the same data, except that its 48 background-only frames went through a
+fresh extractor of the shipped hand rather than the last scene's.) (Randomised validation
+scenes 2000..2019, 15 frames each, with `one_blob_per_finger`: ring recall 0.52, precision
+0.80; balanced priors on all the clutter: 0.59 / 0.68; clutter subsampled to 10 x: 0.47 /
+0.84, 4 x: 0.56 / 0.77; the previous model, trained on 24 scenes of 20 frames without the
+rings' hand, balanced: 0.39 / 0.79.)
 (The model before the colour candidates, the same without `config`: on randomised
 validation scenes 2000..2009, 60 frames, ring recall 0.23, precision 0.74, against 0.22 /
 0.59 for one trained on the randomised scenes alone
