@@ -1119,7 +1119,8 @@ class FeatureExtractor:
         cboxes = []
         if search is not None and cfg.ring_colour_candidates and (
                 colour is not None or cfg.ring_colour_configured or ring_hand is not None):
-            cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area)
+            cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area,
+                                      ring_hand[3] if ring_hand is not None else None)
         if cboxes:
             cb = np.array(cboxes)
             g2 = cfg.ring_colour_grow_rel * side_px + cfg.roi_margin_px
@@ -1386,25 +1387,30 @@ class FeatureExtractor:
         return lut, ranges
 
     def _ring_boxes(self, image_bgr: np.ndarray, box, lut, glove_lo, glove_hi,
-                    marker_area: float) -> list[list[int]]:
+                    marker_area: float, ring_small: np.ndarray | None = None) -> list[list[int]]:
         """Full-resolution boxes (x0, y0, x1, y1) of ring-coloured blobs next to dark pixels
         (V <= the glove's highest) but not in the glove's HSV range `glove_lo`..`glove_hi`,
         inside `box`, on the image subsampled by `ring_colour_scale` (white-balanced by `lut`),
-        of a plausible area for the marker's (`blob_min_area_rel`..`blob_max_area_rel`)."""
+        of a plausible area for the marker's (`blob_min_area_rel`..`blob_max_area_rel`).
+        `ring_small`: that mask of the whole frame already (`_ring_hand_search`; `box` then
+        starts on multiples of `ring_colour_scale`)."""
         cfg = self.config
         s = cfg.ring_colour_scale
         bx0, by0, bx1, by1 = box
         if bx1 - bx0 < 2 * s or by1 - by0 < 2 * s:
             return []
-        small = np.ascontiguousarray(image_bgr[by0:by1:s, bx0:bx1:s])
-        if lut is not None:
-            small = cv2.LUT(small, lut)
-        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
-        dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
-        touch = max(1, -(-cfg.ring_dark_touch_px // s))
-        # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
-        ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
-        ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
+        if ring_small is not None:
+            ring = np.ascontiguousarray(ring_small[by0 // s:-(-by1 // s), bx0 // s:-(-bx1 // s)])
+        else:
+            small = np.ascontiguousarray(image_bgr[by0:by1:s, bx0:bx1:s])
+            if lut is not None:
+                small = cv2.LUT(small, lut)
+            hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+            dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
+            touch = max(1, -(-cfg.ring_dark_touch_px // s))
+            # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
+            ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
+            ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
         n, _, stats, _ = cv2.connectedComponentsWithStats(ring, connectivity=8)
         if n <= 1:
             return []
@@ -1422,12 +1428,15 @@ class FeatureExtractor:
         ring-coloured blobs next to dark pixels (as `_ring_boxes`) of a plausible size, each
         with its ring colour; around each blob the blobs within its reach; the group with the
         most distinct ring colours (then the most pixels) is the hand. Returns (search box
-        (x0, y0, x1, y1), palm-marker area estimate px, (k, 2) centroids of the group's blobs)
-        or None."""
+        (x0, y0, x1, y1), palm-marker area estimate px, (k, 2) centroids of the group's blobs,
+        the frame's candidate mask for `_ring_boxes` or None) or None."""
         cfg = self.config
         s = cfg.ring_colour_scale
         H, W = image_bgr.shape[:2]
-        small = np.ascontiguousarray(image_bgr[::s, ::s])
+        if W % s or H % s:
+            small = np.ascontiguousarray(image_bgr[::s, ::s])
+        else:  # the same pixels, faster than numpy's strided copy
+            small = cv2.resize(image_bgr, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
         if lut is not None:
             small = cv2.LUT(small, lut)
         hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
@@ -1444,11 +1453,10 @@ class FeatureExtractor:
             return None
         idx = idx[np.argsort(-areas[idx], kind="stable")[: cfg.ring_search_max_blobs]]
         # ring colour of each blob: the most frequent hue class of its pixels
-        ys, xs = np.nonzero(lab)
-        cls = self._hue_class[hsv[ys, xs, 0]]
-        votes = np.zeros((n, N_FINGER_CLASSES), np.int64)
-        np.add.at(votes, (lab[ys, xs], np.maximum(cls, 0)), 1)
-        colour = np.argmax(votes[idx + 1], axis=1)
+        on = ring > 0
+        cls = np.maximum(self._hue_class[hsv[..., 0][on]], 0)
+        votes = np.bincount(lab[on] * N_FINGER_CLASSES + cls, minlength=n * N_FINGER_CLASSES)
+        colour = np.argmax(votes.reshape(n, N_FINGER_CLASSES)[idx + 1], axis=1)
         c = cent[idx + 1] * s
         a = areas[idx]
         d = np.sqrt(((c[:, None, :] - c[None, :, :]) ** 2).sum(axis=2))
@@ -1467,11 +1475,12 @@ class FeatureExtractor:
         st = stats[idx[m] + 1]
         med = float(np.median(a[m]))
         pad = cfg.ring_search_pad_rel * math.sqrt(med)
-        x0 = max(int(st[:, 0].min() * s - pad), 0)
-        y0 = max(int(st[:, 1].min() * s - pad), 0)
+        x0 = max(int(st[:, 0].min() * s - pad) // s * s, 0)
+        y0 = max(int(st[:, 1].min() * s - pad) // s * s, 0)
         x1 = min(int((st[:, 0] + st[:, 2]).max() * s + pad) + 1, W)
         y1 = min(int((st[:, 1] + st[:, 3]).max() * s + pad) + 1, H)
-        return (x0, y0, x1, y1), max(med / cfg.ring_area_per_marker_area, 16.0), c[m]
+        same = cfg.ring_search_range in (-1, len(cfg.ring_ranges) - 1) and not (W % s or H % s)
+        return (x0, y0, x1, y1), max(med / cfg.ring_area_per_marker_area, 16.0), c[m], ring if same else None
 
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
