@@ -251,6 +251,11 @@ def test_ring_like_lookup_tables_match_the_colour_ranges(hand):
             got = ex._ring_like(hsv, k)
             assert got.dtype == np.uint8 and set(np.unique(got)) <= {0, 1}
             assert np.array_equal(got.astype(bool), want), (k, v)
+    for shape in ((1, 1), (1, 7), (7, 1)):  # single pixels and lines (the calibration's reads)
+        hsv = np.full(shape + (3,), 255, np.uint8)
+        hsv[..., 0] = ex._ring_hsv[0, 0]
+        hsv[..., 1] = ex._ring_hsv[0, 1]
+        assert ex._ring_like(hsv).shape == shape and ex._ring_like(hsv).all()
 
 
 def test_one_blob_per_finger_on_a_randomised_frame(hand):

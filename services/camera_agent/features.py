@@ -52,7 +52,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    PALM-MARKER AREA -- plus mean hue (cos, sin), saturation, value and a few shape and
    context terms (`BLOB_FEATURE_NAMES`), and a `RingClassifier` gives the five finger
    classes and clutter. Blobs with P(clutter) > `clutter_max_prob` are dropped, the
-   others carry their finger probabilities renormalised over the five fingers.
+   others carry their finger probabilities renormalised over the five fingers; on frames of
+   the adapted classifier only the least clutter-like blob of each finger class is kept
+   (`one_blob_per_finger`: each ring colour is on one finger).
 5. Evidence maps inside the hand ROI (bounding box of the hand segment + margin): the hand
    mask (glove + accepted rings + marker face) and a Canny edge map, both uint8 0/1.
 
@@ -1509,10 +1511,12 @@ class FeatureExtractor:
         widest, `ring_ranges`) of the ring colour nearest its hue."""
         s_lo, s_hi, v_min = self._ring_luts[k]
         h, sat, val = cv2.split(np.ascontiguousarray(hsv))
-        ok = cv2.compare(sat, cv2.LUT(h, s_lo), cv2.CMP_GE)
-        ok &= cv2.compare(sat, cv2.LUT(h, s_hi), cv2.CMP_LE)
-        ok &= cv2.compare(val, v_min, cv2.CMP_GE)
-        return np.bitwise_and(ok, 1, out=ok)
+        h = h.reshape(hsv.shape[:2])  # cv2.split drops a 1-pixel axis
+        sat, val = sat.reshape(h.shape), val.reshape(h.shape)
+        ok = sat >= cv2.LUT(h, s_lo).reshape(h.shape)
+        ok &= sat <= cv2.LUT(h, s_hi).reshape(h.shape)
+        ok &= val >= v_min
+        return ok.view(np.uint8)
 
     # -- blobs
     def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray,
