@@ -17,7 +17,7 @@ from services.camera_agent.features import FeatureConfig, FeatureExtractor
 from sim import render as R
 from sim.motion import POSTURES
 from sim.perturb import Perturbation, perturb
-from sim.sequence import blob_truth, default_rig_path, dolly_camera
+from sim.sequence import blob_truth, default_rig_path, dolly_camera, render_sequence
 
 OLD = dict(marker_search="candidates", ls_linear_light=False, marker_colour_reference=False,
            band_refine=False,
@@ -126,12 +126,15 @@ def test_colour_memory_serves_a_frame_without_marker(hand, frame):
     patch = np.broadcast_to(glove_bgr, (h, 300, 3))
     decoy = np.ascontiguousarray(np.concatenate([hidden, gap, patch], axis=1))
     assert patch.shape[0] * patch.shape[1] > 2 * res.glove_mask.sum()
-    for hold, better in ((FeatureConfig().hold_frames, True), (0, False)):
-        ex = FeatureExtractor(hand, None, replace(FeatureConfig(), hold_frames=hold))
+    # without the held place, the hand is found by its rings (`ring_search`), else the decoy wins
+    hold0 = FeatureConfig().hold_frames
+    for hold, rings, better in ((hold0, True, True), (0, True, True), (0, False, False)):
+        ex = FeatureExtractor(hand, None, replace(FeatureConfig(), hold_frames=hold, ring_search=rings))
         ex.extract(img, cam.cam_id, 0)
         _obs, dbg = ex.extract(decoy, cam.cam_id, 1)
         on_hand = dbg.roi0_xywh_px is not None and dbg.roi0_xywh_px[0] < hidden.shape[1]
-        assert (on_hand and glove_iou(dbg) > 0.6) == better, (hold, dbg.roi0_xywh_px)
+        assert (on_hand and glove_iou(dbg) > 0.6) == better, (hold, rings, dbg.roi0_xywh_px)
+        assert dbg.marker_source == ("held" if hold else "rings" if rings else "glove_estimate")
 
 
 def test_small_blurred_marker_is_read_again_and_sized_by_its_quiet_zone(hand):
@@ -277,3 +280,50 @@ def test_other_gloves_codes_compete_in_the_re_read():
     k = int(np.flatnonzero(ids.ravel() == 2)[0])
     assert np.allclose(left_read[2].reshape(4, 2), corners[k].reshape(4, 2))
     assert list(ex_r._reread(img, corners, set())) == [0]
+
+
+def test_ring_like_lookup_tables_match_the_colour_ranges(hand):
+    """`_ring_like` (lookup tables) is the widest colour range of the ring colour nearest
+    the hue, written out: every H x S at the V edges of the range, and each nested range."""
+    ex = FeatureExtractor(hand, None)
+    H, S = np.meshgrid(np.arange(180), np.arange(256), indexing="ij")
+    for k, (half, ds_max, v_min) in enumerate(ex.config.ring_ranges):
+        for v in (0, v_min - 1, v_min, 255):
+            hsv = np.stack([H, S, np.full_like(H, v)], axis=-1).astype(np.uint8)
+            cls = ex._hue_class[H]
+            dh = np.abs(H - ex._ring_hsv[np.maximum(cls, 0), 0])
+            dh = np.minimum(dh, 180 - dh)
+            want = ((cls >= 0) & (dh <= half) & (v >= v_min)
+                    & (np.abs(S - ex._ring_hsv[np.maximum(cls, 0), 1]) <= ds_max))
+            got = ex._ring_like(hsv, k)
+            assert got.dtype == np.uint8 and set(np.unique(got)) <= {0, 1}
+            assert np.array_equal(got.astype(bool), want), (k, v)
+    for shape in ((1, 1), (1, 7), (7, 1)):  # single pixels and lines (the calibration's reads)
+        hsv = np.full(shape + (3,), 255, np.uint8)
+        hsv[..., 0] = ex._ring_hsv[0, 0]
+        hsv[..., 1] = ex._ring_hsv[0, 1]
+        assert ex._ring_like(hsv).shape == shape and ex._ring_like(hsv).all()
+
+
+def test_one_blob_per_finger_on_a_randomised_frame(hand):
+    """A randomised validation frame (scene 2010, frame 2, cam0) where the adapted classifier
+    keeps a clutter blob as a second index ring: only the least clutter-like blob of each
+    finger class is kept, the true ones."""
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+
+    rig = load_rig(default_rig_path())
+    seq = render_sequence(hand, 2010, 15, rig, scene="randomised")  # lazy: 5 of its 30 images
+    ef = [next(seq) for _ in range(5)][4]
+    assert (ef.frame, ef.cam.cam_id) == (2, "cam0")
+    clf = RingClassifier.load(default_classifier_path())
+    found = {}
+    for one in (False, True):
+        ex = FeatureExtractor(ef.hand, clf, replace(FeatureConfig(), one_blob_per_finger=one))
+        obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
+        truth = blob_truth(dbg, ef.render.labels)[dbg.blob_kept]
+        found[one] = (np.argmax(obs.tip_probs, axis=1), truth)
+    pred, truth = found[False]
+    assert len(set(pred.tolist())) < len(pred) and np.any(truth == 5)  # a duplicate class, clutter
+    pred, truth = found[True]
+    assert len(set(pred.tolist())) == len(pred) and np.all(truth == pred)
+    assert set(pred.tolist()) == set(found[False][0].tolist())

@@ -38,8 +38,11 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    zone, which interrupts the glove) filled in. Without a marker, the largest
    glove-coloured candidate of plausible size is taken -- within the hand's reach of where
    this camera last saw its marker, if that was at most `hold_frames` frames ago, and
-   not one next to another glove's marker (`extract(claimed=...)`) -- or no hand is
-   reported.
+   not one next to another glove's marker (`extract(claimed=...)`). Without that held
+   place, the hand is looked for by its rings on the whole frame (`ring_search`: groups of
+   ring-coloured blobs next to dark pixels, the group with the most ring colours; its blob
+   sizes give the palm-marker area) unless the configured glove's largest candidate holds
+   most of them -- or no hand is reported.
 4. Fingertip rings: holes of the glove segment that an iterated 3x3 closing fills (dilate
    N times, erode N times; N proportional to the marker side in px, as the paper says);
    the hand is the closed component holding the marker; holes = closed & ~glove. The
@@ -51,7 +54,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    PALM-MARKER AREA -- plus mean hue (cos, sin), saturation, value and a few shape and
    context terms (`BLOB_FEATURE_NAMES`), and a `RingClassifier` gives the five finger
    classes and clutter. Blobs with P(clutter) > `clutter_max_prob` are dropped, the
-   others carry their finger probabilities renormalised over the five fingers.
+   others carry their finger probabilities renormalised over the five fingers; on frames of
+   the adapted classifier only the least clutter-like blob of each finger class is kept
+   (`one_blob_per_finger`: each ring colour is on one finger).
 5. Evidence maps inside the hand ROI (bounding box of the hand segment + margin): the hand
    mask (glove + accepted rings + marker face) and a Canny edge map, both uint8 0/1.
 
@@ -285,6 +290,27 @@ class FeatureConfig:
     ring_colour_configured: bool = False  # also where the configured colours fit (the default scene: off)
     ring_colour_clutter_max_prob: float = 0.2  # stricter clutter cut for blobs of the colour candidates only
     hold_reach_rel: float = 7.0
+    # no marker and no held place: the hand is looked for by its rings on the whole frame
+    # (1/`ring_colour_scale`): ring-coloured blobs next to dark pixels, grouped by distance
+    # (`ring_search_reach_rel` x the blob's sqrt(area), clipped to `ring_search_reach_px`;
+    # validation truth: thumb-to-little spread / sqrt(ring px) 4..18, 5..95 %); the group
+    # with the most ring colours (>= `ring_search_min_colours`) is the hand, the palm-marker
+    # area its median blob area / `ring_area_per_marker_area` (validation truth: median 0.16)
+    ring_search: bool = True
+    ring_search_configured: bool = True  # also without a colour model from the marker
+    ring_search_adapted: bool = True  # ... classified by the adapted classifier there too
+    # the ROI within this x the marker side of the search box (3: default scene recall 0.972 -> 0.967)
+    ring_search_clip_rel: float = 6.0
+    ring_search_min_area_px: float = 8.0
+    ring_search_max_area_px: float = 600.0
+    ring_search_max_blobs: int = 48
+    ring_search_reach_rel: float = 10.0
+    ring_search_reach_px: tuple[float, float] = (30.0, 160.0)
+    ring_search_area_ratio: float = 6.0  # a group's blobs are within this factor of its centre's area
+    ring_search_min_colours: int = 2
+    ring_search_range: int = -1  # colour range (`ring_ranges`) of the blobs' pixels
+    ring_search_pad_rel: float = 3.0  # search box = group box + this x sqrt(median blob area)
+    ring_area_per_marker_area: float = 0.16
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
     fallback_max_area_frac: float = 0.35  # ... and at most this fraction of the image
     # no marker: palm-marker area estimated from the glove area (median ratio on renders 0.061,
@@ -302,6 +328,10 @@ class FeatureConfig:
     blob_max_area_rel: float = 3.0  # x marker area (a ring much nearer than the marker is big)
     max_blobs: int = 24  # largest blobs classified per frame
     clutter_max_prob: float = 0.5  # a blob with P(clutter) above this is dropped
+    # frames on the adapted classifier: of the kept blobs of one finger class only the least
+    # clutter-like (each ring colour is on one finger; randomised validation 2000-2019 with the
+    # retrained adapted classifier: ring recall 0.54 -> 0.52, precision 0.69 -> 0.80)
+    one_blob_per_finger: bool = True
     adapted_clutter_max_prob: float = 0.4  # the same for the adapted classifier (validation: see above)
     # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
     # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
@@ -343,7 +373,9 @@ class FeatureDebug:
 
     timings_ms: dict[str, float] = field(default_factory=dict)
     candidate_boxes_xywh_px: list[tuple[int, int, int, int]] = field(default_factory=list)
-    marker_source: str = "none"  # "marker" | "held" (last marker's place) | "glove_estimate" | "none"
+    # "marker" | "held" (last marker's place) | "rings" (`FeatureConfig.ring_search`) |
+    # "glove_estimate" | "none"
+    marker_source: str = "none"
     marker_area_px: float = float("nan")  # normaliser of the blob attributes
     closing_iterations: int = 0
     roi0_xywh_px: tuple[int, int, int, int] | None = None
@@ -761,6 +793,17 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+        # `_ring_like` as lookup tables of the hue, per colour range: the S range of the hue's
+        # ring colour (empty: none, or the hue outside that range's half-width)
+        s_ring = self._ring_hsv[np.maximum(self._hue_class, 0), 1]
+        dh_hue = np.min(np.minimum(dh, 180 - dh), axis=1)
+        dh_hue = np.concatenate([dh_hue, np.full(76, 255)])
+        self._ring_luts = []
+        for half, ds_max, v_min in cfg.ring_ranges:
+            has = (self._hue_class >= 0) & (dh_hue <= half)
+            s_lo = np.where(has, np.clip(np.ceil(s_ring - ds_max), 0, 255), 255).astype(np.uint8)
+            s_hi = np.where(has, np.clip(np.floor(s_ring + ds_max), 0, 255), 0).astype(np.uint8)
+            self._ring_luts.append((s_lo, s_hi, float(v_min)))
 
     def _reread_codes_of(self, ids: list[int]) -> None:
         """The re-read's codes of `ids` (the hand's first) in 4 rotations and its correlation
@@ -1095,6 +1138,7 @@ class FeatureExtractor:
             lut, (lo, hi, clo, chi) = colour
             if not markers and colour is not remembered:  # candidates in this camera's glove colour
                 lab_s, stats_s, cand = self._candidates(image_bgr, lut, clo, chi)
+        ring_hand = None  # no marker: the hand found by its rings (`_ring_hand_search`)
         # -- seed of the hand segment
         faces = {mid: _expand_quad(c, 1.0 + 2.0 * cfg.marker_quiet_zone_rel) for mid, c in markers.items()}
         if markers:
@@ -1147,6 +1191,24 @@ class FeatureExtractor:
                 near = ((st[:, 0] <= held[0][0] + r) & (st[:, 0] + st[:, 2] >= held[0][0] - r)
                         & (st[:, 1] <= held[0][1] + r) & (st[:, 1] + st[:, 3] >= held[0][1] - r))
                 cand = cand[near]
+            if cfg.ring_search and held is None and (colour is not None or cfg.ring_search_configured):
+                ring_hand = self._ring_hand_search(image_bgr, lut, clo, chi)
+                if ring_hand is not None and len(cand):  # glove candidates meeting the rings' box
+                    qx0, qy0, qx1, qy1 = ring_hand[0]
+                    st = stats_s[cand].astype(np.int64) * s
+                    meet = ((st[:, 0] <= qx1) & (st[:, 0] + st[:, 2] >= qx0)
+                            & (st[:, 1] <= qy1) & (st[:, 1] + st[:, 3] >= qy0))
+                    area0 = float(stats_s[cand[0], cv2.CC_STAT_AREA] * s * s)
+                    gx_, gy_, gw_, gh_ = (float(v) for v in st[0, :4])
+                    g_ = 0.25 * max(gw_, gh_)  # fingertips cut off by their rings
+                    rc = ring_hand[2]
+                    n_in = int(np.count_nonzero((rc[:, 0] >= gx_ - g_) & (rc[:, 0] <= gx_ + gw_ + g_)
+                                                & (rc[:, 1] >= gy_ - g_) & (rc[:, 1] <= gy_ + gh_ + g_)))
+                    if colour is None and 2 * n_in >= len(rc) and (
+                            cfg.fallback_min_area_px <= area0 <= cfg.fallback_max_area_frac * W * H):
+                        ring_hand = None  # the configured glove's largest candidate holds the rings
+                    else:
+                        cand = cand[meet]
             best = int(cand[0]) if len(cand) else None
             if best is not None:
                 area = float(stats_s[best, cv2.CC_STAT_AREA] * s * s)
@@ -1157,6 +1219,8 @@ class FeatureExtractor:
                 r = cfg.hold_reach_rel * held[1]
                 search = (max(int(held[0][0] - r), 0), max(int(held[0][1] - r), 0),
                           min(int(held[0][0] + r) + 1, W), min(int(held[0][1] + r) + 1, H))
+            elif ring_hand is not None:
+                search = ring_hand[0]
             if best is None and search is None:
                 return empty, dbg
             if best is not None:
@@ -1166,14 +1230,22 @@ class FeatureExtractor:
             # validation: precision 0.73 -> 0.76); the configured glove keeps the glove estimate
             # the shipped classifier was trained with (default scene: held, recall 0.971 -> 0.968)
             held_area = held is not None and colour is not None
-            marker_area = held[2] if held_area else max(cfg.marker_area_per_glove_px * area, 16.0)
+            if held_area:
+                marker_area = held[2]
+            elif ring_hand is not None:  # from the rings' size; the glove here may be another thing
+                marker_area = ring_hand[1]
+                held_area = True
+            else:
+                marker_area = max(cfg.marker_area_per_glove_px * area, 16.0)
             side_px = math.sqrt(marker_area)
-            dbg.marker_source = "glove_estimate" if held is None else "held"
+            dbg.marker_source = ("rings" if ring_hand is not None else "glove_estimate" if held is None
+                                 else "held")
         # ring candidates from colour in the hand's reach (another glove or light)
         cboxes = []
         if search is not None and cfg.ring_colour_candidates and (
-                colour is not None or cfg.ring_colour_configured):
-            cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area)
+                colour is not None or cfg.ring_colour_configured or ring_hand is not None):
+            cboxes = self._ring_boxes(image_bgr, search, lut, clo, chi, marker_area,
+                                      ring_hand[3] if ring_hand is not None else None)
         if cboxes:
             cb = np.array(cboxes)
             g2 = cfg.ring_colour_grow_rel * side_px + cfg.roi_margin_px
@@ -1193,6 +1265,10 @@ class FeatureExtractor:
         if markers:  # no part of the hand is further from its palm marker than the hand's reach
             x0, y0 = max(x0, int(mc[0] - reach)), max(y0, int(mc[1] - reach))
             x1, y1 = min(x1, int(mc[0] + reach) + 1), min(y1, int(mc[1] + reach) + 1)
+        elif ring_hand is not None:  # near the rings, not all of a dark thing the glove touches
+            g3 = cfg.ring_search_clip_rel * side_px + cfg.roi_margin_px
+            x0, y0 = max(x0, int(search[0] - g3)), max(y0, int(search[1] - g3))
+            x1, y1 = min(x1, int(search[2] + g3)), min(y1, int(search[3] + g3))
         dbg.roi0_xywh_px = (x0, y0, x1 - x0, y1 - y0)
         dbg.marker_area_px = marker_area
 
@@ -1275,8 +1351,9 @@ class FeatureExtractor:
             dbg.marker_area_px = marker_area
 
         # -- fingertip blobs: the holes, split into parts of one ring colour each
-        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub],
-                                   cfg.ring_core_v_rel if colour is not None else 0.0)
+        # the adapted classifier's blobs (`ring_search_adapted`: also the rings' hand without one)
+        adapt = colour is not None or (ring_hand is not None and cfg.ring_search_adapted)
+        blobs = self._colour_blobs(hsv[sub], holes, glove_hand[sub], cfg.ring_core_v_rel if adapt else 0.0)
         areas = blobs.stats[:, cv2.CC_STAT_AREA].astype(np.float64)
         min_area = max(cfg.blob_min_area_px, cfg.blob_min_area_rel * marker_area)
         idx = np.flatnonzero((areas >= min_area) & (areas <= cfg.blob_max_area_rel * marker_area))
@@ -1298,7 +1375,7 @@ class FeatureExtractor:
         tm["blobs"] = (t4 - t3) * 1e3
 
         clf = self.classifier
-        if colour is not None and self._adapted is not None:
+        if adapt and self._adapted is not None:
             if isinstance(self._adapted, str):
                 from services.camera_agent.ring_classifier import load_default_adapted
 
@@ -1317,6 +1394,14 @@ class FeatureExtractor:
             frac = (np.bincount(lb, weights=extra[sub][blobs.ys, blobs.xs], minlength=blobs.n)
                     / np.maximum(np.bincount(lb, minlength=blobs.n), 1))
             kept &= (frac <= 0.5) | (proba[:, CLUTTER_CLASS] <= cfg.ring_colour_clutter_max_prob)
+        if cfg.one_blob_per_finger and adapted and np.count_nonzero(kept) > 1:
+            # each ring colour is on one finger: of the blobs of one class the least clutter-like
+            ki = np.flatnonzero(kept)
+            fc = np.argmax(proba[ki, :N_FINGER_CLASSES], axis=1)
+            order = np.lexsort((proba[ki, CLUTTER_CLASS], fc))
+            first = np.r_[True, fc[order][1:] != fc[order][:-1]]
+            kept = np.zeros_like(kept)
+            kept[ki[order[first]]] = True
         fingers = proba[kept, :N_FINGER_CLASSES]
         fingers = fingers / np.maximum(fingers.sum(axis=1, keepdims=True), 1e-12)
         dbg.blob_proba = proba
@@ -1427,25 +1512,30 @@ class FeatureExtractor:
         return lut, ranges
 
     def _ring_boxes(self, image_bgr: np.ndarray, box, lut, glove_lo, glove_hi,
-                    marker_area: float) -> list[list[int]]:
+                    marker_area: float, ring_small: np.ndarray | None = None) -> list[list[int]]:
         """Full-resolution boxes (x0, y0, x1, y1) of ring-coloured blobs next to dark pixels
         (V <= the glove's highest) but not in the glove's HSV range `glove_lo`..`glove_hi`,
         inside `box`, on the image subsampled by `ring_colour_scale` (white-balanced by `lut`),
-        of a plausible area for the marker's (`blob_min_area_rel`..`blob_max_area_rel`)."""
+        of a plausible area for the marker's (`blob_min_area_rel`..`blob_max_area_rel`).
+        `ring_small`: that mask of the whole frame already (`_ring_hand_search`; `box` then
+        starts on multiples of `ring_colour_scale`)."""
         cfg = self.config
         s = cfg.ring_colour_scale
         bx0, by0, bx1, by1 = box
         if bx1 - bx0 < 2 * s or by1 - by0 < 2 * s:
             return []
-        small = np.ascontiguousarray(image_bgr[by0:by1:s, bx0:bx1:s])
-        if lut is not None:
-            small = cv2.LUT(small, lut)
-        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
-        dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
-        touch = max(1, -(-cfg.ring_dark_touch_px // s))
-        # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
-        ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
-        ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
+        if ring_small is not None:
+            ring = np.ascontiguousarray(ring_small[by0 // s:-(-by1 // s), bx0 // s:-(-bx1 // s)])
+        else:
+            small = np.ascontiguousarray(image_bgr[by0:by1:s, bx0:bx1:s])
+            if lut is not None:
+                small = cv2.LUT(small, lut)
+            hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+            dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
+            touch = max(1, -(-cfg.ring_dark_touch_px // s))
+            # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
+            ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
+            ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
         n, _, stats, _ = cv2.connectedComponentsWithStats(ring, connectivity=8)
         if n <= 1:
             return []
@@ -1457,6 +1547,65 @@ class FeatureExtractor:
         idx = idx[np.argsort(-areas[idx], kind="stable")[: cfg.ring_colour_max_boxes]]
         x, y, w, h = (st[idx, k].astype(np.int64) for k in range(4))
         return np.stack([x * s + bx0, y * s + by0, (x + w) * s + bx0, (y + h) * s + by0], axis=1).tolist()
+
+    def _ring_hand_search(self, image_bgr: np.ndarray, lut, glove_lo, glove_hi):
+        """The hand found by its rings on the whole frame (no marker, no held place):
+        ring-coloured blobs next to dark pixels (as `_ring_boxes`) of a plausible size, each
+        with its ring colour; around each blob the blobs within its reach; the group with the
+        most distinct ring colours (then the most pixels) is the hand. Returns (search box
+        (x0, y0, x1, y1), palm-marker area estimate px, (k, 2) centroids of the group's blobs,
+        the frame's candidate mask for `_ring_boxes` or None) or None."""
+        cfg = self.config
+        s = cfg.ring_colour_scale
+        H, W = image_bgr.shape[:2]
+        if W % s or H % s:
+            small = np.ascontiguousarray(image_bgr[::s, ::s])
+        else:  # the same pixels, faster than numpy's strided copy
+            small = cv2.resize(image_bgr, (W // s, H // s), interpolation=cv2.INTER_NEAREST)
+        if lut is not None:
+            small = cv2.LUT(small, lut)
+        hsv = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        dark = cv2.inRange(hsv[..., 2], 0, int(glove_hi[2]))
+        touch = max(1, -(-cfg.ring_dark_touch_px // s))
+        ring = self._ring_like(hsv, cfg.ring_search_range) & cv2.dilate(dark, _K3, iterations=touch)
+        ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
+        n, lab, stats, cent = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        if n <= 2:
+            return None
+        areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64) * s * s
+        idx = np.flatnonzero((areas >= cfg.ring_search_min_area_px) & (areas <= cfg.ring_search_max_area_px))
+        if len(idx) < cfg.ring_search_min_colours:
+            return None
+        idx = idx[np.argsort(-areas[idx], kind="stable")[: cfg.ring_search_max_blobs]]
+        # ring colour of each blob: the most frequent hue class of its pixels
+        on = ring > 0
+        cls = np.maximum(self._hue_class[hsv[..., 0][on]], 0)
+        votes = np.bincount(lab[on] * N_FINGER_CLASSES + cls, minlength=n * N_FINGER_CLASSES)
+        colour = np.argmax(votes.reshape(n, N_FINGER_CLASSES)[idx + 1], axis=1)
+        c = cent[idx + 1] * s
+        a = areas[idx]
+        d = np.sqrt(((c[:, None, :] - c[None, :, :]) ** 2).sum(axis=2))
+        lo_r, hi_r = cfg.ring_search_reach_px
+        reach = np.clip(cfg.ring_search_reach_rel * np.sqrt(a), lo_r, hi_r)
+        member = d <= reach[:, None]  # (i, j): blob j in blob i's group
+        k = cfg.ring_search_area_ratio
+        member &= (a[None, :] <= k * a[:, None]) & (a[None, :] * k >= a[:, None])
+        onehot = np.eye(N_FINGER_CLASSES, dtype=bool)[colour]
+        n_col = (member[:, :, None] & onehot[None]).any(axis=1).sum(axis=1)
+        score = n_col * 1e7 + member @ np.sqrt(a)
+        i = int(np.argmax(score))
+        if n_col[i] < cfg.ring_search_min_colours:
+            return None
+        m = member[i]
+        st = stats[idx[m] + 1]
+        med = float(np.median(a[m]))
+        pad = cfg.ring_search_pad_rel * math.sqrt(med)
+        x0 = max(int(st[:, 0].min() * s - pad) // s * s, 0)
+        y0 = max(int(st[:, 1].min() * s - pad) // s * s, 0)
+        x1 = min(int((st[:, 0] + st[:, 2]).max() * s + pad) + 1, W)
+        y1 = min(int((st[:, 1] + st[:, 3]).max() * s + pad) + 1, H)
+        same = cfg.ring_search_range in (-1, len(cfg.ring_ranges) - 1) and not (W % s or H % s)
+        return (x0, y0, x1, y1), max(med / cfg.ring_area_per_marker_area, 16.0), c[m], ring if same else None
 
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
@@ -1480,14 +1629,17 @@ class FeatureExtractor:
         closed = cv2.erode(cv2.dilate(padded, _K3, iterations=n_it), _K3, iterations=n_it)
         return np.ascontiguousarray(closed[pads[0]:pads[0] + h, pads[2]:pads[2] + w])
 
-    def _ring_like(self, hsv: np.ndarray) -> np.ndarray:
-        """uint8 0/1 of an (h, w, 3) HSV image: the pixel is in some ring colour's widest range."""
-        dh_max, ds_max, v_min = self.config.ring_ranges[-1]
-        p = hsv.reshape(-1, 3)
-        cls = self._hue_class[p[:, 0]]
-        ok = (cls >= 0) & (p[:, 2] >= v_min)
-        ok &= np.abs(p[:, 1].astype(np.int16) - self._ring_hsv[np.maximum(cls, 0), 1]) <= ds_max
-        return ok.reshape(hsv.shape[:2]).view(np.uint8)
+    def _ring_like(self, hsv: np.ndarray, k: int = -1) -> np.ndarray:
+        """uint8 0/1 of an (h, w, 3) HSV image: the pixel is in colour range `k` (default the
+        widest, `ring_ranges`) of the ring colour nearest its hue."""
+        s_lo, s_hi, v_min = self._ring_luts[k]
+        h, sat, val = cv2.split(np.ascontiguousarray(hsv))
+        h = h.reshape(hsv.shape[:2])  # cv2.split drops a 1-pixel axis
+        sat, val = sat.reshape(h.shape), val.reshape(h.shape)
+        ok = sat >= cv2.LUT(h, s_lo).reshape(h.shape)
+        ok &= sat <= cv2.LUT(h, s_hi).reshape(h.shape)
+        ok &= val >= v_min
+        return ok.view(np.uint8)
 
     # -- blobs
     def _colour_blobs(self, hsv: np.ndarray, holes: np.ndarray, glove: np.ndarray,
