@@ -48,7 +48,7 @@ def _build(jit):
         for a in tips:
             a.flags.writeable = not readonly
         route(*tips, np.ones((5, 4)), T, cam, ring, True, state, 0, np.empty((1, 2)), np.empty((1, 5)),
-              np.empty(1), np.empty(2, np.int64))
+              np.empty(1), np.empty(1, np.int64), np.empty(2, np.int64))
     return project, route
 
 
@@ -181,11 +181,12 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
 
 
 def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, tips_out, probs_out,
-                areas_out, occ):
+                areas_out, index_out, occ):
     """Hand i's candidates on one camera (tips (n, 2), probs (n, 5), areas (n,)): kept ones, with
     the probabilities of the fingers whose projected reach (reach (5, 4): centre root frame,
     radius m) they are outside of, or that another valid hand explains (its state row, against
-    own_ring (5, 3) root frame when has_own), set to 0, compacted into *_out; the other hands
+    own_ring (5, 3) root frame when has_own), set to 0, compacted into *_out (index_out: their
+    rows in tips); the other hands
     whose projection can hide hand i (image box meets the reach discs' box, nearest depth
     before the farthest reach) into occ. Returns (kept, hands in occ). The gate's thresholds are
     hands.py's EXPLAINED_M, OWN_FAR_M and EXPLAINED_RATIO (compiled in)."""
@@ -265,6 +266,7 @@ def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, 
         if any_p:
             tips_out[kept, 0], tips_out[kept, 1] = tx, ty
             areas_out[kept] = areas[t]
+            index_out[kept] = t
             kept += 1
     return kept, n_occ
 

@@ -469,17 +469,20 @@ class ObservationModel:
     def _hidden_by_others(self, cameras: list[CameraEvidence], pts_root: np.ndarray) -> np.ndarray:
         """(H,) rings the tip term counts as shown (in the image, not behind their own palm)
         that another hand hides (`obs.occluder`): their eq-12 q is taken back (issue 19)."""
-        from common import occluders
+        hidden = self.__dict__.get("_hidden")
+        if hidden is None:  # the compiled count and its caller, looked up once per model
+            from common import occluders
 
+            kernel = occluders.hidden_kernel() if self.kernel == "auto" else None
+            hidden = self._hidden = (kernel, occluders.hidden_rings_compiled)
+        kernel, count_hidden = hidden
         ring = pts_root[:, POINT_RING]  # (H, 3)
         count = np.zeros(len(ring))
-        kernel = occluders.hidden_kernel() if self.kernel == "auto" else None
         for ev in cameras:
             if ev.obs.occluder is None:
                 continue
             if kernel is not None:
-                occluders.hidden_rings_compiled(kernel, ring, ev.root2cam, ev.cam, ev.obs.occluder, self.hand,
-                                                count)
+                count_hidden(kernel, ring, ev.root2cam, ev.cam, ev.obs.occluder, self.hand, count)
                 continue
             R, t = ev.root2cam[:3, :3], ev.root2cam[:3, 3]
             occ = ev.obs.occluder

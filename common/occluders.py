@@ -370,6 +370,21 @@ def camera_args(cam: CameraModel) -> np.ndarray:
 
 
 _NOT_DRAWN = np.zeros((0, 0), np.float32)
+_HIDDEN_ARGS: dict[tuple[int, int, int], tuple] = {}  # (id(camera), id(hand), scale) -> (camera, hand, args)
+
+
+def _hidden_args(cam: CameraModel, hand: HandModel, scale: int) -> np.ndarray:
+    """`_hidden_loop`'s (23,) constants for one camera, hand and raster scale, the raster's
+    nearest depth 0 (cached: callers copy it and set it)."""
+    key = (id(cam), id(hand), scale)
+    hit = _HIDDEN_ARGS.get(key)
+    if hit is None or hit[0] is not cam or hit[1] is not hand:
+        if len(_HIDDEN_ARGS) > 256:
+            _HIDDEN_ARGS.clear()
+        lo, hi = hand.palm_box_root
+        par = np.r_[_camera_args(cam), lo, hi, float(scale), DEPTH_MARGIN_M, 0.0]
+        hit = _HIDDEN_ARGS[key] = (cam, hand, par)
+    return hit[2]
 
 
 def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, cam: CameraModel,
@@ -378,9 +393,8 @@ def hidden_rings_compiled(kernel, ring_root: np.ndarray, root2cam: np.ndarray, c
     falls on a cell it can paint."""
     a = occluder.kernel_args
     if a is None or a[0] is not cam or a[1] is not hand:
-        lo, hi = _cached_args(hand, lambda h: h.palm_box_root)
-        par = np.r_[_cached_args(cam, _camera_args), lo, hi, float(occluder.scale), DEPTH_MARGIN_M,
-                    float(occluder.min_depth_m)]
+        par = _hidden_args(cam, hand, occluder.scale).copy()  # a copy per raster: np.r_ cost 20 us
+        par[22] = occluder.min_depth_m
         a = occluder.kernel_args = (cam, hand, par)
     par = a[2]
     T = root2cam if root2cam.dtype == np.float64 else root2cam.astype(np.float64)

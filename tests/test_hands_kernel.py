@@ -138,11 +138,16 @@ def test_compiled_two_hand_step_matches_numpy(setup):
              for cid, cam in cams.items()}
     runs = {kernel: _trackers(hands, prior, kernel) for kernel in ("auto", "numpy")}
     routed = {kernel: [] for kernel in runs}
+    shared_rays = []
     for kernel, multi in runs.items():
         for i, hook in enumerate(multi._hooks):
             def record(obs, root2cam, cameras, hook=hook, out=routed[kernel], i=i):
                 r = hook(obs, root2cam, cameras)
                 out.append((i, r))
+                record.tip_rays = getattr(hook, "tip_rays", {})  # the tracker reads them from its hook
+                for cid, rays in record.tip_rays.items():  # shared by the hands: the routed candidates' own
+                    assert np.array_equal(rays, cameras[cid].pixels_to_rays(r[cid].tip_centers_px))
+                    shared_rays.append(cid)
                 return r
             multi._hooks[i] = record
     assert runs["auto"]._kernels is not None and runs["numpy"]._kernels is None
@@ -171,3 +176,4 @@ def test_compiled_two_hand_step_matches_numpy(setup):
                 occluded += 1
                 assert a.occluder.min_depth_m == pytest.approx(n.occluder.min_depth_m, rel=1e-12)
     assert occluded > len(t_ns)  # the gloves side by side hide each other in most images
+    assert len(shared_rays) > len(t_ns)  # the compiled router hands its rays to the trackers

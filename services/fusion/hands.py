@@ -201,6 +201,9 @@ class MultiHandTracker:
         self._consts = [_hand_constants(h) for h in hands]
         self._reach4 = [np.ascontiguousarray(np.c_[c, r]) for c, r in self._reach]
         self._hooks = [self._router(i) for i in range(len(hands))]
+        # Per camera, the rays of its candidates this frame set, shared by the hands' trackers
+        # (`_rays`): (candidate pixels, camera, rays (n, 3)).
+        self._tip_rays: dict[str, tuple[np.ndarray, CameraModel, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.hands)
@@ -211,6 +214,7 @@ class MultiHandTracker:
             proj.pop(cam_id, None)
             rings.pop(cam_id, None)
         self._state.pop(cam_id, None)
+        self._tip_rays.pop(cam_id, None)
 
     def _cam_state(self, cam_id: str) -> np.ndarray:
         state = self._state.get(cam_id)
@@ -226,6 +230,7 @@ class MultiHandTracker:
 
         def hook(observations, root2cam, cameras):
             out = {}
+            hook.tip_rays = rays_out = {}
             own = self._ring_root[i]
             own_a, has_own = (_NO_RINGS, False) if own is None else (own, True)
             for cid, o in observations.items():
@@ -235,9 +240,10 @@ class MultiHandTracker:
                     continue
                 n = len(o.tip_centers_px)
                 tips, probs, areas = np.empty((n, 2)), np.empty((n, 5)), np.empty(n)
+                index = np.empty(n, np.int64)  # the kept candidates' rows in o
                 kept, n_occ = route(_f64(o.tip_centers_px), _f64(o.tip_probs), _f64(o.tip_areas_px), reach,
                                     _f64(T), camera_args(cameras[cid]), own_a, has_own, self._cam_state(cid),
-                                    i, tips, probs, areas, occ)
+                                    i, tips, probs, areas, index, occ)
                 occluder = None
                 for k in range(n_occ):
                     r = self._proj[occ[k]][cid].raster()
@@ -247,8 +253,19 @@ class MultiHandTracker:
                 else:
                     out[cid] = _with(o, tip_centers_px=tips[:kept], tip_probs=probs[:kept],
                                      tip_areas_px=areas[:kept], occluder=occluder)
+                    if kept:
+                        rays_out[cid] = self._rays(cid, o.tip_centers_px, cameras[cid])[index[:kept]]
             return out
+        hook.tip_rays = {}
         return hook
+
+    def _rays(self, cam_id: str, tips_px: np.ndarray, cam: CameraModel) -> np.ndarray:
+        """Unit rays (n, 3) of a camera's candidates (the frame set's, before routing), computed
+        once per frame set for all hands (the same array and camera: the last one is kept)."""
+        hit = self._tip_rays.get(cam_id)
+        if hit is None or hit[0] is not tips_px or hit[1] is not cam:
+            hit = self._tip_rays[cam_id] = (tips_px, cam, cam.pixels_to_rays(tips_px))
+        return hit[2]
 
     def _router(self, i: int):
         """Hand i's hook, run once its root is known: its candidates per camera (route_tips),

@@ -462,7 +462,8 @@ class Tracker:
         """One frame set at `t_ns` (the reference camera's stamp; the pose is reported there).
         `t_capture_ns_by_cam`: each camera's own stamp, when the cameras run free.
         `route_tips(observations, root2cam, cameras) -> observations`: a multi-hand rig keeps
-        this hand's fingertip candidates once its root is known (services/fusion/hands.py)."""
+        this hand's fingertip candidates once its root is known (services/fusion/hands.py); its
+        `tip_rays` attribute, if any, holds the kept candidates' rays per camera after the call."""
         cfg = self.config
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -508,11 +509,14 @@ class Tracker:
             self._t_marker_ns = t_ns
         if route_tips is not None:
             observations = route_tips(observations, root2cam, cameras)
+        # the routed candidates' rays per camera, if the router has them (computed once for all hands)
+        rays = getattr(route_tips, "tip_rays", None) or {}
         # 2. Finger hypotheses from every camera that has a root pose.
         t1 = time.perf_counter()
         seen = [cid for cid in sorted(root2cam) if cid in observations and observations[cid].n_tips]
-        bundles = [ray_bundle(observations[c], cameras[c].pixels_to_rays(observations[c].tip_centers_px),
-                              root2cam[c]) for c in seen]
+        bundles = [ray_bundle(observations[c], rays[c] if c in rays else
+                              cameras[c].pixels_to_rays(observations[c].tip_centers_px), root2cam[c])
+                   for c in seen]
         extra = triangulated_targets(bundles) if mode == Mode.TYPE2 and len(bundles) >= 2 else None
         parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m, extra)]
         predicted, prediction = self._forecast(t_ns)
