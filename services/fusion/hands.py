@@ -26,7 +26,9 @@
   a ring of another hand's hypothesis falls on a cell it paints), so the cost grows linearly
   with the hands. The projection and the routing run as compiled loops, one call per hand and
   camera (common/hands_kernel.py); the numpy functions here are their reference
-  (`MultiHandTracker(kernel="numpy")`, or HANDTRACK_KERNEL=numpy).
+  (`MultiHandTracker(kernel="numpy")`, or HANDTRACK_KERNEL=numpy). The compiled router also
+  hands each tracker its candidates' rays, undistorted once per camera and frame set for all
+  hands (`tip_rays`).
 
 Pure computation and state (no transport), like the tracker.
 """
