@@ -263,7 +263,7 @@ class MultiHandTracker:
 
     def _rays(self, cam_id: str, tips_px: np.ndarray, cam: CameraModel) -> np.ndarray:
         """Unit rays (n, 3) of a camera's candidates (the frame set's, before routing), computed
-        once per frame set for all hands (the same array and camera: the last one is kept)."""
+        once per frame set for all hands (kept for the same array and camera, this step only)."""
         hit = self._tip_rays.get(cam_id)
         if hit is None or hit[0] is not tips_px or hit[1] is not cam:
             hit = self._tip_rays[cam_id] = (tips_px, cam, cam.pixels_to_rays(tips_px))
@@ -385,6 +385,7 @@ class MultiHandTracker:
             results = [self.trackers[0].step(t_ns, observations, cameras, t_capture_ns_by_cam)]
         else:
             results = []
+            self._tip_rays.clear()  # shared within this frame set only
             for i, tracker in enumerate(self.trackers):
                 obs_i = {cid: markers_of(o, self._marker_ids[i]) for cid, o in observations.items()}
                 res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._hooks[i])
