@@ -26,7 +26,9 @@
   a ring of another hand's hypothesis falls on a cell it paints), so the cost grows linearly
   with the hands. The projection and the routing run as compiled loops, one call per hand and
   camera (common/hands_kernel.py); the numpy functions here are their reference
-  (`MultiHandTracker(kernel="numpy")`, or HANDTRACK_KERNEL=numpy).
+  (`MultiHandTracker(kernel="numpy")`, or HANDTRACK_KERNEL=numpy). The compiled router also
+  hands each tracker its candidates' rays, undistorted once per camera and frame set for all
+  hands (`tip_rays`).
 
 Pure computation and state (no transport), like the tracker.
 """
@@ -201,6 +203,9 @@ class MultiHandTracker:
         self._consts = [_hand_constants(h) for h in hands]
         self._reach4 = [np.ascontiguousarray(np.c_[c, r]) for c, r in self._reach]
         self._hooks = [self._router(i) for i in range(len(hands))]
+        # Per camera, the rays of its candidates this frame set, shared by the hands' trackers
+        # (`_rays`): (candidate pixels, camera, rays (n, 3)).
+        self._tip_rays: dict[str, tuple[np.ndarray, CameraModel, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.hands)
@@ -211,6 +216,7 @@ class MultiHandTracker:
             proj.pop(cam_id, None)
             rings.pop(cam_id, None)
         self._state.pop(cam_id, None)
+        self._tip_rays.pop(cam_id, None)
 
     def _cam_state(self, cam_id: str) -> np.ndarray:
         state = self._state.get(cam_id)
@@ -226,6 +232,7 @@ class MultiHandTracker:
 
         def hook(observations, root2cam, cameras):
             out = {}
+            hook.tip_rays = rays_out = {}
             own = self._ring_root[i]
             own_a, has_own = (_NO_RINGS, False) if own is None else (own, True)
             for cid, o in observations.items():
@@ -235,9 +242,10 @@ class MultiHandTracker:
                     continue
                 n = len(o.tip_centers_px)
                 tips, probs, areas = np.empty((n, 2)), np.empty((n, 5)), np.empty(n)
+                index = np.empty(n, np.int64)  # the kept candidates' rows in o
                 kept, n_occ = route(_f64(o.tip_centers_px), _f64(o.tip_probs), _f64(o.tip_areas_px), reach,
                                     _f64(T), camera_args(cameras[cid]), own_a, has_own, self._cam_state(cid),
-                                    i, tips, probs, areas, occ)
+                                    i, tips, probs, areas, index, occ)
                 occluder = None
                 for k in range(n_occ):
                     r = self._proj[occ[k]][cid].raster()
@@ -247,8 +255,19 @@ class MultiHandTracker:
                 else:
                     out[cid] = _with(o, tip_centers_px=tips[:kept], tip_probs=probs[:kept],
                                      tip_areas_px=areas[:kept], occluder=occluder)
+                    if kept:
+                        rays_out[cid] = self._rays(cid, o.tip_centers_px, cameras[cid])[index[:kept]]
             return out
+        hook.tip_rays = {}
         return hook
+
+    def _rays(self, cam_id: str, tips_px: np.ndarray, cam: CameraModel) -> np.ndarray:
+        """Unit rays (n, 3) of a camera's candidates (the frame set's, before routing), computed
+        once per frame set for all hands (kept for the same array and camera, this step only)."""
+        hit = self._tip_rays.get(cam_id)
+        if hit is None or hit[0] is not tips_px or hit[1] is not cam:
+            hit = self._tip_rays[cam_id] = (tips_px, cam, cam.pixels_to_rays(tips_px))
+        return hit[2]
 
     def _router(self, i: int):
         """Hand i's hook, run once its root is known: its candidates per camera (route_tips),
@@ -366,6 +385,7 @@ class MultiHandTracker:
             results = [self.trackers[0].step(t_ns, observations, cameras, t_capture_ns_by_cam)]
         else:
             results = []
+            self._tip_rays.clear()  # shared within this frame set only
             for i, tracker in enumerate(self.trackers):
                 obs_i = {cid: markers_of(o, self._marker_ids[i]) for cid, o in observations.items()}
                 res = tracker.step(t_ns, obs_i, cameras, t_capture_ns_by_cam, route_tips=self._hooks[i])
