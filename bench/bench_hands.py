@@ -9,7 +9,13 @@ for the same code within minutes).
 - `fusion_type2_cpu_ms_p50_one_hand`: the right hand alone on its own features;
 - `fusion_type2_cpu_ms_p50_two_hands`: both hands at once on the merged features
   (MultiHandTracker: routing, occluders, two trackers);
-- `fusion_two_hands_ratio`: their ratio (issue 19's bar: <= 2.2).
+- `fusion_two_hands_ratio`: their ratio (issue 19's bar: <= 2.2);
+- `..._rendered`: the same on features extracted from rendered frames (RENDERED_FRAMES frames
+  of the two-hand motion, check seed RENDERED_SEED; the one hand: the same motion rendered with
+  only the right glove drawn), with `fusion_type2_cpu_ms_p50_left_alone_rendered` beside it
+  (the left glove alone, stepped in the same turns) and `fusion_two_hands_ratio_rendered_mean`
+  (two hands over the mean of the two hands alone: on rendered frames the left hand alone
+  costs more than the right, 5.8 / 4.4 ms in the first run).
 """
 
 from __future__ import annotations
@@ -29,14 +35,17 @@ from services.fusion.tracker import Mode, Tracker, TrackerConfig
 
 FRAMES = 200
 SEED = 7
+RENDERED_FRAMES = 90
+RENDERED_SEED = 11  # a check seed: 7 and 21 are the reported ones
 
 
-def _cpu_p50(runs: list[tuple[MultiHandTracker, dict]], t_ns, cams) -> list[float]:
-    """Per (tracker, its features): the median CPU ms of its step, the trackers in turn per frame set."""
+def _cpu_p50(runs: list[tuple[MultiHandTracker, dict | list]], t_ns, cams) -> list[float]:
+    """Per (tracker, its features: cam_id -> per-frame observations, or per-frame {cam_id: obs}):
+    the median CPU ms of its step, the trackers in turn per frame set."""
     cpu = [[] for _ in runs]
     for k in range(len(t_ns)):
         for (multi, features), out in zip(runs, cpu, strict=True):
-            obs = {cid: features[cid][k] for cid in cams}
+            obs = features[k] if isinstance(features, list) else {cid: features[cid][k] for cid in cams}
             c0 = time.thread_time()
             multi.step(int(t_ns[k]), obs, cams)
             out.append((time.thread_time() - c0) * 1e3)
@@ -66,5 +75,21 @@ def bench_hands() -> dict[str, float]:
     _cpu_p50([(trackers(hands[:1]), own[0]), (trackers(hands), merged)], t_ns[:20], cams)  # warm-up
     one, two = _cpu_p50([(trackers(hands[:1]), own[0]), (trackers(hands), merged)], t_ns, cams)
     gc.unfreeze()
-    return {"fusion_type2_cpu_ms_p50_one_hand": one, "fusion_type2_cpu_ms_p50_two_hands": two,
-            "fusion_two_hands_ratio": two / one}
+    out = {"fusion_type2_cpu_ms_p50_one_hand": one, "fusion_type2_cpu_ms_p50_two_hands": two,
+           "fusion_two_hands_ratio": two / one}
+
+    from services.eval.hands_eval import rendered_frames
+
+    def frames(drawn):
+        return rendered_frames(hands, rig, RENDERED_SEED, RENDERED_FRAMES, "independent", False, drawn)
+
+    (t_r, obs_right, _), (_, obs_left, _) = frames(["right"]), frames(["left"])
+    obs_both = frames(None)[1]
+    runs = [(trackers(hands[:1]), obs_right), (trackers(hands[1:]), obs_left), (trackers(hands), obs_both)]
+    one, left, two = _cpu_p50(runs, t_r, cams)
+    out.update({"fusion_type2_cpu_ms_p50_one_hand_rendered": one,
+                "fusion_type2_cpu_ms_p50_left_alone_rendered": left,
+                "fusion_type2_cpu_ms_p50_two_hands_rendered": two,
+                "fusion_two_hands_ratio_rendered": two / one,
+                "fusion_two_hands_ratio_rendered_mean": two / (0.5 * (one + left))})
+    return out
