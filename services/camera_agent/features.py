@@ -901,7 +901,14 @@ class FeatureExtractor:
             if wait > 0:
                 self._quiet_zone_wait[cam_id] = wait - 1
                 return found, rough
-        for grey, decoded, offset in pending:
+        # a box inside another pending box (a glove candidate in the track box, any in the
+        # frame) holds no quad the larger one misses
+        boxes = [(o[0], o[1], o[0] + g.shape[1], o[1] + g.shape[0]) for g, _, o in pending]
+        inner = [any(j != i and b[0] <= a[0] and b[1] <= a[1] and b[2] >= a[2] and b[3] >= a[3]
+                     and (b != a or j < i) for j, b in enumerate(boxes)) for i, a in enumerate(boxes)]
+        for (grey, decoded, offset), skip in zip(pending, inner, strict=True):
+            if skip:
+                continue
             quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
                                       cfg.reread_min_side_px, decoded)
             more = self._reread(grey, quads, set()) if quads else {}
