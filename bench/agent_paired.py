@@ -2,7 +2,8 @@
 time of `extract` + JPEG (as `bench_agent`), each frame through the old and the new
 configuration in turn, the fastest of `--passes` passes per frame, so other jobs on a loaded
 machine inflate it little. Frames: `bench_agent`'s default-scene frames and 10 randomised
-test scenes x 2 frames per camera (timing only; no figure is tuned on them).
+test scenes x 2 frames per camera (timing only; no figure is tuned on them), each frame as its
+rig camera (the agent's state is per camera).
 
 `python -m bench.agent_paired --old ring_colour_candidates=False --old-adapted FILE`
 """
@@ -38,6 +39,9 @@ def main(argv=None) -> int:
     ap.add_argument("--old-adapted", default=None,
                     help="adapted ring classifier of the old one (default: shipped)")
     ap.add_argument("--passes", type=int, default=4)
+    ap.add_argument("--one-camera-id", action="store_true",
+                    help="every frame as camera 'bench' (before 17 Dec: the rig's two cameras' "
+                         "track, held place and quiet-zone wait mixed)")
     a = ap.parse_args(argv)
     if a.passes < 1:
         ap.error("--passes: expected >= 1")
@@ -45,7 +49,7 @@ def main(argv=None) -> int:
     import cv2
     import numpy as np
 
-    from bench.bench_agent import JPEG_QUALITY, N_FRAMES, _rig_frames
+    from bench.bench_agent import JPEG_QUALITY, N_FRAMES, _cam_ids, _rig_frames
     from common.hand_model import load_hand_model
     from common.rig import load_rig
     from services.camera_agent.features import FeatureConfig, FeatureExtractor
@@ -66,6 +70,8 @@ def main(argv=None) -> int:
     scenes = {"default": [(0, hand, im) for im in _rig_frames(hand, rig, N_FRAMES, dolly=False)],
               "randomised": [(k, ef.hand, ef.render.image_bgr) for k, s in enumerate(TEST_SEEDS[:10])
                              for ef in render_sequence(hand, s, 2, rig, scene="randomised")]}
+    cams = {name: ["bench"] * len(f) if a.one_camera_id else _cam_ids(rig, len(f))
+            for name, f in scenes.items()}
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
@@ -77,10 +83,10 @@ def main(argv=None) -> int:
                 for which in ("old", "new"):
                     exs: dict = {}  # one extractor per scene, fresh each pass
                     ms = []
-                    for i, (k, h, img) in enumerate(frames):
+                    for i, ((k, h, img), cam) in enumerate(zip(frames, cams[name], strict=True)):
                         ex = exs.setdefault(k, FeatureExtractor(h, clf, cfgs[which], adapted[which]))
                         c0 = time.thread_time()
-                        ex.extract(img, "bench", i)
+                        ex.extract(img, cam, i)
                         cv2.imencode(".jpg", img, params)
                         ms.append((time.thread_time() - c0) * 1e3)
                     cpu[which].append(ms)

@@ -57,24 +57,33 @@ def _randomised_frames(hand, rig, classifier) -> tuple[list, list[np.ndarray]]:
     return extractors, images
 
 
-def _time_frames(extractor, frames: list[np.ndarray], cpu_ms: list[float] | None = None) -> np.ndarray:
+def _time_frames(extractor, frames: list[np.ndarray], cam_ids: list[str],
+                 cpu_ms: list[float] | None = None) -> np.ndarray:
     """Per-frame wall ms of extraction + JPEG (and this thread's CPU ms appended to `cpu_ms`);
-    `extractor` is one extractor or one per frame."""
+    `extractor` is one extractor or one per frame; `cam_ids` each frame's camera (an agent's
+    state -- track box, held place, quiet-zone wait -- is per camera: one id for all the
+    rig's cameras mixes their states)."""
     params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
     exs = extractor if isinstance(extractor, list) else [extractor] * len(frames)
     for ex, img in list(zip(exs, frames, strict=True))[:5]:  # warm-up
-        ex.extract(img, "bench", 0)
+        ex.extract(img, "warm-up", 0)
         cv2.imencode(".jpg", img, params)
     times_ms = []
-    for i, (ex, img) in enumerate(zip(exs, frames, strict=True)):
+    for i, (ex, img, cam) in enumerate(zip(exs, frames, cam_ids, strict=True)):
         t0, c0 = time.perf_counter(), time.thread_time()
-        ex.extract(img, "bench", i)
+        ex.extract(img, cam, i)
         ok, _buf = cv2.imencode(".jpg", img, params)
         times_ms.append((time.perf_counter() - t0) * 1e3)
         if cpu_ms is not None:
             cpu_ms.append((time.thread_time() - c0) * 1e3)
         assert ok
     return np.asarray(times_ms)
+
+
+def _cam_ids(rig, n_images: int) -> list[str]:
+    """The camera of each of `n_images` rendered for every rig camera in turn (rig order)."""
+    ids = list(rig.cameras)
+    return [ids[i % len(ids)] for i in range(n_images)]
 
 
 def bench_agent() -> dict:
@@ -99,9 +108,9 @@ def bench_agent() -> dict:
     try:
         cpu: list[float] = []
         cpu_rand: list[float] = []
-        t = _time_frames(extractor, frames, cpu)
-        t_close = _time_frames(extractor, frames_close)
-        t_rand = _time_frames(rand_extractors, frames_rand, cpu_rand)
+        t = _time_frames(extractor, frames, _cam_ids(rig, len(frames)), cpu)
+        t_close = _time_frames(extractor, frames_close, _cam_ids(rig, len(frames_close)))
+        t_rand = _time_frames(rand_extractors, frames_rand, _cam_ids(rig, len(frames_rand)), cpu_rand)
         t_jpeg = []
         for img in frames:
             t0 = time.perf_counter()

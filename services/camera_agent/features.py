@@ -309,6 +309,13 @@ class FeatureConfig:
     ring_search_area_ratio: float = 6.0  # a group's blobs are within this factor of its centre's area
     ring_search_min_colours: int = 2
     ring_search_range: int = -1  # colour range (`ring_ranges`) of the blobs' pixels
+    # the configured glove's largest candidate holds the rings' hand also when this many of the
+    # group's ring colours are in its box (0: only when half its blobs are; the default scene's
+    # group takes in ring-coloured background up to 400 px away, and its ROI costs 2.5x the
+    # glove's: bench_agent's camera without a marker 26 -> 15 ms; detector, default scene:
+    # ring recall 0.972 unchanged, precision 0.9772 -> 0.9777; randomised validation 2000-2009,
+    # 200 frames: recall 0.542 -> 0.538, precision 0.794 -> 0.795; at 2: more recall lost)
+    ring_search_glove_colours: int = 3
     ring_search_pad_rel: float = 3.0  # search box = group box + this x sqrt(median blob area)
     ring_area_per_marker_area: float = 0.16
     fallback_min_area_px: float = 1500.0  # no marker: largest candidate if at least this big
@@ -1209,9 +1216,13 @@ class FeatureExtractor:
                     gx_, gy_, gw_, gh_ = (float(v) for v in st[0, :4])
                     g_ = 0.25 * max(gw_, gh_)  # fingertips cut off by their rings
                     rc = ring_hand[2]
-                    n_in = int(np.count_nonzero((rc[:, 0] >= gx_ - g_) & (rc[:, 0] <= gx_ + gw_ + g_)
-                                                & (rc[:, 1] >= gy_ - g_) & (rc[:, 1] <= gy_ + gh_ + g_)))
-                    if colour is None and 2 * n_in >= len(rc) and (
+                    inside = ((rc[:, 0] >= gx_ - g_) & (rc[:, 0] <= gx_ + gw_ + g_)
+                              & (rc[:, 1] >= gy_ - g_) & (rc[:, 1] <= gy_ + gh_ + g_))
+                    n_in = int(np.count_nonzero(inside))
+                    k_in = len(np.unique(ring_hand[4][inside]))  # ring colours there
+                    holds = 2 * n_in >= len(rc) or (cfg.ring_search_glove_colours > 0
+                                                    and k_in >= cfg.ring_search_glove_colours)
+                    if colour is None and holds and (
                             cfg.fallback_min_area_px <= area0 <= cfg.fallback_max_area_frac * W * H):
                         ring_hand = None  # the configured glove's largest candidate holds the rings
                     else:
@@ -1561,7 +1572,7 @@ class FeatureExtractor:
         with its ring colour; around each blob the blobs within its reach; the group with the
         most distinct ring colours (then the most pixels) is the hand. Returns (search box
         (x0, y0, x1, y1), palm-marker area estimate px, (k, 2) centroids of the group's blobs,
-        the frame's candidate mask for `_ring_boxes` or None) or None."""
+        the frame's candidate mask for `_ring_boxes` or None, (k,) the blobs' ring colours) or None."""
         cfg = self.config
         s = cfg.ring_colour_scale
         H, W = image_bgr.shape[:2]
@@ -1612,7 +1623,8 @@ class FeatureExtractor:
         x1 = min(int((st[:, 0] + st[:, 2]).max() * s + pad) + 1, W)
         y1 = min(int((st[:, 1] + st[:, 3]).max() * s + pad) + 1, H)
         same = cfg.ring_search_range in (-1, len(cfg.ring_ranges) - 1) and not (W % s or H % s)
-        return (x0, y0, x1, y1), max(med / cfg.ring_area_per_marker_area, 16.0), c[m], ring if same else None
+        area = max(med / cfg.ring_area_per_marker_area, 16.0)
+        return (x0, y0, x1, y1), area, c[m], ring if same else None, colour[m]
 
     def _close(self, solid: np.ndarray, roi_bgr: np.ndarray, n_it: int,
                at_border: tuple[bool, bool, bool, bool]) -> np.ndarray:
