@@ -327,3 +327,33 @@ def test_one_blob_per_finger_on_a_randomised_frame(hand):
     pred, truth = found[True]
     assert len(set(pred.tolist())) == len(pred) and np.all(truth == pred)
     assert set(pred.tolist()) == set(found[False][0].tolist())
+
+
+def test_glove_candidate_holding_ring_colours_is_kept_over_a_ring_group_with_background(hand):
+    """The default scene's camera that sees no marker: the rings' group takes in ring-coloured
+    background 400 px away; with 3 ring colours in the configured glove's candidate box
+    (`ring_search_glove_colours`) the glove is the hand, its ROI a fraction of the group's,
+    and no finger found there is lost."""
+    from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
+    from sim.motion import GloveMotion
+    from sim.sequence import FRAME_STEP_NS
+
+    rig = load_rig(default_rig_path())
+    clf = RingClassifier.load(default_classifier_path())
+    res = R.Scene(seed=11).render(GloveMotion(hand, seed=11).pose(3 * FRAME_STEP_NS), rig.cameras["cam1"],
+                                  hand, rng=np.random.default_rng([11, 3, 1]))
+    ys, xs = np.nonzero(res.glove_mask)
+    out = {}
+    for k in (0, 3):
+        ex = FeatureExtractor(hand, clf, replace(FeatureConfig(), ring_search_glove_colours=k))
+        obs, dbg = ex.extract(res.image_bgr, "cam1", 0)
+        x, y, w, h = dbg.roi0_xywh_px
+        inside = (xs >= x) & (xs < x + w) & (ys >= y) & (ys < y + h)
+        assert inside.mean() > 0.98, (k, inside.mean())  # the glove
+        tips = obs.tip_centers_px
+        on_glove = ((tips[:, 0] >= xs.min()) & (tips[:, 0] <= xs.max())
+                    & (tips[:, 1] >= ys.min()) & (tips[:, 1] <= ys.max()))
+        out[k] = (dbg.marker_source, w * h, int(on_glove.sum()))
+    assert out[0][0] == "rings" and out[3][0] == "glove_estimate", out
+    assert out[3][1] < 0.3 * out[0][1], out
+    assert out[3][2] >= out[0][2] >= 2, out
