@@ -22,6 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from common.kernel_loader import KernelLoader
+from common.kinematics_kernel import chain_uw_py
+
+chain_uw = chain_uw_py  # compiled into the projection by _build
 
 # The explained-candidate gate (services/fusion/hands.py imports them from here; their reasons
 # are given there): candidate within EXPLAINED_M of the other hand's ring, own ring at least
@@ -35,6 +38,7 @@ _RING_PX, _PPM, _BOX, _MIN_DEPTH, _VALID = 0, 10, 15, 19, 20
 
 def _build(jit):
     globals()["_pixel"] = jit(_pixel)  # compiled into both loops
+    globals()["chain_uw"] = jit(chain_uw_py)
     project, route = jit(_project_loop), jit(_route_loop)
     T = np.eye(4)
     T[2, 3] = 0.6
@@ -88,22 +92,9 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
     pts[:8] = corners
     u = np.empty(5)
     w = np.empty(5)
-    for f in range(5):  # kinematics_kernel._points_loop's closed form
-        a0, a1, a2, a3 = fingers[4 * f], fingers[4 * f + 1], fingers[4 * f + 2], fingers[4 * f + 3]
-        s1 = a0 + a1
-        s2 = s1 + a2
-        s3 = s2 + a3
-        p1, p2, p3 = s1 - a0, s2 - a0, s3 - a0
-        c0, n0 = np.cos(a0), np.sin(a0)
-        c1, c2, c3 = np.cos(p1), np.cos(p2), np.cos(p3)
-        n1, n2, n3 = np.sin(p1), np.sin(p2), np.sin(p3)
-        L0, L1, L2 = lengths[f, 0], lengths[f, 1], lengths[f, 2]
-        u[0], w[0] = 0.0, 0.0
-        u[1], w[1] = L0 * c1, -L0 * n1
-        u[2], w[2] = u[1] + L1 * c2, w[1] + -L1 * n2
-        u[3], w[3] = u[2] + L2 * c3, w[2] + -L2 * n3
-        u[4] = u[2] + ring_offsets[f] * c3
-        w[4] = w[2] - ring_offsets[f] * n3
+    for f in range(5):  # kinematics_kernel's closed form
+        c0, n0 = chain_uw(fingers[4 * f], fingers[4 * f + 1], fingers[4 * f + 2], fingers[4 * f + 3],
+                          lengths[f, 0], lengths[f, 1], lengths[f, 2], ring_offsets[f], u, w)
         for i in range(3):
             x_axis = base2root[f, i, 0] * c0 + base2root[f, i, 1] * n0
             z_axis, origin = base2root[f, i, 2], base2root[f, i, 3]
