@@ -257,9 +257,9 @@ def test_wizard_end_to_end_on_the_simulator(tmp_path):
     assert track["poses"] == 450 and track["continuity"] >= 0.99, track
     assert track["frame_sets_share"] >= 0.9 and track["both_cameras_share"] >= 0.9, track  # it kept up
     assert track["finger_dof_median_abs_rad"] <= 0.10, track
-    # The live run's worst-DOF RMSE (0.16-0.21 rad measured, docs/real-rig.md) is not asserted:
-    # no run that kept up was measured on the loaded machine; the lock-step figure above is.
-    assert track["finger_dof_rmse_rad"] is not None, track
+    # the live run's worst DOF too (quiet machine: 0.134 and 0.163 rad in two runs; on a loaded
+    # machine that falls behind, the frame-slot check above fails first)
+    assert track["finger_dof_rmse_rad"] <= 0.175, track
     assert track["root_rot_median_deg"] <= 2.0 and track["root_pos_median_mm"] <= 5.0, track
 
 
