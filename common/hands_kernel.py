@@ -38,6 +38,7 @@ _RING_PX, _PPM, _BOX, _MIN_DEPTH, _VALID = 0, 10, 15, 19, 20
 
 def _build(jit):
     globals()["_pixel"] = jit(_pixel)  # compiled into both loops
+    globals()["_to_cam"] = jit(_to_cam)
     globals()["chain_uw"] = jit(chain_uw_py)
     project, route = jit(_project_loop), jit(_route_loop)
     T = np.eye(4)
@@ -68,6 +69,13 @@ def projection_buffers() -> tuple[np.ndarray, ...]:
     cells (6, 4) int64."""
     return (np.empty((28, 2), np.int32), np.empty(6), np.empty(6, np.bool_), np.empty(5, np.int64),
             np.empty((6, 4), np.int64))
+
+
+def _to_cam(T, p):
+    """T (4, 4) @ (p, 1) for one point p (3,): (X, Y, Z)."""
+    return (T[0, 0] * p[0] + T[0, 1] * p[1] + T[0, 2] * p[2] + T[0, 3],
+            T[1, 0] * p[0] + T[1, 1] * p[1] + T[1, 2] * p[2] + T[1, 3],
+            T[2, 0] * p[0] + T[2, 1] * p[1] + T[2, 2] * p[2] + T[2, 3])
 
 
 def _pixel(X, Y, Z, cam):
@@ -107,9 +115,7 @@ def _project_loop(fingers, base2root, lengths, ring_offsets, corners, mean_radiu
     fine = np.zeros(28, np.bool_)
     lim = 1e5 * scale
     for k in range(33):
-        X = T[0, 0] * pts[k, 0] + T[0, 1] * pts[k, 1] + T[0, 2] * pts[k, 2] + T[0, 3]
-        Y = T[1, 0] * pts[k, 0] + T[1, 1] * pts[k, 1] + T[1, 2] * pts[k, 2] + T[1, 3]
-        Z = T[2, 0] * pts[k, 0] + T[2, 1] * pts[k, 1] + T[2, 2] * pts[k, 2] + T[2, 3]
+        X, Y, Z = _to_cam(T, pts[k])
         zc[k] = Z
         if Z > 0:
             px[k, 0], px[k, 1] = _pixel(X, Y, Z, cam)
@@ -188,9 +194,7 @@ def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, 
     far = -np.inf
     finite = True
     for f in range(5):  # projected_reach
-        X = T[0, 0] * reach[f, 0] + T[0, 1] * reach[f, 1] + T[0, 2] * reach[f, 2] + T[0, 3]
-        Y = T[1, 0] * reach[f, 0] + T[1, 1] * reach[f, 1] + T[1, 2] * reach[f, 2] + T[1, 3]
-        Z = T[2, 0] * reach[f, 0] + T[2, 1] * reach[f, 1] + T[2, 2] * reach[f, 2] + T[2, 3]
+        X, Y, Z = _to_cam(T, reach[f])
         if Z > 1e-3:
             cpx[f, 0], cpx[f, 1] = _pixel(X, Y, Z, cam)
         else:
@@ -226,9 +230,7 @@ def _route_loop(tips, probs, areas, reach, T, cam, own_ring, has_own, state, i, 
     own_ppm = np.empty(5)
     if gate:
         for f in range(5):
-            X = T[0, 0] * own_ring[f, 0] + T[0, 1] * own_ring[f, 1] + T[0, 2] * own_ring[f, 2] + T[0, 3]
-            Y = T[1, 0] * own_ring[f, 0] + T[1, 1] * own_ring[f, 1] + T[1, 2] * own_ring[f, 2] + T[1, 3]
-            Z = T[2, 0] * own_ring[f, 0] + T[2, 1] * own_ring[f, 1] + T[2, 2] * own_ring[f, 2] + T[2, 3]
+            X, Y, Z = _to_cam(T, own_ring[f])
             if Z > 1e-3:
                 own_px[f, 0], own_px[f, 1] = _pixel(X, Y, Z, cam)
             else:
