@@ -394,6 +394,8 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
         duration_s = max((max(r["t_capture_ns"] for r in rows) - min(r["t_capture_ns"] for r in rows)) / 1e9
                          + min(periods.values()) / 1e9, 1e-9) if rows else 0.0
         n_frames = sum(frames_read.values())
+        hand_rows = [(h.hand_id, h.side, [r for r in rows if r.get("hand_id", hand.hand_id) == h.hand_id])
+                     for h in hands]
         summary = {
             "cameras": {c: {"path": str(inputs[c].path), "kind": inputs[c].kind,
                             "time_base": inputs[c].time_base, "fps": inputs[c].fps, "frames": frames_read[c],
@@ -403,11 +405,8 @@ def run(args) -> int:  # noqa: C901 (one straight pipeline)
             "offset_estimates": estimates, "start_offset_warnings": warnings,
             "frame_sets": n_sets, "frame_sets_all_cameras": n_complete, "poses": len(rows),
             "status": _status_counts(rows),
-            "hands": {h.hand_id: {"side": h.side, "poses": sum(r.get("hand_id", hand.hand_id) == h.hand_id
-                                                               for r in rows),
-                                  "status": _status_counts([r for r in rows
-                                                            if r.get("hand_id", hand.hand_id) == h.hand_id])}
-                      for h in hands},
+            "hands": {hid: {"side": side, "poses": len(hr), "status": _status_counts(hr)}
+                      for hid, side, hr in hand_rows},
             "sync": sync_counters, "fusion_counters": dict(service.counters),
             "duration_s": duration_s, "processing_s": elapsed,
             "frames_per_s": n_frames / elapsed if elapsed > 0 else None,
