@@ -194,3 +194,18 @@ def test_info_shows_no_rate_for_two_messages(files):
     r = _run("recorder", ["info", str(files["good"])], None)
     row = next(ln for ln in r.stdout.splitlines() if "/cam/cam0/features" in ln)
     assert row.split()[-2] == "60" and abs(float(row.split()[-1]) - 1e9 / 33e6) < 0.1, row
+
+
+def test_an_empty_bin_of_a_split_is_not_a_missing_figure():
+    from services.eval.cli import _nan_figures
+
+    nan = float("nan")
+    report = {"ring_recall": 0.9,
+              "marker_side_scale_error": {"median": 0.001, "n": 40, "by_blur_sigma_px": {
+                  "<0.5": {"median": 0.001, "n": 40}, ">=2": {"median": nan, "n": 0}}},
+              "corner_rms_px": nan}
+    assert _nan_figures(report) == ["corner_rms_px"]
+    report["marker_side_scale_error"]["median"] = nan
+    report["marker_side_scale_error"]["by_blur_sigma_px"]["<0.5"] = {"median": nan, "n": 3}
+    assert _nan_figures(report) == ["marker_side_scale_error.median",
+                                    "marker_side_scale_error.by_blur_sigma_px.<0.5.median", "corner_rms_px"]

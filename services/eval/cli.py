@@ -47,12 +47,14 @@ def _check_scenes(args) -> None:
         raise ValueError("--frames and --scenes must be >= 1")
 
 
-def _nan_figures(figures: dict, prefix: str = "") -> list[str]:
-    """Names of the NaN numbers in a (nested) report: figures with nothing to measure."""
+def _nan_figures(figures: dict, prefix: str = "", in_split: bool = False) -> list[str]:
+    """Names of the NaN numbers in a (nested) report: figures with nothing to measure. A bin of a
+    split (`by_...`) that counts no sample (`n` 0) is empty by design, not short of frames."""
     out = []
     for k, v in figures.items():
         if isinstance(v, dict):
-            out += _nan_figures(v, f"{prefix}{k}.")
+            if not (in_split and v.get("n") == 0):
+                out += _nan_figures(v, f"{prefix}{k}.", in_split=k.startswith("by_"))
         elif isinstance(v, float) and v != v:
             out.append(prefix + k)
     return out

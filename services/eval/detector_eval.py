@@ -229,7 +229,8 @@ class DetectorScores:
         if obs.roi_xywh_px is not None and res.hand_mask.any():
             iou, er = _evidence_scores(obs, res.hand_mask)
             self.ious.append(iou)
-            self.edge_recall.append(er)
+            if er == er:  # NaN: no true silhouette inside the ROI
+                self.edge_recall.append(er)
         self.n_small_visible += int((found & ~visible & (res.ring_visible_px > 0)).sum())
 
     def scale_error(self, errors: list[float] | None = None, blurs: list[str] | None = None) -> dict:
