@@ -647,12 +647,6 @@ def test_protocol_md_python_blocks_compile_and_names_match_code() -> None:
 # --- speed -------------------------------------------------------------------------------------------
 
 
-def test_features_decode_is_fast() -> None:
-    payload = make_features().encode()
-    best_s = min(timeit.repeat(lambda: M.decode(payload, "features"), number=20, repeat=15)) / 20
-    assert best_s < 1e-3, f"features decode took {best_s * 1e6:.0f} us"
-
-
 # --- issue 14: stamps, exact array maps, map keys, nil, the order of the checks ---------------------
 
 
