@@ -5,7 +5,9 @@ machine inflate it little. Frames: `bench_agent`'s default-scene frames and 10 r
 test scenes x 2 frames per camera (timing only; no figure is tuned on them), each frame as its
 rig camera (the agent's state is per camera).
 
-`python -m bench.agent_paired --old ring_colour_candidates=False --old-adapted FILE`
+`python -m bench.agent_paired --old ring_colour_candidates=False --old-adapted FILE`; another
+build's code: `git show main:services/camera_agent/features.py > /tmp/f.py` and
+`python -m bench.agent_paired --old-code /tmp/f.py`.
 """
 
 from __future__ import annotations
@@ -30,6 +32,25 @@ def _overrides(ap, items, fields) -> dict:
     return out
 
 
+def _load_code(ap, path: str):
+    """The module of another build's features.py (imports of the project resolve to this one)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("_agent_paired_old_features", path)
+    if spec is None or spec.loader is None:
+        ap.error(f"--old-code: not a Python file: {path!r}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    try:
+        spec.loader.exec_module(mod)
+    except (OSError, SyntaxError, ImportError) as e:
+        ap.error(f"--old-code: {e}")
+    if not hasattr(mod, "FeatureExtractor") or not hasattr(mod, "FeatureConfig"):
+        ap.error(f"--old-code: {path!r} has no FeatureExtractor / FeatureConfig")
+    return mod
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", action="append", default=[], metavar="FIELD=VALUE",
@@ -38,6 +59,8 @@ def main(argv=None) -> int:
                     help="FeatureConfig override of the new configuration (repeatable)")
     ap.add_argument("--old-adapted", default=None,
                     help="adapted ring classifier of the old one (default: shipped)")
+    ap.add_argument("--old-code", default=None, metavar="FILE",
+                    help="features.py of another build for the old configuration (default: this one)")
     ap.add_argument("--passes", type=int, default=4)
     ap.add_argument("--one-camera-id", action="store_true",
                     help="every frame as camera 'bench' (before 17 Dec: the rig's two cameras' "
@@ -57,9 +80,11 @@ def main(argv=None) -> int:
     from sim.seeds import TEST_SEEDS
     from sim.sequence import default_rig_path, render_sequence
 
-    fields = FeatureConfig.__dataclass_fields__
-    cfgs = {"old": replace(FeatureConfig(), **_overrides(ap, a.old, fields)),
-            "new": replace(FeatureConfig(), **_overrides(ap, a.new, fields))}
+    mods = {"old": _load_code(ap, a.old_code) if a.old_code else None, "new": None}
+    config = {w: m.FeatureConfig if m else FeatureConfig for w, m in mods.items()}
+    extractor = {w: m.FeatureExtractor if m else FeatureExtractor for w, m in mods.items()}
+    cfgs = {w: replace(config[w](), **_overrides(ap, items, config[w].__dataclass_fields__))
+            for w, items in (("old", a.old), ("new", a.new))}
     try:
         old_adapted = RingClassifier.load(a.old_adapted) if a.old_adapted else "default"
     except (OSError, ValueError) as e:
@@ -84,7 +109,7 @@ def main(argv=None) -> int:
                     exs: dict = {}  # one extractor per scene, fresh each pass
                     ms = []
                     for i, ((k, h, img), cam) in enumerate(zip(frames, cams[name], strict=True)):
-                        ex = exs.setdefault(k, FeatureExtractor(h, clf, cfgs[which], adapted[which]))
+                        ex = exs.setdefault(k, extractor[which](h, clf, cfgs[which], adapted[which]))
                         c0 = time.thread_time()
                         ex.extract(img, cam, i)
                         cv2.imencode(".jpg", img, params)

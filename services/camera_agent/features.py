@@ -416,6 +416,16 @@ def _side_normals(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return corners, d, n
 
 
+def _median_rows(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of an (m, k) array, the same values without its overhead."""
+    k = x.shape[1]
+    h = k // 2
+    if k % 2:
+        return np.partition(x, h, axis=1)[:, h]
+    p = np.partition(x, (h - 1, h), axis=1)
+    return (p[:, h - 1] + p[:, h]) / 2
+
+
 def _robust_level(x: np.ndarray) -> np.ndarray:
     """Per row of (m, k): the mean of the middle half (a cheap robust level)."""
     k = x.shape[1]
@@ -552,11 +562,11 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
         wgt = np.clip(lin - dark[:, None, None], 0.0, None)
         mass = wgt.sum(axis=2) * ds[:, None]  # (4, k) light of the band x px
         peak = lin.max(axis=2) - dark[:, None]
-        if np.any(np.median(peak, axis=1) * 255.0 < cfg.ls_min_contrast / 4):
+        if np.any(_median_rows(peak) * 255.0 < cfg.ls_min_contrast / 4):
             return None
         centre = (wgt * s[:, None, :]).sum(axis=2) * ds[:, None] / np.maximum(mass, 1e-9)
         e = centre - 0.5 * q[:, None]
-        w = ((mass > 0.25 * np.median(mass, axis=1, keepdims=True))
+        w = ((mass > 0.25 * _median_rows(mass)[:, None])
              & (e > -s_in[:, None] + 0.3) & (e < s_out[:, None])).astype(np.float64)
         c = _corners_from_edges(e, w, t, a, d, n, side_px, cfg)
         if c is None:
@@ -653,7 +663,8 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
     # a margin's outline is at least the border's side (quads under min_side_px the re-read
     # drops) and at most 4:1 (the re-read's limit): most of a cluttered frame's ~900 bright
     # specks are out before their hulls are taken
-    starts = np.cumsum([0] + [len(cnt) for cnt in contours[:-1]])
+    starts = np.zeros(len(contours), np.int64)
+    np.cumsum(np.fromiter(map(len, contours[:-1]), np.int64, len(contours) - 1), out=starts[1:])
     pts = np.concatenate(contours).reshape(-1, 2)
     wh = np.maximum.reduceat(pts, starts) - np.minimum.reduceat(pts, starts) + 1  # boundingRect's w, h
     big, small = wh.max(axis=1), wh.min(axis=1)
@@ -782,6 +793,9 @@ class FeatureExtractor:
         quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
                                 np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
         self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
+        self._reread_pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)
+        u0, u1 = self._reread_pts[:, :2].min(), self._reread_pts[:, :2].max()  # the samples' square
+        self._reread_extent = np.array([[u0, u0, 1], [u1, u0, 1], [u1, u1, 1], [u0, u1, 1]])
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -1028,13 +1042,22 @@ class FeatureExtractor:
         cen = quads.mean(axis=1, keepdims=True)
         quads = np.concatenate([quads] + [cen + (quads - cen) * f for f in shrink])
         Hs = _square_to_quads(quads)  # (m, 3, 3): unit square -> quad
-        pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
+        pts = self._reread_pts  # (P, 3)
         img = Hs @ pts.T  # (m, 3, P)
         xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
         # only the samples' bounding box as float (a whole VGA frame's conversion cost more
-        # than the reading); the same values, the crop keeps 2 px around every sample
-        lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
-        hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
+        # than the reading); the same values, the crop keeps 2 px around every sample. The
+        # box: of the images of the samples' bounding square's corners where every quad's
+        # homography keeps w > 0 there (w is affine: > 0 over the square, whose image is then
+        # convex and holds every sample; ~10x cheaper than the min / max over the samples)
+        ext = Hs @ self._reread_extent.T  # (m, 3, 4)
+        if np.all(ext[:, 2] > 1e-9):
+            exy = ext[:, :2] / ext[:, 2:3]
+            lo = np.floor(exy.min(axis=(0, 2))).astype(int) - 2
+            hi = np.ceil(exy.max(axis=(0, 2))).astype(int) + 3
+        else:
+            lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
+            hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
         cx0, cy0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
         cx1, cy1 = min(int(hi[0]), grey.shape[1]), min(int(hi[1]), grey.shape[0])
         if cx1 - cx0 < 2 or cy1 - cy0 < 2:
@@ -1044,9 +1067,9 @@ class FeatureExtractor:
                       borderMode=cv2.BORDER_REPLICATE)
         nc = self._reread_cells.shape[0]
         cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
-        quiet = np.median(v[:, nc:], axis=1)
+        quiet = _median_rows(v[:, nc:])
         border = np.concatenate([cells[:, 0], cells[:, 5], cells[:, 1:5, 0], cells[:, 1:5, 5]], axis=1)
-        dark = np.median(border, axis=1)
+        dark = _median_rows(border)
         thr = 0.5 * (dark + quiet)
         good = (quiet - dark) >= cfg.reread_min_contrast
         good &= (border > thr[:, None]).sum(axis=1) <= cfg.reread_max_border_errors
