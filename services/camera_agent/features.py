@@ -691,6 +691,27 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
     return out
 
 
+_K5 = np.ones((5, 5), np.uint8)
+_CORE_V_LUTS: dict[float, np.ndarray] = {}
+
+
+def _core_v_lut(rel: float) -> np.ndarray:
+    """uint8 LUT of d: the least v (0..255) not below rel x d in float32, so that
+    v < lut[d] is v < rel * float32(d) without the float image."""
+    lut = _CORE_V_LUTS.get(rel)
+    if lut is None:
+        t = np.float32(rel) * np.arange(256, dtype=np.float32)
+        lut = _CORE_V_LUTS[rel] = (np.arange(256)[None, :] < t[:, None]).sum(axis=1).astype(np.uint8)
+    return lut
+
+
+def _components(mask: np.ndarray):
+    """cv2.connectedComponentsWithStats(mask, connectivity=8) by Grana's block-based scan: the
+    same labels and stats (checked on the bench's frames), ~1.6x faster with stats than the
+    default (Spaghetti) in OpenCV 4.14 on one thread."""
+    return cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
+
+
 def _fx(quad: np.ndarray) -> np.ndarray:
     """Quad corners for cv2 fills with 4 fractional bits."""
     return np.round(quad * 16).astype(np.int32)
@@ -865,7 +886,7 @@ class FeatureExtractor:
             small = cv2.LUT(small, lut)
         glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV),
                               self._coarse_lo if lo is None else lo, self._coarse_hi if hi is None else hi)
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(glove_s, connectivity=8)
+        n, lab, stats, _ = _components(glove_s)
         areas = stats[1:, cv2.CC_STAT_AREA] * (s * s)
         order = np.argsort(-areas, kind="stable")
         order = order[areas[order] >= cfg.candidate_min_area_px][: cfg.max_candidates] + 1
@@ -1577,7 +1598,7 @@ class FeatureExtractor:
             # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
             ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
             ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        n, _, stats, _ = _components(ring)
         if n <= 1:
             return []
         st = stats[1:]
@@ -1610,7 +1631,7 @@ class FeatureExtractor:
         touch = max(1, -(-cfg.ring_dark_touch_px // s))
         ring = self._ring_like(hsv, cfg.ring_search_range) & cv2.dilate(dark, _K3, iterations=touch)
         ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
-        n, lab, stats, cent = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        n, lab, stats, cent = _components(ring)
         if n <= 2:
             return None
         areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64) * s * s
@@ -1698,7 +1719,7 @@ class FeatureExtractor:
         cand &= holes * np.uint8(255)
         if core_v_rel > 0:  # a blurred ring's rim (its blend with the glove) is darker: drop it
             v = hsv[..., 2] & cand
-            cand[v < core_v_rel * cv2.dilate(v, np.ones((5, 5), np.uint8)).astype(np.float32)] = 0
+            cand[v < cv2.LUT(cv2.dilate(v, _K5), _core_v_lut(core_v_rel))] = 0
         pts = cv2.findNonZero(cand)
         if pts is None:
             return _Blobs.empty()
@@ -1730,7 +1751,7 @@ class FeatureExtractor:
             return _Blobs.empty()
         m = np.zeros(shape, np.uint8)
         m[ys, xs] = 1
-        n, lb, stats, cent = cv2.connectedComponentsWithStats(m, connectivity=8)
+        n, lb, stats, cent = _components(m)
         comp = lb[ys, xs]
         colour = np.zeros(n, np.int64)
         colour[comp] = cls
