@@ -209,6 +209,11 @@ class FeatureConfig:
     # bench_agent's default frames, paired: +5.3 ms per frame at 1, a read delayed by at most
     # this many frames - 1 when a cut margin comes into view; once read, searched every frame)
     reread_quiet_zone_every: int = 3
+    # a camera whose quiet-zone search read its marker looks first within this many marker sides
+    # around it in the next frame (the marker 1 + 2 x this wide: motion and the margin's hull),
+    # then in the boxes as before (bench_agent's default camera with a cut margin: the search
+    # ~15x fewer pixels; 0: off)
+    reread_quiet_zone_box_rel: float = 1.0
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -825,6 +830,7 @@ class FeatureExtractor:
         # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
         self._track: dict[str, tuple[list[int] | None, int]] = {}
         self._quiet_zone_wait: dict[str | None, int] = {}  # cam_id -> frames until the next search
+        self._quiet_zone_last: dict[str, tuple[int, int, int, int]] = {}  # cam_id -> box it read one in
         # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
         self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
@@ -875,6 +881,7 @@ class FeatureExtractor:
         self._track.clear()
         self._last_seen.clear()
         self._quiet_zone_wait.clear()
+        self._quiet_zone_last.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -904,7 +911,7 @@ class FeatureExtractor:
         if cfg.marker_search != "frame":
             found, rough = self._search(image, boxes, self._detectors[:1], pending)
             if found or cfg.marker_search == "candidates":
-                return self._last_resort(cam_id, found, rough, pending, W, H)
+                return self._last_resort(cam_id, found, rough, pending, W, H, image)
         track = self._track.get(cam_id) if cam_id is not None else None
         if track is not None and track[0] is not None:
             found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows], pending)
@@ -915,24 +922,26 @@ class FeatureExtractor:
                 or track[1] + 1 >= cfg.frame_search_every):
             found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows],
                                         pending if cfg.reread_quiet_zone_frame else None)
-            return self._last_resort(cam_id, found, rough, pending, W, H)
+            return self._last_resort(cam_id, found, rough, pending, W, H, image)
         self._track[cam_id] = (None, track[1] + 1)
-        found, rough = self._quiet_zone_search(pending, cam_id)
+        found, rough = self._quiet_zone_search(pending, cam_id, image)
         if found:
             self._note_markers(cam_id, found, W, H)
         return found, rough
 
-    def _last_resort(self, cam_id, found, rough, pending, W: int, H: int):
+    def _last_resort(self, cam_id, found, rough, pending, W: int, H: int, image=None):
         if not found:
-            found, rough = self._quiet_zone_search(pending, cam_id)
+            found, rough = self._quiet_zone_search(pending, cam_id, image)
         self._note_markers(cam_id, found, W, H)
         return found, rough
 
-    def _quiet_zone_search(self, pending, cam_id: str | None = None
+    def _quiet_zone_search(self, pending, cam_id: str | None = None, image=None
                            ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """The hand's markers among the quads the quiet zone outlines (`_quiet_zone_quads`) in
         the boxes `_search` found none in: (grey crop, ArUco's decoded quads, offset) each;
-        on a camera whose last search found nothing, only every `reread_quiet_zone_every` frames."""
+        on a camera whose last search found nothing, only every `reread_quiet_zone_every` frames.
+        Where this search found the camera's marker last frame, first only around it
+        (`reread_quiet_zone_box_rel`); the boxes if not there."""
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
@@ -943,6 +952,16 @@ class FeatureExtractor:
             if wait > 0:
                 self._quiet_zone_wait[cam_id] = wait - 1
                 return found, rough
+        last = self._quiet_zone_last.pop(cam_id, None) if cam_id is not None else None
+        if last is not None and image is not None:
+            x0, y0, x1, y1 = last
+            grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+            decoded = [np.asarray(d, np.float64).reshape(4, 2) + (o[0] - x0, o[1] - y0)
+                       for _, dec, o in pending for d in dec]
+            self._quiet_zone_read(grey, decoded, (x0, y0), found, rough)
+            if found:
+                self._quiet_zone_note(cam_id, found, image.shape)
+                return found, rough
         # a box inside another pending box (a glove candidate in the track box, any in the
         # frame) holds no quad the larger one misses
         boxes = [(o[0], o[1], o[0] + g.shape[1], o[1] + g.shape[0]) for g, _, o in pending]
@@ -951,15 +970,33 @@ class FeatureExtractor:
         for (grey, decoded, offset), skip in zip(pending, inner, strict=True):
             if skip:
                 continue
-            quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
-                                      cfg.reread_min_side_px, decoded)
-            more = self._reread(grey, quads, set()) if quads else {}
-            self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
+            self._quiet_zone_read(grey, decoded, offset, found, rough)
             if found:
                 break
         if cam_id is not None:
             self._quiet_zone_wait[cam_id] = 0 if found else max(int(cfg.reread_quiet_zone_every) - 1, 0)
+            if found and image is not None:
+                self._quiet_zone_note(cam_id, found, image.shape)
         return found, rough
+
+    def _quiet_zone_read(self, grey, decoded, offset, found, rough) -> None:
+        """The hand's markers of one grey crop's quiet-zone quads into `found`, `rough`."""
+        cfg = self.config
+        quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
+                                  cfg.reread_min_side_px, decoded)
+        more = self._reread(grey, quads, set()) if quads else {}
+        self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
+
+    def _quiet_zone_note(self, cam_id, found, shape) -> None:
+        """The box the next frame's quiet-zone search of this camera looks in first."""
+        r = self.config.reread_quiet_zone_box_rel
+        if r <= 0:
+            return
+        pts = np.concatenate([_expand_quad(c, 1.0 + 2.0 * r) for c in found.values()])
+        x0, y0 = (max(int(v), 0) for v in pts.min(axis=0))
+        x1, y1 = min(int(pts[:, 0].max()) + 2, shape[1]), min(int(pts[:, 1].max()) + 2, shape[0])
+        if x1 - x0 >= 16 and y1 - y0 >= 16:
+            self._quiet_zone_last[cam_id] = (x0, y0, x1, y1)
 
     def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
         """Remember the reach box of the markers found (the next frame's first place to look)."""
@@ -1342,9 +1379,10 @@ class FeatureExtractor:
         smooth = cv2.blur(roi_img, (b, b)) if b > 1 else roi_img
         glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), lo, hi)
         hsv = cv2.cvtColor(roi_img, cv2.COLOR_BGR2HSV)  # unblurred: ring colours, thin glove parts
+        wide = cv2.inRange(hsv, clo, chi)  # the wide glove range (also the colour candidates' cut)
         if cfg.glove_grow_px > 0:  # hysteresis: wide-range pixels next to the tight-range glove
             near = cv2.dilate(glove, _K3, iterations=cfg.glove_grow_px)
-            glove |= cv2.inRange(hsv, clo, chi) & near
+            glove |= wide & near
         glove //= 255
         face_mask = np.zeros_like(glove)
         for f in faces.values():
@@ -1391,7 +1429,7 @@ class FeatureExtractor:
             if ring_like is None:
                 ring_like = self._ring_like(hsv)
             dark = cv2.inRange(hsv[..., 2], 0, int(chi[2]))
-            near = cv2.dilate(dark, _K3, iterations=cfg.ring_dark_touch_px) & ~cv2.inRange(hsv, clo, chi)
+            near = cv2.dilate(dark, _K3, iterations=cfg.ring_dark_touch_px) & ~wide
             inbox = np.zeros_like(glove)
             for bxa, bya, bxb, byb in cboxes:
                 inbox[max(bya - y0, 0):max(byb - y0, 0), max(bxa - x0, 0):max(bxb - x0, 0)] = 1
