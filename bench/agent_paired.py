@@ -118,6 +118,7 @@ def main(argv=None) -> int:
             o, n = np.min(cpu["old"], axis=0), np.min(cpu["new"], axis=0)
             out[name] = {"old_cpu_ms_median": float(np.median(o)), "new_cpu_ms_median": float(np.median(n)),
                          "paired_diff_ms_median": float(np.median(n - o)),
+                         "old_cpu_ms_mean": float(np.mean(o)), "new_cpu_ms_mean": float(np.mean(n)),
                          "old_cpu_ms_p90": float(np.percentile(o, 90)),
                          "new_cpu_ms_p90": float(np.percentile(n, 90)),
                          "n_frames": len(frames)}

@@ -841,6 +841,7 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+        self._hue_code = (self._hue_class + 1).astype(np.uint8)  # the same, + 1 (0: none), for cv2.LUT
         # `_ring_like` as lookup tables of the hue, per colour range: the S range of the hue's
         # ring colour (empty: none, or the hue outside that range's half-width)
         s_ring = self._ring_hsv[np.maximum(self._hue_class, 0), 1]
@@ -1750,7 +1751,8 @@ class FeatureExtractor:
 
         Pixels with an 8-neighbour of another ring colour (the seam where a ring meets
         background of another ring colour) are left out, so one labelling gives components
-        of one colour each."""
+        of one colour each. Image operations throughout (the colour tests by `_ring_like`'s
+        lookup tables); only the blobs' own pixels are gathered."""
         dh_max, ds_max, v_min = self.config.ring_ranges[-1]
         s_floor = max(int(self._ring_hsv[:, 1].min()) - ds_max, 0)
         cand = cv2.inRange(hsv, (0, s_floor, v_min), (179, 255, 255))
@@ -1758,37 +1760,31 @@ class FeatureExtractor:
         if core_v_rel > 0:  # a blurred ring's rim (its blend with the glove) is darker: drop it
             v = hsv[..., 2] & cand
             cand[v < cv2.LUT(cv2.dilate(v, _K5), _core_v_lut(core_v_rel))] = 0
-        pts = cv2.findNonZero(cand)
-        if pts is None:
-            return _Blobs.empty()
-        xs, ys = pts[:, 0, 0], pts[:, 0, 1]
-        px = hsv[ys, xs]
-        cls = self._hue_class[px[:, 0]]
-        ok = cls >= 0
-        ok[ok] = np.abs(px[ok, 1].astype(np.int16) - self._ring_hsv[cls[ok], 1]) <= ds_max
-        xs, ys, px, cls = xs[ok], ys[ok], px[ok], cls[ok]
-        if len(xs) == 0:
+        # of a ring colour: hue nearest one within the widest range, |S - S_ring| within it
+        ring = self._ring_like(hsv) & cand
+        box = cv2.boundingRect(ring)
+        if box[2] == 0:
             return _Blobs.empty()
         # work in the candidates' bounding box (+1 px for the 3x3 neighbourhoods)
         Hh, Ww = holes.shape
-        wx0, wy0 = max(int(xs.min()) - 1, 0), max(int(ys.min()) - 1, 0)
-        wx1, wy1 = min(int(xs.max()) + 2, Ww), min(int(ys.max()) + 2, Hh)
-        xs, ys = xs - wx0, ys - wy0
-        shape = (wy1 - wy0, wx1 - wx0)
-        glove = glove[wy0:wy1, wx0:wx1]
-        code = np.zeros(shape, np.uint8)  # ring colour + 1, 255 where none
-        code[:] = 255
-        code[ys, xs] = cls + 1
+        wx0, wy0 = max(box[0] - 1, 0), max(box[1] - 1, 0)
+        wx1, wy1 = min(box[0] + box[2] + 1, Ww), min(box[1] + box[3] + 1, Hh)
+        win = (slice(wy0, wy1), slice(wx0, wx1))
+        ring = ring[win]
+        glove = glove[win]
+        hue = np.ascontiguousarray(hsv[..., 0][win])
+        code = cv2.LUT(hue, self._hue_code)  # ring colour + 1 of the hue (0: none)
+        code[ring == 0] = 255  # 255: no candidate
         lo = cv2.erode(code, _K3)  # smallest colour code around, 255 = none
         code[code == 255] = 0
         hi = cv2.dilate(code, _K3)  # largest colour code around
-        own = (cls + 1).astype(np.uint8)
-        pure = (lo[ys, xs] == own) & (hi[ys, xs] == own)
-        xs, ys, px, cls = xs[pure], ys[pure], px[pure], cls[pure]
-        if len(xs) == 0:
+        m = ((lo == code) & (hi == code) & (ring > 0)).view(np.uint8)
+        pts = cv2.findNonZero(m)
+        if pts is None:
             return _Blobs.empty()
-        m = np.zeros(shape, np.uint8)
-        m[ys, xs] = 1
+        xs, ys = pts[:, 0, 0], pts[:, 0, 1]
+        cls = code[ys, xs].astype(np.int64) - 1
+        px = hsv[ys + wy0, xs + wx0]
         n, lb, stats, cent = _components(m)
         comp = lb[ys, xs]
         colour = np.zeros(n, np.int64)
