@@ -421,6 +421,21 @@ def _side_normals(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return corners, d, n
 
 
+def _sample_crop(grey: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 crop of `grey`, `pts` (..., 2) float32 in it) holding every sample's bilinear
+    neighbours (the whole image when a sample is not finite)."""
+    flat = pts.reshape(-1, 2)
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return (grey if grey.dtype == np.float32 else grey.astype(np.float32)), pts
+    x0, y0 = max(int(math.floor(lo[0])) - 1, 0), max(int(math.floor(lo[1])) - 1, 0)
+    x1, y1 = min(int(math.ceil(hi[0])) + 2, grey.shape[1]), min(int(math.ceil(hi[1])) + 2, grey.shape[0])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return (grey if grey.dtype == np.float32 else grey.astype(np.float32)), pts
+    crop = grey[y0:y1, x0:x1].astype(np.float32)
+    return crop, pts - np.array([x0, y0], np.float32)
+
+
 def _median_rows(x: np.ndarray) -> np.ndarray:
     """np.median(x, axis=1) of an (m, k) array, the same values without its overhead."""
     k = x.shape[1]
@@ -461,7 +476,6 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
     the quiet zone bends the edge), and adjacent lines are intersected. Returns (4, 2)
     corners, or None if a side has too little contrast or too few points.
     """
-    img = grey if grey.dtype == np.float32 else grey.astype(np.float32)
     off = np.asarray(offset_xy, dtype=np.float64)
     c = np.asarray(corners, dtype=np.float64) - off
     dc = c[_NEXT] - c
@@ -484,6 +498,9 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         step = (r_in + r_out) / (n_s - 1)
         base = a[:, None, :] + t[None, :, None] * d[:, None, :]  # (4, k, 2)
         pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+        # only the samples' neighbourhood as float (bilinear reads floor(x) and floor(x) + 1;
+        # an integer offset leaves float32 coordinates exact): the values of the whole image's
+        img, pts = _sample_crop(grey, pts)
         prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
         if cfg.ls_linear_light:
