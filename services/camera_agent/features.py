@@ -807,6 +807,12 @@ class FeatureExtractor:
         self._adapted = adapted_classifier if classifier is not None else None
         self.config = cfg = config or FeatureConfig()
         self.marker_ids = frozenset(int(m) for m in hand.palm_markers)
+        # the hand's markers facing away from each one (the dorsal and the palmar one: marker
+        # normals, root frame, more than 90 deg apart): never in one view with it
+        normals = {int(m): np.asarray(pm.marker2root, np.float64)[:3, 2]
+                   for m, pm in hand.palm_markers.items()}
+        self._facing_away = {m: frozenset(o for o, no in normals.items() if float(n @ no) < 0.0)
+                             for m, n in normals.items()}
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = _ARUCO_REFINE[cfg.corner_refinement]
         params.errorCorrectionRate = cfg.aruco_error_correction_rate
@@ -1038,6 +1044,8 @@ class FeatureExtractor:
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
         for x0, y0, x1, y1 in boxes:
+            if found and self._all_seen(found):  # the other boxes cannot add one
+                break
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
             corners, ids, reread = [], [], []
             for det in detectors:  # a further window only if the first found none of the hand's
@@ -1045,7 +1053,7 @@ class FeatureExtractor:
                 corners += list(cs_)
                 ids += [] if ids_ is None else ids_.ravel().tolist()
                 reread += [False] * len(cs_)
-                if cfg.reread_rejected and len(rejected):
+                if cfg.reread_rejected and len(rejected) and not self._all_seen(found.keys() | set(ids)):
                     for mid, cs in self._reread(grey, rejected, set(ids)).items():
                         corners.append(cs)
                         ids.append(mid)
@@ -1057,6 +1065,15 @@ class FeatureExtractor:
                 pending.append((grey, [cs for cs, again in zip(corners, reread, strict=True) if not again],
                                 (x0, y0)))
         return found, rough
+
+    def _all_seen(self, ids) -> bool:
+        """True when every marker of the hand is among `ids` or faces away from one of them (no
+        search can add one of its markers to this view)."""
+        seen = self.marker_ids & set(ids)
+        if not seen:
+            return False
+        away = set().union(*(self._facing_away.get(m, ()) for m in seen))
+        return self.marker_ids <= seen | away
 
     def _confirm(self, grey, corners, ids, reread, offset_xy, found, rough) -> None:
         """The hand's markers of one box into `found` (refined) and `rough`; a re-read quad
