@@ -241,3 +241,29 @@ def test_default_model_loads_through_importlib_resources(classifier):
     clf = RingClassifier.load_default()
     assert clf.is_trained and clf.feature_names == classifier.feature_names
     assert default_classifier_path().name.endswith(".yml.gz")
+
+
+def test_markers_facing_away_end_the_search(hand):
+    """The shipped glove's dorsal and palmar markers face away from each other: once one is
+    decoded no search looks for the other (never in one view); markers facing the same way
+    are still looked for."""
+    ex = FeatureExtractor(hand, None)
+    assert ex._facing_away == {0: frozenset({1}), 1: frozenset({0})}
+    assert ex._all_seen({0}) and ex._all_seen({1}) and ex._all_seen({0, 7})
+    assert not ex._all_seen(set()) and not ex._all_seen({7})
+    dorsal = hand.palm_markers[0].marker2root
+    same = {m: replace(pm, marker2root=dorsal) for m, pm in hand.palm_markers.items()}
+    ex2 = FeatureExtractor(replace(hand, palm_markers=same), None)
+    assert not ex2._all_seen({0}) and ex2._all_seen({0, 1})
+
+
+def test_row_median_matches_numpy():
+    from services.camera_agent.features import _median_rows
+
+    rng = np.random.default_rng(4)
+    for k in (3, 20, 24):
+        for dtype in (np.float32, np.float64):
+            x = (rng.random((30, k)) * 255).astype(dtype)
+            m = _median_rows(x)
+            assert m.dtype == np.median(x, axis=1).dtype
+            assert np.array_equal(m, np.median(x, axis=1))

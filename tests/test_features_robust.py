@@ -256,6 +256,33 @@ def test_marker_with_a_broken_quiet_zone_is_read_from_its_outline(hand, frame):
     assert np.abs(found[0] - c).max() < 0.5
 
 
+def test_quiet_zone_read_marker_is_looked_for_around_it_next_frame(hand, frame):
+    """A camera whose quiet-zone search read its marker searches a box of about three marker
+    sides around it first in the next frame: the same corners (to 0.001 px) as a fresh search;
+    a marker gone from that box is still found by the boxes' full search."""
+    cam, res = frame
+    c = res.marker_corners_px[0]
+    img = res.image_bgr.copy()
+    glove_bgr = np.median(img[res.glove_mask], axis=0)
+    a, b = c[0] + (c[1] - c[0]) * 7 / 16, c[0] + (c[1] - c[0]) * 9 / 16
+    out = (c[0] + c[1] - c[2] - c[3]) / 2 * 0.4
+    cv2.fillConvexPoly(img, np.round(np.array([a, b, b + out, a + out]) * 16).astype(np.int32),
+                       glove_bgr.tolist(), cv2.LINE_AA, 4)
+    ex = FeatureExtractor(hand, None)
+    first = ex.extract(img, "cam0", 0)[0].markers
+    assert 0 in first
+    x0, y0, x1, y1 = ex._quiet_zone_last["cam0"]
+    side = side_px(c)
+    assert (x1 - x0) * (y1 - y0) < (4 * side) ** 2 < img.shape[0] * img.shape[1] / 4
+    assert x0 <= c[:, 0].min() and c[:, 0].max() <= x1 and y0 <= c[:, 1].min() and c[:, 1].max() <= y1
+    again = ex.extract(img, "cam0", 1)[0].markers
+    assert np.abs(again[0] - first[0]).max() < 1e-3
+    shift = int(3 * side)  # the marker out of the remembered box
+    moved = np.roll(img, shift, axis=1)
+    found = ex.extract(moved, "cam0", 2)[0].markers
+    assert 0 in found and np.abs(found[0] - (first[0] + (shift, 0))).max() < 0.5
+
+
 def test_other_gloves_codes_compete_in_the_re_read():
     """A two-glove extractor gives each glove the rig's other ids: the left glove's re-read
     scores the right glove's codes too and takes none of their quads, and still reads its own
