@@ -672,12 +672,14 @@ def _square_to_quads(q: np.ndarray) -> np.ndarray:
 
 
 def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: float,
-                      decoded=()) -> list[np.ndarray]:
+                      decoded=(), cut_edges: tuple[bool, bool, bool, bool] | None = None) -> list[np.ndarray]:
     """Quads (1, 4, 2) outlined by bright regions of `grey` (adaptive mean threshold, `c`
     above the `window_px` mean): each outer contour's convex hull simplified to 4 vertices,
     in ArUco's corner order (clockwise on the image), except those around a `decoded`
     marker's corners (any id: that quiet zone is that marker's). A marker's quiet zone cut
-    by the glove is a broken ring, whose hull is still the margin's outline."""
+    by the glove is a broken ring, whose hull is still the margin's outline. `cut_edges`
+    (left, top, right, bottom): edges of a crop inside the image; a region touching one may
+    go on beyond it (its hull is not the whole region's) and is left out."""
     bright = cv2.adaptiveThreshold(grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, window_px, -c)
     contours, _ = cv2.findContours(bright, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
@@ -688,10 +690,18 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
     starts = np.zeros(len(contours), np.int64)
     np.cumsum(np.fromiter(map(len, contours[:-1]), np.int64, len(contours) - 1), out=starts[1:])
     pts = np.concatenate(contours).reshape(-1, 2)
-    wh = np.maximum.reduceat(pts, starts) - np.minimum.reduceat(pts, starts) + 1  # boundingRect's w, h
+    lo, hi = np.minimum.reduceat(pts, starts), np.maximum.reduceat(pts, starts)
+    wh = hi - lo + 1  # boundingRect's w, h
     big, small = wh.max(axis=1), wh.min(axis=1)
+    keep = (big >= min_side_px / 0.83) & (4 * small >= big)
+    if cut_edges is not None:
+        h, w = grey.shape
+        touches = (lo[:, 0] <= 0, lo[:, 1] <= 0, hi[:, 0] >= w - 1, hi[:, 1] >= h - 1)
+        for edge, touch in zip(cut_edges, touches, strict=True):
+            if edge:
+                keep &= ~touch
     four = []
-    for i in np.flatnonzero((big >= min_side_px / 0.83) & (4 * small >= big)):
+    for i in np.flatnonzero(keep):
         hull = cv2.convexHull(contours[i])
         q = cv2.approxPolyDP(hull, 0.06 * cv2.arcLength(hull, True), True)
         if len(q) == 4:
@@ -982,7 +992,8 @@ class FeatureExtractor:
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
             decoded = [np.asarray(d, np.float64).reshape(4, 2) + (o[0] - x0, o[1] - y0)
                        for _, dec, o in pending for d in dec]
-            self._quiet_zone_read(grey, decoded, (x0, y0), found, rough)
+            H, W = image.shape[:2]  # regions cut by the box: not as in the boxes' search
+            self._quiet_zone_read(grey, decoded, (x0, y0), found, rough, (x0 > 0, y0 > 0, x1 < W, y1 < H))
             if found:
                 self._quiet_zone_note(cam_id, found, image.shape)
                 return found, rough
@@ -1003,11 +1014,11 @@ class FeatureExtractor:
                 self._quiet_zone_note(cam_id, found, image.shape)
         return found, rough
 
-    def _quiet_zone_read(self, grey, decoded, offset, found, rough) -> None:
+    def _quiet_zone_read(self, grey, decoded, offset, found, rough, cut_edges=None) -> None:
         """The hand's markers of one grey crop's quiet-zone quads into `found`, `rough`."""
         cfg = self.config
         quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
-                                  cfg.reread_min_side_px, decoded)
+                                  cfg.reread_min_side_px, decoded, cut_edges)
         more = self._reread(grey, quads, set()) if quads else {}
         self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
 
