@@ -16,7 +16,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    when blur keeps isolated cells from the half-way level; also shrunk to where the border
    is when ArUco outlined the white margin); where no search finds one of the hand's
    markers, the quads the white quiet zone outlines (`_quiet_zone_quads`: a knuckle across
-   the margin keeps them from ArUco) are read the same way. Corners to sub-pixel accuracy as
+   the margin keeps them from ArUco) are read the same way (first around where this read
+   found the camera's marker last frame). Once one of the hand's markers is decoded, none
+   facing away from it (the dorsal and the palmar one) is looked for. Corners to sub-pixel accuracy as
    the paper does (`refine_corners_ls`): the outer contour of the black border is cut at its four
    corners, each side is fitted by least squares to many sub-pixel grey-level edge points
    along it, and adjacent sides are intersected; where the quiet zone's centre line
