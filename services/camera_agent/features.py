@@ -16,7 +16,9 @@ Pipeline of `FeatureExtractor.extract` (one BGR frame -> `CameraObservation`, `F
    when blur keeps isolated cells from the half-way level; also shrunk to where the border
    is when ArUco outlined the white margin); where no search finds one of the hand's
    markers, the quads the white quiet zone outlines (`_quiet_zone_quads`: a knuckle across
-   the margin keeps them from ArUco) are read the same way. Corners to sub-pixel accuracy as
+   the margin keeps them from ArUco) are read the same way (first around where this read
+   found the camera's marker last frame). Once one of the hand's markers is decoded, none
+   facing away from it (the dorsal and the palmar one) is looked for. Corners to sub-pixel accuracy as
    the paper does (`refine_corners_ls`): the outer contour of the black border is cut at its four
    corners, each side is fitted by least squares to many sub-pixel grey-level edge points
    along it, and adjacent sides are intersected; where the quiet zone's centre line
@@ -209,6 +211,11 @@ class FeatureConfig:
     # bench_agent's default frames, paired: +5.3 ms per frame at 1, a read delayed by at most
     # this many frames - 1 when a cut margin comes into view; once read, searched every frame)
     reread_quiet_zone_every: int = 3
+    # a camera whose quiet-zone search read its marker looks first within this many marker sides
+    # around it in the next frame (the marker 1 + 2 x this wide: motion and the margin's hull),
+    # then in the boxes as before (bench_agent's default camera with a cut margin: the search
+    # ~15x fewer pixels; 0: off)
+    reread_quiet_zone_box_rel: float = 1.0
     marker_quiet_zone_rel: float = 0.13  # white margin / side (4 mm on 30 mm); bridged into the glove
     ls_profile_spacing_px: float = 0.75  # between edge profiles along a side
     ls_side_trim: float = 0.12  # fraction of each side near the corners left out of the fit
@@ -416,6 +423,31 @@ def _side_normals(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return corners, d, n
 
 
+def _sample_crop(grey: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(float32 crop of `grey`, `pts` (..., 2) float32 in it) holding every sample's bilinear
+    neighbours (the whole image when a sample is not finite)."""
+    flat = pts.reshape(-1, 2)
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return (grey if grey.dtype == np.float32 else grey.astype(np.float32)), pts
+    x0, y0 = max(int(math.floor(lo[0])) - 1, 0), max(int(math.floor(lo[1])) - 1, 0)
+    x1, y1 = min(int(math.ceil(hi[0])) + 2, grey.shape[1]), min(int(math.ceil(hi[1])) + 2, grey.shape[0])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return (grey if grey.dtype == np.float32 else grey.astype(np.float32)), pts
+    crop = grey[y0:y1, x0:x1].astype(np.float32)
+    return crop, pts - np.array([x0, y0], np.float32)
+
+
+def _median_rows(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of an (m, k) array, the same values without its overhead."""
+    k = x.shape[1]
+    h = k // 2
+    if k % 2:
+        return np.partition(x, h, axis=1)[:, h]
+    p = np.partition(x, (h - 1, h), axis=1)
+    return (p[:, h - 1] + p[:, h]) / 2
+
+
 def _robust_level(x: np.ndarray) -> np.ndarray:
     """Per row of (m, k): the mean of the middle half (a cheap robust level)."""
     k = x.shape[1]
@@ -446,7 +478,6 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
     the quiet zone bends the edge), and adjacent lines are intersected. Returns (4, 2)
     corners, or None if a side has too little contrast or too few points.
     """
-    img = grey if grey.dtype == np.float32 else grey.astype(np.float32)
     off = np.asarray(offset_xy, dtype=np.float64)
     c = np.asarray(corners, dtype=np.float64) - off
     dc = c[_NEXT] - c
@@ -469,6 +500,9 @@ def refine_corners_ls(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfig,
         step = (r_in + r_out) / (n_s - 1)
         base = a[:, None, :] + t[None, :, None] * d[:, None, :]  # (4, k, 2)
         pts = (base[:, :, None, :] + s[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+        # only the samples' neighbourhood as float (bilinear reads floor(x) and floor(x) + 1;
+        # an integer offset leaves float32 coordinates exact): the values of the whole image's
+        img, pts = _sample_crop(grey, pts)
         prof = cv2.remap(img, pts[..., 0].reshape(4 * k, -1), pts[..., 1].reshape(4 * k, -1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(4, k, -1)
         if cfg.ls_linear_light:
@@ -552,11 +586,11 @@ def refine_corners_band(grey: np.ndarray, corners: np.ndarray, cfg: FeatureConfi
         wgt = np.clip(lin - dark[:, None, None], 0.0, None)
         mass = wgt.sum(axis=2) * ds[:, None]  # (4, k) light of the band x px
         peak = lin.max(axis=2) - dark[:, None]
-        if np.any(np.median(peak, axis=1) * 255.0 < cfg.ls_min_contrast / 4):
+        if np.any(_median_rows(peak) * 255.0 < cfg.ls_min_contrast / 4):
             return None
         centre = (wgt * s[:, None, :]).sum(axis=2) * ds[:, None] / np.maximum(mass, 1e-9)
         e = centre - 0.5 * q[:, None]
-        w = ((mass > 0.25 * np.median(mass, axis=1, keepdims=True))
+        w = ((mass > 0.25 * _median_rows(mass)[:, None])
              & (e > -s_in[:, None] + 0.3) & (e < s_out[:, None])).astype(np.float64)
         c = _corners_from_edges(e, w, t, a, d, n, side_px, cfg)
         if c is None:
@@ -640,12 +674,14 @@ def _square_to_quads(q: np.ndarray) -> np.ndarray:
 
 
 def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: float,
-                      decoded=()) -> list[np.ndarray]:
+                      decoded=(), cut_edges: tuple[bool, bool, bool, bool] | None = None) -> list[np.ndarray]:
     """Quads (1, 4, 2) outlined by bright regions of `grey` (adaptive mean threshold, `c`
     above the `window_px` mean): each outer contour's convex hull simplified to 4 vertices,
     in ArUco's corner order (clockwise on the image), except those around a `decoded`
     marker's corners (any id: that quiet zone is that marker's). A marker's quiet zone cut
-    by the glove is a broken ring, whose hull is still the margin's outline."""
+    by the glove is a broken ring, whose hull is still the margin's outline. `cut_edges`
+    (left, top, right, bottom): edges of a crop inside the image; a region touching one may
+    go on beyond it (its hull is not the whole region's) and is left out."""
     bright = cv2.adaptiveThreshold(grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, window_px, -c)
     contours, _ = cv2.findContours(bright, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
@@ -653,12 +689,21 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
     # a margin's outline is at least the border's side (quads under min_side_px the re-read
     # drops) and at most 4:1 (the re-read's limit): most of a cluttered frame's ~900 bright
     # specks are out before their hulls are taken
-    starts = np.cumsum([0] + [len(cnt) for cnt in contours[:-1]])
+    starts = np.zeros(len(contours), np.int64)
+    np.cumsum(np.fromiter(map(len, contours[:-1]), np.int64, len(contours) - 1), out=starts[1:])
     pts = np.concatenate(contours).reshape(-1, 2)
-    wh = np.maximum.reduceat(pts, starts) - np.minimum.reduceat(pts, starts) + 1  # boundingRect's w, h
+    lo, hi = np.minimum.reduceat(pts, starts), np.maximum.reduceat(pts, starts)
+    wh = hi - lo + 1  # boundingRect's w, h
     big, small = wh.max(axis=1), wh.min(axis=1)
+    keep = (big >= min_side_px / 0.83) & (4 * small >= big)
+    if cut_edges is not None:
+        h, w = grey.shape
+        touches = (lo[:, 0] <= 0, lo[:, 1] <= 0, hi[:, 0] >= w - 1, hi[:, 1] >= h - 1)
+        for edge, touch in zip(cut_edges, touches, strict=True):
+            if edge:
+                keep &= ~touch
     four = []
-    for i in np.flatnonzero((big >= min_side_px / 0.83) & (4 * small >= big)):
+    for i in np.flatnonzero(keep):
         hull = cv2.convexHull(contours[i])
         q = cv2.approxPolyDP(hull, 0.06 * cv2.arcLength(hull, True), True)
         if len(q) == 4:
@@ -678,6 +723,27 @@ def _quiet_zone_quads(grey: np.ndarray, window_px: int, c: float, min_side_px: f
         side = np.linalg.norm(known - np.roll(known, -1, axis=1), axis=2).mean(axis=1)
         out = [q for q, near in zip(out, np.any(off < 0.5 * side[None], axis=1), strict=True) if not near]
     return out
+
+
+_K5 = np.ones((5, 5), np.uint8)
+_CORE_V_LUTS: dict[float, np.ndarray] = {}
+
+
+def _core_v_lut(rel: float) -> np.ndarray:
+    """uint8 LUT of d: the least v (0..255) not below rel x d in float32, so that
+    v < lut[d] is v < rel * float32(d) without the float image."""
+    lut = _CORE_V_LUTS.get(rel)
+    if lut is None:
+        t = np.float32(rel) * np.arange(256, dtype=np.float32)
+        lut = _CORE_V_LUTS[rel] = (np.arange(256)[None, :] < t[:, None]).sum(axis=1).astype(np.uint8)
+    return lut
+
+
+def _components(mask: np.ndarray):
+    """cv2.connectedComponentsWithStats(mask, connectivity=8) by Grana's block-based scan: the
+    same labels and stats (checked on the bench's frames), ~1.6x faster with stats than the
+    default (Spaghetti) in OpenCV 4.14 on one thread."""
+    return cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
 
 
 def _fx(quad: np.ndarray) -> np.ndarray:
@@ -753,6 +819,12 @@ class FeatureExtractor:
         self._adapted = adapted_classifier if classifier is not None else None
         self.config = cfg = config or FeatureConfig()
         self.marker_ids = frozenset(int(m) for m in hand.palm_markers)
+        # the hand's markers facing away from each one (the dorsal and the palmar one: marker
+        # normals, root frame, more than 90 deg apart): never in one view with it
+        normals = {int(m): np.asarray(pm.marker2root, np.float64)[:3, 2]
+                   for m, pm in hand.palm_markers.items()}
+        self._facing_away = {m: frozenset(o for o, no in normals.items() if float(n @ no) < 0.0)
+                             for m, n in normals.items()}
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = _ARUCO_REFINE[cfg.corner_refinement]
         params.errorCorrectionRate = cfg.aruco_error_correction_rate
@@ -782,6 +854,9 @@ class FeatureExtractor:
         quiet = np.concatenate([np.stack([t, np.full(6, a)], 1), np.stack([t, np.full(6, b)], 1),
                                 np.stack([np.full(6, a), t], 1), np.stack([np.full(6, b), t], 1)])
         self._reread_quiet = np.concatenate([quiet, np.ones((24, 1))], axis=1)
+        self._reread_pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)
+        u0, u1 = self._reread_pts[:, :2].min(), self._reread_pts[:, :2].max()  # the samples' square
+        self._reread_extent = np.array([[u0, u0, 1], [u1, u0, 1], [u1, u1, 1], [u0, u1, 1]])
         self._lo = np.array(cfg.glove_hsv_lo, np.uint8)
         self._hi = np.array(cfg.glove_hsv_hi, np.uint8)
         self._coarse_lo = np.array(cfg.glove_coarse_hsv_lo, np.uint8)
@@ -790,6 +865,7 @@ class FeatureExtractor:
         # cam_id -> (reach box of the markers of its last frame or None, frames since a full search)
         self._track: dict[str, tuple[list[int] | None, int]] = {}
         self._quiet_zone_wait: dict[str | None, int] = {}  # cam_id -> frames until the next search
+        self._quiet_zone_last: dict[str, tuple[int, int, int, int]] = {}  # cam_id -> box it read one in
         # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
         self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
@@ -800,6 +876,7 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+        self._hue_code = (self._hue_class + 1).astype(np.uint8)  # the same, + 1 (0: none), for cv2.LUT
         # `_ring_like` as lookup tables of the hue, per colour range: the S range of the hue's
         # ring colour (empty: none, or the hue outside that range's half-width)
         s_ring = self._ring_hsv[np.maximum(self._hue_class, 0), 1]
@@ -840,6 +917,7 @@ class FeatureExtractor:
         self._track.clear()
         self._last_seen.clear()
         self._quiet_zone_wait.clear()
+        self._quiet_zone_last.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -851,7 +929,7 @@ class FeatureExtractor:
             small = cv2.LUT(small, lut)
         glove_s = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV),
                               self._coarse_lo if lo is None else lo, self._coarse_hi if hi is None else hi)
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(glove_s, connectivity=8)
+        n, lab, stats, _ = _components(glove_s)
         areas = stats[1:, cv2.CC_STAT_AREA] * (s * s)
         order = np.argsort(-areas, kind="stable")
         order = order[areas[order] >= cfg.candidate_min_area_px][: cfg.max_candidates] + 1
@@ -869,7 +947,7 @@ class FeatureExtractor:
         if cfg.marker_search != "frame":
             found, rough = self._search(image, boxes, self._detectors[:1], pending)
             if found or cfg.marker_search == "candidates":
-                return self._last_resort(cam_id, found, rough, pending, W, H)
+                return self._last_resort(cam_id, found, rough, pending, W, H, image)
         track = self._track.get(cam_id) if cam_id is not None else None
         if track is not None and track[0] is not None:
             found, rough = self._search(image, [track[0]], self._detectors[: cfg.track_windows], pending)
@@ -880,24 +958,26 @@ class FeatureExtractor:
                 or track[1] + 1 >= cfg.frame_search_every):
             found, rough = self._search(image, [[0, 0, W, H]], self._detectors[: cfg.frame_windows],
                                         pending if cfg.reread_quiet_zone_frame else None)
-            return self._last_resort(cam_id, found, rough, pending, W, H)
+            return self._last_resort(cam_id, found, rough, pending, W, H, image)
         self._track[cam_id] = (None, track[1] + 1)
-        found, rough = self._quiet_zone_search(pending, cam_id)
+        found, rough = self._quiet_zone_search(pending, cam_id, image)
         if found:
             self._note_markers(cam_id, found, W, H)
         return found, rough
 
-    def _last_resort(self, cam_id, found, rough, pending, W: int, H: int):
+    def _last_resort(self, cam_id, found, rough, pending, W: int, H: int, image=None):
         if not found:
-            found, rough = self._quiet_zone_search(pending, cam_id)
+            found, rough = self._quiet_zone_search(pending, cam_id, image)
         self._note_markers(cam_id, found, W, H)
         return found, rough
 
-    def _quiet_zone_search(self, pending, cam_id: str | None = None
+    def _quiet_zone_search(self, pending, cam_id: str | None = None, image=None
                            ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         """The hand's markers among the quads the quiet zone outlines (`_quiet_zone_quads`) in
         the boxes `_search` found none in: (grey crop, ArUco's decoded quads, offset) each;
-        on a camera whose last search found nothing, only every `reread_quiet_zone_every` frames."""
+        on a camera whose last search found nothing, only every `reread_quiet_zone_every` frames.
+        Where this search found the camera's marker last frame, first only around it
+        (`reread_quiet_zone_box_rel`); the boxes if not there."""
         cfg = self.config
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
@@ -908,6 +988,17 @@ class FeatureExtractor:
             if wait > 0:
                 self._quiet_zone_wait[cam_id] = wait - 1
                 return found, rough
+        last = self._quiet_zone_last.pop(cam_id, None) if cam_id is not None else None
+        if last is not None and image is not None:
+            x0, y0, x1, y1 = last
+            grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+            decoded = [np.asarray(d, np.float64).reshape(4, 2) + (o[0] - x0, o[1] - y0)
+                       for _, dec, o in pending for d in dec]
+            H, W = image.shape[:2]  # regions cut by the box: not as in the boxes' search
+            self._quiet_zone_read(grey, decoded, (x0, y0), found, rough, (x0 > 0, y0 > 0, x1 < W, y1 < H))
+            if found:
+                self._quiet_zone_note(cam_id, found, image.shape)
+                return found, rough
         # a box inside another pending box (a glove candidate in the track box, any in the
         # frame) holds no quad the larger one misses
         boxes = [(o[0], o[1], o[0] + g.shape[1], o[1] + g.shape[0]) for g, _, o in pending]
@@ -916,15 +1007,33 @@ class FeatureExtractor:
         for (grey, decoded, offset), skip in zip(pending, inner, strict=True):
             if skip:
                 continue
-            quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
-                                      cfg.reread_min_side_px, decoded)
-            more = self._reread(grey, quads, set()) if quads else {}
-            self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
+            self._quiet_zone_read(grey, decoded, offset, found, rough)
             if found:
                 break
         if cam_id is not None:
             self._quiet_zone_wait[cam_id] = 0 if found else max(int(cfg.reread_quiet_zone_every) - 1, 0)
+            if found and image is not None:
+                self._quiet_zone_note(cam_id, found, image.shape)
         return found, rough
+
+    def _quiet_zone_read(self, grey, decoded, offset, found, rough, cut_edges=None) -> None:
+        """The hand's markers of one grey crop's quiet-zone quads into `found`, `rough`."""
+        cfg = self.config
+        quads = _quiet_zone_quads(grey, cfg.aruco_threshold_windows_px[0], cfg.reread_quiet_zone_c,
+                                  cfg.reread_min_side_px, decoded, cut_edges)
+        more = self._reread(grey, quads, set()) if quads else {}
+        self._confirm(grey, list(more.values()), list(more), [True] * len(more), offset, found, rough)
+
+    def _quiet_zone_note(self, cam_id, found, shape) -> None:
+        """The box the next frame's quiet-zone search of this camera looks in first."""
+        r = self.config.reread_quiet_zone_box_rel
+        if r <= 0:
+            return
+        pts = np.concatenate([_expand_quad(c, 1.0 + 2.0 * r) for c in found.values()])
+        x0, y0 = (max(int(v), 0) for v in pts.min(axis=0))
+        x1, y1 = min(int(pts[:, 0].max()) + 2, shape[1]), min(int(pts[:, 1].max()) + 2, shape[0])
+        if x1 - x0 >= 16 and y1 - y0 >= 16:
+            self._quiet_zone_last[cam_id] = (x0, y0, x1, y1)
 
     def _note_markers(self, cam_id: str | None, found: dict[int, np.ndarray], W: int, H: int) -> None:
         """Remember the reach box of the markers found (the next frame's first place to look)."""
@@ -948,6 +1057,8 @@ class FeatureExtractor:
         found: dict[int, np.ndarray] = {}
         rough: dict[int, np.ndarray] = {}
         for x0, y0, x1, y1 in boxes:
+            if found and self._all_seen(found):  # the other boxes cannot add one
+                break
             grey = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
             corners, ids, reread = [], [], []
             for det in detectors:  # a further window only if the first found none of the hand's
@@ -955,7 +1066,7 @@ class FeatureExtractor:
                 corners += list(cs_)
                 ids += [] if ids_ is None else ids_.ravel().tolist()
                 reread += [False] * len(cs_)
-                if cfg.reread_rejected and len(rejected):
+                if cfg.reread_rejected and len(rejected) and not self._all_seen(found.keys() | set(ids)):
                     for mid, cs in self._reread(grey, rejected, set(ids)).items():
                         corners.append(cs)
                         ids.append(mid)
@@ -967,6 +1078,15 @@ class FeatureExtractor:
                 pending.append((grey, [cs for cs, again in zip(corners, reread, strict=True) if not again],
                                 (x0, y0)))
         return found, rough
+
+    def _all_seen(self, ids) -> bool:
+        """True when every marker of the hand is among `ids` or faces away from one of them (no
+        search can add one of its markers to this view)."""
+        seen = self.marker_ids & set(ids)
+        if not seen:
+            return False
+        away = set().union(*(self._facing_away.get(m, ()) for m in seen))
+        return self.marker_ids <= seen | away
 
     def _confirm(self, grey, corners, ids, reread, offset_xy, found, rough) -> None:
         """The hand's markers of one box into `found` (refined) and `rough`; a re-read quad
@@ -1028,13 +1148,22 @@ class FeatureExtractor:
         cen = quads.mean(axis=1, keepdims=True)
         quads = np.concatenate([quads] + [cen + (quads - cen) * f for f in shrink])
         Hs = _square_to_quads(quads)  # (m, 3, 3): unit square -> quad
-        pts = np.concatenate([self._reread_cells, self._reread_quiet]) * (1 / 6, 1 / 6, 1)  # (P, 3)
+        pts = self._reread_pts  # (P, 3)
         img = Hs @ pts.T  # (m, 3, P)
         xy = (img[:, :2] / img[:, 2:3]).transpose(0, 2, 1).astype(np.float32)  # (m, P, 2)
         # only the samples' bounding box as float (a whole VGA frame's conversion cost more
-        # than the reading); the same values, the crop keeps 2 px around every sample
-        lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
-        hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
+        # than the reading); the same values, the crop keeps 2 px around every sample. The
+        # box: of the images of the samples' bounding square's corners where every quad's
+        # homography keeps w > 0 there (w is affine: > 0 over the square, whose image is then
+        # convex and holds every sample; ~10x cheaper than the min / max over the samples)
+        ext = Hs @ self._reread_extent.T  # (m, 3, 4)
+        if np.all(ext[:, 2] > 1e-9):
+            exy = ext[:, :2] / ext[:, 2:3]
+            lo = np.floor(exy.min(axis=(0, 2))).astype(int) - 2
+            hi = np.ceil(exy.max(axis=(0, 2))).astype(int) + 3
+        else:
+            lo = np.floor(np.nan_to_num(xy.reshape(-1, 2).min(axis=0), nan=0.0)).astype(int) - 2
+            hi = np.ceil(np.nan_to_num(xy.reshape(-1, 2).max(axis=0), nan=0.0)).astype(int) + 3
         cx0, cy0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
         cx1, cy1 = min(int(hi[0]), grey.shape[1]), min(int(hi[1]), grey.shape[0])
         if cx1 - cx0 < 2 or cy1 - cy0 < 2:
@@ -1044,9 +1173,9 @@ class FeatureExtractor:
                       borderMode=cv2.BORDER_REPLICATE)
         nc = self._reread_cells.shape[0]
         cells = v[:, :nc].reshape(len(quads), 36, 9).mean(axis=2).reshape(-1, 6, 6)
-        quiet = np.median(v[:, nc:], axis=1)
+        quiet = _median_rows(v[:, nc:])
         border = np.concatenate([cells[:, 0], cells[:, 5], cells[:, 1:5, 0], cells[:, 1:5, 5]], axis=1)
-        dark = np.median(border, axis=1)
+        dark = _median_rows(border)
         thr = 0.5 * (dark + quiet)
         good = (quiet - dark) >= cfg.reread_min_contrast
         good &= (border > thr[:, None]).sum(axis=1) <= cfg.reread_max_border_errors
@@ -1298,9 +1427,10 @@ class FeatureExtractor:
         smooth = cv2.blur(roi_img, (b, b)) if b > 1 else roi_img
         glove = cv2.inRange(cv2.cvtColor(smooth, cv2.COLOR_BGR2HSV), lo, hi)
         hsv = cv2.cvtColor(roi_img, cv2.COLOR_BGR2HSV)  # unblurred: ring colours, thin glove parts
+        wide = cv2.inRange(hsv, clo, chi)  # the wide glove range (also the colour candidates' cut)
         if cfg.glove_grow_px > 0:  # hysteresis: wide-range pixels next to the tight-range glove
             near = cv2.dilate(glove, _K3, iterations=cfg.glove_grow_px)
-            glove |= cv2.inRange(hsv, clo, chi) & near
+            glove |= wide & near
         glove //= 255
         face_mask = np.zeros_like(glove)
         for f in faces.values():
@@ -1347,7 +1477,7 @@ class FeatureExtractor:
             if ring_like is None:
                 ring_like = self._ring_like(hsv)
             dark = cv2.inRange(hsv[..., 2], 0, int(chi[2]))
-            near = cv2.dilate(dark, _K3, iterations=cfg.ring_dark_touch_px) & ~cv2.inRange(hsv, clo, chi)
+            near = cv2.dilate(dark, _K3, iterations=cfg.ring_dark_touch_px) & ~wide
             inbox = np.zeros_like(glove)
             for bxa, bya, bxb, byb in cboxes:
                 inbox[max(bya - y0, 0):max(byb - y0, 0), max(bxa - x0, 0):max(bxb - x0, 0)] = 1
@@ -1554,7 +1684,7 @@ class FeatureExtractor:
             # not glove-coloured (a navy glove is in the blue ring's hue), next to something dark
             ring = self._ring_like(hsv) & cv2.dilate(dark, _K3, iterations=touch)
             ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        n, _, stats, _ = _components(ring)
         if n <= 1:
             return []
         st = stats[1:]
@@ -1587,7 +1717,7 @@ class FeatureExtractor:
         touch = max(1, -(-cfg.ring_dark_touch_px // s))
         ring = self._ring_like(hsv, cfg.ring_search_range) & cv2.dilate(dark, _K3, iterations=touch)
         ring &= ~cv2.inRange(hsv, glove_lo, glove_hi)
-        n, lab, stats, cent = cv2.connectedComponentsWithStats(ring, connectivity=8)
+        n, lab, stats, cent = _components(ring)
         if n <= 2:
             return None
         areas = stats[1:, cv2.CC_STAT_AREA].astype(np.float64) * s * s
@@ -1668,46 +1798,41 @@ class FeatureExtractor:
 
         Pixels with an 8-neighbour of another ring colour (the seam where a ring meets
         background of another ring colour) are left out, so one labelling gives components
-        of one colour each."""
+        of one colour each. Image operations throughout (the colour tests by `_ring_like`'s
+        lookup tables); only the blobs' own pixels are gathered."""
         dh_max, ds_max, v_min = self.config.ring_ranges[-1]
         s_floor = max(int(self._ring_hsv[:, 1].min()) - ds_max, 0)
         cand = cv2.inRange(hsv, (0, s_floor, v_min), (179, 255, 255))
         cand &= holes * np.uint8(255)
         if core_v_rel > 0:  # a blurred ring's rim (its blend with the glove) is darker: drop it
             v = hsv[..., 2] & cand
-            cand[v < core_v_rel * cv2.dilate(v, np.ones((5, 5), np.uint8)).astype(np.float32)] = 0
-        pts = cv2.findNonZero(cand)
-        if pts is None:
-            return _Blobs.empty()
-        xs, ys = pts[:, 0, 0], pts[:, 0, 1]
-        px = hsv[ys, xs]
-        cls = self._hue_class[px[:, 0]]
-        ok = cls >= 0
-        ok[ok] = np.abs(px[ok, 1].astype(np.int16) - self._ring_hsv[cls[ok], 1]) <= ds_max
-        xs, ys, px, cls = xs[ok], ys[ok], px[ok], cls[ok]
-        if len(xs) == 0:
+            cand[v < cv2.LUT(cv2.dilate(v, _K5), _core_v_lut(core_v_rel))] = 0
+        # of a ring colour: hue nearest one within the widest range, |S - S_ring| within it
+        ring = self._ring_like(hsv) & cand
+        box = cv2.boundingRect(ring)
+        if box[2] == 0:
             return _Blobs.empty()
         # work in the candidates' bounding box (+1 px for the 3x3 neighbourhoods)
         Hh, Ww = holes.shape
-        wx0, wy0 = max(int(xs.min()) - 1, 0), max(int(ys.min()) - 1, 0)
-        wx1, wy1 = min(int(xs.max()) + 2, Ww), min(int(ys.max()) + 2, Hh)
-        xs, ys = xs - wx0, ys - wy0
-        shape = (wy1 - wy0, wx1 - wx0)
-        glove = glove[wy0:wy1, wx0:wx1]
-        code = np.zeros(shape, np.uint8)  # ring colour + 1, 255 where none
-        code[:] = 255
-        code[ys, xs] = cls + 1
+        wx0, wy0 = max(box[0] - 1, 0), max(box[1] - 1, 0)
+        wx1, wy1 = min(box[0] + box[2] + 1, Ww), min(box[1] + box[3] + 1, Hh)
+        win = (slice(wy0, wy1), slice(wx0, wx1))
+        ring = ring[win]
+        glove = glove[win]
+        hue = np.ascontiguousarray(hsv[..., 0][win])
+        code = cv2.LUT(hue, self._hue_code)  # ring colour + 1 of the hue (0: none)
+        code[ring == 0] = 255  # 255: no candidate
         lo = cv2.erode(code, _K3)  # smallest colour code around, 255 = none
         code[code == 255] = 0
         hi = cv2.dilate(code, _K3)  # largest colour code around
-        own = (cls + 1).astype(np.uint8)
-        pure = (lo[ys, xs] == own) & (hi[ys, xs] == own)
-        xs, ys, px, cls = xs[pure], ys[pure], px[pure], cls[pure]
-        if len(xs) == 0:
+        m = ((lo == code) & (hi == code) & (ring > 0)).view(np.uint8)
+        pts = cv2.findNonZero(m)
+        if pts is None:
             return _Blobs.empty()
-        m = np.zeros(shape, np.uint8)
-        m[ys, xs] = 1
-        n, lb, stats, cent = cv2.connectedComponentsWithStats(m, connectivity=8)
+        xs, ys = pts[:, 0, 0], pts[:, 0, 1]
+        cls = code[ys, xs].astype(np.int64) - 1
+        px = hsv[ys + wy0, xs + wx0]
+        n, lb, stats, cent = _components(m)
         comp = lb[ys, xs]
         colour = np.zeros(n, np.int64)
         colour[comp] = cls
