@@ -31,6 +31,7 @@ from common.hand_model import N_DOF, HandModel
 from common.hypotheses import (
     SOURCE_LAST,
     SOURCE_PREDICTED,
+    SOURCE_RAY,
     FingerHypotheses,
     RootPrior,
     choose_candidate,
@@ -135,6 +136,23 @@ class TrackerConfig:
     # Continuous fit of each finger to its rings' rays after the search (common/ring_fit.py);
     # None switches it off.
     ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
+    # The paper's start posture (the open hand) is the prediction of the tracker's first
+    # frame set (after a loss nothing is known: the hand may come back in any posture).
+    start_prediction: bool = True
+    # Branch tracks: besides the reported finger, its best hypothesis on another branch (a
+    # joint differing by more than branch_separation_rad: more than a frame's motion and the
+    # ring fit's corrections, so another solution on the ray, not a neighbour) is followed
+    # with its own continuity; both are scored alike (fingertip, the per-finger prior,
+    # nearness to their own last posture) and when the other branch has explained the recent
+    # frames better (log-scores summed, decayed by branch_decay per frame set: about 5 frames'
+    # memory) the finger moves to it. The marker's flip is chosen with the fingers too
+    # (_root_by_fingers; root_corner_sigma_px: the corners' accuracy it assumes, that of the
+    # root refinement). None: on in single mode (one camera cannot tell a finger's straight
+    # and curled solutions on its ring's ray apart, nor a small marker's flip).
+    branch_tracks: bool | None = None
+    branch_separation_rad: float = 0.35
+    branch_decay: float = 0.8
+    root_corner_sigma_px: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -165,6 +183,7 @@ class Tracker:
         self.ik = ik or HandIK.for_hypotheses(hand)
         self.fingers = PosturePredictor(dof=20)
         self._last_fingers = np.zeros((5, 4))  # the paper starts from the open hand
+        self._started = False  # a first frame set has been tracked (start_prediction)
         self._root2frame: np.ndarray | None = None
         self._frame_id: str | None = None
         self._root2cam_prev: dict[str, np.ndarray] = {}
@@ -180,6 +199,13 @@ class Tracker:
         self._cam2ref_samples: dict[str, list[np.ndarray]] = {}  # the last LINK_FRAMES links
         self.reference_changes = 0
         self._ring_fit = RingFit(hand, self.config.ring_fit) if self.config.ring_fit else None
+        # Branch tracks (branch_tracks): each finger's other solution and how much better it
+        # has explained the recent frames than the reported one (decayed log-score sum).
+        self._alt_fingers: np.ndarray | None = None  # (5, 4), NaN rows: none
+        self._alt_margin = np.zeros(5)
+        self.branch_swaps = 0
+        branches = self.config.branch_tracks
+        self._branches = self.config.mode == Mode.SINGLE if branches is None else branches
 
     @property
     def reference_cam(self) -> str | None:
@@ -253,6 +279,7 @@ class Tracker:
         self._root2frame, self._frame_id, self._t_marker_ns = None, None, None
         self._root2cam_prev = {}
         self._root_history = {}
+        self._alt_fingers, self._alt_margin = None, np.zeros(5)
 
     def _remember_root(self, frame: str, t_ns: int, T: np.ndarray) -> None:
         hist = self._root_history.setdefault(frame, [])
@@ -360,8 +387,10 @@ class Tracker:
         for cam_id, obs in observations.items():
             prior = self._prior(cam_id, t_ns)
             reference = prior.root2world if prior else self._root2cam_prev.get(cam_id)
-            cand = choose_candidate(root_candidates(obs, cameras[cam_id], self.hand), reference,
-                                    self.config.ambiguity_ratio)
+            cands = root_candidates(obs, cameras[cam_id], self.hand)
+            cand = choose_candidate(cands, reference, self.config.ambiguity_ratio)
+            if self._branches and obs.n_tips and len(cands) > 1:
+                cand = self._root_by_fingers(t_ns, cands, reference, obs, cameras[cam_id])
             if cand is None:
                 continue
             T = cand.root2cam
@@ -371,6 +400,41 @@ class Tracker:
             chosen[cam_id] = T
             self._remember_root(cam_id, t_ns, T)
         return chosen
+
+    def _root_by_fingers(self, t_ns: int, cands: list, reference: np.ndarray | None,
+                         obs: CameraObservation, cam: CameraModel):
+        """branch_tracks: one camera's marker solutions (each marker's planar flip) chosen with
+        the fingers: each candidate root's best finger hypotheses on the ring rays (the cheap
+        terms: fingertip, prior, prediction), its corners' log-likelihood and its nearness to
+        the predicted root (the root prior's sigma). A wrong root needs unnatural fingers to
+        reach the rings; choosing by corner error and continuity alone kept a flipped root for
+        tens of frames (measured on phase1, seeds 11, 13, 17: 124 / 114 / 42 frames more than
+        10 deg off, 19 / 18 / 2 with the fingers)."""
+        rays = cam.pixels_to_rays(obs.tip_centers_px)
+        _, prediction = self._forecast_peek(t_ns)
+        if prediction is None and self.config.start_prediction and not self._started:
+            prediction = Prediction(self._last_fingers[None], np.zeros(1))
+        scores = []
+        for c in cands:
+            bundle = ray_bundle(obs, rays, c.root2cam)
+            hyps = FingerHypotheses.concat([
+                ray_hypotheses(self.ik, [bundle], self.config.min_tip_prob, self.config.ray_step_m),
+                FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST)])
+            ev = [CameraEvidence.build(self._local(cam), c.root2cam, obs)]
+            total, _ = self.model.score(hyps.finger, hyps.angles_rad, ev, prediction, image_terms=False)
+            best = best_per_finger(hyps.finger, total)
+            ang = 0.0 if reference is None else float(
+                rotation_angle_rad(c.root2cam[:3, :3], reference[:3, :3]))
+            scores.append(float(np.sum(total[best[best >= 0]]))
+                          - 0.5 * (ang / self.config.root_prior_sigma_rad) ** 2
+                          - 0.5 * 4 * (c.err_px / self.config.root_corner_sigma_px) ** 2)
+        return cands[int(np.argmax(scores))]
+
+    def _forecast_peek(self, t_ns: int):
+        """_forecast without touching the history (a root choice before the fingers)."""
+        if not len(self.fingers) or self.fingers.last()[0] >= t_ns:
+            return None, None
+        return self._forecast(t_ns)
 
     def _root_type2(self, t_ns, observations, cameras) -> np.ndarray | None:
         cands = root_candidates_all(observations, cameras, self.hand)
@@ -435,6 +499,73 @@ class Tracker:
             angles = cand[np.arange(5), pick]
             score = total[np.arange(5), pick]
         return angles, score, scored
+
+    def _follow_branches(self, t_ns: int, fingers: np.ndarray, hyps: FingerHypotheses,
+                         evidence, started: bool) -> np.ndarray:
+        """branch_tracks: score this frame's fingers (5, 4) and each finger's best ray hypothesis
+        on another branch alike, update the other branch's margin, and move a finger to its
+        other branch once that has explained the recent frames better. Returns the fingers."""
+        cfg = self.config
+        # The per-finger prior (the paper's canonical one): the joint prior conditioned on the
+        # other fingers is too sure of them (conditional sigmas 0.02-0.23 rad) to judge a finger
+        # that moves alone (measured on validation seeds 11, 13, 17: worst-DOF RMSE 0.44-0.63 rad
+        # with it, 0.26-0.29 with the per-finger prior, before the root choice below).
+        cond = self.model.prior
+        last = self.fingers.last()
+        mcfg = self.model.config
+        sigma = mcfg.prediction_sigma_rad + mcfg.prediction_sigma_rate_rad_per_s * (
+            (t_ns - last[0]) / 1e9 if last is not None else 0.0)
+
+        start = last is None and started is False
+
+        def continuity(angles, anchor):  # nearness to the branch's own last posture (eq 10, order 0)
+            if last is None and not start:
+                return np.zeros(len(angles))
+            return -0.5 * np.sum((angles - anchor) ** 2, axis=-1) / sigma**2
+
+        own, _ = self.model.score(np.arange(5), fingers, evidence, None, prior=cond)
+        own = own + mcfg.weight_prediction * continuity(fingers, self._last_fingers)
+        far = (hyps.source == SOURCE_RAY) & (
+            np.max(np.abs(hyps.angles_rad - fingers[hyps.finger]), axis=1) > cfg.branch_separation_rad)
+        idx = np.flatnonzero(far)
+        alt_prev = self._alt_fingers if self._alt_fingers is not None else np.full((5, 4), np.nan)
+        born = np.isnan(alt_prev[:, 0])
+        alt = np.full((5, 4), np.nan)
+        margin = np.zeros(5)
+        if len(idx):
+            f = hyps.finger[idx]
+            a = hyps.angles_rad[idx]
+            score, _ = self.model.score(f, a, evidence, None, prior=cond)
+            # A new other branch has no history: it is charged the reported finger's continuity
+            # (on the first frame set both are charged theirs from the start posture).
+            if start:
+                cont = continuity(a, self._last_fingers[f])
+            else:
+                cont = np.where(born[f], continuity(fingers, self._last_fingers)[f],
+                                continuity(a, np.where(born[f, None], a, alt_prev[f])))
+            score = score + mcfg.weight_prediction * cont
+            pick = best_per_finger(f, score)
+            has = pick >= 0
+            alt[has] = a[pick[has]]
+            d = np.where(has, score[np.maximum(pick, 0)] - own, 0.0)
+            margin = np.where(has, np.where(born, 0.0, cfg.branch_decay * self._alt_margin) + d, 0.0)
+        swap = margin > 0.0
+        if swap.any():
+            old = fingers.copy()
+            fingers = np.where(swap[:, None], alt, fingers)
+            alt = np.where(swap[:, None], old, alt)
+            margin = np.where(swap, -margin, margin)
+            # The moved finger's history is its new branch (the eq-10 prediction follows it).
+            t_hist, p_hist = self.fingers.samples()
+            if len(t_hist):
+                p_hist = p_hist.reshape(-1, 5, 4)
+                p_hist[:, swap] = fingers[swap]
+                self.fingers.clear()
+                for t_h, p_h in zip(t_hist.tolist(), p_hist.reshape(-1, 20), strict=True):
+                    self.fingers.push(t_h, p_h)
+        self.branch_swaps += int(swap.sum())
+        self._alt_fingers, self._alt_margin = alt, margin
+        return fingers
 
     def _fit_rings(self, fingers: np.ndarray, bundles, focal_px: list[float],
                    triangulated: dict[int, np.ndarray] | None) -> np.ndarray:
@@ -520,6 +651,10 @@ class Tracker:
         extra = triangulated_targets(bundles) if mode == Mode.TYPE2 and len(bundles) >= 2 else None
         parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m, extra)]
         predicted, prediction = self._forecast(t_ns)
+        started = self._started or not cfg.start_prediction
+        if prediction is None and not started:
+            prediction = Prediction(self._last_fingers[None], np.zeros(1))
+        self._started = True
         if predicted is not None:
             parts.append(FingerHypotheses.from_postures(self.hand.clip_fingers(predicted), SOURCE_PREDICTED))
         parts.append(FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST))
@@ -536,6 +671,10 @@ class Tracker:
             rough, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction,
                                         points_root=points, image_terms=False)
             keep = top_per_group(hyps.finger, rough, cfg.prune_per_finger)
+            if self._branches and self._alt_fingers is not None:  # the other branch's neighbours stay
+                near = -np.max(np.abs(hyps.angles_rad - self._alt_fingers[hyps.finger]), axis=1)
+                near = np.where(np.isnan(near) | (hyps.source != SOURCE_RAY), -np.inf, near)
+                keep = np.union1d(keep, top_per_group(hyps.finger, near, 4))
             hyps, points = hyps.subset(keep), points[keep]
         total, _ = self.model.score(hyps.finger, hyps.angles_rad, evidence, prediction, points_root=points)
         best = best_per_finger(hyps.finger, total)
@@ -554,6 +693,8 @@ class Tracker:
             fingers = self._fit_rings(fingers, bundles, [cameras[c].fx for c in seen], extra)
         timings["refine_ms"] = (t4 - t3) * 1e3
         timings["ring_fit_ms"] = (time.perf_counter() - t4) * 1e3
+        if self._branches:
+            fingers = self._follow_branches(t_ns, fingers, hyps, evidence, started)
         # 4. State: prediction FIFO, last posture, root continuity.
         self._last_fingers = fingers
         self.fingers.push(t_ns, fingers.reshape(20))
