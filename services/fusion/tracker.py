@@ -137,8 +137,10 @@ class TrackerConfig:
     # None switches it off.
     ring_fit: RingFitConfig | None = field(default_factory=RingFitConfig)
     # The paper's start posture (the open hand) is the prediction of the tracker's first
-    # frame set (after a loss nothing is known: the hand may come back in any posture).
-    start_prediction: bool = True
+    # frame set (after a loss nothing is known: the hand may come back in any posture). None:
+    # with the branch tracks below (type1 on seed 11 measured 0.2548 -> 0.2743 rad worst-DOF
+    # RMSE with it: its first choice tips later ones).
+    start_prediction: bool | None = None
     # Branch tracks: besides the reported finger, its best hypothesis on another branch (a
     # joint differing by more than branch_separation_rad: more than a frame's motion and the
     # ring fit's corrections, so another solution on the ray, not a neighbour) is followed
@@ -153,6 +155,9 @@ class TrackerConfig:
     branch_separation_rad: float = 0.35
     branch_decay: float = 0.8
     root_corner_sigma_px: float = 0.3
+    # Its rays' sampling step: it needs each root's best fingers, not their exact angles (4 mm:
+    # the same phase1 figures on seeds 11, 13, 17 as 2 mm, for 15% less CPU per frame set).
+    root_choice_ray_step_m: float = 0.004
 
 
 @dataclass(frozen=True)
@@ -203,9 +208,12 @@ class Tracker:
         # has explained the recent frames than the reported one (decayed log-score sum).
         self._alt_fingers: np.ndarray | None = None  # (5, 4), NaN rows: none
         self._alt_margin = np.zeros(5)
+        self._peeked = None  # (t_ns, _forecast(t_ns)) of the root choice
         self.branch_swaps = 0
         branches = self.config.branch_tracks
         self._branches = self.config.mode == Mode.SINGLE if branches is None else branches
+        start = self.config.start_prediction
+        self._start_prediction = self._branches if start is None else start
 
     @property
     def reference_cam(self) -> str | None:
@@ -390,7 +398,7 @@ class Tracker:
             cands = root_candidates(obs, cameras[cam_id], self.hand)
             cand = choose_candidate(cands, reference, self.config.ambiguity_ratio)
             if self._branches and obs.n_tips and len(cands) > 1:
-                cand = self._root_by_fingers(t_ns, cands, reference, obs, cameras[cam_id])
+                cand = self._root_by_fingers(t_ns, cands, cand, reference, obs, cameras[cam_id])
             if cand is None:
                 continue
             T = cand.root2cam
@@ -401,7 +409,7 @@ class Tracker:
             self._remember_root(cam_id, t_ns, T)
         return chosen
 
-    def _root_by_fingers(self, t_ns: int, cands: list, reference: np.ndarray | None,
+    def _root_by_fingers(self, t_ns: int, cands: list, chosen, reference: np.ndarray | None,
                          obs: CameraObservation, cam: CameraModel):
         """branch_tracks: one camera's marker solutions (each marker's planar flip) chosen with
         the fingers: each candidate root's best finger hypotheses on the ring rays (the cheap
@@ -410,17 +418,21 @@ class Tracker:
         reach the rings; choosing by corner error and continuity alone kept a flipped root for
         tens of frames (measured on phase1, seeds 11, 13, 17: 124 / 114 / 42 frames more than
         10 deg off, 19 / 18 / 2 with the fingers)."""
+        if chosen is not None and max(rotation_angle_rad(c.root2cam[:3, :3], chosen.root2cam[:3, :3])
+                                      for c in cands) < self.config.root_prior_sigma_rad:
+            return chosen  # the solutions are one root to the refinement (within its prior's sigma)
         rays = cam.pixels_to_rays(obs.tip_centers_px)
         _, prediction = self._forecast_peek(t_ns)
-        if prediction is None and self.config.start_prediction and not self._started:
+        if prediction is None and self._start_prediction and not self._started:
             prediction = Prediction(self._last_fingers[None], np.zeros(1))
+        cfg = self.config
         scores = []
         for c in cands:
             bundle = ray_bundle(obs, rays, c.root2cam)
             hyps = FingerHypotheses.concat([
-                ray_hypotheses(self.ik, [bundle], self.config.min_tip_prob, self.config.ray_step_m),
+                ray_hypotheses(self.ik, [bundle], cfg.min_tip_prob, cfg.root_choice_ray_step_m),
                 FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST)])
-            ev = [CameraEvidence.build(self._local(cam), c.root2cam, obs)]
+            ev = [CameraEvidence.build(cam, c.root2cam, obs)]
             total, _ = self.model.score(hyps.finger, hyps.angles_rad, ev, prediction, image_terms=False)
             best = best_per_finger(hyps.finger, total)
             ang = 0.0 if reference is None else float(
@@ -431,10 +443,12 @@ class Tracker:
         return cands[int(np.argmax(scores))]
 
     def _forecast_peek(self, t_ns: int):
-        """_forecast without touching the history (a root choice before the fingers)."""
+        """_forecast without touching the history (a root choice before the fingers); the
+        step's own _forecast of this t_ns reuses it."""
         if not len(self.fingers) or self.fingers.last()[0] >= t_ns:
             return None, None
-        return self._forecast(t_ns)
+        self._peeked = (t_ns, self._forecast(t_ns))
+        return self._peeked[1]
 
     def _root_type2(self, t_ns, observations, cameras) -> np.ndarray | None:
         cands = root_candidates_all(observations, cameras, self.hand)
@@ -650,8 +664,10 @@ class Tracker:
                    for c in seen]
         extra = triangulated_targets(bundles) if mode == Mode.TYPE2 and len(bundles) >= 2 else None
         parts = [ray_hypotheses(self.ik, bundles, cfg.min_tip_prob, cfg.ray_step_m, extra)]
-        predicted, prediction = self._forecast(t_ns)
-        started = self._started or not cfg.start_prediction
+        peeked, self._peeked = self._peeked, None
+        same = peeked is not None and peeked[0] == t_ns
+        predicted, prediction = peeked[1] if same else self._forecast(t_ns)
+        started = self._started or not self._start_prediction
         if prediction is None and not started:
             prediction = Prediction(self._last_fingers[None], np.zeros(1))
         self._started = True
