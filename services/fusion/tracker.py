@@ -432,7 +432,7 @@ class Tracker:
             hyps = FingerHypotheses.concat([
                 ray_hypotheses(self.ik, [bundle], cfg.min_tip_prob, cfg.root_choice_ray_step_m),
                 FingerHypotheses.from_postures(self._last_fingers, SOURCE_LAST)])
-            ev = [CameraEvidence.build(cam, c.root2cam, obs)]
+            ev = [CameraEvidence(cam, c.root2cam, obs)]  # no images: the cheap terms only
             total, _ = self.model.score(hyps.finger, hyps.angles_rad, ev, prediction, image_terms=False)
             best = best_per_finger(hyps.finger, total)
             ang = 0.0 if reference is None else float(
