@@ -207,8 +207,10 @@ def test_type1_reports_in_the_reference_camera_and_uses_both_cameras(hand, model
     e = errors(res, seq, rig)
     assert e["finger_dof_median_abs_rad"] < 0.06
     assert e["root_rot_median_deg"] < 3.0 and e["root_pos_median_mm"] < 10.0
-    # The root pose is cam0's own: type1 does not use the extrinsics.
-    assert np.allclose(np.array([r.pose[0:6] for r in res]), np.array([r.pose[0:6] for r in single]))
+    # The root pose is cam0's own: type1 does not use the extrinsics (single mode's root as
+    # type1 chooses it, by corners and continuity: without single mode's branch tracks).
+    single_own = run(hand, model, seq, {"cam0": rig.cameras["cam0"]}, Mode.SINGLE, branch_tracks=False)
+    assert np.allclose(np.array([r.pose[0:6] for r in res]), np.array([r.pose[0:6] for r in single_own]))
     # cam0 sees no fingertip at all: the fingers come from cam1's features alone.
     blind0 = {"cam0": [without_tips(o) for o in seq.obs["cam0"]], "cam1": seq.obs["cam1"]}
     res_b = run(hand, model, seq, cams, Mode.TYPE1, obs=blind0)
