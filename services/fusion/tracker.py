@@ -417,7 +417,7 @@ class Tracker:
         the predicted root (the root prior's sigma). A wrong root needs unnatural fingers to
         reach the rings; choosing by corner error and continuity alone kept a flipped root for
         tens of frames (measured on phase1, seeds 11, 13, 17: 124 / 114 / 42 frames more than
-        10 deg off, 19 / 18 / 2 with the fingers)."""
+        10 deg off, 22 / 19 / 3 with the fingers)."""
         if chosen is not None and max(rotation_angle_rad(c.root2cam[:3, :3], chosen.root2cam[:3, :3])
                                       for c in cands) < self.config.root_prior_sigma_rad:
             return chosen  # the solutions are one root to the refinement (within its prior's sigma)
@@ -524,20 +524,19 @@ class Tracker:
         # other fingers is too sure of them (conditional sigmas 0.02-0.23 rad) to judge a finger
         # that moves alone (measured on validation seeds 11, 13, 17: worst-DOF RMSE 0.44-0.63 rad
         # with it, 0.26-0.29 with the per-finger prior, before the root choice below).
-        cond = self.model.prior
+        prior = self.model.prior
         last = self.fingers.last()
         mcfg = self.model.config
         sigma = mcfg.prediction_sigma_rad + mcfg.prediction_sigma_rate_rad_per_s * (
             (t_ns - last[0]) / 1e9 if last is not None else 0.0)
-
-        start = last is None and started is False
+        start = last is None and not started
 
         def continuity(angles, anchor):  # nearness to the branch's own last posture (eq 10, order 0)
             if last is None and not start:
                 return np.zeros(len(angles))
             return -0.5 * np.sum((angles - anchor) ** 2, axis=-1) / sigma**2
 
-        own, _ = self.model.score(np.arange(5), fingers, evidence, None, prior=cond)
+        own, _ = self.model.score(np.arange(5), fingers, evidence, None, prior=prior)
         own = own + mcfg.weight_prediction * continuity(fingers, self._last_fingers)
         far = (hyps.source == SOURCE_RAY) & (
             np.max(np.abs(hyps.angles_rad - fingers[hyps.finger]), axis=1) > cfg.branch_separation_rad)
@@ -549,7 +548,7 @@ class Tracker:
         if len(idx):
             f = hyps.finger[idx]
             a = hyps.angles_rad[idx]
-            score, _ = self.model.score(f, a, evidence, None, prior=cond)
+            score, _ = self.model.score(f, a, evidence, None, prior=prior)
             # A new other branch has no history: it is charged the reported finger's continuity
             # (on the first frame set both are charged theirs from the start posture).
             if start:
