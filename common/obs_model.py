@@ -77,15 +77,25 @@ class PosturePrior:
     log_norm: np.ndarray  # (5,)
     source: str = ""
     joint_cov: np.ndarray | None = None  # (20, 20) covariance of all finger DOF, floor included
+    # (from version 3 files) a Gaussian mixture over all 20 DOF, for fingers no camera sees
+    # (`conditional_mixture`): weights (K,), means (K, 20), covariances (K, 20, 20).
+    mixture: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @staticmethod
-    def fit(finger_angles_rad: np.ndarray, source: str = "", floor_rad: float = 0.02) -> PosturePrior:
-        """Fit on (N, 20) or (N, 5, 4) postures; `floor_rad` keeps every variance above floor^2."""
+    def fit(finger_angles_rad: np.ndarray, source: str = "", floor_rad: float = 0.02,
+            components: int = 0, mixture_floor_rad: float = 0.05) -> PosturePrior:
+        """Fit on (N, 20) or (N, 5, 4) postures; `floor_rad` keeps every variance above floor^2.
+        `components` > 0 also fits a Gaussian mixture of that many components (EM), each
+        covariance with `mixture_floor_rad`^2 added."""
         a = np.asarray(finger_angles_rad, dtype=float).reshape(-1, 20)
         if len(a) < 10:
             raise ValueError(f"posture prior needs at least 10 postures, got {len(a)}")
         joint = np.cov(a, rowvar=False) + floor_rad**2 * np.eye(20)
-        return PosturePrior._from_joint(a.mean(axis=0), joint, source)
+        prior = PosturePrior._from_joint(a.mean(axis=0), joint, source)
+        if components > 0:  # every k-th posture, at most ~6000: 30 fps motion is redundant, EM is slow
+            sub = a[::max(1, len(a) // 6000)]
+            prior = replace(prior, mixture=fit_mixture(sub, components, mixture_floor_rad))
+        return prior
 
     @staticmethod
     def _from_joint(mean20: np.ndarray, joint_cov: np.ndarray, source: str) -> PosturePrior:
@@ -129,12 +139,99 @@ class PosturePrior:
         d = angles_rad - self.mean_rad[finger]
         return self.log_norm[finger] - 0.5 * np.einsum("hi,hij,hj->h", d, self.precision[finger], d)
 
+    def _mixture_given(self, given: tuple[bool, ...]) -> tuple[np.ndarray, ...]:
+        """Per component, for one set of `given` fingers: their rows g (20,), the log weight
+        plus their marginal's log normaliser (K,) and precision (K, G, G), the gain (K, H, G)
+        of the other DOF on their deviation, and each other finger's conditional precision
+        (K, 5, 4, 4) and log normaliser (K, 5) (zero rows for the given fingers). Cached."""
+        cache = self.__dict__.setdefault("_mixture_cache", {})
+        out = cache.get(given)
+        if out is not None:
+            return out
+        w, mu, cov = self.mixture
+        K = len(w)
+        g = np.repeat(np.asarray(given, bool), 4)
+        C_gg, C_hg = cov[:, g][:, :, g], cov[:, ~g][:, :, g]
+        P_gg = np.linalg.inv(C_gg) if g.any() else np.zeros((K, 0, 0))
+        log_det = np.linalg.slogdet(C_gg)[1] if g.any() else 0.0
+        log_w = np.log(w) - 0.5 * (log_det + g.sum() * np.log(2 * np.pi))
+        gain = np.einsum("khi,kij->khj", C_hg, P_gg)
+        cov_h = cov[:, ~g][:, :, ~g] - np.einsum("khi,kji->khj", gain, C_hg)
+        precision, log_norm = np.zeros((K, 5, 4, 4)), np.zeros((K, 5))
+        for j, f in enumerate(np.flatnonzero(~np.asarray(given, bool))):
+            block = cov_h[:, 4 * j:4 * j + 4, 4 * j:4 * j + 4]
+            precision[:, f] = np.linalg.inv(block)
+            log_norm[:, f] = -0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(block)[1])
+        out = cache[given] = (g, log_w, P_gg, gain, precision, log_norm)
+        return out
+
+    @cached_property
+    def _mixture_each(self) -> tuple[np.ndarray, ...]:
+        """Per component k and finger f given all other fingers: their marginal's mean (K, 5, 16),
+        precision (K, 5, 16, 16) and log weight + log normaliser (K, 5), the gain (K, 5, 4, 16),
+        the conditional precision (K, 5, 4, 4) and log normaliser (K, 5)."""
+        w, mu, cov = self.mixture
+        rest_idx = self._conditional_terms[0]  # (5, 16)
+        K = len(w)
+        m_rest, p_rest, l_rest = np.empty((K, 5, 16)), np.empty((K, 5, 16, 16)), np.empty((K, 5))
+        gains, p_own, l_own = np.empty((K, 5, 4, 16)), np.empty((K, 5, 4, 4)), np.empty((K, 5))
+        for f in range(5):
+            own, rest = np.arange(4 * f, 4 * f + 4), rest_idx[f]
+            C_rr, C_ro = cov[:, rest][:, :, rest], cov[:, rest][:, :, own]
+            p_rest[:, f] = np.linalg.inv(C_rr)
+            gains[:, f] = np.swapaxes(np.einsum("kij,kjo->kio", p_rest[:, f], C_ro), 1, 2)
+            c_own = cov[:, own][:, :, own] - np.einsum("kai,kib->kab", gains[:, f], C_ro)
+            m_rest[:, f] = mu[:, rest]
+            l_rest[:, f] = np.log(w) - 0.5 * (16 * np.log(2 * np.pi) + np.linalg.slogdet(C_rr)[1])
+            p_own[:, f] = np.linalg.inv(c_own)
+            l_own[:, f] = -0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(c_own)[1])
+        return rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own
+
+    def conditional_mixture_each(self, fingers_rad: np.ndarray) -> MixtureConditional:
+        """Each finger's mixture given all the other fingers at `fingers_rad` (5, 4) (the
+        mixture's `conditional`). Needs a mixture."""
+        if self.mixture is None:
+            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own = self._mixture_each
+        x = np.asarray(fingers_rad, float).reshape(20)
+        dev = x[rest_idx][None] - m_rest  # (K, 5, 16)
+        log_w = l_rest - 0.5 * np.einsum("kfi,kfi->kf", np.einsum("kfij,kfj->kfi", p_rest, dev), dev)
+        top = log_w.max(axis=0)
+        log_w = log_w - (top + np.log(np.exp(log_w - top).sum(axis=0)))
+        mean = self.mixture[1].reshape(-1, 5, 4) + np.einsum("kfij,kfj->kfi", gains, dev)  # (K, 5, 4)
+        return MixtureConditional(log_w.T, np.swapaxes(mean, 0, 1), np.swapaxes(p_own, 0, 1),
+                                  (log_w + l_own).T)
+
+    def conditional_mixture(self, fingers_rad: np.ndarray, given: np.ndarray) -> MixtureConditional:
+        """The mixture of the fingers not `given` (5,) bool, given those at `fingers_rad` (5, 4):
+        the components reweighted by how well they explain the given fingers, each other
+        finger's rows the joint conditional's marginal (hidden fingers are not conditioned on
+        each other's guesses); the given fingers' means are their angles. Needs a mixture."""
+        if self.mixture is None:
+            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        mu = self.mixture[1]
+        g, log_w, P_gg, gain, precision, log_norm = self._mixture_given(tuple(bool(v) for v in given))
+        x = np.asarray(fingers_rad, float).reshape(20)
+        dev = x[g] - mu[:, g]  # (K, G)
+        log_w = log_w - 0.5 * np.einsum("ki,ki->k", np.einsum("ki,kij->kj", dev, P_gg), dev)
+        log_w = log_w - (log_w.max() + np.log(np.exp(log_w - log_w.max()).sum()))
+        mean = np.empty((len(mu), 20))
+        mean[:, g] = x[g]
+        mean[:, ~g] = mu[:, ~g] + np.einsum("khi,ki->kh", gain, dev)
+        return MixtureConditional(np.repeat(log_w[None], 5, axis=0),
+                                  np.swapaxes(mean.reshape(-1, 5, 4), 0, 1), np.swapaxes(precision, 0, 1),
+                                  (log_w[:, None] + log_norm).T)
+
     def save(self, path: str | Path) -> None:
         data = {"kind": "handtrack.posture_prior", "version": 2 if self.has_joint else 1,
                 "source": self.source, "mean_rad": self.mean_rad.tolist(),
                 "precision": self.precision.tolist(), "log_norm": self.log_norm.tolist()}
         if self.has_joint:
             data["joint_cov_rad2"] = self.joint_cov.tolist()
+        if self.mixture is not None:
+            data["version"] = 3
+            w, mu, cov = self.mixture
+            data["mixture"] = {"weights": w.tolist(), "means_rad": mu.tolist(), "covs_rad2": cov.tolist()}
         Path(path).write_text(json.dumps(data, indent=1))
 
     @staticmethod
@@ -143,8 +240,8 @@ class PosturePrior:
             data = json.loads(Path(path).read_text())
             if not isinstance(data, dict) or data.get("kind") != "handtrack.posture_prior":
                 raise ValueError("not a handtrack posture prior file")
-            if data.get("version", 1) not in (1, 2):
-                raise ValueError(f"unknown version {data.get('version')!r} (this build reads 1 and 2)")
+            if data.get("version", 1) not in (1, 2, 3):
+                raise ValueError(f"unknown version {data.get('version')!r} (this build reads 1 to 3)")
             prior = PosturePrior(np.asarray(data["mean_rad"], float).reshape(5, 4),
                                  np.asarray(data["precision"], float).reshape(5, 4, 4),
                                  np.asarray(data["log_norm"], float).reshape(5), data.get("source", ""))
@@ -153,9 +250,81 @@ class PosturePrior:
                 if not np.allclose(joint, joint.T) or np.any(np.linalg.eigvalsh(joint) <= 0):
                     raise ValueError("joint_cov_rad2 is not a covariance (symmetric, positive definite)")
                 prior = PosturePrior(prior.mean_rad, prior.precision, prior.log_norm, prior.source, joint)
+            if "mixture" in data and prior.has_joint:
+                m = data["mixture"]
+                w = np.asarray(m["weights"], float).reshape(-1)
+                mu = np.asarray(m["means_rad"], float).reshape(len(w), 20)
+                cov = np.asarray(m["covs_rad2"], float).reshape(len(w), 20, 20)
+                if (np.any(w <= 0) or not np.allclose(cov, np.swapaxes(cov, 1, 2))
+                        or np.any(np.linalg.eigvalsh(cov) <= 0)):
+                    raise ValueError("mixture: weights must be positive, covariances positive definite")
+                prior = replace(prior, mixture=(w / w.sum(), mu, cov))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"{path}: cannot read posture prior ({exc})") from None
         return prior
+
+
+@dataclass(frozen=True)
+class MixtureConditional:
+    """Each finger's Gaussian mixture given the other fingers (PosturePrior.conditional_mixture)."""
+
+    log_weight: np.ndarray  # (5, K) normalised
+    mean_rad: np.ndarray  # (5, K, 4)
+    precision: np.ndarray  # (5, K, 4, 4)
+    log_norm: np.ndarray  # (5, K): log weight + the component's log normaliser
+
+    def log_prob(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+        """Per-row log density of the mixture: finger (H,) int, angles (H, 4) -> (H,)."""
+        d = angles_rad[:, None, :] - self.mean_rad[finger]  # (H, K, 4)
+        pd = np.einsum("hkij,hkj->hki", self.precision[finger], d)
+        log_p = self.log_norm[finger] - 0.5 * np.einsum("hki,hki->hk", pd, d)
+        top = log_p.max(axis=1)
+        return top + np.log(np.exp(log_p - top[:, None]).sum(axis=1))
+
+    def where(self, rows: np.ndarray, other: MixtureConditional) -> MixtureConditional:
+        """This mixture's rows (fingers) where `rows` (5,) bool, the other's elsewhere."""
+        r = np.asarray(rows, bool)
+        return MixtureConditional(*(np.where(r.reshape((5,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(
+            (self.log_weight, self.mean_rad, self.precision, self.log_norm),
+            (other.log_weight, other.mean_rad, other.precision, other.log_norm), strict=True)))
+
+    def modes(self, n: int) -> np.ndarray:
+        """(5, n, 4) the conditional means of each finger's n heaviest components."""
+        top = np.argsort(-self.log_weight, axis=1)[:, :n]
+        return np.take_along_axis(self.mean_rad, top[..., None], axis=1)
+
+
+def fit_mixture(x: np.ndarray, components: int, floor_rad: float, iterations: int = 60,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaussian mixture (weights (K,), means (K, D), covariances (K, D, D)) fitted to (N, D)
+    rows by EM from a seeded k-means++ start; `floor_rad`^2 is added to every covariance."""
+    x = np.asarray(x, float)
+    n, dim = x.shape
+    K = min(components, n)
+    rng = np.random.default_rng(seed)
+    centres = [x[rng.integers(n)]]
+    d2 = np.sum((x - centres[0]) ** 2, axis=1)
+    for _ in range(1, K):
+        centres.append(x[rng.choice(n, p=d2 / d2.sum())] if d2.sum() > 0 else x[rng.integers(n)])
+        d2 = np.minimum(d2, np.sum((x - centres[-1]) ** 2, axis=1))
+    mu = np.stack(centres)
+    resp = np.zeros((n, K))
+    resp[np.arange(n), np.argmin(((x[:, None] - mu[None]) ** 2).sum(-1), axis=1)] = 1.0
+    floor = floor_rad**2 * np.eye(dim)
+    for _ in range(iterations):
+        nk = resp.sum(axis=0) + 1e-9
+        w = nk / n
+        mu = (resp.T @ x) / nk[:, None]
+        dev = x[None] - mu[:, None]  # (K, N, D)
+        # einsum, not matmul: threaded BLAS on these thin products crawls on a loaded machine
+        cov = np.einsum("kni,knj->kij", resp.T[..., None] * dev, dev) / nk[:, None, None]
+        cov += floor
+        quad = np.einsum("kni,kij->knj", dev, np.linalg.inv(cov))
+        quad = np.einsum("kni,kni->kn", quad, dev)  # (K, N)
+        log_det = np.linalg.slogdet(cov)[1]
+        log_p = np.log(w)[None] - 0.5 * (quad.T + log_det + dim * np.log(2 * np.pi))
+        resp = np.exp(log_p - np.logaddexp.reduce(log_p, axis=1, keepdims=True))
+    return w, mu, cov
 
 
 @dataclass(frozen=True)

@@ -561,3 +561,71 @@ def test_fit_prior_command_writes_a_joint_prior(tmp_path, capsys):
     assert prior.conditional(fist).mean_rad[3, ring_pip] > prior.mean_rad[3, ring_pip] + 0.3
     assert main(["fit-prior", "--out", str(out), "--frames", "5"]) == 2  # too few postures: a clear error
     assert "at least 10" in capsys.readouterr().err
+
+
+def _mixture_log_density(x: np.ndarray, w: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> float:
+    """log sum_k w_k N(x; mu_k, cov_k), term by term (the reference for the mixture's conditionals)."""
+    terms = [np.log(wk) - 0.5 * (len(x) * np.log(2 * np.pi) + np.linalg.slogdet(ck)[1]
+                                 + (x - mk) @ np.linalg.solve(ck, x - mk))
+             for wk, mk, ck in zip(w, mu, cov, strict=True)]
+    return float(np.logaddexp.reduce(terms))
+
+
+def test_posture_mixture_conditionals_are_the_joint_mixture_s(tmp_path):
+    # Four postures the fingers take together: all open, all curled, "victory" (index and
+    # middle open, ring and little curled), "call" (little open, the rest curled): no linear
+    # function of the others gives the ring.
+    rng = np.random.default_rng(11)
+    open_, curled = np.zeros((5, 4)), np.tile([0.0, 1.3, 1.5, 1.0], (5, 1))
+    victory = np.concatenate([curled[:1], open_[1:3], curled[3:]])
+    call = np.concatenate([curled[:4], open_[4:]])
+    x = np.concatenate([np.repeat(p[None], 600, axis=0) for p in (open_, curled, victory, call)])
+    x = x.reshape(-1, 20) + rng.normal(0, 0.03, (2400, 20))
+    prior = PosturePrior.fit(x, components=4, mixture_floor_rad=0.05)
+    w, mu, cov = prior.mixture
+    assert np.allclose(np.sort(w), 1 / 4, atol=0.01)
+    assert min(np.abs(mu - victory.reshape(20)).max(axis=1)) < 0.02
+    # The ring hidden, the others as in "victory": the heaviest mode is the curled ring, the
+    # next one far behind (tests/test_tracker.py shows one Gaussian's conditional failing).
+    ring = 3
+    given = np.arange(5) != ring
+    mix = prior.conditional_mixture(victory, given)
+    assert np.abs(mix.modes(1)[ring, 0] - victory[ring]).max() < 0.03
+    assert np.sort(mix.log_weight[ring])[-2] < np.log(1e-6)
+    # Its density is the joint mixture's over the given fingers' marginal, to rounding.
+    g = np.repeat(given, 4)
+    for q in (victory[ring], open_[ring], victory[ring] + 0.2):
+        full = victory.copy()
+        full[ring] = q
+        expected = (_mixture_log_density(full.reshape(20), w, mu, cov)
+                    - _mixture_log_density(full.reshape(20)[g], w, mu[:, g], cov[:, g][:, :, g]))
+        assert abs(mix.log_prob(np.array([ring]), q[None])[0] - expected) < 1e-9
+    # Two fingers hidden: each one's rows are the block conditional's marginal (not conditioned
+    # on the other hidden finger's guess); each finger given all others is the leave-one-out.
+    given2 = given & (np.arange(5) != 4)
+    mix2 = prior.conditional_mixture(victory, given2)
+    each = prior.conditional_mixture_each(victory)
+    g2 = np.repeat(given2, 4)
+    keep = g2 | (np.repeat(np.arange(5), 4) == ring)
+    for q in (victory[ring], open_[ring]):
+        full = victory.copy()
+        full[ring] = q
+        expected = (_mixture_log_density(full.reshape(20)[keep], w, mu[:, keep], cov[:, keep][:, :, keep])
+                    - _mixture_log_density(full.reshape(20)[g2], w, mu[:, g2], cov[:, g2][:, :, g2]))
+        assert abs(mix2.log_prob(np.array([ring]), q[None])[0] - expected) < 1e-9
+        f = np.array([ring])
+        assert abs(each.log_prob(f, q[None])[0] - mix.log_prob(f, q[None])[0]) < 1e-9
+    # Version 3 files keep the mixture; a broken one is refused with the file's name.
+    path = tmp_path / "prior.json"
+    prior.save(path)
+    assert json.loads(path.read_text())["version"] == 3
+    back = PosturePrior.load(path)
+    assert all(np.allclose(a, b, rtol=1e-9, atol=0)  # the weights renormalised on loading
+               for a, b in zip(back.mixture, prior.mixture, strict=True))
+    data = json.loads(path.read_text())
+    data["mixture"]["weights"][0] = -1.0
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="prior.json.*mixture"):
+        PosturePrior.load(path)
+    with pytest.raises(ValueError, match="no mixture"):
+        PosturePrior.fit(x).conditional_mixture(victory, given)

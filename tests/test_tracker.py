@@ -254,3 +254,22 @@ def test_a_finger_no_camera_sees_follows_the_others_through_the_joint_prior(hand
     coupled, alone = ring_error(), ring_error(coupled_prior=False)
     assert coupled < 0.4
     assert coupled < 0.5 * alone  # alone, the hidden finger stays open (the last posture)
+
+
+def test_a_hidden_finger_takes_the_posture_the_seen_fingers_make_through_the_mixture(hand, model, seq, rig):
+    # "victory": index and middle open, ring and little curled. The joint Gaussian's conditional
+    # mean of the hidden ring given the others averages the postures they are seen in; the
+    # prior's mixture (version 3 file) picks the posture they make.
+    ring = 3
+    assert model.prior.mixture is not None
+    obs = {c: [_without_finger(o, ring) for o in seq.obs[c]] for c in seq.obs}
+    held = range(N_FRAMES - 10, N_FRAMES)  # the last frames: "victory" held
+
+    def ring_error(**cfg):
+        res = run(hand, model, seq, dict(rig.cameras), Mode.TYPE2, obs=obs, **cfg)
+        est = np.array([res[k].pose[6 + 4 * ring:10 + 4 * ring] for k in held])
+        return float(np.max(np.abs(est - seq.poses_world[list(held), 6 + 4 * ring:10 + 4 * ring])))
+
+    mixture, gaussian = ring_error(), ring_error(mixture_for_hidden=False, mixture_for_seen=False)
+    assert mixture < 0.1  # measured 0.031 rad
+    assert mixture < 0.5 * gaussian  # measured 0.506 rad: the Gaussian's conditional mean is half open

@@ -22,7 +22,14 @@ from common.config import ConfigError
 from common.hand_model import load_hand_model
 from common.obs_model import PosturePrior, load_default_prior
 from common.rig import default_sim_rig_path, load_rig
-from services.cli import ArgumentParser, UsageError, console_main, non_negative_int, positive_int
+from services.cli import (
+    ArgumentParser,
+    UsageError,
+    console_main,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 
 PRIOR_TRAINING_SEED = 1000  # never an evaluation seed (sim.seeds.TRAIN_SEEDS)
 
@@ -211,7 +218,8 @@ def _cmd_fit_prior(args) -> int:
         t = 1_700_000_000_000_000_000 + np.arange(args.frames, dtype=np.int64) * 33_333_333
         poses = GloveMotion(hand, seed=args.seed).pose(t)
         source = f"GloveMotion seed {args.seed}, {args.frames} frames at 30 fps"
-    prior = PosturePrior.fit(np.asarray(poses)[:, 6:], source=source)
+    prior = PosturePrior.fit(np.asarray(poses)[:, 6:], source=source, components=args.components,
+                             mixture_floor_rad=args.mixture_floor_rad)
     prior.save(args.out)
     print(f"wrote {args.out}: {source}")
     return 0
@@ -291,6 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--frames", type=positive_int, default=36000,
                    help="sim postures at 30 fps (36000 = 20 min)")
     q.add_argument("--hand", type=Path, default=None, help="hand-model file (default: shipped)")
+    q.add_argument("--components", type=non_negative_int, default=16,
+                   help="Gaussian mixture components over all 20 DOF, for fingers no camera sees "
+                        "(16; 0: none, a version 2 file)")
+    q.add_argument("--mixture-floor-rad", type=positive_float, default=0.05,
+                   help="added to every mixture component's standard deviations (0.05 rad)")
     q.set_defaults(func=_cmd_fit_prior)
     from services.eval import gesture_eval
 

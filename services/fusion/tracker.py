@@ -91,6 +91,14 @@ class TrackerConfig:
     refine_steps_rad: tuple[float, ...] = (0.06, 0.02)
     # Refine with each finger's prior conditioned on the other fingers (needs a joint prior).
     coupled_prior: bool = True
+    # A finger no camera sees is refined with the prior's Gaussian mixture conditioned on the
+    # other fingers (prior files of version 3), and also tries the conditional means of its
+    # `hidden_modes` heaviest components: one Gaussian's conditional mean averages the
+    # postures the others are seen in (a hidden ring finger with index and middle open came
+    # out open, "victory" has it curled). Measured in README (Limits).
+    mixture_for_hidden: bool = True
+    hidden_modes: int = 2
+    mixture_for_seen: bool = True  # seen fingers too, each given all the others
     # Every hypothesis is scored on every camera by the cheap terms (end effector, prediction,
     # prior); the image terms then score the best 16 per finger (measured: 1.5 ms less per
     # frame set, median error 0.0419 -> 0.0427 rad on rendered type2). 0 scores all fully.
@@ -172,6 +180,10 @@ class Tracker:
         # Last two measured roots per frame ("world" or a camera id), for the root prior.
         self._root_history: dict[str, list[tuple[int, np.ndarray]]] = {}
         self._local_cams: dict[str, CameraModel] = {}
+        # Seen fingers refined with the mixture (mixture_for_seen): index..little. The thumb's
+        # ring leaves one direction free, which the prior chooses; the mixture's tight modes
+        # chose it worse (exact features, seed 11: thumb IP RMSE 0.016 -> 0.020 rad).
+        self._mix_seen = np.arange(5) > 0
         self._refine_offsets = np.concatenate([np.zeros((1, 4)), np.eye(4), -np.eye(4)])  # (9, 4)
         # single/type1 reference camera: sticky (see _reference); cam -> reference transforms
         # learned from frame sets where both saw the marker, so the root stays in its frame.
@@ -419,17 +431,32 @@ class Tracker:
         prior = self.model.prior
         scored = 0
         coupled = self.config.coupled_prior and prior is not None and prior.has_joint
+        have_mix = coupled and prior.mixture is not None
+        mixture = have_mix and self.config.mixture_for_hidden and bool(unseen.any())
+        each = have_mix and self.config.mixture_for_seen
         for step in self.config.refine_steps_rad[: self.config.refine_rounds]:
             cond = prior.conditional(angles) if coupled else None
             cand = angles[:, None, :] + step * self._refine_offsets[None]  # (5, 9, 4)
             if cond is not None:  # the conditional mean for unseen fingers (seen: the current angles)
                 jump = np.where(unseen[:, None], cond.mean_rad, angles)
                 cand = np.concatenate([cand, jump[:, None]], axis=1)
+            if mixture:  # and the mixture's heaviest components' conditional means
+                mix = prior.conditional_mixture(angles, ~unseen)
+                modes = np.where(unseen[:, None, None], mix.modes(self.config.hidden_modes), angles[:, None])
+                cand = np.concatenate([cand, modes], axis=1)
             cand = np.clip(cand, lim[:, None, :, 0], lim[:, None, :, 1])
             n = cand.shape[1]
             scored += 5 * n
-            total, _ = self.model.score(np.repeat(np.arange(5), n), cand.reshape(-1, 4), evidence,
-                                        prediction, prior=cond)
+            finger = np.repeat(np.arange(5), n)
+            total, terms = self.model.score(finger, cand.reshape(-1, 4), evidence, prediction, prior=cond)
+            if mixture or each:  # the mixture's term in place of the Gaussian's
+                use = unseen | (each & self._mix_seen)
+                if each:
+                    mix_e = prior.conditional_mixture_each(angles)
+                    mix = mix.where(unseen, mix_e) if mixture else mix_e
+                rows = np.flatnonzero(use[finger])
+                total[rows] += self.model.config.weight_prior * (
+                    mix.log_prob(finger[rows], cand.reshape(-1, 4)[rows]) - terms["prior"][rows])
             total = total.reshape(5, n)
             pick = np.argmax(total, axis=1)
             angles = cand[np.arange(5), pick]
@@ -452,6 +479,16 @@ class Tracker:
         if prior is None:
             return self._ring_fit.fit(fingers, rays, targets_root_m=targets)[0]
         if self.config.coupled_prior and prior.has_joint:
+            if self.config.mixture_for_seen and prior.mixture is not None:
+                # the heaviest component of each finger's mixture given the others
+                mix = prior.conditional_mixture_each(fingers)
+                top = np.argmax(mix.log_weight, axis=1)
+                cond = prior.conditional(fingers)
+                seen = self._mix_seen[:, None]
+                mean = np.where(seen, mix.mean_rad[np.arange(5), top], cond.mean_rad)
+                precision = np.where(seen[..., None], mix.precision[np.arange(5), top], cond.precision)
+                return self._ring_fit.fit(fingers, rays, mean, precision, self.model.config.weight_prior,
+                                          targets)[0]
             prior = prior.conditional(fingers)
         return self._ring_fit.fit(fingers, rays, prior.mean_rad, prior.precision,
                                   self.model.config.weight_prior, targets)[0]
