@@ -549,10 +549,12 @@ def test_fit_prior_command_writes_a_joint_prior(tmp_path, capsys):
     from services.eval.cli import main
 
     out = tmp_path / "prior.json"
-    assert main(["fit-prior", "--out", str(out), "--frames", "900", "--seed", "1000"]) == 0
+    assert main(["fit-prior", "--out", str(out), "--frames", "900", "--seed", "1000",
+                 "--components", "4"]) == 0
     assert "seed 1000" in capsys.readouterr().out
     prior = PosturePrior.load(out)
     assert prior.has_joint and "seed 1000" in prior.source
+    assert prior.mixture is not None and len(prior.mixture[0]) == 4
     # The simulated glove curls the ring with the middle and little fingers: given those two
     # curled, the ring's conditional mean is curled far beyond its own mean.
     fist = prior.mean_rad.copy()
