@@ -95,7 +95,7 @@ class TrackerConfig:
     # other fingers (prior files of version 3), and also tries the conditional means of its
     # `hidden_modes` heaviest components: one Gaussian's conditional mean averages the
     # postures the others are seen in (a hidden ring finger with index and middle open came
-    # out open, "victory" has it curled). Measured in README (Limits).
+    # out open, "victory" has it curled). Measured in README (Evaluation, the posture prior).
     mixture_for_hidden: bool = True
     hidden_modes: int = 2
     mixture_for_seen: bool = True  # seen fingers too, each given all the others
@@ -425,7 +425,10 @@ class Tracker:
         on the other fingers' current angles, and the `unseen` fingers (no fingertip feature
         in any camera) also try that conditional mean: a hidden finger follows the fingers it
         moves with. Seen fingers do not jump to it (measured: with one camera a wrong finger
-        then pulled a right one to the depth-ambiguous curled solution)."""
+        then pulled a right one to the depth-ambiguous curled solution). With a prior mixture
+        (TrackerConfig.mixture_for_hidden / _for_seen) the unseen fingers are scored with the
+        mixture given the seen ones and try its heaviest modes, seen index..little with the
+        mixture given the other four."""
         angles = best.copy()
         lim = self.hand.limits_rad
         prior = self.model.prior
@@ -450,7 +453,7 @@ class Tracker:
             finger = np.repeat(np.arange(5), n)
             total, terms = self.model.score(finger, cand.reshape(-1, 4), evidence, prediction, prior=cond)
             if mixture or each:  # the mixture's term in place of the Gaussian's
-                use = unseen | (each & self._mix_seen)
+                use = (unseen & mixture) | (each & self._mix_seen & ~unseen)
                 if each:
                     mix_e = prior.conditional_mixture_each(angles)
                     mix = mix.where(unseen, mix_e) if mixture else mix_e
