@@ -153,7 +153,7 @@ class PosturePredictor:
     """
 
     def __init__(self, dof: int, capacity: int = DEFAULT_CAPACITY,
-                 damping_s: Sequence[float] = DEFAULT_DAMPING_S):
+                 damping_s: Sequence[float] = DEFAULT_DAMPING_S, kernel: str = "auto"):
         dof = operator.index(dof)
         capacity = operator.index(capacity)
         if dof < 1:
@@ -164,6 +164,15 @@ class PosturePredictor:
         self.capacity = capacity
         self.damping_s = tuple(float(v) for v in _check_damping(damping_s))
         self._tau_s = order_time_constants_s(self.damping_s)
+        # "auto": the extrapolation table compiled (common/prediction_kernel.py, the same numbers
+        # bit for bit) when numba is there; "numpy": this module's arrays (the reference).
+        if kernel not in ("auto", "numpy"):
+            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+        self._kernel = None
+        if kernel == "auto":
+            from common import prediction_kernel
+
+            self._kernel = prediction_kernel._load()
         self._fifo: deque[tuple[int, np.ndarray]] = deque(maxlen=capacity)
         self._lock = threading.Lock()
 
@@ -229,7 +238,12 @@ class PosturePredictor:
             return np.zeros(0, dtype=int), np.zeros((0, self.dof)), np.zeros(0)
         ts_ns, times_s, postures = snap
         t_s = (t_ns - int(ts_ns[-1])) * 1e-9
-        raw = _extrapolations(times_s, postures, t_s)  # push checked the samples
+        if self._kernel is not None:
+            from common.prediction_kernel import extrapolations
+
+            raw = extrapolations(self._kernel, times_s, postures, t_s, min(MAX_ORDER + 1, len(times_s)))
+        else:
+            raw = _extrapolations(times_s, postures, t_s)  # push checked the samples
         k = raw.shape[0]
         orders = np.arange(k)
         first_ns = ts_ns[::-1][:k]  # oldest sample used by order i is i steps back

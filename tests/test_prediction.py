@@ -418,3 +418,26 @@ def test_forecast_is_predict_and_extrapolations_in_one():
     assert np.allclose(damped, pred.predict(t), atol=1e-12)
     with pytest.raises(ValueError, match="latest"):
         pred.forecast(4 * 33_333_333)
+
+
+def test_compiled_extrapolations_match_numpy_reference_bit_for_bit():
+    """common/prediction_kernel.py's table against PosturePredictor(kernel='numpy'): the same
+    floats, for every FIFO length, irregular stamps and horizons (0, within and past a frame)."""
+    from common import prediction_kernel
+
+    if not prediction_kernel.available():
+        pytest.skip(f"compiled loops off: {prediction_kernel._LOADER.error}")
+    rng = np.random.default_rng(15)
+    compiled, reference = PosturePredictor(dof=20), PosturePredictor(dof=20, kernel="numpy")
+    t = 0
+    for _ in range(12):
+        t += int(rng.integers(20_000_000, 50_000_000))
+        posture = rng.uniform(-1.5, 1.5, 20)
+        compiled.push(t, posture)
+        reference.push(t, posture)
+        for horizon_ns in (0, 11_900_000, 33_333_333, 90_000_000):
+            got, want = compiled.forecast(t + horizon_ns), reference.forecast(t + horizon_ns)
+            for a, b in zip(got, want, strict=True):
+                assert a.shape == b.shape and np.array_equal(a, b)
+    with pytest.raises(ValueError, match="kernel"):
+        PosturePredictor(dof=3, kernel="fast")
