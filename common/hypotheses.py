@@ -379,12 +379,20 @@ _EYE3 = np.eye(3)
 
 
 def triangulated_targets(bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
-                         min_prob: float = 0.5) -> dict[int, np.ndarray]:
+                         min_prob: float = 0.5, kernel: str = "auto") -> dict[int, np.ndarray]:
     """Type 2: the most probable feature of each finger in each camera (bundles in one shared
-    root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3)."""
+    root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3).
+    `kernel`: "auto" the compiled loop (common/triangulation_kernel.py) when numba is there,
+    "numpy" this function's arrays (the reference)."""
     bundles = [b for b in bundles if len(b.probs)]
     if len(bundles) < 2:
         return {}
+    if kernel == "auto":
+        from common import triangulation_kernel
+
+        compiled = triangulation_kernel._load()
+        if compiled is not None:
+            return triangulation_kernel.triangulate(compiled, bundles, max_ray_gap_m, min_prob)
     best = [np.argmax(b.probs, axis=0) for b in bundles]  # per camera, the best feature of each finger
     use = np.array([b.probs[j, _FINGER_IDS] for b, j in zip(bundles, best, strict=True)]) >= min_prob
     fingers = np.flatnonzero(use.sum(axis=0) >= 2)

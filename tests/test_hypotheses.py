@@ -476,3 +476,35 @@ def test_triangulated_targets_recover_the_rings_seen_twice(hand, rig):
         found_skewed += len(triangulated_targets(skewed, max_ray_gap_m=0.004))
     assert found >= 40
     assert found_skewed < 0.5 * found
+
+
+def test_compiled_triangulation_matches_numpy_reference():
+    """common/triangulation_kernel.py against triangulated_targets(kernel='numpy'): the same
+    fingers and points to 1e-12 m, on noisy rays of 2-4 cameras with mixed class probabilities
+    (features below min_prob, ties, cameras without features, gaps either side of the limit)."""
+    from common import hypotheses, triangulation_kernel
+
+    if not triangulation_kernel.available():
+        pytest.skip(f"compiled loops off: {triangulation_kernel._LOADER.error}")
+    rng = np.random.default_rng(15)
+    points = 0
+    for trial in range(300):
+        n_cams = 2 + trial % 3
+        rings = rng.uniform(-0.1, 0.1, (5, 3))
+        bundles = []
+        for c in range(n_cams):
+            origin = rng.normal(size=3) * 0.5 + np.array([0.0, 0.0, -0.6])
+            n = int(rng.integers(0, 8)) if c else int(rng.integers(1, 8))
+            finger = rng.integers(0, 5, n)
+            noise = rng.normal(scale=rng.choice([1e-4, 3e-3, 1e-2]), size=(n, 3))
+            dirs = (rings[finger] + noise - origin) * rng.uniform(0.5, 2.0, (n, 1))
+            probs = rng.choice([0.0, 0.3, 0.5, 0.9, 1.0], size=(n, 5))
+            bundles.append(hypotheses.RayBundle(origin, dirs, probs))
+        got = hypotheses.triangulated_targets(bundles)
+        want = hypotheses.triangulated_targets(bundles, kernel="numpy")
+        assert sorted(got) == sorted(want)
+        for f, pt in want.items():
+            assert got[f].shape == (1, 3)
+            np.testing.assert_allclose(got[f], pt, rtol=0, atol=1e-12)
+            points += 1
+    assert points >= 200
