@@ -572,8 +572,8 @@ def top_per_group(group: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
     """Indices of the k best-scoring rows of every group (e.g. finger), in no set order."""
     order = np.lexsort((-score, group))
     g = group[order]
-    first = np.r_[0, np.nonzero(g[1:] != g[:-1])[0] + 1]
-    rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
+    first = np.concatenate([[0], np.flatnonzero(g[1:] != g[:-1]) + 1])  # not np.r_: 10 us a call
+    rank = np.arange(len(g)) - np.repeat(first, np.diff(first, append=len(g)))
     return order[rank < k]
 
 
@@ -584,7 +584,9 @@ def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -
         return best
     order = np.lexsort((-score, finger))  # by finger, best score first
     f_sorted = finger[order]
-    first = np.r_[True, f_sorted[1:] != f_sorted[:-1]]
+    first = np.empty(len(f_sorted), bool)
+    first[0] = True
+    np.not_equal(f_sorted[1:], f_sorted[:-1], out=first[1:])
     best[f_sorted[first]] = order[first]
     return best
 

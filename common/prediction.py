@@ -87,6 +87,19 @@ def _weights(h: np.ndarray, n_orders: int, tau_s: np.ndarray) -> np.ndarray:
     return c
 
 
+def _weights_at(h_s: float, n_orders: int, tau_s: np.ndarray) -> np.ndarray:
+    """_weights of one horizon: the same floats in the same order, in Python floats (numpy's
+    fixed cost per call on 0-d arrays was most of a forecast)."""
+    w = np.exp(-h_s / tau_s[1:n_orders]).tolist()
+    c = [0.0] * n_orders
+    keep = 1.0
+    for i in range(n_orders - 1, 0, -1):
+        c[i] = w[i - 1] * keep
+        keep = keep * (1.0 - w[i - 1])
+    c[0] = keep
+    return np.array(c)
+
+
 def _check_samples(times_s: np.ndarray, postures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     times_s = np.asarray(times_s, dtype=float)
     postures = np.asarray(postures, dtype=float)
@@ -260,7 +273,7 @@ class PosturePredictor:
         t_s = periods_s[0]  # order 0 uses the latest sample only
         if t_s < 0.0:
             raise ValueError(f"t_ns: expected >= latest sample time, got {t_ns}")
-        damped = _weights(np.asarray(t_s, dtype=float), len(orders), self._tau_s) @ raw
+        damped = _weights_at(float(t_s), len(orders), self._tau_s) @ raw
         return damped, raw, periods_s
 
     def predict(self, t_ns: int) -> np.ndarray | None:

@@ -441,3 +441,12 @@ def test_compiled_extrapolations_match_numpy_reference_bit_for_bit():
                 assert a.shape == b.shape and np.array_equal(a, b)
     with pytest.raises(ValueError, match="kernel"):
         PosturePredictor(dof=3, kernel="fast")
+
+
+def test_forecast_weights_are_combination_weights_bit_for_bit():
+    from common.prediction import _weights_at
+
+    tau = order_time_constants_s(DEFAULT_DAMPING_S)
+    for h in (0.0, 1e-3, 0.0119, 0.033, 0.2, 3.0):
+        for k in range(1, 5):
+            assert np.array_equal(_weights_at(h, k, tau), combination_weights(h, k))
