@@ -172,9 +172,16 @@ def _marker_corners_h(side_m: float) -> np.ndarray:
     return out
 
 
-def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners) -> np.ndarray:
+def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners, kernel: str = "auto") -> np.ndarray:
     """RMS reprojection error (px) of all cameras' palm-marker corners for root poses
-    (..., 4, 4) -> (...); inf where a corner does not project."""
+    (..., 4, 4) -> (...); inf where a corner does not project. `kernel`: "auto" the compiled
+    loop (common/root_kernel.py) when numba is there, "numpy" these arrays (the reference)."""
+    if kernel == "auto" and len(corners):
+        from common import root_kernel
+
+        compiled = root_kernel._load()
+        if compiled is not None:
+            return root_kernel.rms(compiled, root2world, corners)
     T = np.asarray(root2world, dtype=float)
     err = (corners.project(T.reshape(-1, 4, 4)) - corners.px).reshape(-1, 2 * len(corners))
     rms = np.sqrt(np.add.reduce(err * err, axis=-1) / len(corners))

@@ -30,9 +30,9 @@ def _build(jit):
     g = globals()
     for name in ("_solve6", "_rotvec_of_relative", "_residuals", "_evaluate", "_rotvec_to_matrix"):
         g[name] = jit(g[name])
-    kernel = jit(_refine_loop)
-    _warm_up(kernel)
-    return kernel
+    kernels = (jit(_refine_loop), jit(_rms_loop))  # refine, rms
+    _warm_up(kernels)
+    return kernels
 
 
 _LOADER = KernelLoader(_build)
@@ -227,22 +227,60 @@ def _refine_loop(T0, obj, px, W, focal, center, dist, use_k3, rational, tangenti
     return np.sqrt(sq / (n_corner_res // 2))
 
 
-def refine(kernel, root2world: np.ndarray, corners, prior, iterations: int, damping: float,
+def _rms_loop(T, obj, px, W, focal, center, dist, use_k3, rational, tangential, out):
+    """hypotheses.multi_camera_rms_px of root poses T (B, 4, 4): out (B,), inf where a corner
+    does not project."""
+    n_res = 8 * obj.shape[0]
+    res = np.empty(n_res)
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    for b in range(T.shape[0]):
+        for i in range(3):
+            for j in range(3):
+                R[i, j] = T[b, i, j]
+            t[i] = T[b, i, 3]
+        _residuals(R, t, obj, px, W, focal, center, dist, use_k3, rational, tangential, False, R, 1.0, 1.0,
+                   1.0, res)
+        sq = 0.0
+        for m in range(n_res):
+            sq += res[m] * res[m]
+        rms = np.sqrt(sq / (n_res // 2))
+        out[b] = rms if np.isfinite(rms) else np.inf
+
+
+def _corner_args(corners) -> tuple:
+    """The loops' arguments of corners (hypotheses.MarkerCorners): per-marker camera rows (own
+    writeable copies: one compiled signature), built once per MarkerCorners."""
+    args = corners.__dict__.get("_kernel_args")
+    if args is None:
+        k = len(corners.px)
+        W = np.array(np.broadcast_to(corners.world2cam, (k, 3, 4)), float)
+        focal = np.array(np.broadcast_to(corners.focal_px[..., 0], (k, 2)), float)
+        center = np.array(np.broadcast_to(corners.center_px[..., 0], (k, 2)), float)
+        dist = np.array(np.broadcast_to(corners.dist[:, :, 0].T, (k, 8)), float)
+        args = (np.ascontiguousarray(corners.obj_root_h, float), np.ascontiguousarray(corners.px, float), W,
+                focal, center, dist, "k3" in corners.terms, "rational" in corners.terms,
+                "tangential" in corners.terms)
+        object.__setattr__(corners, "_kernel_args", args)  # MarkerCorners is frozen; this is a cache
+    return args
+
+
+def rms(kernels, root2world: np.ndarray, corners) -> np.ndarray:
+    """hypotheses.multi_camera_rms_px(root2world (..., 4, 4), corners) -> (...)."""
+    T = np.ascontiguousarray(root2world, float)
+    out = np.empty(T.shape[:-2])
+    kernels[1](T.reshape(-1, 4, 4), *_corner_args(corners), out.reshape(-1))
+    return out
+
+
+def refine(kernels, root2world: np.ndarray, corners, prior, iterations: int, damping: float,
            corner_sigma_px: float, fd_rot: np.ndarray, fd_delta: np.ndarray, fd_eps: float
            ) -> tuple[np.ndarray, float]:
     """refine_root_world's result (pose, corner RMS px) for corners (hypotheses.MarkerCorners)."""
-    k = len(corners.px)
-    # Per-marker camera rows (own writeable copies: one compiled signature).
-    W = np.array(np.broadcast_to(corners.world2cam, (k, 3, 4)), float)
-    focal = np.array(np.broadcast_to(corners.focal_px[..., 0], (k, 2)), float)
-    center = np.array(np.broadcast_to(corners.center_px[..., 0], (k, 2)), float)
-    dist = np.array(np.broadcast_to(corners.dist[:, :, 0].T, (k, 8)), float)
     has_prior = prior is not None
     P = np.ascontiguousarray(prior.root2world, float) if has_prior else _EYE4
     out = np.empty((4, 4))
-    rms = kernel(np.ascontiguousarray(root2world, float), np.ascontiguousarray(corners.obj_root_h, float),
-                 np.ascontiguousarray(corners.px, float), W, focal, center, dist, "k3" in corners.terms,
-                 "rational" in corners.terms, "tangential" in corners.terms, has_prior, P,
+    rms = kernels[0](np.ascontiguousarray(root2world, float), *_corner_args(corners), has_prior, P,
                  float(prior.sigma_rad) if has_prior else 1.0, float(prior.sigma_m) if has_prior else 1.0,
                  float(corner_sigma_px), int(iterations), float(damping), fd_rot, fd_delta, float(fd_eps),
                  out)
@@ -252,7 +290,7 @@ def refine(kernel, root2world: np.ndarray, corners, prior, iterations: int, damp
 _EYE4 = np.eye(4)
 
 
-def _warm_up(kernel) -> None:
+def _warm_up(kernels) -> None:
     """One tiny call, so that compiling (or loading the cached machine code) happens when the
     kernel is loaded, not in a tracker's first frame set."""
     T = np.eye(4)
@@ -264,6 +302,8 @@ def _warm_up(kernel) -> None:
     W = np.zeros((1, 3, 4))
     W[0, :, :3] = np.eye(3)
     rot = np.repeat(np.eye(3)[None], 7, axis=0)
-    kernel(T, obj, np.full((1, 4, 2), 320.0), W, np.full((1, 2), 500.0), np.full((1, 2), 320.0),
+    kernels[1](T[None], obj, np.full((1, 4, 2), 320.0), W, np.full((1, 2), 500.0), np.full((1, 2), 320.0),
+               np.zeros((1, 8)), True, True, True, np.empty(1))
+    kernels[0](T, obj, np.full((1, 4, 2), 320.0), W, np.full((1, 2), 500.0), np.full((1, 2), 320.0),
            np.zeros((1, 8)), True, True, True, True, np.eye(4), 0.1, 0.01, 0.3, 2, 1e-3, rot,
            np.vstack([np.zeros(6), 1e-6 * np.eye(6)]), 1e-6, np.empty((4, 4)))

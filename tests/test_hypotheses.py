@@ -508,3 +508,38 @@ def test_compiled_triangulation_matches_numpy_reference():
             np.testing.assert_allclose(got[f], pt, rtol=0, atol=1e-12)
             points += 1
     assert points >= 200
+
+
+def test_multi_camera_rms_kernel_matches_numpy(hand, rig):
+    """The compiled corner RMS (common/root_kernel.py) against multi_camera_rms_px(kernel=
+    'numpy'): to 1e-9 px on batches of perturbed poses, one and two cameras, every distortion
+    term, and inf where a pose puts the marker behind a camera."""
+    from common import root_kernel
+
+    if not root_kernel.available():
+        pytest.skip("numba kernel unavailable")
+    t, poses = motion_poses(hand, seed=6, n=30)
+    rng = np.random.default_rng(4)
+    cams = dict(rig.cameras)
+    cams["cam1"] = dataclasses.replace(cams["cam1"], dist=np.array([-0.05, 0.01, 0.001, -0.002, 0.003, 0.01,
+                                                                      0.002, 0.001]))
+    checked, behind = 0, 0
+    for x, p in zip(t, poses, strict=True):
+        obs = {cid: ideal_observation(p, cam, hand, int(x), 0.3, rng) for cid, cam in cams.items()}
+        truth = pose_to_transform(p[3:6], p[0:3])
+        batch = np.stack([truth] + [make_transform(truth[:3, :3] @ rotvec_to_matrix(rng.normal(0.0, 0.05, 3)),
+                                                   truth[:3, 3] + rng.normal(0.0, 0.01, 3)) for _ in range(5)]
+                         + [make_transform(np.eye(3), np.array([0.0, 0.0, 50.0]))])  # far behind cam0/cam1
+        for sub in (obs, {"cam1": obs["cam1"]}):
+            corners = marker_observations(sub, cams, hand)
+            if not len(corners):
+                continue
+            a = multi_camera_rms_px(batch, corners)
+            b = multi_camera_rms_px(batch, corners, kernel="numpy")
+            assert a.shape == b.shape == (7,)
+            assert np.array_equal(np.isinf(a), np.isinf(b))
+            behind += int(np.isinf(b[-1]))
+            np.testing.assert_allclose(a[np.isfinite(b)], b[np.isfinite(b)], rtol=1e-12, atol=1e-9)
+            assert multi_camera_rms_px(batch[2], corners) == pytest.approx(float(b[2]), abs=1e-9)
+            checked += 1
+    assert checked >= 30 and behind == checked
