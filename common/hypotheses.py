@@ -348,7 +348,7 @@ def ray_hypotheses(ik: HandIK, bundles: list[RayBundle], min_prob: float = 0.15,
     for b in bundles:
         j, f = np.nonzero(b.probs >= min_prob)  # features x fingers that may explain them
         pair_finger.append(f)
-        pair_origin.append(np.broadcast_to(b.origin_root_m, (len(j), 3)))
+        pair_origin.append(np.repeat(b.origin_root_m[None], len(j), axis=0))  # not broadcast_to: 5 us a call
         pair_dir.append(b.dirs_root[j])
     fingers, targets, sources = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros(0, np.int64)]
     if bundles:

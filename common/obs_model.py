@@ -206,7 +206,7 @@ def _behind_palm(cam_centre_root: np.ndarray, points_root: np.ndarray, hand: Han
 def _bordered(image: np.ndarray) -> np.ndarray:
     """A one-pixel False border: lookups clip into it instead of testing bounds."""
     out = np.zeros((image.shape[0] + 2, image.shape[1] + 2), dtype=bool)
-    out[1:-1, 1:-1] = image.astype(bool)
+    out[1:-1, 1:-1] = image  # cast to bool on assignment (non-zero: True), no temporary
     return out
 
 

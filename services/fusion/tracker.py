@@ -547,7 +547,7 @@ class Tracker:
         finger_scores = np.where(has, total[np.maximum(best, 0)], 0.0)
         unseen = np.ones(5, bool)
         for cid in seen:
-            unseen &= ~np.any(observations[cid].tip_probs >= cfg.min_tip_prob, axis=0)
+            unseen &= ~(observations[cid].tip_probs >= cfg.min_tip_prob).any(axis=0)
         fingers, finger_scores, n_refined = self._refine(fingers, finger_scores, evidence, prediction, unseen)
         t4 = time.perf_counter()
         if self._ring_fit is not None and bundles:
