@@ -236,7 +236,7 @@ class PosturePredictor:
             return None
         t_ns = np.array([t for t, _ in items], dtype=np.int64)
         times_s = (t_ns - t_ns[-1]).astype(float) * 1e-9
-        return t_ns, times_s, np.stack([p for _, p in items])
+        return t_ns, times_s, np.array([p for _, p in items])  # np.stack's per-array calls cost more
 
     def extrapolations(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw P_i(t) for i = 0..min(3, n-1): (orders (K,), postures (K, dof), periods_s (K,)).
