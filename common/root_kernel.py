@@ -254,10 +254,11 @@ def _corner_args(corners) -> tuple:
     args = corners.__dict__.get("_kernel_args")
     if args is None:
         k = len(corners.px)
-        W = np.array(np.broadcast_to(corners.world2cam, (k, 3, 4)), float)
-        focal = np.array(np.broadcast_to(corners.focal_px[..., 0], (k, 2)), float)
-        center = np.array(np.broadcast_to(corners.center_px[..., 0], (k, 2)), float)
-        dist = np.array(np.broadcast_to(corners.dist[:, :, 0].T, (k, 8)), float)
+        W, focal, center, dist = np.empty((k, 3, 4)), np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 8))
+        W[:] = corners.world2cam  # broadcast over the markers (np.broadcast_to costs ~5 us a call)
+        focal[:] = corners.focal_px[..., 0]
+        center[:] = corners.center_px[..., 0]
+        dist[:] = corners.dist[:, :, 0].T
         args = (np.ascontiguousarray(corners.obj_root_h, float), np.ascontiguousarray(corners.px, float), W,
                 focal, center, dist, "k3" in corners.terms, "rational" in corners.terms,
                 "tangential" in corners.terms)
