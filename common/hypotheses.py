@@ -172,9 +172,16 @@ def _marker_corners_h(side_m: float) -> np.ndarray:
     return out
 
 
-def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners) -> np.ndarray:
+def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners, kernel: str = "auto") -> np.ndarray:
     """RMS reprojection error (px) of all cameras' palm-marker corners for root poses
-    (..., 4, 4) -> (...); inf where a corner does not project."""
+    (..., 4, 4) -> (...); inf where a corner does not project. `kernel`: "auto" the compiled
+    loop (common/root_kernel.py) when numba is there, "numpy" these arrays (the reference)."""
+    if kernel == "auto" and len(corners):
+        from common import root_kernel
+
+        compiled = root_kernel._load()
+        if compiled is not None:
+            return root_kernel.rms(compiled, root2world, corners)
     T = np.asarray(root2world, dtype=float)
     err = (corners.project(T.reshape(-1, 4, 4)) - corners.px).reshape(-1, 2 * len(corners))
     rms = np.sqrt(np.add.reduce(err * err, axis=-1) / len(corners))
@@ -341,7 +348,7 @@ def ray_hypotheses(ik: HandIK, bundles: list[RayBundle], min_prob: float = 0.15,
     for b in bundles:
         j, f = np.nonzero(b.probs >= min_prob)  # features x fingers that may explain them
         pair_finger.append(f)
-        pair_origin.append(np.broadcast_to(b.origin_root_m, (len(j), 3)))
+        pair_origin.append(np.repeat(b.origin_root_m[None], len(j), axis=0))  # not broadcast_to: 5 us a call
         pair_dir.append(b.dirs_root[j])
     fingers, targets, sources = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros(0, np.int64)]
     if bundles:
@@ -379,12 +386,20 @@ _EYE3 = np.eye(3)
 
 
 def triangulated_targets(bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
-                         min_prob: float = 0.5) -> dict[int, np.ndarray]:
+                         min_prob: float = 0.5, kernel: str = "auto") -> dict[int, np.ndarray]:
     """Type 2: the most probable feature of each finger in each camera (bundles in one shared
-    root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3)."""
+    root frame), triangulated when the rays pass within `max_ray_gap_m`: finger -> (1, 3).
+    `kernel`: "auto" the compiled loop (common/triangulation_kernel.py) when numba is there,
+    "numpy" this function's arrays (the reference)."""
     bundles = [b for b in bundles if len(b.probs)]
     if len(bundles) < 2:
         return {}
+    if kernel == "auto":
+        from common import triangulation_kernel
+
+        compiled = triangulation_kernel._load()
+        if compiled is not None:
+            return triangulation_kernel.triangulate(compiled, bundles, max_ray_gap_m, min_prob)
     best = [np.argmax(b.probs, axis=0) for b in bundles]  # per camera, the best feature of each finger
     use = np.array([b.probs[j, _FINGER_IDS] for b, j in zip(bundles, best, strict=True)]) >= min_prob
     fingers = np.flatnonzero(use.sum(axis=0) >= 2)

@@ -375,7 +375,7 @@ def _behind_palm(cam_centre_root: np.ndarray, points_root: np.ndarray, hand: Han
 def _bordered(image: np.ndarray) -> np.ndarray:
     """A one-pixel False border: lookups clip into it instead of testing bounds."""
     out = np.zeros((image.shape[0] + 2, image.shape[1] + 2), dtype=bool)
-    out[1:-1, 1:-1] = image.astype(bool)
+    out[1:-1, 1:-1] = image  # cast to bool on assignment (non-zero: True), no temporary
     return out
 
 
@@ -741,8 +741,8 @@ def top_per_group(group: np.ndarray, score: np.ndarray, k: int) -> np.ndarray:
     """Indices of the k best-scoring rows of every group (e.g. finger), in no set order."""
     order = np.lexsort((-score, group))
     g = group[order]
-    first = np.r_[0, np.nonzero(g[1:] != g[:-1])[0] + 1]
-    rank = np.arange(len(g)) - np.repeat(first, np.diff(np.r_[first, len(g)]))
+    first = np.concatenate([[0], np.flatnonzero(g[1:] != g[:-1]) + 1])  # not np.r_: 10 us a call
+    rank = np.arange(len(g)) - np.repeat(first, np.diff(first, append=len(g)))
     return order[rank < k]
 
 
@@ -753,7 +753,9 @@ def best_per_finger(finger: np.ndarray, score: np.ndarray, n_fingers: int = 5) -
         return best
     order = np.lexsort((-score, finger))  # by finger, best score first
     f_sorted = finger[order]
-    first = np.r_[True, f_sorted[1:] != f_sorted[:-1]]
+    first = np.empty(len(f_sorted), bool)
+    first[0] = True
+    np.not_equal(f_sorted[1:], f_sorted[:-1], out=first[1:])
     best[f_sorted[first]] = order[first]
     return best
 

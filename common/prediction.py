@@ -87,6 +87,19 @@ def _weights(h: np.ndarray, n_orders: int, tau_s: np.ndarray) -> np.ndarray:
     return c
 
 
+def _weights_at(h_s: float, n_orders: int, tau_s: np.ndarray) -> np.ndarray:
+    """_weights of one horizon: the same floats in the same order, in Python floats (numpy's
+    fixed cost per call on 0-d arrays was most of a forecast)."""
+    w = np.exp(-h_s / tau_s[1:n_orders]).tolist()
+    c = [0.0] * n_orders
+    keep = 1.0
+    for i in range(n_orders - 1, 0, -1):
+        c[i] = w[i - 1] * keep
+        keep = keep * (1.0 - w[i - 1])
+    c[0] = keep
+    return np.array(c)
+
+
 def _check_samples(times_s: np.ndarray, postures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     times_s = np.asarray(times_s, dtype=float)
     postures = np.asarray(postures, dtype=float)
@@ -153,7 +166,7 @@ class PosturePredictor:
     """
 
     def __init__(self, dof: int, capacity: int = DEFAULT_CAPACITY,
-                 damping_s: Sequence[float] = DEFAULT_DAMPING_S):
+                 damping_s: Sequence[float] = DEFAULT_DAMPING_S, kernel: str = "auto"):
         dof = operator.index(dof)
         capacity = operator.index(capacity)
         if dof < 1:
@@ -164,6 +177,15 @@ class PosturePredictor:
         self.capacity = capacity
         self.damping_s = tuple(float(v) for v in _check_damping(damping_s))
         self._tau_s = order_time_constants_s(self.damping_s)
+        # "auto": the extrapolation table compiled (common/prediction_kernel.py, the same numbers
+        # bit for bit) when numba is there; "numpy": this module's arrays (the reference).
+        if kernel not in ("auto", "numpy"):
+            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+        self._kernel = None
+        if kernel == "auto":
+            from common import prediction_kernel
+
+            self._kernel = prediction_kernel._load()
         self._fifo: deque[tuple[int, np.ndarray]] = deque(maxlen=capacity)
         self._lock = threading.Lock()
 
@@ -214,7 +236,7 @@ class PosturePredictor:
             return None
         t_ns = np.array([t for t, _ in items], dtype=np.int64)
         times_s = (t_ns - t_ns[-1]).astype(float) * 1e-9
-        return t_ns, times_s, np.stack([p for _, p in items])
+        return t_ns, times_s, np.array([p for _, p in items])  # np.stack's per-array calls cost more
 
     def extrapolations(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Raw P_i(t) for i = 0..min(3, n-1): (orders (K,), postures (K, dof), periods_s (K,)).
@@ -229,7 +251,12 @@ class PosturePredictor:
             return np.zeros(0, dtype=int), np.zeros((0, self.dof)), np.zeros(0)
         ts_ns, times_s, postures = snap
         t_s = (t_ns - int(ts_ns[-1])) * 1e-9
-        raw = _extrapolations(times_s, postures, t_s)  # push checked the samples
+        if self._kernel is not None:
+            from common.prediction_kernel import extrapolations
+
+            raw = extrapolations(self._kernel, times_s, postures, t_s, min(MAX_ORDER + 1, len(times_s)))
+        else:
+            raw = _extrapolations(times_s, postures, t_s)  # push checked the samples
         k = raw.shape[0]
         orders = np.arange(k)
         first_ns = ts_ns[::-1][:k]  # oldest sample used by order i is i steps back
@@ -246,7 +273,7 @@ class PosturePredictor:
         t_s = periods_s[0]  # order 0 uses the latest sample only
         if t_s < 0.0:
             raise ValueError(f"t_ns: expected >= latest sample time, got {t_ns}")
-        damped = _weights(np.asarray(t_s, dtype=float), len(orders), self._tau_s) @ raw
+        damped = _weights_at(float(t_s), len(orders), self._tau_s) @ raw
         return damped, raw, periods_s
 
     def predict(self, t_ns: int) -> np.ndarray | None:

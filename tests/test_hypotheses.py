@@ -476,3 +476,70 @@ def test_triangulated_targets_recover_the_rings_seen_twice(hand, rig):
         found_skewed += len(triangulated_targets(skewed, max_ray_gap_m=0.004))
     assert found >= 40
     assert found_skewed < 0.5 * found
+
+
+def test_compiled_triangulation_matches_numpy_reference():
+    """common/triangulation_kernel.py against triangulated_targets(kernel='numpy'): the same
+    fingers and points to 1e-12 m, on noisy rays of 2-4 cameras with mixed class probabilities
+    (features below min_prob, ties, cameras without features, gaps either side of the limit)."""
+    from common import hypotheses, triangulation_kernel
+
+    if not triangulation_kernel.available():
+        pytest.skip(f"compiled loops off: {triangulation_kernel._LOADER.error}")
+    rng = np.random.default_rng(15)
+    points = 0
+    for trial in range(300):
+        n_cams = 2 + trial % 3
+        rings = rng.uniform(-0.1, 0.1, (5, 3))
+        bundles = []
+        for c in range(n_cams):
+            origin = rng.normal(size=3) * 0.5 + np.array([0.0, 0.0, -0.6])
+            n = int(rng.integers(0, 8)) if c else int(rng.integers(1, 8))
+            finger = rng.integers(0, 5, n)
+            noise = rng.normal(scale=rng.choice([1e-4, 3e-3, 1e-2]), size=(n, 3))
+            dirs = (rings[finger] + noise - origin) * rng.uniform(0.5, 2.0, (n, 1))
+            probs = rng.choice([0.0, 0.3, 0.5, 0.9, 1.0], size=(n, 5))
+            bundles.append(hypotheses.RayBundle(origin, dirs, probs))
+        got = hypotheses.triangulated_targets(bundles)
+        want = hypotheses.triangulated_targets(bundles, kernel="numpy")
+        assert sorted(got) == sorted(want)
+        for f, pt in want.items():
+            assert got[f].shape == (1, 3)
+            np.testing.assert_allclose(got[f], pt, rtol=0, atol=1e-12)
+            points += 1
+    assert points >= 200
+
+
+def test_multi_camera_rms_kernel_matches_numpy(hand, rig):
+    """The compiled corner RMS (common/root_kernel.py) against multi_camera_rms_px(kernel=
+    'numpy'): to 1e-9 px on batches of perturbed poses, one and two cameras, every distortion
+    term, and inf where a pose puts the marker behind a camera."""
+    from common import root_kernel
+
+    if not root_kernel.available():
+        pytest.skip("numba kernel unavailable")
+    t, poses = motion_poses(hand, seed=6, n=30)
+    rng = np.random.default_rng(4)
+    cams = dict(rig.cameras)
+    cams["cam1"] = dataclasses.replace(cams["cam1"], dist=np.array([-0.05, 0.01, 0.001, -0.002, 0.003, 0.01,
+                                                                      0.002, 0.001]))
+    checked, behind = 0, 0
+    for x, p in zip(t, poses, strict=True):
+        obs = {cid: ideal_observation(p, cam, hand, int(x), 0.3, rng) for cid, cam in cams.items()}
+        truth = pose_to_transform(p[3:6], p[0:3])
+        batch = np.stack([truth] + [make_transform(truth[:3, :3] @ rotvec_to_matrix(rng.normal(0.0, 0.05, 3)),
+                                                   truth[:3, 3] + rng.normal(0.0, 0.01, 3)) for _ in range(5)]
+                         + [make_transform(np.eye(3), np.array([0.0, 0.0, 50.0]))])  # far behind cam0/cam1
+        for sub in (obs, {"cam1": obs["cam1"]}):
+            corners = marker_observations(sub, cams, hand)
+            if not len(corners):
+                continue
+            a = multi_camera_rms_px(batch, corners)
+            b = multi_camera_rms_px(batch, corners, kernel="numpy")
+            assert a.shape == b.shape == (7,)
+            assert np.array_equal(np.isinf(a), np.isinf(b))
+            behind += int(np.isinf(b[-1]))
+            np.testing.assert_allclose(a[np.isfinite(b)], b[np.isfinite(b)], rtol=1e-12, atol=1e-9)
+            assert multi_camera_rms_px(batch[2], corners) == pytest.approx(float(b[2]), abs=1e-9)
+            checked += 1
+    assert checked >= 30 and behind == checked
