@@ -1,7 +1,9 @@
 """Ring-classifier training data from the renderer: every candidate blob of the real feature
 extractor on rendered frames, labelled by the renderer's labels buffer (`sim.sequence.blob_truth`).
 
-`python -m sim.training --seed 101 --frames 600 --out FILE` makes a model like the shipped one.
+`python -m sim.training --seed 101 --frames 600 --out FILE` makes a model like the shipped
+default one; `python -m sim.training --recipe adapted --out FILE` the shipped adapted one
+(`train_adapted_from_renders`).
 """
 
 from __future__ import annotations
@@ -13,13 +15,19 @@ import numpy as np
 
 from common.hand_model import HandModel
 from common.rig import load_rig
-from services.camera_agent.features import FeatureExtractor
+from services.camera_agent.features import (
+    BASE_BLOB_FEATURE_NAMES,
+    BLOB_FEATURE_NAMES,
+    FeatureConfig,
+    FeatureExtractor,
+)
 from services.camera_agent.ring_classifier import CLUTTER, N_CLASSES, RingClassifier
 from sim import render as R
 from sim.seeds import TRAIN_SEEDS, require_split
 from sim.sequence import blob_truth, default_rig_path, render_scenes, render_sequence
 
 DEFAULT_SEED = 101  # the default scene's training sequence (the shipped model)
+ADAPTED_FEATURES = BLOB_FEATURE_NAMES  # the adapted model's attributes: all of them
 
 
 def train_from_renders(hand: HandModel, seed: int | None = None, n_frames: int = 600, rig=None,
@@ -38,10 +46,40 @@ def train_from_renders(hand: HandModel, seed: int | None = None, n_frames: int =
     seed = (DEFAULT_SEED if scene == "default" else TRAIN_SEEDS.start) if seed is None else int(seed)
     X, y = training_data_from_renders(hand, seed, n_frames, rig, config, n_backgrounds, n_background_only,
                                       progress, scene=scene, n_scenes=n_scenes)
+    model_kwargs.setdefault("feature_names", BASE_BLOB_FEATURE_NAMES)  # the shipped default model's
     clf = RingClassifier(**model_kwargs)
     clf.train(X, y, rng_seed=seed)
     counts = np.bincount(y, minlength=N_CLASSES)
     clf.info = {"seed": str(seed), "n_frames": str(n_frames), "n_backgrounds": str(n_backgrounds),
+                "class_counts": ",".join(str(int(c)) for c in counts)}
+    return clf
+
+
+def train_adapted_from_renders(hand: HandModel, seed: int | None = None, n_scenes: int = 96,
+                               frames_per_scene: int = 10, clutter_per_finger: float = 6.0,
+                               features: tuple[str, ...] = ADAPTED_FEATURES, progress: bool = False,
+                               n_trees: int = 60, max_depth: int = 11) -> RingClassifier:
+    """The adapted model (`ring_classifier.default_adapted_classifier_path`): the default
+    scene's training data (seed `DEFAULT_SEED`, 600 frames) plus `n_scenes` randomised
+    training scenes from `seed` (default the first training seed) of `frames_per_scene`
+    frames each, with up to 48 blobs a frame; clutter subsampled to `clutter_per_finger` x
+    the mean finger count, no class balancing."""
+    seed = TRAIN_SEEDS.start if seed is None else int(seed)
+    Xd, yd = training_data_from_renders(hand, DEFAULT_SEED, 600, progress=progress)
+    cfg = FeatureConfig(max_blobs=48)
+    Xr, yr = training_data_from_renders(hand, seed, n_scenes * frames_per_scene, config=cfg,
+                                        scene="randomised", n_scenes=n_scenes, n_background_only=0,
+                                        progress=progress)
+    X, y = np.concatenate([Xd, Xr]), np.concatenate([yd, yr])
+    clutter = np.flatnonzero(y == CLUTTER)
+    n_keep = min(len(clutter), int(clutter_per_finger * np.bincount(y, minlength=N_CLASSES)[:CLUTTER].mean()))
+    rng = np.random.default_rng(DEFAULT_SEED)
+    keep = np.sort(np.concatenate([np.flatnonzero(y != CLUTTER), rng.choice(clutter, n_keep, replace=False)]))
+    clf = RingClassifier(n_trees=n_trees, max_depth=max_depth, feature_names=features)
+    clf.train(X[keep], y[keep], balance=False, rng_seed=DEFAULT_SEED)
+    counts = np.bincount(y[keep], minlength=N_CLASSES)
+    clf.info = {"recipe": "adapted", "seed": str(seed), "n_scenes": str(n_scenes),
+                "frames_per_scene": str(frames_per_scene),
                 "class_counts": ",".join(str(int(c)) for c in counts)}
     return clf
 
@@ -101,13 +139,24 @@ def main(argv: list[str] | None = None) -> int:
                         f"(default {TRAIN_SEEDS.start}; training seeds only, sim/seeds.py)")
     p.add_argument("--scene", choices=["default", "randomised"], default="default")
     p.add_argument("--scenes", type=int, default=24, help="randomised: number of scenes (24)")
-    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--frames", type=int, default=600,
+                   help="frames in all (default recipe; adapted: frames per scene, default 10)")
+    p.add_argument("--recipe", choices=["default", "adapted"], default="default",
+                   help="default: the default-scene model from --scene/--seed/--frames; adapted: the "
+                        "shipped adapted model's recipe (default scene + --scenes randomised scenes, "
+                        "default 96; ~10 min)")
     p.add_argument("--out", type=Path, required=True,
                    help="model file (the shipped one: services/camera_agent/data/ring_classifier.yml.gz)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
-    clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames, progress=True,
-                             scene=args.scene, n_scenes=args.scenes)
+    if args.recipe == "adapted":
+        fps = 10 if "--frames" not in (argv or []) and args.frames == 600 else args.frames
+        n_sc = args.scenes if "--scenes" in (argv or []) else 96
+        clf = train_adapted_from_renders(load_hand_model(), seed=args.seed, n_scenes=n_sc,
+                                         frames_per_scene=fps, progress=True)
+    else:
+        clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames, progress=True,
+                                 scene=args.scene, n_scenes=args.scenes)
     out = args.out
     clf.save(out)
     print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "

@@ -241,3 +241,54 @@ def test_default_model_loads_through_importlib_resources(classifier):
     clf = RingClassifier.load_default()
     assert clf.is_trained and clf.feature_names == classifier.feature_names
     assert default_classifier_path().name.endswith(".yml.gz")
+
+
+def test_classifier_on_a_subset_of_the_attributes(tmp_path):
+    """A model names the attributes it uses; it classifies the extractor's full vector."""
+    names = BLOB_FEATURE_NAMES[:27]
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(150, len(BLOB_FEATURE_NAMES))).astype(np.float32)
+    y = (np.arange(150) % N_CLASSES).astype(np.int32)
+    X[:, 0] += 2 * y
+    sub = RingClassifier(n_trees=10, max_depth=5, feature_names=names).train(X, y)
+    assert sub.n_features == 27
+    p_full, p_own = sub.predict_proba(X), sub.predict_proba(X[:, :27])
+    assert np.array_equal(p_full, p_own) and (np.argmax(p_full, axis=1) == y).mean() > 0.8
+    sub.save(tmp_path / "sub.yml")
+    again = RingClassifier.load(tmp_path / "sub.yml")
+    assert again.feature_names == names and np.array_equal(again.predict_proba(X), p_full)
+    with pytest.raises(ValueError, match="expected"):
+        sub.predict_proba(X[:, :30])
+    text = (tmp_path / "sub.yml").read_text().replace(names[0], "ring9_range9_per_marker_area", 1)
+    (tmp_path / "renamed.yml").write_text(text)
+    with pytest.raises(ModelFileError, match="does not compute"):
+        RingClassifier.load(tmp_path / "renamed.yml")
+
+
+def _linear_cast(image_bgr: np.ndarray, gains_bgr) -> np.ndarray:
+    lin = (image_bgr.astype(np.float64) / 255.0)
+    lin = np.where(lin <= 0.04045, lin / 12.92, ((lin + 0.055) / 1.055) ** 2.4) * np.asarray(gains_bgr)
+    enc = np.where(lin <= 0.0031308, lin * 12.92, 1.055 * np.maximum(lin, 1e-12) ** (1 / 2.4) - 0.055)
+    return np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8)
+
+
+def test_white_balanced_ring_colour_holds_under_coloured_dim_light(rig, hand, scene):
+    """The blob colour over the quiet zone's white against the ring's print colour
+    (`wb_*`) stays where it was when the light turns dim and warm; the raw mean hue and
+    value (`hue_cos`, `val_mean`) move. Ring blobs are bounded by glove: little of their
+    colour lies beyond their holes (`colour_beyond_per_px`)."""
+    cam, res = frontal_frame(rig, hand, scene, 0.45, posture="spread", rng=6)
+    names = list(BLOB_FEATURE_NAMES)
+    cols = [names.index(n) for n in ("wb_chroma_r", "wb_chroma_g", "wb_chroma_b", "wb_log_shading")]
+    per_ring = []
+    for img in (res.image_bgr, _linear_cast(res.image_bgr, (0.35, 0.55, 0.7))):
+        _obs, dbg = FeatureExtractor(hand, None).extract(img, cam.cam_id, 0)
+        truth = blob_truth(dbg, res.labels)
+        rows = [np.flatnonzero(truth == f) for f in range(len(FINGERS))]
+        assert all(len(r) for r in rows), truth
+        best = [r[np.argmax(dbg.blob_areas_px[r])] for r in rows]
+        per_ring.append(dbg.blob_features[best])
+    plain, cast = per_ring
+    assert np.all(plain[:, names.index("colour_beyond_per_px")] < 0.5)
+    assert np.all(np.abs(cast[:, cols] - plain[:, cols]) < 0.15), (plain[:, cols], cast[:, cols])
+    assert np.mean(np.abs(cast[:, names.index("val_mean")] - plain[:, names.index("val_mean")])) > 0.1

@@ -339,7 +339,10 @@ class FeatureConfig:
     # clutter-like (each ring colour is on one finger; randomised validation 2000-2019 with the
     # retrained adapted classifier: ring recall 0.54 -> 0.52, precision 0.69 -> 0.80)
     one_blob_per_finger: bool = True
-    adapted_clutter_max_prob: float = 0.4  # the same for the adapted classifier (validation: see above)
+    # the same for the adapted classifier (its model of the light-free attributes, validation
+    # 2000-2009 / 2010-2029: 0.4: recall 0.555 / 0.592 at precision 0.864 / 0.845; 0.45: 0.569 /
+    # 0.600 at 0.852 / 0.829; 0.5: 0.573 / 0.608 at 0.840 / 0.815)
+    adapted_clutter_max_prob: float = 0.45
     # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
     # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
     # one also decides which hole pixels can belong to a ring blob (the closing fills
@@ -365,11 +368,16 @@ def blob_feature_names(n_rings: int = N_FINGER_CLASSES, n_ranges: int = 3) -> tu
     names += ["area_per_marker_area", "hue_cos", "hue_sin", "sat_mean", "val_mean", "hue_spread",
               "val_std", "glove_boundary_frac", "glove_around_frac", "fill_ratio", "axis_ratio",
               "marker_dist_per_side"]
+    names += [f"range{k}_frac" for k in range(n_ranges)]
+    names += ["wb_log_shading", "wb_chroma_r", "wb_chroma_g", "wb_chroma_b", "same_colour_rank",
+              "same_colour_count", "colour_beyond_per_px"]
     return tuple(names)
 
 
 BLOB_FEATURE_NAMES = blob_feature_names()
 N_BLOB_FEATURES = len(BLOB_FEATURE_NAMES)
+# the attributes before the scale- and light-free ones (the shipped default-scene model's)
+BASE_BLOB_FEATURE_NAMES = BLOB_FEATURE_NAMES[: BLOB_FEATURE_NAMES.index("marker_dist_per_side") + 1]
 
 
 @dataclass
@@ -396,6 +404,9 @@ class FeatureDebug:
     blob_kept: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     aruco_corners_px: dict[int, np.ndarray] = field(default_factory=dict)  # before refinement
     marker_colour: bool = False  # white balance and glove ranges from the marker this frame
+    blob_adapted: bool = False  # the blobs are the adapted classifier's (`adapted_classifier`)
+    # per blob: share of its pixels from the colour candidates (`ring_colour_candidates`)
+    blob_colour_cand_frac: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 # ----------------------------------------------------------------------------- corners
@@ -793,6 +804,11 @@ class FeatureExtractor:
         # cam_id -> (centre px, longest side px, area px, frames since) of its last markers
         self._last_seen: dict[str, tuple[np.ndarray, float, float, int]] = {}
         self._ring_hsv = np.array([_hsv_of_rgb(c) for c in hand.ring_colors_rgb])  # (5, 3)
+        # ring print colours in linear light, BGR, 0..1 (the white-balanced blob colour's reference)
+        rings_bgr = np.asarray(hand.ring_colors_rgb, np.uint8)[:, ::-1]
+        self._ring_lin_bgr = _SRGB_TO_LINEAR_01[rings_bgr].astype(np.float64)
+        self._white_memory: dict[str | None, np.ndarray] = {}  # cam_id -> last quiet-zone white (linear BGR)
+        self._frame_white_lin = None
         # hue -> nearest ring colour within the widest range's hue half-width (-1: none)
         dh_max = cfg.ring_ranges[-1][0]
         hue = np.arange(180)[:, None]
@@ -800,6 +816,7 @@ class FeatureExtractor:
         dh = np.minimum(dh, 180 - dh)
         self._hue_class = np.where(dh.min(axis=1) <= dh_max, np.argmin(dh, axis=1), -1).astype(np.int64)
         self._hue_class = np.concatenate([self._hue_class, np.full(76, -1)])  # H is < 180
+        self._hue_code_lut = (self._hue_class + 1).astype(np.uint8)  # ring colour + 1, 0: none
         # `_ring_like` as lookup tables of the hue, per colour range: the S range of the hue's
         # ring colour (empty: none, or the hue outside that range's half-width)
         s_ring = self._ring_hsv[np.maximum(self._hue_class, 0), 1]
@@ -840,6 +857,7 @@ class FeatureExtractor:
         self._track.clear()
         self._last_seen.clear()
         self._quiet_zone_wait.clear()
+        self._white_memory.clear()
 
     # -- stage 1 and 2
     def _candidates(self, image: np.ndarray, lut: np.ndarray | None = None, lo=None, hi=None):
@@ -1136,6 +1154,7 @@ class FeatureExtractor:
         empty = CameraObservation(cam_id, int(t_capture_ns), markers)
         # -- this frame's colour model: from the markers, else the camera's last one
         colour = None
+        self._frame_white_lin = None
         if cfg.marker_colour_reference:
             colour = self._marker_colour_model(image_bgr, markers) if markers else None
             if colour is _CONFIGURED:  # the configured colours fit this camera's glove again
@@ -1146,6 +1165,11 @@ class FeatureExtractor:
                 dbg.marker_colour = True
             elif cfg.colour_memory:
                 colour = self._colour_memory.get(cam_id)
+        white_lin = self._frame_white_lin  # the quiet zone's white (blob colour reference)
+        if white_lin is not None and white_lin.min() >= 4.0:
+            self._white_memory[cam_id] = white_lin
+        else:
+            white_lin = self._white_memory.get(cam_id) if cfg.colour_memory else None
         lut = None
         lo, hi, clo, chi = self._lo, self._hi, self._coarse_lo, self._coarse_hi
         if colour is not None:
@@ -1383,7 +1407,8 @@ class FeatureExtractor:
         blob_lab[blobs.ys + gy, blobs.xs + gx] = blobs.label
         dbg.blob_labels_roi0 = blob_lab
         off_sub = (x0 + gx, y0 + gy)
-        feats = self._blob_features(blobs, glove_hand[sub], marker_area, markers, off_sub, n_it)
+        feats = self._blob_features(blobs, glove_hand[sub], marker_area, markers, off_sub, n_it,
+                                    image_bgr, white_lin, hsv[sub], holes)
         centroids = blobs.centroids + off_sub
         blob_areas = areas[idx]
         dbg.blob_features = feats
@@ -1405,6 +1430,7 @@ class FeatureExtractor:
             proba = np.full((len(idx), N_FINGER_CLASSES + 1), 1.0 / N_FINGER_CLASSES)
             proba[:, CLUTTER_CLASS] = 0.0
         adapted = clf is not None and clf is self._adapted
+        dbg.blob_adapted = adapt and self._adapted is not None
         cut = cfg.adapted_clutter_max_prob if adapted else cfg.clutter_max_prob
         kept = proba[:, CLUTTER_CLASS] <= cut
         if extra is not None and blobs.n:  # blobs mostly of the colour candidates' pixels
@@ -1412,6 +1438,7 @@ class FeatureExtractor:
             frac = (np.bincount(lb, weights=extra[sub][blobs.ys, blobs.xs], minlength=blobs.n)
                     / np.maximum(np.bincount(lb, minlength=blobs.n), 1))
             kept &= (frac <= 0.5) | (proba[:, CLUTTER_CLASS] <= cfg.ring_colour_clutter_max_prob)
+            dbg.blob_colour_cand_frac = frac
         if cfg.one_blob_per_finger and adapted and np.count_nonzero(kept) > 1:
             # each ring colour is on one finger: of the blobs of one class the least clutter-like
             ki = np.flatnonzero(kept)
@@ -1491,6 +1518,8 @@ class FeatureExtractor:
         wpx = box[white > 0]
         if len(wpx) < 12:
             return None
+        white_med = np.median(wpx, axis=0).astype(np.uint8)
+        self._frame_white_lin = _SRGB_TO_LINEAR_255[white_med].astype(np.float64)  # blob colour reference
         # the configured glove colour (shipped or calibrated) still fits the palm band: keep it
         # (and no white balance), as tuned; adapt only where it fails
         b = cfg.glove_blur_px
@@ -1498,7 +1527,7 @@ class FeatureExtractor:
         raw_band = cv2.inRange(cv2.cvtColor(raw, cv2.COLOR_BGR2HSV), self._lo, self._hi)[band > 0]
         if len(raw_band) and np.count_nonzero(raw_band) >= cfg.glove_band_fit_frac * len(raw_band):
             return _CONFIGURED
-        white_lin = _SRGB_TO_LINEAR_255[np.median(wpx, axis=0).astype(np.uint8)].astype(np.float64)
+        white_lin = self._frame_white_lin
         if white_lin.min() < 4.0:  # a dark "quiet zone": not a usable reference
             return None
         gains = np.clip(white_lin.mean() / white_lin, 0.5, 2.0)
@@ -1724,7 +1753,9 @@ class FeatureExtractor:
 
     def _blob_features(self, blobs: _Blobs, glove: np.ndarray, marker_area: float,
                        markers: dict[int, np.ndarray], offset_xy: tuple[int, int],
-                       n_close: int) -> np.ndarray:
+                       n_close: int, image_bgr: np.ndarray | None = None,
+                       white_lin: np.ndarray | None = None, hsv: np.ndarray | None = None,
+                       holes: np.ndarray | None = None) -> np.ndarray:
         """Attribute vector per blob (`BLOB_FEATURE_NAMES`). Pixel counts are normalised by
         the palm-marker area (the paper); the rest are scale-free. A blob holds one ring
         colour's pixels, so only that colour's ranges can count (the default ranges of
@@ -1796,6 +1827,53 @@ class FeatureExtractor:
             out[:, col + 4] = d
         else:
             out[:, col + 4] = -1.0
+        col += 5
+        # share of the blob's pixels in each colour range of its ring (scale-free)
+        for k in range(n_ranges):
+            out[:, col + k] = out[rows, colour * n_ranges + k] * marker_area / counts
+        col += n_ranges
+        # mean colour in linear light over the quiet zone's white, against the ring's print
+        # colour (log ratio per channel): its mean is the shading, the rest the chromatic
+        # error, both independent of the light's level and colour (and of the camera's white
+        # balance); 0 without a white reference
+        if image_bgr is not None and white_lin is not None:
+            bgr = image_bgr[blobs.ys + offset_xy[1], blobs.xs + offset_xy[0]]
+            lin = _SRGB_TO_LINEAR_01[bgr].astype(np.float64)
+            m = np.stack([np.bincount(b, weights=lin[:, c], minlength=n) for c in range(3)], 1)
+            m /= counts[:, None]
+            refl = m * 255.0 / np.maximum(white_lin[None, :], 1.0)
+            lr = np.log(np.maximum(refl, 1e-3)) - np.log(np.maximum(self._ring_lin_bgr[colour], 1e-3))
+            shade = lr.mean(axis=1)
+            out[:, col] = shade
+            out[:, col + 1:col + 4] = (lr - shade[:, None])[:, ::-1]  # r, g, b
+        col += 4
+        # rank of the blob's area among the blobs of its ring colour (0: the largest), their number
+        order = np.lexsort((-counts, colour))
+        first = np.r_[True, colour[order][1:] != colour[order][:-1]]
+        start = np.maximum.accumulate(np.where(first, np.arange(n), 0))
+        rank = np.empty(n)
+        rank[order] = np.arange(n) - start
+        out[:, col] = rank
+        out[:, col + 1] = np.bincount(colour, minlength=N_FINGER_CLASSES)[colour]
+        col += 2
+        # pixels of the blob's ring colour outside the holes in its grown box, per blob pixel:
+        # a ring is bounded by glove, a ring-coloured background thing the glove's edge cuts
+        # goes on beyond it
+        if hsv is not None and holes is not None:
+            ux0, uy0, ux1, uy1 = int(gx0.min()), int(gy0.min()), int(gx1.max()), int(gy1.max())
+            # `_ring_like` (widest range) with OpenCV's per-element ops: ~4x faster on these windows
+            wh, ws, wv = cv2.split(np.ascontiguousarray(hsv[uy0:uy1, ux0:ux1]))
+            s_lo, s_hi, v_min = self._ring_luts[-1]
+            ok = cv2.compare(ws, cv2.LUT(wh, s_lo), cv2.CMP_GE)
+            ok &= cv2.compare(ws, cv2.LUT(wh, s_hi), cv2.CMP_LE)
+            ok &= cv2.compare(wv, v_min, cv2.CMP_GE)
+            code = cv2.LUT(wh, self._hue_code_lut) & ok
+            code[holes[uy0:uy1, ux0:ux1] > 0] = 0
+            for c in np.unique(colour).tolist():
+                ib = cv2.integral((code == c + 1).view(np.uint8))
+                j = np.flatnonzero(colour == c)
+                a, b_, c_, d_ = gy0[j] - uy0, gx0[j] - ux0, gy1[j] - uy0, gx1[j] - ux0
+                out[j, col] = (ib[c_, d_] - ib[a, d_] - ib[c_, b_] + ib[a, b_]) / counts[j]
         return out
 
 
@@ -1834,6 +1912,7 @@ class _Blobs:
 
 
 __all__ = [
-    "BLOB_FEATURE_NAMES", "CLUTTER_CLASS", "CORNER_REFINEMENTS", "FeatureConfig", "FeatureDebug",
-    "FeatureExtractor", "N_BLOB_FEATURES", "N_FINGER_CLASSES", "blob_feature_names", "refine_corners_ls",
+    "BASE_BLOB_FEATURE_NAMES", "BLOB_FEATURE_NAMES", "CLUTTER_CLASS", "CORNER_REFINEMENTS", "FeatureConfig",
+    "FeatureDebug", "FeatureExtractor", "N_BLOB_FEATURES", "N_FINGER_CLASSES", "blob_feature_names",
+    "refine_corners_ls",
 ]

@@ -126,6 +126,12 @@ class RingClassifier:
         self.max_depth = int(max_depth)
         self.min_sample_count = int(min_sample_count)
         self.feature_names = tuple(feature_names or BLOB_FEATURE_NAMES)
+        unknown = [n for n in self.feature_names if n not in BLOB_FEATURE_NAMES]
+        if unknown:
+            raise ValueError(f"feature_names: not blob attributes of this extractor: {unknown[:3]}")
+        # a model may use a subset of the extractor's attributes: their columns in its vector
+        self._columns = np.array([BLOB_FEATURE_NAMES.index(n) for n in self.feature_names], np.int64)
+        self._n_all = len(BLOB_FEATURE_NAMES)
         self.model: cv2.ml.RTrees | None = None
         self.class_labels = np.arange(N_CLASSES)
         self.info: dict[str, str] = {}
@@ -134,6 +140,16 @@ class RingClassifier:
     def n_features(self) -> int:
         return len(self.feature_names)
 
+    def _select(self, X: np.ndarray) -> np.ndarray:
+        """The model's columns of (N, D) attributes: D its own count, or the extractor's full
+        vector (`features.BLOB_FEATURE_NAMES`)."""
+        if X.ndim == 2 and X.shape[1] == self._n_all and self.n_features != self._n_all:
+            return np.ascontiguousarray(X[:, self._columns])
+        if X.ndim != 2 or X.shape[1] != self.n_features:
+            raise ValueError(f"features: expected (N, {self.n_features}) or (N, {self._n_all}), "
+                             f"got {X.shape}")
+        return X
+
     @property
     def is_trained(self) -> bool:
         return self.model is not None and self.model.isTrained()
@@ -141,14 +157,13 @@ class RingClassifier:
     # -- training and prediction
     def train(self, features: np.ndarray, labels: np.ndarray, balance: bool = True,
               rng_seed: int = 0) -> RingClassifier:
-        """Fit on (N, D) float32 attributes and (N,) int labels in 0..5 (5 = clutter).
+        """Fit on (N, D) float32 attributes (D: `feature_names`, or the full vector) and (N,)
+        int labels in 0..5 (5 = clutter).
         `balance`: class priors inversely proportional to the class counts, so the many
         clutter blobs do not drown the rings. `rng_seed` seeds OpenCV's RNG (bootstrap
         samples, split variables), so training is reproducible."""
-        X = np.ascontiguousarray(features, dtype=np.float32)
+        X = self._select(np.ascontiguousarray(features, dtype=np.float32))
         y = np.ascontiguousarray(labels, dtype=np.int32).ravel()
-        if X.ndim != 2 or X.shape[1] != self.n_features:
-            raise ValueError(f"features: expected (N, {self.n_features}), got {X.shape}")
         if y.shape != (X.shape[0],):
             raise ValueError(f"labels: expected ({X.shape[0]},), got {y.shape}")
         if y.size == 0 or y.min() < 0 or y.max() >= N_CLASSES:
@@ -176,12 +191,11 @@ class RingClassifier:
         return self
 
     def predict_proba(self, features: np.ndarray) -> np.ndarray:
-        """(N, D) -> (N, 6) class probabilities (fraction of tree votes)."""
+        """(N, D) -> (N, 6) class probabilities (fraction of tree votes); D: the model's
+        attributes or the extractor's full vector."""
         if not self.is_trained:
             raise RuntimeError("RingClassifier: not trained (call train or load)")
-        X = np.ascontiguousarray(features, dtype=np.float32)
-        if X.ndim != 2 or X.shape[1] != self.n_features:
-            raise ValueError(f"features: expected (N, {self.n_features}), got {X.shape}")
+        X = self._select(np.ascontiguousarray(features, dtype=np.float32))
         out = np.zeros((X.shape[0], N_CLASSES))
         if X.shape[0] == 0:
             return out
@@ -249,9 +263,10 @@ class RingClassifier:
             names = tuple(n for n in fs.getNode("feature_names").string().split(",") if n)
             from services.camera_agent.features import BLOB_FEATURE_NAMES
 
-            if names != BLOB_FEATURE_NAMES:
-                raise bad(f"trained on other blob attributes ({len(names)} features) than this extractor's "
-                          f"({len(BLOB_FEATURE_NAMES)}); retrain it")
+            unknown = [n for n in names if n not in BLOB_FEATURE_NAMES]
+            if not names or unknown or len(set(names)) != len(names):
+                raise bad(f"trained on blob attributes this extractor does not compute "
+                          f"({', '.join(unknown[:3]) or 'none or repeated'}); retrain it")
             clf = cls(int(fs.getNode("n_trees").real()), int(fs.getNode("max_depth").real()),
                       int(fs.getNode("min_sample_count").real()), names)
             node = fs.getNode("model")
