@@ -57,19 +57,22 @@ def train_from_renders(hand: HandModel, seed: int | None = None, n_frames: int =
 
 def train_adapted_from_renders(hand: HandModel, seed: int | None = None, n_scenes: int = 96,
                                frames_per_scene: int = 10, clutter_per_finger: float = 6.0,
+                               n_background_only: int = 48,
                                features: tuple[str, ...] = ADAPTED_FEATURES, progress: bool = False,
                                n_trees: int = 60, max_depth: int = 11) -> RingClassifier:
     """The adapted model (`ring_classifier.default_adapted_classifier_path`): the default
     scene's training data (seed `DEFAULT_SEED`, 600 frames) plus `n_scenes` randomised
     training scenes from `seed` (default the first training seed) of `frames_per_scene`
-    frames each, with up to 48 blobs a frame; clutter subsampled to `clutter_per_finger` x
-    the mean finger count, no class balancing."""
+    frames each, with up to 48 blobs a frame, and `n_background_only` frames without a hand
+    (the default scene's backgrounds, a fresh extractor); clutter subsampled to
+    `clutter_per_finger` x the mean finger count, no class balancing."""
     seed = TRAIN_SEEDS.start if seed is None else int(seed)
     Xd, yd = training_data_from_renders(hand, DEFAULT_SEED, 600, progress=progress)
     cfg = FeatureConfig(max_blobs=48)
     Xr, yr = training_data_from_renders(hand, seed, n_scenes * frames_per_scene, config=cfg,
-                                        scene="randomised", n_scenes=n_scenes, n_background_only=0,
-                                        progress=progress)
+                                        scene="randomised", n_scenes=n_scenes,
+                                        n_background_only=n_background_only, progress=progress,
+                                        fresh_background=True)
     X, y = np.concatenate([Xd, Xr]), np.concatenate([yd, yr])
     clutter = np.flatnonzero(y == CLUTTER)
     n_keep = min(len(clutter), int(clutter_per_finger * np.bincount(y, minlength=N_CLASSES)[:CLUTTER].mean()))
@@ -87,8 +90,11 @@ def train_adapted_from_renders(hand: HandModel, seed: int | None = None, n_scene
 def training_data_from_renders(hand: HandModel, seed: int, n_frames: int, rig=None, config=None,
                                n_backgrounds: int = 24, n_background_only: int | None = None,
                                progress: bool = False, scene: str = "default",
-                               n_scenes: int = 24) -> tuple[np.ndarray, np.ndarray]:
-    """(N, D) blob attributes and (N,) labels for `train_from_renders`."""
+                               n_scenes: int = 24, fresh_background: bool = False
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, D) blob attributes and (N,) labels for `train_from_renders`. `fresh_background`:
+    the background-only frames go through a new extractor of `hand` (not the last scene's,
+    with its held place and colour model)."""
     rig = rig or load_rig(default_rig_path())
     ex = FeatureExtractor(hand, None, config)
     xs: list[np.ndarray] = []
@@ -115,6 +121,8 @@ def training_data_from_renders(hand: HandModel, seed: int, n_frames: int, rig=No
             ys.append(blob_truth(dbg, ef.render.labels))
     n_bg = n_frames // 10 if n_background_only is None else n_background_only
     cam = next(iter(rig.cameras.values()))
+    if fresh_background:
+        ex = FeatureExtractor(hand, None, config)
     for j in range(n_bg):
         bg = R.make_background(cam.width_px, cam.height_px, [int(seed), 0xB6, j])
         img = R._add_noise(bg, 2.0, np.random.default_rng([seed, j]))  # the renderer's sensor noise

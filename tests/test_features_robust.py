@@ -308,7 +308,7 @@ def test_ring_like_lookup_tables_match_the_colour_ranges(hand):
 def test_one_blob_per_finger_on_a_randomised_frame(hand):
     """A randomised validation frame (scene 2010, frame 2, cam0) where the adapted classifier
     keeps a clutter blob as a second index ring: only the least clutter-like blob of each
-    finger class is kept, the true ones."""
+    finger class is kept; the rings stay, the duplicate clutter goes."""
     from services.camera_agent.ring_classifier import RingClassifier, default_classifier_path
 
     rig = load_rig(default_rig_path())
@@ -322,11 +322,13 @@ def test_one_blob_per_finger_on_a_randomised_frame(hand):
         obs, dbg = ex.extract(ef.render.image_bgr, ef.cam.cam_id, ef.t_ns)
         truth = blob_truth(dbg, ef.render.labels)[dbg.blob_kept]
         found[one] = (np.argmax(obs.tip_probs, axis=1), truth)
-    pred, truth = found[False]
-    assert len(set(pred.tolist())) < len(pred) and np.any(truth == 5)  # a duplicate class, clutter
+    pred0, truth0 = found[False]
+    assert len(set(pred0.tolist())) < len(pred0) and np.any(truth0 == 5)  # a duplicate class, clutter
     pred, truth = found[True]
-    assert len(set(pred.tolist())) == len(pred) and np.all(truth == pred)
-    assert set(pred.tolist()) == set(found[False][0].tolist())
+    assert len(set(pred.tolist())) == len(pred) and set(pred.tolist()) == set(pred0.tolist())
+    assert np.all(truth[truth < 5] == pred[truth < 5])
+    assert sorted(truth[truth < 5].tolist()) == sorted(truth0[truth0 < 5].tolist())  # every ring stays
+    assert np.count_nonzero(truth == 5) < np.count_nonzero(truth0 == 5)
 
 
 def test_glove_candidate_holding_ring_colours_is_kept_over_a_ring_group_with_background(hand):

@@ -340,8 +340,8 @@ class FeatureConfig:
     # retrained adapted classifier: ring recall 0.54 -> 0.52, precision 0.69 -> 0.80)
     one_blob_per_finger: bool = True
     # the same for the adapted classifier (its model of the light-free attributes, validation
-    # 2000-2009 / 2010-2029: 0.4: recall 0.555 / 0.592 at precision 0.864 / 0.845; 0.45: 0.569 /
-    # 0.600 at 0.852 / 0.829; 0.5: 0.573 / 0.608 at 0.840 / 0.815)
+    # 2000-2009 / 2010-2029: 0.4: recall 0.560 / 0.590 at precision 0.859 / 0.828; 0.45: 0.568 /
+    # 0.601 at 0.848 / 0.816; 0.5: 0.574 / 0.607 at 0.838 / 0.802)
     adapted_clutter_max_prob: float = 0.45
     # Overlapping colour ranges around each ring colour (the paper's multiple thresholds on
     # the 3-D colour histogram), nested: (hue half-width, |S - S_ring| max, V min). The widest
@@ -1867,13 +1867,13 @@ class FeatureExtractor:
             ok = cv2.compare(ws, cv2.LUT(wh, s_lo), cv2.CMP_GE)
             ok &= cv2.compare(ws, cv2.LUT(wh, s_hi), cv2.CMP_LE)
             ok &= cv2.compare(wv, v_min, cv2.CMP_GE)
+            ok &= cv2.compare(holes[uy0:uy1, ux0:ux1], 0, cv2.CMP_EQ)
             code = cv2.LUT(wh, self._hue_code_lut) & ok
-            code[holes[uy0:uy1, ux0:ux1] > 0] = 0
             for c in np.unique(colour).tolist():
-                ib = cv2.integral((code == c + 1).view(np.uint8))
+                ib = cv2.integral(cv2.compare(code, c + 1, cv2.CMP_EQ))  # 255 per pixel
                 j = np.flatnonzero(colour == c)
                 a, b_, c_, d_ = gy0[j] - uy0, gx0[j] - ux0, gy1[j] - uy0, gx1[j] - ux0
-                out[j, col] = (ib[c_, d_] - ib[a, d_] - ib[c_, b_] + ib[a, b_]) / counts[j]
+                out[j, col] = (ib[c_, d_] - ib[a, d_] - ib[c_, b_] + ib[a, b_]) / (255.0 * counts[j])
         return out
 
 

@@ -29,46 +29,46 @@ backgrounds at 0.3..0.7 m, plus 60 background-only frames)::
 i.e. `python -m sim.training --seed 101 --frames 600 --out <path>` (seed 101 is not an
 evaluation seed; the detector evaluation uses seed 7).
 
+The shipped default model uses the attributes before the light-free ones
+(`features.BASE_BLOB_FEATURE_NAMES`; a model file lists the attributes it uses, and
+classifies the extractor's full vector), so `train_from_renders` keeps that set.
+
 The feature extractor uses a second shipped model (`default_adapted_classifier_path()`,
 `data/ring_classifier_randomised.yml.gz`) for frames it segments with the colour model from
 the decoded marker (another glove hue, light or camera: the configured glove colours no
 longer fit), whose blobs look different, and for the hand found by its rings
-(`FeatureConfig.ring_search`). It is trained on the default renders above plus randomised
-scenes, training seeds only (1000..1047, sim/seeds.py, 20 frames each; ~8 min), with the
-ring candidates from colour (`FeatureConfig.ring_colour_candidates`) and up to 48 blobs a
-frame, clutter subsampled to 6 x the mean finger count and no class balancing::
+(`FeatureConfig.ring_search`). It uses every attribute, including the light-free ones: the
+blob's mean colour in linear light over the quiet zone's white (this frame's, else the
+camera's last) against the ring's print colour, as a log ratio per channel split into
+shading and chromatic error; the ring-coloured pixels beyond its hole in its grown box per
+blob pixel (a ring is bounded by glove, a background stripe the glove's edge cuts goes on:
+validation false positives median 2.1, rings 0.1); the share of its pixels in each colour
+range; its rank and count among the blobs of its ring colour. Recipe (~10 min quiet, 25 min
+at load 12 on the 2 cores): the default renders above (seed 101, 600 frames, with their
+background-only frames) plus 96 randomised training scenes (1000..1095, sim/seeds.py, 10
+frames each) with up to 48 blobs a frame and 48 background-only frames (default-scene
+backgrounds, a fresh extractor), clutter subsampled to 6 x the mean finger count, no class
+balancing, 60 trees of depth <= 11 (840 KB)::
 
-    from dataclasses import replace
-    import numpy as np
     from common.hand_model import load_hand_model
-    from services.camera_agent.features import FeatureConfig
-    from services.camera_agent.ring_classifier import CLUTTER, RingClassifier, default_adapted_classifier_path
-    from sim.training import training_data_from_renders
-    hand = load_hand_model()
-    Xd, yd = training_data_from_renders(hand, 101, 600)
-    cfg = replace(FeatureConfig(), ring_colour_candidates=True, max_blobs=48)
-    Xr, yr = training_data_from_renders(hand, 1000, 960, config=cfg, scene="randomised", n_scenes=48,
-                                        n_background_only=48)
-    X, y = np.concatenate([Xd, Xr]), np.concatenate([yd, yr])
-    clutter = np.flatnonzero(y == CLUTTER)
-    n_keep = int(6 * np.bincount(y, minlength=6)[:5].mean())
-    keep = np.sort(np.concatenate([np.flatnonzero(y != CLUTTER),
-                                   np.random.default_rng(101).choice(clutter, n_keep, replace=False)]))
-    clf = RingClassifier(n_trees=60).train(X[keep], y[keep], balance=False, rng_seed=101)
-    clf.save(default_adapted_classifier_path())
+    from services.camera_agent.ring_classifier import default_adapted_classifier_path
+    from sim.training import train_adapted_from_renders
+    train_adapted_from_renders(load_hand_model()).save(default_adapted_classifier_path())
 
-(The shipped file: the same data, except that its 48 background-only frames went through a
-fresh extractor of the shipped hand rather than the last scene's.) (Randomised validation
-scenes 2000..2019, 15 frames each, with `one_blob_per_finger`: ring recall 0.52, precision
-0.80; balanced priors on all the clutter: 0.59 / 0.68; clutter subsampled to 10 x: 0.47 /
-0.84, 4 x: 0.56 / 0.77; the previous model, trained on 24 scenes of 20 frames without the
-rings' hand, balanced: 0.39 / 0.79.)
-(The model before the colour candidates, the same without `config`: on randomised
-validation scenes 2000..2009, 60 frames, ring recall 0.23, precision 0.74, against 0.22 /
-0.59 for one trained on the randomised scenes alone
-(`python -m sim.training --scene randomised --seed 1000 --scenes 24 --frames 480`).) The
-default scene keeps the first model (with the earlier adapted one there, its ring precision
-fell from 0.98 to 0.92).
+i.e. `python -m sim.training --recipe adapted --out <path>`. Validation (the detector
+evaluation's scorer on the same renders, 15 frames a scene; the shipped model before, of the
+attributes before the light-free ones on 48 scenes x 20 frames, cut 0.4, in brackets):
+2000-2009 ring recall 0.568 at precision 0.848 [0.532 / 0.827]; 2010-2029 0.601 / 0.816
+[0.556 / 0.790]; 2030-2049 (used for no choice) 0.490 / 0.705 [0.459 / 0.701]. Without the
+background-only frames 0.573 / 0.862 and 0.596 / 0.827, but a default-scene background frame
+(tests/test_features.py) got a ring. The variants, all without them at cut 0.45: trained the
+same way (depth 12) without the light-free attributes: 0.544 / 0.816 and
+0.564 / 0.799 at the same cut; the light-free attributes without the two rank terms and the
+range shares 0.544 / 0.854, 0.584 / 0.841; depth 12 (1.06 MB) or 100 trees of depth 16 no
+better; clutter subsampled to 4 x or 8 x moves along the same curve (0.579 / 0.801, 0.549 /
+0.891 on 2000-2009). The adapted model on every frame (also where the configured colours
+fit) costs the default scene's precision (0.978 -> 0.963 with the model before), so the
+default scene keeps the first model.
 """
 
 from __future__ import annotations
