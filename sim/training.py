@@ -146,9 +146,10 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"default scene: motion seed ({DEFAULT_SEED}); randomised: the first scene seed "
                         f"(default {TRAIN_SEEDS.start}; training seeds only, sim/seeds.py)")
     p.add_argument("--scene", choices=["default", "randomised"], default="default")
-    p.add_argument("--scenes", type=int, default=24, help="randomised: number of scenes (24)")
-    p.add_argument("--frames", type=int, default=600,
-                   help="frames in all (default recipe; adapted: frames per scene, default 10)")
+    p.add_argument("--scenes", type=int, default=None,
+                   help="randomised: number of scenes (24; adapted recipe: 96)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames in all (600; adapted recipe: frames per scene, 10)")
     p.add_argument("--recipe", choices=["default", "adapted"], default="default",
                    help="default: the default-scene model from --scene/--seed/--frames; adapted: the "
                         "shipped adapted model's recipe (default scene + --scenes randomised scenes, "
@@ -158,13 +159,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     if args.recipe == "adapted":
-        fps = 10 if "--frames" not in (argv or []) and args.frames == 600 else args.frames
-        n_sc = args.scenes if "--scenes" in (argv or []) else 96
-        clf = train_adapted_from_renders(load_hand_model(), seed=args.seed, n_scenes=n_sc,
-                                         frames_per_scene=fps, progress=True)
+        clf = train_adapted_from_renders(load_hand_model(), seed=args.seed, n_scenes=args.scenes or 96,
+                                         frames_per_scene=args.frames or 10, progress=True)
     else:
-        clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames, progress=True,
-                                 scene=args.scene, n_scenes=args.scenes)
+        clf = train_from_renders(load_hand_model(), seed=args.seed, n_frames=args.frames or 600,
+                                 progress=True, scene=args.scene, n_scenes=args.scenes or 24)
     out = args.out
     clf.save(out)
     print(f"trained in {time.perf_counter() - t0:.0f} s on classes {clf.info['class_counts']}; wrote {out} "
