@@ -43,8 +43,8 @@ camera's last) against the ring's print colour, as a log ratio per channel split
 shading and chromatic error; the ring-coloured pixels beyond its hole in its grown box per
 blob pixel (a ring is bounded by glove, a background stripe the glove's edge cuts goes on:
 validation false positives median 2.1, rings 0.1); the share of its pixels in each colour
-range; its rank and count among the blobs of its ring colour. Recipe (~10 min quiet, 25 min
-at load 12 on the 2 cores): the default renders above (seed 101, 600 frames, with their
+range; its rank and count among the blobs of its ring colour. Recipe (510 s at load 13
+on the 2 cores): the default renders above (seed 101, 600 frames, with their
 background-only frames) plus 96 randomised training scenes (1000..1095, sim/seeds.py, 10
 frames each) with up to 48 blobs a frame and 48 background-only frames (default-scene
 backgrounds, a fresh extractor), clutter subsampled to 6 x the mean finger count, no class
