@@ -229,11 +229,16 @@ def test_replay_into_a_default_fusion_finds_it_and_the_new_recording_has_one_tim
         with lock:
             poses.append(decode(sample.payload.to_bytes()).t_capture_ns)
 
+    fusion_up = threading.Event()
     with open_session(loopback_config(listen_port=port)) as zs:
         zs.declare_subscriber("handtrack/default/fusion/pose", on_pose)
+        zs.declare_subscriber("handtrack/default/fusion/status", lambda _s: fusion_up.set())
         procs = [_spawn("services.fusion.service", port, "--mode", "type2", rig=None),
                  _spawn("services.recorder", port, "--out", str(out), rig=None)]
-        time.sleep(2.0)
+        # replay once fusion listens (its first status follows its subscriptions; its start-up,
+        # loading the compiled loops and the prior, takes 1-5 s with the machine's load)
+        assert fusion_up.wait(30.0), "fusion-service published no status in 30 s"
+        time.sleep(0.5)
         replay = subprocess.run([sys.executable, "-m", "services.recorder", "replay", str(src), "--rate", "4",
                                  "--no-progress", "--connect", f"tcp/127.0.0.1:{port}",
                                  "--no-multicast-scouting"],
