@@ -77,7 +77,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "common.score_kernel", "common.kinematics_kernel", "common.camera_kernel", "common.marker_pose_kernel",
     "common.ring_fit_kernel", "common.ik_kernel", "common.occluders", "common.hands_kernel",
     "common.posture_kernel", "common.root_kernel", "common.prediction_kernel",
-    "common.triangulation_kernel",
+    "common.triangulation_kernel", "common.mixture_kernel",
 )
 
 

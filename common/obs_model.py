@@ -187,9 +187,31 @@ class PosturePrior:
             l_own[:, f] = -0.5 * (4 * np.log(2 * np.pi) + np.linalg.slogdet(c_own)[1])
         return rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own
 
+    @cached_property
+    def _mixture_each_compiled(self) -> tuple[np.ndarray, ...]:
+        """_mixture_each contiguous for the compiled loop, and its finger-major p_own, l_own."""
+        rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own = self._mixture_each
+        c = np.ascontiguousarray
+        return (c(rest_idx, np.int64), c(m_rest), c(p_rest), c(l_rest), c(gains), c(self.mixture[1], float),
+                c(l_own.T), c(np.swapaxes(p_own, 0, 1)))
+
     def conditional_mixture_each(self, fingers_rad: np.ndarray) -> MixtureConditional:
         """Each finger's mixture given all the other fingers at `fingers_rad` (5, 4) (the
-        mixture's `conditional`). Needs a mixture."""
+        mixture's `conditional`). Needs a mixture. Compiled (common/mixture_kernel.py) when
+        numba is there; `_conditional_mixture_each_numpy` is the reference."""
+        kernel = _mixture_kernel()
+        if kernel is None:
+            return self._conditional_mixture_each_numpy(fingers_rad)
+        if self.mixture is None:
+            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        rest_idx, m_rest, p_rest, l_rest, gains, mu, l_own_f, p_own_f = self._mixture_each_compiled
+        K = len(mu)
+        log_w, mean, log_norm = np.empty((5, K)), np.empty((5, K, 4)), np.empty((5, K))
+        kernel[0](_as20(fingers_rad), rest_idx, m_rest, p_rest, l_rest, gains, mu, l_own_f,
+                  log_w, mean, log_norm)
+        return MixtureConditional(log_w, mean, p_own_f, log_norm)
+
+    def _conditional_mixture_each_numpy(self, fingers_rad: np.ndarray) -> MixtureConditional:
         if self.mixture is None:
             raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
         rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own = self._mixture_each
@@ -206,7 +228,30 @@ class PosturePrior:
         """The mixture of the fingers not `given` (5,) bool, given those at `fingers_rad` (5, 4):
         the components reweighted by how well they explain the given fingers, each other
         finger's rows the joint conditional's marginal (hidden fingers are not conditioned on
-        each other's guesses); the given fingers' means are their angles. Needs a mixture."""
+        each other's guesses); the given fingers' means are their angles. Needs a mixture.
+        Compiled when numba is there; `_conditional_mixture_numpy` is the reference."""
+        kernel = _mixture_kernel()
+        if kernel is None:
+            return self._conditional_mixture_numpy(fingers_rad, given)
+        if self.mixture is None:
+            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        key = tuple(bool(v) for v in given)
+        cache = self.__dict__.setdefault("_mixture_cache_compiled", {})
+        terms = cache.get(key)
+        if terms is None:
+            g, log_w0, P_gg, gain, precision, log_norm = self._mixture_given(key)
+            c = np.ascontiguousarray
+            terms = cache[key] = (np.flatnonzero(g), np.flatnonzero(~g), c(self.mixture[1], float),
+                                  c(log_w0, float), c(P_gg), c(gain), c(np.swapaxes(precision, 0, 1)),
+                                  log_norm.T.copy())
+        g_idx, h_idx, mu, log_w0, P_gg, gain, precision_f, log_norm_f = terms
+        K = len(mu)
+        log_w, mean = np.empty((1, K)), np.empty((K, 20))
+        kernel[1](_as20(fingers_rad), g_idx, h_idx, mu, log_w0, P_gg, gain, log_w, mean)
+        return MixtureConditional(np.repeat(log_w, 5, axis=0), np.swapaxes(mean.reshape(K, 5, 4), 0, 1),
+                                  precision_f, log_w + log_norm_f)
+
+    def _conditional_mixture_numpy(self, fingers_rad: np.ndarray, given: np.ndarray) -> MixtureConditional:
         if self.mixture is None:
             raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
         mu = self.mixture[1]
@@ -264,6 +309,17 @@ class PosturePrior:
         return prior
 
 
+def _mixture_kernel():
+    """The compiled mixture loops (common/mixture_kernel.py), or None: use the numpy reference."""
+    from common import mixture_kernel
+
+    return mixture_kernel._load()
+
+
+def _as20(fingers_rad: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(fingers_rad, float).reshape(20)
+
+
 @dataclass(frozen=True)
 class MixtureConditional:
     """Each finger's Gaussian mixture given the other fingers (PosturePrior.conditional_mixture)."""
@@ -274,7 +330,18 @@ class MixtureConditional:
     log_norm: np.ndarray  # (5, K): log weight + the component's log normaliser
 
     def log_prob(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
-        """Per-row log density of the mixture: finger (H,) int, angles (H, 4) -> (H,)."""
+        """Per-row log density of the mixture: finger (H,) int, angles (H, 4) -> (H,). Compiled
+        when numba is there; `_log_prob_numpy` is the reference."""
+        kernel = _mixture_kernel()
+        if kernel is None:
+            return self._log_prob_numpy(finger, angles_rad)
+        c = np.ascontiguousarray
+        out = np.empty(len(finger))
+        kernel[2](c(finger, np.int64), c(angles_rad, float), c(self.mean_rad, float),
+                  c(self.precision, float), c(self.log_norm, float), out)
+        return out
+
+    def _log_prob_numpy(self, finger: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         d = angles_rad[:, None, :] - self.mean_rad[finger]  # (H, K, 4)
         pd = np.einsum("hkij,hkj->hki", self.precision[finger], d)
         log_p = self.log_norm[finger] - 0.5 * np.einsum("hki,hki->hk", pd, d)

@@ -631,3 +631,29 @@ def test_posture_mixture_conditionals_are_the_joint_mixture_s(tmp_path):
         PosturePrior.load(path)
     with pytest.raises(ValueError, match="no mixture"):
         PosturePrior.fit(x).conditional_mixture(victory, given)
+
+
+def test_compiled_mixture_conditionals_match_the_numpy_reference():
+    """common/mixture_kernel.py's loops give the numpy reference's conditionals and densities
+    (the shipped prior's 16 components, random postures and given patterns) to 1e-9."""
+    from common import mixture_kernel
+
+    assert mixture_kernel.available(), mixture_kernel._LOADER.error
+    prior = load_default_prior()
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        x = prior.mean_rad + 0.3 * rng.standard_normal((5, 4))
+        given = rng.random(5) < 0.6
+        finger = rng.integers(0, 5, 40)
+        angles = x[finger] + 0.1 * rng.standard_normal((40, 4))
+        for got, ref in ((prior.conditional_mixture_each(x), prior._conditional_mixture_each_numpy(x)),
+                         (prior.conditional_mixture(x, given), prior._conditional_mixture_numpy(x, given))):
+            for name in ("log_weight", "mean_rad", "precision", "log_norm"):
+                a, b = getattr(got, name), getattr(ref, name)
+                assert a.shape == b.shape and np.allclose(a, b, rtol=0, atol=1e-9), name
+            lp = got.log_prob(finger, angles)
+            ref_lp = ref._log_prob_numpy(finger, angles)
+            assert np.isfinite(lp).all() and np.allclose(lp, ref_lp, rtol=0, atol=1e-9)
+            top = np.argsort(-got.log_weight, axis=1)[:, :2]
+            assert np.array_equal(top, np.argsort(-ref.log_weight, axis=1)[:, :2])
+            assert np.allclose(got.modes(2), ref.modes(2), rtol=0, atol=1e-12)
