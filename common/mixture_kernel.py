@@ -50,58 +50,71 @@ def _normalise_rows(log_w):
             log_w[r, k] = log_w[r, k] - c
 
 
-def _each_loop(x, rest_idx, m_rest, p_rest, l_rest, gains, mu, l_own, out_log_w, out_mean, out_log_norm):
+def _each_loop(x, rest_idx, m_rest, p_rest_t, l_rest, gains_t, mu, l_own, out_log_w, out_mean, out_log_norm):
     """Finger f's mixture given the other fingers x (20,): per component k the log weight
     out_log_w[f, k] (normalised over k), conditional mean out_mean[f, k] (4,) and log weight +
-    log normaliser out_log_norm[f, k]. Shapes as PosturePrior._mixture_each."""
+    log normaliser out_log_norm[f, k]. Shapes as PosturePrior._mixture_each, with p_rest and
+    gains transposed on their last two axes (each sum still runs in the reference's order; the
+    inner loops run over independent sums, which vectorises)."""
     K = m_rest.shape[0]
     n = rest_idx.shape[1]
     dev = np.empty(n)
+    pd = np.empty(n)
+    acc = np.empty(4)
     for f in range(5):
         for k in range(K):
             for i in range(n):
                 dev[i] = x[rest_idx[f, i]] - m_rest[k, f, i]
+                pd[i] = 0.0
+            for j in range(n):
+                for i in range(n):
+                    pd[i] += p_rest_t[k, f, j, i] * dev[j]
             quad = 0.0
             for i in range(n):
-                pd = 0.0
-                for j in range(n):
-                    pd += p_rest[k, f, i, j] * dev[j]
-                quad += pd * dev[i]
+                quad += pd[i] * dev[i]
             out_log_w[f, k] = l_rest[k, f] - 0.5 * quad
             for a in range(4):
-                acc = 0.0
-                for j in range(n):
-                    acc += gains[k, f, a, j] * dev[j]
-                out_mean[f, k, a] = mu[k, 4 * f + a] + acc
+                acc[a] = 0.0
+            for j in range(n):
+                for a in range(4):
+                    acc[a] += gains_t[k, f, j, a] * dev[j]
+            for a in range(4):
+                out_mean[f, k, a] = mu[k, 4 * f + a] + acc[a]
     _normalise_rows(out_log_w)
     for f in range(5):
         for k in range(K):
             out_log_norm[f, k] = out_log_w[f, k] + l_own[f, k]
 
 
-def _given_loop(x, g_idx, h_idx, mu, log_w0, P_gg, gain, out_log_w, out_mean):
+def _given_loop(x, g_idx, h_idx, mu, log_w0, P_gg, gain_t, out_log_w, out_mean):
     """The components' log weights out_log_w (1, K) (normalised) given the DOF g_idx of x (20,),
-    and their means out_mean (K, 20): x on g_idx, the conditional mean on h_idx."""
+    and their means out_mean (K, 20): x on g_idx, the conditional mean on h_idx (gain_t (K, G, H):
+    the gain transposed)."""
     K = mu.shape[0]
     G, H = g_idx.shape[0], h_idx.shape[0]
     dev = np.empty(G)
+    acc = np.empty(G)
+    cm = np.empty(H)
     for k in range(K):
         for i in range(G):
             dev[i] = x[g_idx[i]] - mu[k, g_idx[i]]
+            acc[i] = 0.0
+        for i in range(G):
+            for j in range(G):
+                acc[j] += dev[i] * P_gg[k, i, j]
         quad = 0.0
         for j in range(G):
-            acc = 0.0
-            for i in range(G):
-                acc += dev[i] * P_gg[k, i, j]
-            quad += acc * dev[j]
+            quad += acc[j] * dev[j]
         out_log_w[0, k] = log_w0[k] - 0.5 * quad
         for i in range(G):
             out_mean[k, g_idx[i]] = x[g_idx[i]]
         for h in range(H):
-            acc = 0.0
-            for i in range(G):
-                acc += gain[k, h, i] * dev[i]
-            out_mean[k, h_idx[h]] = mu[k, h_idx[h]] + acc
+            cm[h] = 0.0
+        for i in range(G):
+            for h in range(H):
+                cm[h] += gain_t[k, i, h] * dev[i]
+        for h in range(H):
+            out_mean[k, h_idx[h]] = mu[k, h_idx[h]] + cm[h]
     _normalise_rows(out_log_w)
 
 

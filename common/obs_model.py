@@ -189,10 +189,12 @@ class PosturePrior:
 
     @cached_property
     def _mixture_each_compiled(self) -> tuple[np.ndarray, ...]:
-        """_mixture_each contiguous for the compiled loop, and its finger-major p_own, l_own."""
+        """_mixture_each contiguous for the compiled loop (p_rest, gains transposed on their last
+        two axes), and its finger-major p_own, l_own."""
         rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own = self._mixture_each
         c = np.ascontiguousarray
-        return (c(rest_idx, np.int64), c(m_rest), c(p_rest), c(l_rest), c(gains), c(self.mixture[1], float),
+        return (c(rest_idx, np.int64), c(m_rest), c(np.swapaxes(p_rest, 2, 3)), c(l_rest),
+                c(np.swapaxes(gains, 2, 3)), c(self.mixture[1], float),
                 c(l_own.T), c(np.swapaxes(p_own, 0, 1)))
 
     def conditional_mixture_each(self, fingers_rad: np.ndarray) -> MixtureConditional:
@@ -242,7 +244,8 @@ class PosturePrior:
             g, log_w0, P_gg, gain, precision, log_norm = self._mixture_given(key)
             c = np.ascontiguousarray
             terms = cache[key] = (np.flatnonzero(g), np.flatnonzero(~g), c(self.mixture[1], float),
-                                  c(log_w0, float), c(P_gg), c(gain), c(np.swapaxes(precision, 0, 1)),
+                                  c(log_w0, float), c(P_gg), c(np.swapaxes(gain, 1, 2)),
+                                  c(np.swapaxes(precision, 0, 1)),
                                   log_norm.T.copy())
         g_idx, h_idx, mu, log_w0, P_gg, gain, precision_f, log_norm_f = terms
         K = len(mu)
@@ -358,7 +361,7 @@ class MixtureConditional:
     def modes(self, n: int) -> np.ndarray:
         """(5, n, 4) the conditional means of each finger's n heaviest components."""
         top = np.argsort(-self.log_weight, axis=1)[:, :n]
-        return np.take_along_axis(self.mean_rad, top[..., None], axis=1)
+        return self.mean_rad[np.arange(5)[:, None], top]
 
 
 def fit_mixture(x: np.ndarray, components: int, floor_rad: float, iterations: int = 60,
