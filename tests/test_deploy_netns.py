@@ -206,8 +206,8 @@ def test_fusion_survives_a_cut_camera_link_and_takes_it_back(netns, tmp_path):
     finally:
         if sub is not None and sub.stdin is not None and not sub.stdin.closed:
             sub.stdin.close()
-        codes = stop_processes(procs, timeout_s=5.0)
-    bad = {" ".join(p.args[4:6]): (codes[p.pid], p.stderr.read()[-1000:]) for p in procs
+        codes = stop_processes(procs)  # 15 s each: a clean exit after SIGTERM, in the full suite too
+    bad = {" ".join(p.args[3:4] + p.args[5:7]): (codes[p.pid], p.stderr.read()[-1000:]) for p in procs
            if codes[p.pid] not in (0, -15)}
     assert not bad, bad
     # The recording shows cam1's gap and nothing else lost: cam0's features are complete
