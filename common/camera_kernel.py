@@ -18,18 +18,9 @@ import functools
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
-
-def _build(jit):
-    g = globals()
-    g["_horner"] = jit(_horner)
-    g["_distortion"] = jit(_distortion)
-    kernel = jit(_undistort_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), ("_horner", "_distortion"), "_undistort_loop")
 _LOADER = KernelLoader(_build)
 
 

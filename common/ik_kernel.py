@@ -16,17 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
-
-def _build(jit):
-    g = globals()
-    g["_thumb_refine_one"] = jit(_thumb_refine_one)
-    kernels = {"thumb": jit(_thumb_loop), "finger": jit(_finger_loop), "rays": jit(_ray_samples_loop)}
-    _warm_up(kernels)
-    return kernels
-
-
+_build = jitted_build(globals(), ("_thumb_refine_one",),
+                      {"thumb": "_thumb_loop", "finger": "_finger_loop", "rays": "_ray_samples_loop"})
 _LOADER = KernelLoader(_build)
 
 

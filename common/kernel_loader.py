@@ -2,9 +2,11 @@
 
 A kernel module keeps its numpy reference elsewhere and hands `KernelLoader` a `build(jit)`
 that compiles its loops (and warms them up, so the cached machine code loads now, not in
-the first frame). The loops are compiled on first use and cached next to the module
-(`cache=True`); `get()` returns None, and `error` says why, when numba is missing or
-`HANDTRACK_KERNEL=numpy` selects the numpy reference.
+the first frame); `jitted_build` is that build for a module of plain loops and helpers.
+Callers with a `kernel="auto"|"numpy"` argument take the loops through `compiled_loops`.
+The loops are compiled on first use and cached next to the module (`cache=True`); `get()`
+returns None, and `error` says why, when numba is missing or `HANDTRACK_KERNEL=numpy` selects
+the numpy reference.
 """
 
 from __future__ import annotations
@@ -45,6 +47,48 @@ class KernelLoader:
             return None
         self._kernel = self._build(numba.njit(**self._options))
         return self._kernel
+
+
+def jitted_build(namespace: dict[str, Any], helpers: tuple[str, ...], loops: str | tuple | dict
+                 ) -> Callable[[Callable], Any]:
+    """The `build(jit)` of a kernel module: the `helpers` (names in `namespace`, the module's
+    globals) compiled in place, so that the loops call the compiled ones; then `loops`, a name
+    or a tuple or dict of names, compiled into the same shape and handed to the module's
+    `_warm_up`. Returns what `get()` then gives."""
+
+    def build(jit):
+        for name in helpers:
+            namespace[name] = jit(namespace[name])
+        if isinstance(loops, str):
+            kernels = jit(namespace[loops])
+        elif isinstance(loops, dict):
+            kernels = {key: jit(namespace[name]) for key, name in loops.items()}
+        else:
+            kernels = tuple(jit(namespace[name]) for name in loops)
+        namespace["_warm_up"](kernels)
+        return kernels
+
+    return build
+
+
+KERNEL_CHOICES = ("auto", "numpy")
+
+
+def check_kernel_choice(kernel: str) -> str:
+    """`kernel` if it is "auto" or "numpy", else a ValueError."""
+    if kernel not in KERNEL_CHOICES:
+        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+    return kernel
+
+
+def compiled_loops(kernel: str, module: str) -> Any:
+    """For a caller's `kernel` argument: "auto", the compiled loops of `common.<module>` (None
+    when numba is missing or switched off); "numpy", None (the caller's numpy reference)."""
+    if check_kernel_choice(kernel) == "numpy":
+        return None
+    import importlib
+
+    return importlib.import_module(f"common.{module}")._load()
 
 
 def solve_pivoted(A, b, x):

@@ -19,20 +19,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader, solve_pivoted
+from common.kernel_loader import KernelLoader, jitted_build, solve_pivoted
 
 _solve_spd6 = solve_pivoted  # a 6x6 solve, compiled into the loops by _build
 
 
-def _build(jit):
-    g = globals()
-    for name in ("_solve_spd6", "_normal"):
-        g[name] = jit(g[name])
-    kernels = {"refine": jit(_refine_loop), "nvector": jit(_nvector_loop)}
-    _warm_up(kernels)
-    return kernels
-
-
+_build = jitted_build(globals(), ("_solve_spd6", "_normal"),
+                      {"refine": "_refine_loop", "nvector": "_nvector_loop"})
 _LOADER = KernelLoader(_build)
 
 

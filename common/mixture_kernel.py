@@ -16,17 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
-
-def _build(jit):
-    g = globals()
-    g["_normalise_rows"] = jit(_normalise_rows)
-    kernels = (jit(_each_loop), jit(_given_loop), jit(_log_prob_loop))
-    _warm_up(*kernels)
-    return kernels
-
-
+_build = jitted_build(globals(), ("_normalise_rows",), ("_each_loop", "_given_loop", "_log_prob_loop"))
 _LOADER = KernelLoader(_build)
 
 
@@ -146,9 +138,10 @@ def _log_prob_loop(finger, angles, mean, precision, log_norm, out):
         out[h] = top + np.log(s)
 
 
-def _warm_up(each, given, log_prob) -> None:
+def _warm_up(kernels) -> None:
     """One tiny call each, so that compiling (or loading the cached machine code) happens when
     the kernels are loaded, not in a tracker's first frame set."""
+    each, given, log_prob = kernels
     each(np.zeros(20), np.zeros((5, 16), np.int64), np.zeros((1, 5, 16)), np.zeros((1, 5, 16, 16)),
          np.zeros((1, 5)), np.zeros((1, 5, 4, 16)), np.zeros((1, 20)), np.zeros((5, 1)), np.empty((5, 1)),
          np.empty((5, 1, 4)), np.empty((5, 1)))

@@ -15,19 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
 _LOG_2 = 0.6931471805599453  # numpy's NPY_LOGE2, logaddexp's value for equal arguments
 
 
-def _build(jit):
-    g = globals()
-    g["_logaddexp"] = jit(_logaddexp)
-    kernel = jit(_posture_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), ("_logaddexp",), "_posture_loop")
 _LOADER = KernelLoader(_build)
 
 

@@ -15,15 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
-
-def _build(jit):
-    kernel = jit(_extrapolation_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), (), "_extrapolation_loop")
 _LOADER = KernelLoader(_build)
 
 

@@ -15,20 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader, solve_pivoted
+from common.kernel_loader import KernelLoader, jitted_build, solve_pivoted
 
 _solve4 = solve_pivoted  # a 4x4 solve, compiled into the loops by _build
 
 
-def _build(jit):
-    g = globals()
-    for name in ("_solve4", "_ring_jacobian", "_associate", "_evaluate"):
-        g[name] = jit(g[name])
-    kernel = jit(_fit_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), ("_solve4", "_ring_jacobian", "_associate", "_evaluate"), "_fit_loop")
 _LOADER = KernelLoader(_build)
 
 

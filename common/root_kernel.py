@@ -21,20 +21,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader, solve_pivoted
+from common.kernel_loader import KernelLoader, jitted_build, solve_pivoted
 
 _solve6 = solve_pivoted  # compiled into the loop by _build
 
 
-def _build(jit):
-    g = globals()
-    for name in ("_solve6", "_rotvec_of_relative", "_residuals", "_evaluate", "_rotvec_to_matrix"):
-        g[name] = jit(g[name])
-    kernels = (jit(_refine_loop), jit(_rms_loop))  # refine, rms
-    _warm_up(kernels)
-    return kernels
-
-
+_build = jitted_build(globals(), (
+    "_solve6", "_rotvec_of_relative", "_residuals", "_evaluate", "_rotvec_to_matrix"),
+    ("_refine_loop", "_rms_loop"))  # refine, rms
 _LOADER = KernelLoader(_build)
 
 

@@ -15,18 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader
+from common.kernel_loader import KernelLoader, jitted_build
 
-
-def _build(jit):
-    g = globals()
-    for name in ("_project", "_outside", "_div0"):  # the loop's helpers, compiled into it
-        g[name] = jit(g[name])
-    kernel = jit(_score_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), ("_project", "_outside", "_div0"),  # the loop's helpers, compiled into it
+                      "_score_loop")
 _LOADER = KernelLoader(_build, error_model=None)
 
 

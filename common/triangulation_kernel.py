@@ -16,18 +16,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.kernel_loader import KernelLoader, solve_pivoted
+from common.kernel_loader import KernelLoader, jitted_build, solve_pivoted
 
 _solve3 = solve_pivoted  # compiled into the loop by _build
 
 
-def _build(jit):
-    globals()["_solve3"] = jit(_solve3)
-    kernel = jit(_triangulate_loop)
-    _warm_up(kernel)
-    return kernel
-
-
+_build = jitted_build(globals(), ("_solve3",), "_triangulate_loop")
 _LOADER = KernelLoader(_build)
 
 
