@@ -15,6 +15,7 @@ from functools import cached_property
 import numpy as np
 
 from common.geometry import check_shape, invert_transform
+from common.kernel_loader import check_kernel_choice
 
 DIST_LENGTHS = (0, 4, 5, 8)
 RIGID_TOL = 1e-6
@@ -298,8 +299,8 @@ class CameraModel:
             compiled = camera_kernel._load()
             if compiled is not None:
                 return camera_kernel.undistort(compiled, self, px, _FIXED_POINT_ITERS, _NEWTON_ITERS)
-        elif kernel not in ("auto", "numpy"):
-            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+        else:
+            check_kernel_choice(kernel)
         tx = (px[..., 0] - self.K[0, 2]) / self.K[0, 0]  # the distorted target
         ty = (px[..., 1] - self.K[1, 2]) / self.K[1, 1]
         if m.identity:

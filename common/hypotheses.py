@@ -20,6 +20,7 @@ from common.geometry import (
 )
 from common.hand_model import HandModel
 from common.ik import HandIK, ray_samples_batch
+from common.kernel_loader import compiled_loops
 from common.marker_pose import marker_poses
 from common.observation import CameraObservation, marker_corners_marker_frame
 
@@ -176,12 +177,11 @@ def multi_camera_rms_px(root2world: np.ndarray, corners: MarkerCorners, kernel: 
     """RMS reprojection error (px) of all cameras' palm-marker corners for root poses
     (..., 4, 4) -> (...); inf where a corner does not project. `kernel`: "auto" the compiled
     loop (common/root_kernel.py) when numba is there, "numpy" these arrays (the reference)."""
-    if kernel == "auto" and len(corners):
+    compiled = compiled_loops(kernel, "root_kernel")
+    if compiled is not None and len(corners):
         from common import root_kernel
 
-        compiled = root_kernel._load()
-        if compiled is not None:
-            return root_kernel.rms(compiled, root2world, corners)
+        return root_kernel.rms(compiled, root2world, corners)
     T = np.asarray(root2world, dtype=float)
     err = (corners.project(T.reshape(-1, 4, 4)) - corners.px).reshape(-1, 2 * len(corners))
     rms = np.sqrt(np.add.reduce(err * err, axis=-1) / len(corners))
@@ -244,20 +244,17 @@ def refine_root_world(root2world: np.ndarray, observations: dict[str, CameraObse
     (px). `corners`: marker_observations(observations, cameras, hand), if already built.
     `kernel`: "auto" the compiled loop (common/root_kernel.py) when numba is there, "numpy"
     this function's arrays (the reference)."""
-    if kernel not in ("auto", "numpy"):
-        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
+    compiled = compiled_loops(kernel, "root_kernel")
     if corners is None:
         corners = marker_observations(observations, cameras, hand)
     n_px = len(corners)
     if not n_px:
         return root2world, float("inf")
-    if kernel == "auto":
+    if compiled is not None:
         from common import root_kernel
 
-        compiled = root_kernel._load()
-        if compiled is not None:
-            return root_kernel.refine(compiled, root2world, corners, prior, iterations, damping,
-                                      corner_sigma_px, _FD_ROTATIONS, _FD_DELTAS, _FD_EPS)
+        return root_kernel.refine(compiled, root2world, corners, prior, iterations, damping,
+                                  corner_sigma_px, _FD_ROTATIONS, _FD_DELTAS, _FD_EPS)
 
     def residuals(T_batch: np.ndarray) -> np.ndarray:  # (B, 4, 4) -> (B, 2M [+ 6])
         res = [((corners.project(T_batch) - corners.px) / corner_sigma_px).reshape(len(T_batch), -1)]
@@ -394,12 +391,11 @@ def triangulated_targets(bundles: list[RayBundle], max_ray_gap_m: float = 0.008,
     bundles = [b for b in bundles if len(b.probs)]
     if len(bundles) < 2:
         return {}
-    if kernel == "auto":
+    compiled = compiled_loops(kernel, "triangulation_kernel")
+    if compiled is not None:
         from common import triangulation_kernel
 
-        compiled = triangulation_kernel._load()
-        if compiled is not None:
-            return triangulation_kernel.triangulate(compiled, bundles, max_ray_gap_m, min_prob)
+        return triangulation_kernel.triangulate(compiled, bundles, max_ray_gap_m, min_prob)
     best = [np.argmax(b.probs, axis=0) for b in bundles]  # per camera, the best feature of each finger
     use = np.array([b.probs[j, _FINGER_IDS] for b, j in zip(bundles, best, strict=True)]) >= min_prob
     fingers = np.flatnonzero(use.sum(axis=0) >= 2)

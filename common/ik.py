@@ -24,6 +24,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from common.geometry import check_shape, invert_transform
 from common.hand_model import FINGERS, HandModel
+from common.kernel_loader import compiled_loops
 from common.kinematics import POINT_BASE, POINT_RING, chain_points
 
 THUMB = 0
@@ -32,17 +33,6 @@ _NEWTON_DONE_STEP_RAD = 1e-9  # after a step this small the next is ~1e-18 rad (
 _TABLE_SIZE = 512
 _SEED_TIE_M = 1e-9  # thumb seeds whose residuals differ by less reach the target equally
 _G_SHIFT = 10.0  # m: larger than any finger's G range, to stack the per-finger tables
-
-
-def _kernels(kernel: str) -> dict | None:
-    """The compiled IK loops for kernel="auto" (None without numba), None for "numpy"."""
-    if kernel not in ("auto", "numpy"):
-        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
-    if kernel == "numpy":
-        return None
-    from common import ik_kernel
-
-    return ik_kernel._load()
 
 
 def _wrap(angle_rad: np.ndarray) -> np.ndarray:
@@ -116,7 +106,7 @@ class FingerIK:
     def __init__(self, hand: HandModel, tolerance_m: float = 1e-4, kernel: str = "auto"):
         self.hand = hand
         self.tolerance_m = tolerance_m
-        self._kernel = _kernels(kernel)
+        self._kernel = compiled_loops(kernel, "ik_kernel")
         self._models = {f: _error_model(hand, f) for f in range(1, 5)}
         ms = [self._models.get(f) or self._models[1] for f in range(5)]  # row 0 unused (thumb)
         L1, L2, r = (np.array([getattr(m, a) for m in ms]) for a in ("L1", "L2", "r"))
@@ -279,7 +269,7 @@ class ThumbIK:
         # _lever_mix_m @ (cos or sin of those link angles) = the ring marker's offsets from the
         # CMC, MCP and IP flexion joints along the finger (or below it).
         self._lever_mix_m = np.array([[L1, L2, r], [0.0, L2, r], [0.0, 0.0, r]])
-        self._kernel = _kernels(self.kernel)
+        self._kernel = compiled_loops(self.kernel, "ik_kernel")
         self._levers_m = (float(L1), float(L2), float(r))
 
     def _windows(self) -> np.ndarray:

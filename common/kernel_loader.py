@@ -12,6 +12,7 @@ the numpy reference.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -86,9 +87,13 @@ def compiled_loops(kernel: str, module: str) -> Any:
     when numba is missing or switched off); "numpy", None (the caller's numpy reference)."""
     if check_kernel_choice(kernel) == "numpy":
         return None
-    import importlib
+    name = "common." + module
+    loaded = sys.modules.get(name)  # (per frame on the hot path: no import machinery once loaded)
+    if loaded is None:
+        import importlib
 
-    return importlib.import_module(f"common.{module}")._load()
+        loaded = importlib.import_module(name)
+    return loaded._load()
 
 
 def solve_pivoted(A, b, x):

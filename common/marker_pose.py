@@ -39,6 +39,7 @@ import itertools
 import numpy as np
 
 from common.geometry import check_shape
+from common.kernel_loader import compiled_loops
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -250,7 +251,7 @@ def _nvector_pairs(obs: np.ndarray, side: float, kernel: str = "auto"):
     """Best and flip solution per marker: marker2cam (n, 2, 4, 4), valid (n, 2), D error
     (n, 2); invalid slots hold unspecified poses and infinite error. kernel="auto": the
     compiled loop of common/marker_pose_kernel.py when numba is there."""
-    compiled = _refine_kernel(kernel)
+    compiled = compiled_loops(kernel, "marker_pose_kernel")
     if compiled is not None:
         from common.marker_pose_kernel import nvector_pairs
 
@@ -432,23 +433,12 @@ def _cayley_rotation_of_step(step: np.ndarray) -> np.ndarray:
     return (rot_h[:, :16] / rot_h[:, 16:]).reshape(-1, 4, 4)
 
 
-def _refine_kernel(kernel: str):
-    """The compiled loops for kernel="auto" (None without numba), None for "numpy"."""
-    if kernel not in ("auto", "numpy"):
-        raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
-    if kernel == "numpy":
-        return None
-    from common import marker_pose_kernel
-
-    return marker_pose_kernel._load()
-
-
 def _refine_lm(pose: np.ndarray, obs: np.ndarray, side: float, iterations: int, kernel: str = "auto"):
     """Levenberg-Marquardt core on marker2cam (m, 4, 4) and corners (m, 4, 2); returns the
     refined poses and the corners' sum of squared residuals (m,). Elements that are not finite
     or put a corner behind the camera come back NaN with cost inf. kernel="auto": the compiled
     loop of common/marker_pose_kernel.py when numba is there (the same to rounding)."""
-    compiled = _refine_kernel(kernel)
+    compiled = compiled_loops(kernel, "marker_pose_kernel")
     if compiled is not None:
         from common.marker_pose_kernel import refine
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from common.camera import CameraModel
 from common.hand_model import HandModel
+from common.kernel_loader import compiled_loops
 from common.kinematics import N_POINTS, POINT_RING, chain_points
 from common.observation import CameraObservation
 
@@ -575,17 +576,10 @@ class ObservationModel:
         self._edge_weights = c * np.exp(-self._edge_offsets_px**2 / (2 * cfg.edge_sigma_px**2))
         self._sides = np.array([-1.0, 1.0])[None, :, None, None, None]
         self._stack_cache: list[tuple[tuple[int, ...], list[_CameraStack]]] = []
-        if self.kernel not in ("auto", "numpy"):
-            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {self.kernel!r}")
-        self._kernel = None
-        self._points_kernel = None
-        self._posture_kernel = None
+        self._kernel = compiled_loops(self.kernel, "score_kernel")
+        self._points_kernel = compiled_loops(self.kernel, "kinematics_kernel")
+        self._posture_kernel = compiled_loops(self.kernel, "posture_kernel")
         if self.kernel == "auto":
-            from common import kinematics_kernel, posture_kernel, score_kernel
-
-            self._kernel = score_kernel._load()
-            self._points_kernel = kinematics_kernel._load()
-            self._posture_kernel = posture_kernel._load()
             h = self.hand
             self._hand_arrays = tuple(np.ascontiguousarray(a, float)
                                       for a in (h.base2root, h.link_lengths_m, h.ring_offsets_m))

@@ -33,6 +33,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from common.kernel_loader import compiled_loops
+
 MAX_ORDER = 3
 
 # At 30 fps a frame is 33 ms. The cubic (4 samples, ~100 ms of history) is trusted for
@@ -179,13 +181,7 @@ class PosturePredictor:
         self._tau_s = order_time_constants_s(self.damping_s)
         # "auto": the extrapolation table compiled (common/prediction_kernel.py, the same numbers
         # bit for bit) when numba is there; "numpy": this module's arrays (the reference).
-        if kernel not in ("auto", "numpy"):
-            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
-        self._kernel = None
-        if kernel == "auto":
-            from common import prediction_kernel
-
-            self._kernel = prediction_kernel._load()
+        self._kernel = compiled_loops(kernel, "prediction_kernel")
         self._fifo: deque[tuple[int, np.ndarray]] = deque(maxlen=capacity)
         self._lock = threading.Lock()
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.hand_model import HandModel
+from common.kernel_loader import compiled_loops
 from common.kinematics import POINT_RING, chain_points
 
 
@@ -78,13 +79,7 @@ class RingFit:
         there; "numpy" by this class's arrays (the reference the loop is tested against)."""
         self.hand = hand
         self.config = config or RingFitConfig()
-        if kernel not in ("auto", "numpy"):
-            raise ValueError(f"kernel: expected 'auto' or 'numpy', got {kernel!r}")
-        self._kernel = None
-        if kernel == "auto":
-            from common import ring_fit_kernel
-
-            self._kernel = ring_fit_kernel._load()
+        self._kernel = compiled_loops(kernel, "ring_fit_kernel")
         k = hand.dip_over_pip
         # Parameter directions in angle space, (5 fingers, 4 params, 4 angles): the thumb moves
         # every joint; the others abduction, MCP and PIP with DIP = k PIP (4th direction unused).

@@ -43,6 +43,7 @@ from common import hands_kernel
 from common.camera import CameraModel
 from common.hand_model import HandModel
 from common.hand_model import check_hands as check_hand_models
+from common.kernel_loader import compiled_loops
 from common.kinematics import POINT_RING, finger_points_root
 from common.observation import CameraObservation
 from common.occluders import (
@@ -197,7 +198,7 @@ class MultiHandTracker:
         self.counters = [{"poses": 0, "tracking": 0, "predicted": 0, "lost": 0} for _ in hands]
         self.last_status: list[Status | None] = [None] * len(hands)
         # Compiled projection and routing (common/hands_kernel.py), None: the numpy reference.
-        self._kernels = hands_kernel._load() if kernel == "auto" else None
+        self._kernels = compiled_loops(kernel, "hands_kernel")
         # Per camera, every hand's state row for the others (hands_kernel.ROW), compiled path.
         self._state: dict[str, np.ndarray] = {}
         self._consts = [_hand_constants(h) for h in hands]
