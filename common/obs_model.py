@@ -140,6 +140,10 @@ class PosturePrior:
         d = angles_rad - self.mean_rad[finger]
         return self.log_norm[finger] - 0.5 * np.einsum("hi,hij,hj->h", d, self.precision[finger], d)
 
+    def _check_mixture(self) -> None:
+        if self.mixture is None:
+            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+
     def _mixture_given(self, given: tuple[bool, ...]) -> tuple[np.ndarray, ...]:
         """Per component, for one set of `given` fingers: their rows g (20,), the log weight
         plus their marginal's log normaliser (K,) and precision (K, G, G), the gain (K, H, G)
@@ -205,8 +209,7 @@ class PosturePrior:
         kernel = _mixture_kernel()
         if kernel is None:
             return self._conditional_mixture_each_numpy(fingers_rad)
-        if self.mixture is None:
-            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        self._check_mixture()
         rest_idx, m_rest, p_rest, l_rest, gains, mu, l_own_f, p_own_f = self._mixture_each_compiled
         K = len(mu)
         log_w, mean, log_norm = np.empty((5, K)), np.empty((5, K, 4)), np.empty((5, K))
@@ -215,8 +218,7 @@ class PosturePrior:
         return MixtureConditional(log_w, mean, p_own_f, log_norm)
 
     def _conditional_mixture_each_numpy(self, fingers_rad: np.ndarray) -> MixtureConditional:
-        if self.mixture is None:
-            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        self._check_mixture()
         rest_idx, m_rest, p_rest, l_rest, gains, p_own, l_own = self._mixture_each
         x = np.asarray(fingers_rad, float).reshape(20)
         dev = x[rest_idx][None] - m_rest  # (K, 5, 16)
@@ -236,8 +238,7 @@ class PosturePrior:
         kernel = _mixture_kernel()
         if kernel is None:
             return self._conditional_mixture_numpy(fingers_rad, given)
-        if self.mixture is None:
-            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        self._check_mixture()
         key = tuple(bool(v) for v in given)
         cache = self.__dict__.setdefault("_mixture_cache_compiled", {})
         terms = cache.get(key)
@@ -256,8 +257,7 @@ class PosturePrior:
                                   precision_f, log_w + log_norm_f)
 
     def _conditional_mixture_numpy(self, fingers_rad: np.ndarray, given: np.ndarray) -> MixtureConditional:
-        if self.mixture is None:
-            raise ValueError("this posture prior has no mixture (a version 1 or 2 file); refit it")
+        self._check_mixture()
         mu = self.mixture[1]
         g, log_w, P_gg, gain, precision, log_norm = self._mixture_given(tuple(bool(v) for v in given))
         x = np.asarray(fingers_rad, float).reshape(20)
