@@ -434,9 +434,7 @@ class Tracker:
                                       for c in cands) < self.config.root_prior_sigma_rad:
             return chosen  # the solutions are one root to the refinement (within its prior's sigma)
         rays = cam.pixels_to_rays(obs.tip_centers_px)
-        _, prediction = self._forecast_peek(t_ns)
-        if prediction is None and self._start_prediction and not self._started:
-            prediction = Prediction(self._last_fingers[None], np.zeros(1))
+        prediction = self._or_start(self._forecast_peek(t_ns)[1])
         cfg = self.config
         scores = []
         for c in cands:
@@ -453,6 +451,13 @@ class Tracker:
                           - 0.5 * (ang / self.config.root_prior_sigma_rad) ** 2
                           - 0.5 * 4 * (c.err_px / self.config.root_corner_sigma_px) ** 2)
         return cands[int(np.argmax(scores))]
+
+    def _or_start(self, prediction: Prediction | None) -> Prediction | None:
+        """`prediction`, or before the first frame set (start_prediction) the paper's start
+        posture, the open hand."""
+        if prediction is None and self._start_prediction and not self._started:
+            return Prediction(self._last_fingers[None], np.zeros(1))
+        return prediction
 
     def _forecast_peek(self, t_ns: int):
         """_forecast without touching the history (a root choice before the fingers); the
@@ -707,8 +712,7 @@ class Tracker:
         same = peeked is not None and peeked[0] == t_ns
         predicted, prediction = peeked[1] if same else self._forecast(t_ns)
         started = self._started or not self._start_prediction
-        if prediction is None and not started:
-            prediction = Prediction(self._last_fingers[None], np.zeros(1))
+        prediction = self._or_start(prediction)
         self._started = True
         if predicted is not None:
             parts.append(FingerHypotheses.from_postures(self.hand.clip_fingers(predicted), SOURCE_PREDICTED))
